@@ -1,0 +1,67 @@
+"""The ``geostyle`` command line.
+
+User errors (:class:`geostyle_lab.errors.GeoStyleError`) print one line on stderr and exit
+with code 2, without a traceback. Sub-commands live in :mod:`geostyle_lab.commands`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from geostyle_lab.errors import GeoStyleError
+
+#: Sub-command modules, in the order they appear in ``geostyle --help``.
+COMMAND_MODULES = (
+    "info",
+    "render",
+    "parts",
+    "symmetry",
+    "references",
+    "fit_encoder",
+    "train_style",
+    "stylize",
+    "demo",
+    "eval",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="geostyle",
+        description="Image-guided geometric stylization of 3D meshes (GeoStyle).",
+    )
+    from geostyle_lab import __version__
+
+    parser.add_argument("--version", action="version", version=f"geostyle_lab {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"geostyle_lab.commands.{name}")
+        except ModuleNotFoundError as exc:  # a command whose module has not landed yet
+            if exc.name == f"geostyle_lab.commands.{name}":
+                continue
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except GeoStyleError as exc:
+        print(f"geostyle {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"geostyle {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
