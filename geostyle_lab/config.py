@@ -1,0 +1,379 @@
+"""Configuration of a stylization run: every hyperparameter of the method, with its source.
+
+:class:`StylizeConfig` holds all of DESIGN.md's hyperparameters. Each field's comment says where
+its default comes from: ``paper`` (the CVPR 2026 text), ``official`` (the authors' code), or
+``kit`` (a choice of geostyle_lab, e.g. for the offline reference prior on CPU).
+
+Presets (:func:`preset`):
+
+- ``paper`` (default): the paper's schedule — a coarse stage of N1 = 1800 iterations with the cage
+  loss weight decaying linearly to 1 %, then a fine stage to N2 = 3600.
+- ``official``: the authors' code — Jacobians updated every iteration for 3600 iterations, the cage
+  loss and the auxiliary (cage) steps only during the first 1000, overlapping with the fine updates.
+- ``demo``: a miniature of ``paper`` for the offline reference prior on a 2-core CPU
+  (``geostyle demo``); what is miniature is listed in its docstring.
+
+A config round-trips through YAML (:meth:`StylizeConfig.to_yaml`, :meth:`StylizeConfig.from_yaml`)
+and takes ``key=value`` overrides (:meth:`StylizeConfig.override`), as ``geostyle stylize --set``.
+See notebooks/06_coarse_to_fine.ipynb.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from geostyle_lab.errors import ConfigError
+
+PRESETS = ("paper", "official", "demo")
+
+
+@dataclass
+class StylizeConfig:
+    """Every hyperparameter of a GeoStyle run (DESIGN.md §3–§9)."""
+
+    # --- schedule (DESIGN.md §7) -------------------------------------------------------------
+    schedule: str = "paper"
+    """``paper``: coarse stage for ``coarse_iters``, then fine to ``iters``; ``official``: the
+    Jacobians move every iteration, cage loss and aux steps only for the first ``cage_iters``."""
+    iters: int = 3600
+    """Total iterations N2 (paper: 3600; official code: 3600)."""
+    coarse_iters: int = 1800
+    """Coarse-stage length N1 of the paper schedule (paper: 1800)."""
+    cage_iters: int = 1000
+    """Iterations with cage loss and aux steps in the official schedule (official: 1000 or 1500)."""
+    views_per_iter: int = 4
+    """Views rendered per iteration (paper and official: 4)."""
+    grad_accum: int = 1
+    """Gradient-accumulation steps per optimizer step (kit; 1 = none)."""
+
+    # --- loss weights (DESIGN.md §7) ---------------------------------------------------------
+    lambda_aux_sds: float = 10.0
+    """λ1, SDS on the auxiliary (sphere) render (official: the SDS weight 10)."""
+    lambda_aux_sym: float = 1.0
+    """λ2, symmetry of the sphere centres (paper: not stated; kit: 1)."""
+    lambda_sds: float = 10.0
+    """λ3, SDS on the mesh render (official: SDS weight 10 with mean reduction)."""
+    lambda_reg: float = 0.001
+    """λ4, Jacobian regularizer mean ‖J − I‖² (official: 0.001)."""
+    lambda_sym: float = 1.0
+    """λ5, symmetry of the mesh (paper: not stated; kit: 1)."""
+    lambda_cage: float = 1000.0
+    """λ6, cage loss weight at the start (official: 1000–2000)."""
+    cage_decay: str = "linear"
+    """λ6(t): ``linear`` = λ6 (1 − 0.99 t / N) (paper), ``constant`` = λ6 until the end of the
+    cage window, then 0 (one official variant)."""
+
+    # --- optimizers --------------------------------------------------------------------------
+    lr_jacobians: float = 0.002
+    """Adam learning rate of the Jacobians (official: 0.002)."""
+    lr_cage: float = 1e-4
+    """Adam learning rate of the cage parameters (official: 1e-4)."""
+    cage_refit: bool = False
+    """Official code: every iteration refits the OBBs and takes one Adam step on fresh cage
+    parameters. ``False`` (kit default) keeps one set of cage parameters for the whole stage."""
+    per_axis_scale: bool = False
+    """Cage scale per box axis instead of one scalar (paper: scalar)."""
+    cage_rotation: str = "6d"
+    """Rotation parametrization of the cages: ``6d`` or ``axis_angle`` (kit)."""
+
+    # --- score distillation (DESIGN.md §3) ---------------------------------------------------
+    guidance: str = "auto"
+    """``sdxl`` (the paper's), ``reference`` (offline prior) or ``auto`` (sdxl when a model is set)."""
+    model: str | None = None
+    """SDXL model folder in diffusers layout, or a repo id present in the local HF cache."""
+    lora: str | None = None
+    """Style LoRA (diffusers safetensors file or folder)."""
+    lora_scale: float = 1.0
+    """LoRA scale (kit)."""
+    encoder: str | None = None
+    """Fitted linear encoder file from ``geostyle fit-encoder`` (fitted on the fly when unset)."""
+    encoder_mode: str = "approx"
+    """``approx``: fitted 4×4 map on the 128² render (paper: crucial); ``vae``: the real encoder."""
+    encoder_views: int = 500
+    """Views used to fit the approximate encoder (paper: 500)."""
+    prompt: str = "A TOK style sculpture"
+    """SDS prompt (official)."""
+    text_condition: str | None = None
+    """Replaces "sculpture" in the prompt, e.g. ``giraffe`` → "A TOK style giraffe" (paper)."""
+    cfg_scale: float = 100.0
+    """Classifier-free guidance scale (official: 100 in the form e_text + s(e_text − e_uncond))."""
+    cfg_form: str = "official"
+    """``official``: e_text + s(e_text − e_uncond); ``standard``: e_uncond + s(e_text − e_uncond)."""
+    t_min: float = 0.02
+    """Lowest diffusion time as a fraction of 1000 (official: t = 20)."""
+    t_max: float = 0.98
+    """Highest diffusion time as a fraction of 1000 (official: t = 980)."""
+    weighting: str = "1-alpha_bar"
+    """SDS weight w(t): ``1-alpha_bar`` (paper), ``uniform``, ``sqrt_alpha_bar_1m``."""
+    grad_clamp: float | None = 2.0
+    """Clamp of the SDS gradient (official: ±2)."""
+    sds_reduction: str = "mean"
+    """Reduction of the detached-target MSE (official: mean)."""
+
+    # --- offline reference prior (DESIGN.md "Guidance backends") -----------------------------
+    style: str | None = None
+    """Folder of reference images (optionally with views.json) for the reference prior."""
+    reference_space: str = "pixel"
+    """Where the reference posterior works: ``pixel`` or ``latent`` (kit)."""
+    reference_resolution: int = 64
+    """Resolution of the reference posterior (kit: 64 keeps CPU runs fast)."""
+    view_window: float = 30.0
+    """Angular window (degrees) of the view-conditioned posterior (kit)."""
+    reference_augment: bool = True
+    """Shift/scale/rotation augmentation of the reference bank (kit)."""
+
+    # --- rendering (DESIGN.md §8) ------------------------------------------------------------
+    resolution: int = 128
+    """Render resolution of the optimization (paper: 1024 rendered, 128² for the latent path;
+    kit: renders 128² directly)."""
+    fov: float = 30.0
+    """Field of view in degrees (paper: 30)."""
+    distance: float = 5.0
+    """Camera distance (paper: 5; official: 5 × bbox extent, see ``distance_relative``)."""
+    distance_relative: bool = False
+    """Multiply ``distance`` by the normalized mesh's bbox extent (official code)."""
+    elevation: tuple[float, float] = (10.0, 30.0)
+    """Elevation range in degrees (paper: U[10, 30])."""
+    azimuth: tuple[float, float] = (0.0, 360.0)
+    """Azimuth range in degrees (paper: U[0, 360))."""
+    sigma: float = 1e-5
+    """Soft-rasterizer blur (kit)."""
+
+    # --- auxiliary mesh, parts, symmetry (DESIGN.md §5–§6, §9) -------------------------------
+    parts: str | None = None
+    """Per-face part labels (.npy, PartField's format)."""
+    num_parts: int = 1
+    """Parts of the built-in segmentation when ``parts`` is unset (1 = the whole mesh is one part)."""
+    aux_samples: int = 256
+    """Farthest-point samples of the auxiliary mesh (kit; the official count varies)."""
+    aux_radius: float = 0.03
+    """Icosphere radius relative to the normalized mesh (official: 0.03)."""
+    aux_subdivisions: int = 0
+    """Icosphere subdivisions (official: 0)."""
+    symmetry: str = "auto"
+    """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``."""
+    local_parts: list[int] | None = None
+    """Localized deformation: only the faces of these parts move (paper §9)."""
+
+    # --- run ---------------------------------------------------------------------------------
+    seed: int = 0
+    """Seed of every random draw (views, noise, t); a CPU run is bitwise reproducible."""
+    device: str = "cpu"
+    """``cpu`` or ``cuda``."""
+    checkpoint_every: int = 500
+    """Checkpoint interval in iterations (0 = only at the end)."""
+    preview_every: int = 100
+    """Preview-image interval in iterations (0 = none)."""
+    turntable_frames: int = 24
+    """Frames of the result's turntable GIF."""
+    extra: dict[str, typing.Any] = field(default_factory=dict)
+    """Free-form notes saved with the result (kit)."""
+
+    # ------------------------------------------------------------------------------------------
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` for inconsistent values."""
+        choices = {
+            "schedule": ("paper", "official"),
+            "cage_decay": ("linear", "constant"),
+            "cage_rotation": ("6d", "axis_angle"),
+            "guidance": ("auto", "sdxl", "reference"),
+            "encoder_mode": ("approx", "vae"),
+            "cfg_form": ("official", "standard"),
+            "weighting": ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m"),
+            "sds_reduction": ("mean", "sum"),
+            "reference_space": ("pixel", "latent"),
+            "symmetry": ("auto", "on", "off"),
+        }
+        for name, allowed in choices.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ConfigError(f"config {name}={value!r}: expected one of {', '.join(allowed)}")
+        for name in ("iters", "views_per_iter", "grad_accum", "resolution", "aux_samples", "num_parts"):
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 1")
+        for name in ("coarse_iters", "cage_iters", "checkpoint_every", "preview_every"):
+            if int(getattr(self, name)) < 0:
+                raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 0")
+        if not 0.0 <= self.t_min < self.t_max <= 1.0:
+            raise ConfigError(f"config t_min={self.t_min}, t_max={self.t_max}: need 0 <= t_min < t_max <= 1")
+        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
+            raise ConfigError(f"config device={self.device!r}: expected cpu or cuda")
+
+    # --- schedule helpers -----------------------------------------------------------------------
+    @property
+    def cage_end(self) -> int:
+        """Last iteration (exclusive) with cage loss and auxiliary steps."""
+        end = self.coarse_iters if self.schedule == "paper" else self.cage_iters
+        return min(end, self.iters)
+
+    def stage(self, it: int) -> str:
+        """``coarse`` while the cage is active, else ``fine``."""
+        return "coarse" if it < self.cage_end else "fine"
+
+    def cage_weight(self, it: int) -> float:
+        """λ6(t): the paper's linear decay to 1 % over the cage window, or constant then 0."""
+        end = self.cage_end
+        if it >= end or end == 0:
+            return 0.0
+        if self.cage_decay == "constant":
+            return float(self.lambda_cage)
+        return float(self.lambda_cage) * (1.0 - 0.99 * it / end)
+
+    @property
+    def full_prompt(self) -> str:
+        """The SDS prompt with the text condition substituted for "sculpture"."""
+        if not self.text_condition:
+            return self.prompt
+        if "sculpture" in self.prompt:
+            return self.prompt.replace("sculpture", self.text_condition)
+        return f"{self.prompt} {self.text_condition}"
+
+    # --- serialization --------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, typing.Any]:
+        out = dataclasses.asdict(self)
+        out["elevation"] = list(self.elevation)
+        out["azimuth"] = list(self.azimuth)
+        return out
+
+    def to_yaml(self, path: str | Path | None = None) -> str:
+        text = yaml.safe_dump(self.to_dict(), sort_keys=False)
+        if path is not None:
+            Path(path).write_text(text)
+        return text
+
+    @classmethod
+    def from_dict(cls, data: dict[str, typing.Any], *, source: str = "config") -> StylizeConfig:
+        data = dict(data)
+        base = preset(data.pop("preset")) if "preset" in data else cls()
+        return base.override({k: v for k, v in data.items()}, source=source)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> StylizeConfig:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: config file not found")
+        try:
+            data = yaml.safe_load(path.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
+        return cls.from_dict(data, source=str(path))
+
+    def override(self, values: dict[str, typing.Any] | list[str], *, source: str = "--set") -> StylizeConfig:
+        """A copy with ``values`` applied: a dict, or ``["key=value", ...]`` strings (YAML values)."""
+        if isinstance(values, list | tuple):
+            parsed: dict[str, typing.Any] = {}
+            for item in values:
+                if "=" not in item:
+                    raise ConfigError(f"{source} {item!r}: expected key=value")
+                key, raw = item.split("=", 1)
+                try:
+                    parsed[key.strip()] = yaml.safe_load(raw) if raw.strip() else None
+                except yaml.YAMLError:
+                    parsed[key.strip()] = raw
+            values = parsed
+        hints = typing.get_type_hints(StylizeConfig)
+        changes = {}
+        for key, value in values.items():
+            if key not in hints:
+                known = ", ".join(sorted(hints))
+                raise ConfigError(f"{source}: unknown config key {key!r} (known: {known})")
+            changes[key] = _coerce(key, value, hints[key], source)
+        return dataclasses.replace(self, **changes)
+
+
+def _coerce(key: str, value: typing.Any, hint: typing.Any, source: str) -> typing.Any:
+    """Convert a YAML value to the field's type, with a clear error."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if value is None:
+        if type(None) in args or hint is typing.Any:
+            return None
+        raise ConfigError(f"{source}: {key} cannot be null")
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        inner = [a for a in args if a is not type(None)]
+        return _coerce(key, value, inner[0], source) if len(inner) == 1 else value
+    try:
+        if hint is bool:
+            if isinstance(value, str):
+                if value.lower() in ("true", "yes", "1", "on"):
+                    return True
+                if value.lower() in ("false", "no", "0", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if hint is float:
+            return float(value)
+        if hint is str:
+            return str(value)
+        if origin is tuple:
+            if isinstance(value, str):
+                value = yaml.safe_load(value.replace("(", "[").replace(")", "]"))
+            seq = [float(v) for v in value]
+            if len(seq) != len(args):
+                raise ValueError(value)
+            return tuple(seq)
+        if origin is list:
+            if isinstance(value, int):
+                value = [value]
+            if isinstance(value, str):
+                value = [v for v in value.replace(",", " ").split()]
+            return [int(v) for v in value]
+        if origin is dict:
+            if not isinstance(value, dict):
+                raise ValueError(value)
+            return dict(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{source}: {key}={value!r} is not a valid {getattr(hint, '__name__', hint)}") from None
+    return value
+
+
+def preset(name: str) -> StylizeConfig:
+    """The named preset: ``paper``, ``official`` or ``demo``."""
+    if name == "paper":
+        return StylizeConfig()
+    if name == "official":
+        return StylizeConfig(schedule="official", iters=3600, cage_iters=1000, cage_decay="linear")
+    if name == "demo":
+        return demo_config()
+    raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+
+
+def demo_config() -> StylizeConfig:
+    """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
+
+    Miniature: 160 iterations instead of 3600 (coarse 80, fine 80), 2 views per iteration instead
+    of 4, 96² renders, the posterior at 48², per-axis cage scales (the prototype in DESIGN.md showed
+    the coarse stage needs them with this prior), larger learning rates to make up for the short
+    schedule. Everything else is the paper's method.
+    """
+    return StylizeConfig(
+        schedule="paper",
+        iters=160,
+        coarse_iters=80,
+        views_per_iter=2,
+        resolution=96,
+        reference_resolution=48,
+        per_axis_scale=True,
+        lr_cage=0.02,
+        lr_jacobians=0.01,
+        lambda_cage=100.0,
+        aux_samples=128,
+        aux_radius=0.06,
+        checkpoint_every=0,
+        preview_every=0,
+        turntable_frames=12,
+    )

@@ -1,0 +1,75 @@
+"""StylizeConfig: presets, schedules, YAML round trip, overrides and their errors."""
+
+import pytest
+
+from geostyle_lab.config import StylizeConfig, preset
+from geostyle_lab.errors import ConfigError
+
+
+def test_paper_schedule_linear_decay_to_one_percent():
+    cfg = preset("paper")
+    assert (cfg.coarse_iters, cfg.iters) == (1800, 3600)
+    assert cfg.cage_weight(0) == pytest.approx(cfg.lambda_cage)
+    assert cfg.cage_weight(900) == pytest.approx(cfg.lambda_cage * (1 - 0.99 * 0.5))
+    # λ6(t) → λ6 / 100 at the end of the coarse stage, then off
+    assert cfg.cage_weight(1799) == pytest.approx(cfg.lambda_cage * (1 - 0.99 * 1799 / 1800))
+    assert cfg.cage_weight(1800) == 0.0
+    assert cfg.stage(1799) == "coarse" and cfg.stage(1800) == "fine"
+
+
+def test_official_schedule_overlaps_and_constant_variant():
+    cfg = preset("official")
+    assert cfg.schedule == "official" and cfg.cage_end == 1000
+    assert cfg.stage(999) == "coarse" and cfg.stage(1000) == "fine"
+    const = cfg.override({"cage_decay": "constant"})
+    assert const.cage_weight(0) == const.cage_weight(999) == const.lambda_cage
+    assert const.cage_weight(1000) == 0.0
+
+
+def test_official_defaults_cited():
+    cfg = StylizeConfig()
+    assert cfg.lr_jacobians == 0.002 and cfg.lambda_reg == 0.001 and cfg.cfg_scale == 100.0
+    assert cfg.grad_clamp == 2.0 and (cfg.t_min, cfg.t_max) == (0.02, 0.98)
+    assert cfg.lambda_sds == 10.0 and cfg.views_per_iter == 4 and cfg.fov == 30.0
+
+
+def test_yaml_round_trip(tmp_path):
+    cfg = StylizeConfig().override(["lambda_sym=5", "elevation=[0, 40]", "local_parts=1,3", "cage_refit=true"])
+    path = tmp_path / "c.yaml"
+    cfg.to_yaml(path)
+    back = StylizeConfig.from_yaml(path)
+    assert back == cfg
+    assert back.elevation == (0.0, 40.0) and back.local_parts == [1, 3] and back.cage_refit is True
+
+
+def test_yaml_with_preset_key(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("preset: official\nlambda_cage: 2000\n")
+    cfg = StylizeConfig.from_yaml(path)
+    assert cfg.schedule == "official" and cfg.lambda_cage == 2000.0
+
+
+def test_text_condition_replaces_sculpture():
+    assert StylizeConfig(text_condition="giraffe").full_prompt == "A TOK style giraffe"
+    assert StylizeConfig().full_prompt == "A TOK style sculpture"
+
+
+@pytest.mark.parametrize(
+    "item, match",
+    [("foo=1", "unknown config key 'foo'"), ("iters=abc", "iters='abc'"), ("schedule=weird", "schedule"),
+     ("iters=0", "must be >= 1"), ("noequals", "expected key=value"), ("t_min=0.99", "t_min")],
+)
+def test_bad_overrides(item, match):
+    with pytest.raises(ConfigError, match=match):
+        StylizeConfig().override([item])
+
+
+def test_bad_yaml_files(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        StylizeConfig.from_yaml(tmp_path / "missing.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("- just\n- a list\n")
+    with pytest.raises(ConfigError, match="bad.yaml"):
+        StylizeConfig.from_yaml(bad)
+    with pytest.raises(ConfigError, match="unknown preset"):
+        preset("nope")
