@@ -1,0 +1,67 @@
+"""``geostyle parts``: segment a mesh into parts, write per-face labels (.npy) and a picture.
+
+    geostyle parts MESH --num-parts K --out labels.npy [--seed 0] [--overwrite]
+
+MESH is a mesh file or ``sample:NAME`` (a procedural sample, see geostyle_lab.samples). The
+labels (F,) int64 follow the face order of the mesh file; a PNG of the coloured parts is written
+beside them (labels.npy -> labels.png). Existing files are refused unless --overwrite. Labels
+from PartField can be used instead of this segmentation: pass its .npy to ``--parts``.
+See notebooks/04_cages.ipynb (parts feed the cages).
+"""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "parts",
+        help="segment a mesh into K connected parts (labels .npy + PNG)",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("mesh", metavar="MESH", help="mesh file (OBJ, PLY, OFF, STL, GLB) or sample:NAME")
+    p.add_argument("--num-parts", type=int, required=True, help="number of parts K (>= 1)")
+    p.add_argument("--out", required=True, help="output labels file (.npy); the PNG goes beside it")
+    p.add_argument("--seed", type=int, default=0, help="seed of the segmentation (default 0)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    import numpy as np
+
+    from geostyle_lab.errors import ConfigError
+    from geostyle_lab.parts import save_parts_png, segment_parts
+
+    out = Path(args.out)
+    if out.suffix != ".npy":
+        raise ConfigError(f"--out must end in .npy, got {out}")
+    png = out.with_suffix(".png")
+    if not args.overwrite:
+        for path in (out, png):
+            if path.exists():
+                raise ConfigError(f"{path} exists; pass --overwrite to replace it")
+    if args.num_parts < 1:
+        raise ConfigError(f"--num-parts must be >= 1, got {args.num_parts}")
+    if not out.parent.is_dir():
+        raise ConfigError(f"{out.parent}: output folder does not exist")
+
+    if args.mesh.startswith("sample:"):
+        from geostyle_lab.samples import load_sample
+
+        mesh = load_sample(args.mesh[len("sample:"):]).mesh
+    else:
+        from geostyle_lab.mesh import load_mesh
+
+        mesh = load_mesh(args.mesh)
+    if args.num_parts > mesh.num_faces:
+        raise ConfigError(f"--num-parts ({args.num_parts}) exceeds the mesh's {mesh.num_faces} faces")
+    labels = segment_parts(mesh, args.num_parts, seed=args.seed)
+    np.save(out, labels)
+    save_parts_png(png, mesh.vertices, mesh.faces, labels)
+    counts = np.bincount(labels, minlength=args.num_parts)
+    summary = ", ".join(f"{k}: {int(c)}" for k, c in enumerate(counts))
+    print(f"{args.mesh}: {mesh.num_faces} faces in {args.num_parts} parts (faces per part: {summary})")
+    print(f"wrote {out} and {png}")
+    return 0
