@@ -1,0 +1,172 @@
+"""Neural Jacobian Fields: per-face Jacobians as parameters, vertices by a Poisson solve (DESIGN.md §4).
+
+:class:`JacobianField` owns one 3×3 Jacobian per face, initialised to the identity. Its
+:meth:`~JacobianField.vertices` integrates them with the prefactored :class:`PoissonSolver` on the
+*welded* mesh (UV seams and other coincident duplicates merged, so a seam cannot tear) and
+returns the vertices in the mesh's original layout, seam duplicates at identical positions.
+
+See notebooks/03_jacobian_deformer.ipynb.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from geostyle_lab.deform.operators import DEGENERATE_EPS, as_mesh_arrays
+from geostyle_lab.deform.poisson import BACKENDS, CENTERS, PoissonSolver
+from geostyle_lab.errors import ConfigError
+
+
+class JacobianField(nn.Module):
+    """Per-face Jacobians ``J: (F, 3, 3)`` and the vertices they integrate to.
+
+    Args:
+        mesh: a ``geostyle_lab.mesh.Mesh`` (anything with ``.vertices (V, 3)`` and ``.faces
+            (F, 3)``) or a ``(vertices, faces)`` tuple of numpy arrays or torch tensors.
+        face_mask: optional ``(F,)`` bool; only these faces deform (localized deformation,
+            DESIGN.md §9). The others use the identity whatever their parameter holds, so their
+            gradient is exactly zero and they stay undeformed.
+        dtype: float32 or float64 of the parameters and of the output.
+        device: where the parameters live; default: the mesh's device when it is given as torch
+            tensors, else CPU. The module follows ``.to()``; the solver's factor for a new device
+            or dtype is built on first use.
+        solver: a backend name from :data:`~geostyle_lab.deform.poisson.BACKENDS`.
+        center: ``"component"`` (each connected component keeps its source centroid) or
+            ``"mean"`` (one global translation, as the official code; see ``poisson.py``).
+        weld: merge coincident vertices (``geostyle_lab.mesh.weld``) before building the
+            operators: ``True`` merges bit-identical positions, a float merges vertices closer than
+            that fraction of the bounding-box diagonal (each group then takes its first vertex's
+            position, so identity Jacobians return the welded positions), ``False`` keeps every
+            vertex (then each UV-seam duplicate is a separate boundary and seams open).
+        eps: degenerate-face threshold (``operators.DEGENERATE_EPS``).
+
+    Convention: ``jacobians[f, d, a] = ∂phi_d/∂x_a`` on face ``f``. ``J_f = A`` on every face
+    gives ``A @ v`` up to translation; the identity (the initial value) gives the source.
+    """
+
+    def __init__(
+        self,
+        mesh,
+        *,
+        face_mask=None,
+        dtype: torch.dtype = torch.float32,
+        device=None,
+        solver: str = "auto",
+        center: str = "component",
+        weld: bool | float = True,
+        eps: float = DEGENERATE_EPS,
+    ):
+        super().__init__()
+        vertices, faces = _mesh_arrays(mesh)
+        if device is None:
+            device = getattr(vertices, "device", None) if isinstance(vertices, torch.Tensor) else None
+        device = torch.device("cpu") if device is None else torch.device(device)
+        if dtype not in (torch.float32, torch.float64):
+            raise ConfigError(f"JacobianField dtype must be torch.float32 or torch.float64, got {dtype}")
+        if solver not in BACKENDS:
+            raise ConfigError(f"solver must be one of {', '.join(BACKENDS)}; got {solver!r}")
+        if center not in CENTERS:
+            raise ConfigError(f"center must be one of {', '.join(CENTERS)}; got {center!r}")
+        v, f = as_mesh_arrays(vertices, faces)
+        if weld is not False:
+            welded, index = _weld(v, f, None if weld is True else float(weld))
+        else:
+            welded, index = v, np.arange(len(v), dtype=np.int64)
+        self.center = center
+        self.solver = PoissonSolver(welded, index[f], backend=solver, eps=eps)
+        self.solver.factor(device, dtype)  # factor (and the constants) now, not in the first step
+        self.solver.tensors(device, dtype)
+        num_faces = len(f)
+
+        mask = _face_mask(face_mask, num_faces)
+        self.jacobians = nn.Parameter(torch.eye(3, dtype=dtype, device=device).repeat(num_faces, 1, 1))
+        # Non-persistent: derived from the mesh and the constructor arguments, not state to save.
+        self.register_buffer("eye", torch.eye(3, dtype=dtype, device=device), persistent=False)
+        # (F, 3, 3) identity for torch.where without broadcasting (masked faces only).
+        identity = None if mask is None else self.jacobians.detach().clone()
+        self.register_buffer("identity", identity, persistent=False)
+        self.register_buffer(
+            "face_mask", None if mask is None else torch.as_tensor(mask, device=device), persistent=False
+        )
+        self.register_buffer("index", torch.as_tensor(index, device=device), persistent=False)
+        self.register_buffer("faces", torch.as_tensor(f, device=device), persistent=False)
+        self.num_vertices, self.num_faces = len(v), num_faces
+        self._num_active = num_faces if mask is None else int(mask.sum())  # faces that can deform
+        self._welds = not np.array_equal(index, np.arange(len(v)))  # False: welded layout = original
+
+    def effective_jacobians(self) -> torch.Tensor:
+        """(F, 3, 3) the parameters where the face mask is set, the identity elsewhere."""
+        if self.face_mask is None:
+            return self.jacobians
+        return torch.where(self.face_mask[:, None, None], self.jacobians, self.identity)
+
+    def vertices(self) -> torch.Tensor:
+        """Deformed vertices ``(V, 3)`` in the mesh's original layout (dtype/device of the module)."""
+        welded = self.solver.vertices(self.effective_jacobians(), center=self.center)  # (W, 3)
+        if self._welds:
+            return welded.index_select(0, self.index)
+        return welded
+
+    def forward(self) -> torch.Tensor:
+        """Same as :meth:`vertices`."""
+        return self.vertices()
+
+    def regularization(self, reduction: str = "face") -> torch.Tensor:
+        """``mean_f ‖J_f - I‖²_F`` (TextDeformer's L_reg, DESIGN.md §4), scalar.
+
+        Args:
+            reduction: ``"face"`` (default): the squared Frobenius norm, averaged over faces.
+                ``"entry"``: averaged over the 9 entries too (one ninth of ``"face"``), as the
+                official code's ``((J - I) ** 2).mean()``; its weight 0.001 refers to this one.
+
+        The mean runs over the faces that can deform (all faces without a mask, the masked ones
+        with a mask), so the per-face strength does not depend on the mask's size; 0 when no
+        face can deform.
+        """
+        if reduction not in ("face", "entry"):
+            raise ConfigError(f"reduction must be 'face' or 'entry', got {reduction!r}")
+        total = (self.effective_jacobians() - self.eye).square().sum()
+        count = max(self._num_active, 1) * (9 if reduction == "entry" else 1)
+        return total / count
+
+    @torch.no_grad()
+    def reset(self) -> None:
+        """Set every Jacobian back to the identity."""
+        self.jacobians.copy_(self.eye.expand_as(self.jacobians))
+
+    def extra_repr(self) -> str:
+        s = self.solver
+        return (
+            f"vertices={self.num_vertices}, welded={s.num_vertices}, faces={self.num_faces}, "
+            f"components={s.num_components}, solver={s.backend!r}, center={self.center!r}"
+        )
+
+
+# --- helpers -------------------------------------------------------------------------------------
+
+
+def _mesh_arrays(mesh):
+    if hasattr(mesh, "vertices") and hasattr(mesh, "faces"):
+        return mesh.vertices, mesh.faces
+    if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
+        return mesh[0], mesh[1]
+    raise ConfigError(f"mesh must be a Mesh or a (vertices, faces) tuple, got {type(mesh).__name__}")
+
+
+def _face_mask(face_mask, num_faces: int) -> np.ndarray | None:
+    if face_mask is None:
+        return None
+    m = face_mask.detach().cpu().numpy() if isinstance(face_mask, torch.Tensor) else np.asarray(face_mask)
+    if m.shape != (num_faces,) or m.dtype != np.bool_:
+        raise ConfigError(f"face_mask must be (F,) bool with F = {num_faces}, got {m.shape} {m.dtype}")
+    return m
+
+
+def _weld(vertices: np.ndarray, faces: np.ndarray, tol: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """Welded vertices (W, 3) and the map (V,) original -> welded (``geostyle_lab.mesh.weld``)."""
+    from geostyle_lab.mesh import weld
+
+    w = weld(vertices, faces, tol=tol)
+    return np.asarray(w.vertices, dtype=np.float64), np.asarray(w.index, dtype=np.int64)
