@@ -59,7 +59,10 @@ class StylizeConfig:
     lambda_sds: float = 10.0
     """λ3, SDS on the mesh render (official: SDS weight 10 with mean reduction)."""
     lambda_reg: float = 0.001
-    """λ4, Jacobian regularizer mean ‖J − I‖² (official: 0.001)."""
+    """λ4, Jacobian regularizer ‖J − I‖² (official: 0.001, with ``reg_reduction="entry"``)."""
+    reg_reduction: str = "entry"
+    """``entry``: mean over the 9F entries, as the official code (its weight 0.001 refers to it);
+    ``face``: mean over faces of the Frobenius norm², as the paper writes (9× larger)."""
     lambda_sym: float = 1.0
     """λ5, symmetry of the mesh (paper: not stated; kit: 1)."""
     lambda_cage: float = 1000.0
@@ -183,6 +186,7 @@ class StylizeConfig:
         choices = {
             "schedule": ("paper", "official"),
             "cage_decay": ("linear", "constant"),
+            "reg_reduction": ("entry", "face"),
             "cage_rotation": ("6d", "axis_angle"),
             "guidance": ("auto", "sdxl", "reference"),
             "encoder_mode": ("approx", "vae"),
