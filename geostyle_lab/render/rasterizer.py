@@ -1,0 +1,484 @@
+"""Soft rasterization in pure PyTorch: for every pixel, the K nearest faces within a blur radius.
+
+Two passes, SoftRas / PyTorch3D style, no custom kernels:
+
+1. **Search (no autograd).** A face's screen bounding box (grown by the blur radius ``r`` and
+   clipped to the image) is enumerated as a small dense window of pixel centres. Faces are grouped
+   by window size (a ladder 1, 2, 3, 4, 6, 8, 12, ...) and evaluated in chunks of at most
+   ``max_slots`` (face, pixel) slots, so memory stays bounded and no pixels x faces matrix is
+   ever built. A pixel is a *candidate* of a face when its centre lies in the grown box and
+   within ``r`` of each edge line (the triangle offset outward by ``r``): this region holds every
+   pixel within distance ``r`` of the face, plus a little near sharp corners, where the exact
+   distance reported, and so the coverage, is small anyway. The candidates of each pixel are
+   ranked by depth with one stable sort on a combined integer key (pixel id, depth bits) and the
+   ``K`` nearest are kept.
+2. **Values (autograd).** For the kept (pixel, k) pairs only, barycentrics, signed distances and
+   depths are recomputed from the gathered projected vertices, so gradients reach the vertices.
+
+``opaque=True`` (the renderer's default) treats surfaces as opaque: a pixel whose centre lies
+inside some face (a *covered* pixel) keeps only the faces that cover it, within
+``depth_tolerance`` of the nearest one; the other pixels keep every candidate. Covered pixels are
+found first with a cheap pass over unexpanded boxes; only faces whose grown box reaches an
+uncovered pixel (tested with an integral image) are then enumerated with the blur radius. So
+the soft work scales with the silhouette, not with the surface. ``opaque=False`` keeps every
+candidate of every pixel (SoftRas).
+
+Conventions:
+
+* pixel centres are integers (kornia): pixel ``(x, y)`` samples the point ``(x, y)``.
+* faces are **two-sided**: a face counts whatever its winding; ``Fragments.facing`` says which
+  side the camera sees (+1: counter-clockwise in the image, the side the right-hand normal
+  points to) so shading can flip normals towards the camera.
+* **clipping**: a face with any vertex at camera depth ``<= near`` is dropped entirely (no
+  partial clipping). Faces of (nearly) zero screen area (``< 1e-8`` px^2) and faces with
+  non-finite coordinates are dropped too, so nothing divides by a vanishing depth or area.
+* barycentrics are clipped to the triangle (clamped at 0, renormalized) before the perspective
+  correction, so depth and attributes of pixels just outside a face come from its boundary.
+* signed distance: Euclidean screen distance in pixels from the pixel centre to the triangle,
+  negative inside.
+
+See notebooks/00_quickstart.ipynb.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import cached_property
+
+import torch
+
+from geostyle_lab.errors import MeshError
+
+__all__ = ["Fragments", "check_faces", "rasterize"]
+
+_MIN_AREA = 1e-8  # px^2; smaller faces are degenerate and dropped
+_DEPTH_BITS_MAX = 0x7FFFFFFF
+
+
+@dataclass
+class Fragments:
+    """The (pixel, face) pairs the rasterizer kept: the ``K`` nearest faces of each touched pixel.
+
+    Packed over the ``P`` touched pixels and the ``N`` kept pairs ("entries"):
+
+    * ``pixels (P,)`` int64 flat pixel ids ``b * H * W + y * W + x``, sorted;
+    * per entry, sorted by pixel then depth: ``pixel (N,)`` index into ``pixels``, ``rank (N,)``
+      depth rank within the pixel (0 = nearest), ``view (N,)``, ``face (N,)`` face index,
+      ``bary (N, 3)`` perspective-correct barycentrics, ``depth (N,)`` camera-frame depth,
+      ``dist (N,)`` signed distance in pixels (negative inside), ``facing (N,)`` +1 when the
+      camera sees the side the right-hand normal points to, else -1.
+
+    :meth:`slots` lays entry values out as ``(K', P, ...)`` (slot-major, ``K' <= K`` the most
+    faces any pixel kept), :meth:`per_pixel` as ``(B, H, W, K, ...)`` images, :meth:`dense` puts
+    per-pixel values into ``(B, H, W, ...)`` images.
+    """
+
+    pixels: torch.Tensor
+    pixel: torch.Tensor
+    rank: torch.Tensor
+    view: torch.Tensor
+    face: torch.Tensor
+    bary: torch.Tensor
+    depth: torch.Tensor
+    dist: torch.Tensor
+    facing: torch.Tensor
+    faces_per_pixel: int
+    batch_size: int
+    height: int
+    width: int
+
+    @cached_property
+    def lengths(self) -> torch.Tensor:
+        """``(P,)`` number of entries of each touched pixel (entries are runs of these)."""
+        return torch.bincount(self.pixel, minlength=self.pixels.shape[0])
+
+    @property
+    def num_slots(self) -> int:
+        """``K'``: the most faces kept at any pixel (0 when nothing is drawn)."""
+        return int(self.rank.max()) + 1 if self.rank.numel() else 0
+
+    @property
+    def batch_index(self) -> torch.Tensor:
+        """``(P,)`` view index of each touched pixel."""
+        return torch.div(self.pixels, self.height * self.width, rounding_mode="floor")
+
+    def slots(self, values: torch.Tensor, fill: float = 0.0, num_slots: int | None = None) -> torch.Tensor:
+        """Entry values ``(N, *C)`` laid out slot-major as ``(K', P, *C)``, ``fill`` in empty slots."""
+        k = self.num_slots if num_slots is None else num_slots
+        out = values.new_full((k, self.pixels.shape[0], *values.shape[1:]), fill)
+        return out.index_put((self.rank, self.pixel), values)
+
+    def valid_slots(self, num_slots: int | None = None) -> torch.Tensor:
+        """``(K', P)`` bool, True where a slot holds a face."""
+        k = self.num_slots if num_slots is None else num_slots
+        out = torch.zeros(k, self.pixels.shape[0], dtype=torch.bool, device=self.pixels.device)
+        return out.index_put((self.rank, self.pixel), torch.ones_like(self.rank, dtype=torch.bool))
+
+    def dense(self, values: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+        """Per-pixel values ``(P, *C)`` scattered into ``(B, H, W, *C)`` images filled with ``fill``."""
+        b, h, w = self.batch_size, self.height, self.width
+        out = values.new_full((b * h * w, *values.shape[1:]), fill)
+        out = out.index_copy(0, self.pixels, values)
+        return out.view(b, h, w, *values.shape[1:])
+
+    def per_pixel(self, values: torch.Tensor, fill: float = 0.0) -> torch.Tensor:
+        """Entry values ``(N, *C)`` as ``(B, H, W, K, *C)`` images (PyTorch3D's layout)."""
+        k = self.faces_per_pixel
+        slots = self.slots(values, fill, num_slots=k)  # (K, P, *C)
+        return self.dense(slots.transpose(0, 1), fill)
+
+
+def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
+    """Validate ``faces (F, 3)`` integer indices into ``num_vertices`` vertices; return them as int64."""
+    if not isinstance(faces, torch.Tensor) or faces.dim() != 2 or faces.shape[-1] != 3:
+        shape = tuple(faces.shape) if isinstance(faces, torch.Tensor) else type(faces).__name__
+        raise MeshError(f"faces must be (F, 3) int64, got {shape}")
+    if faces.is_floating_point() or faces.is_complex() or faces.dtype == torch.bool:
+        raise MeshError(f"faces must be (F, 3) int64, got dtype {faces.dtype}")
+    faces = faces.long()
+    if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= num_vertices):
+        raise MeshError(f"faces index vertices outside [0, {num_vertices})")
+    return faces
+
+
+def _window_ladder(limit: int) -> list[int]:
+    sizes = {1, 2, 3}  # exact small windows: the work is memory-bound, so slots matter more than batches
+    s = 4
+    while s < limit:
+        sizes |= {s, s * 3 // 2}
+        s *= 2
+    sizes.add(s)
+    return sorted(sizes)
+
+
+class _Search:
+    """The no-grad candidate search over one batch of projected triangles.
+
+    Triangles are stored structure-of-arrays: ``x, y, z`` are ``(3 corners, B*F)``.
+    """
+
+    def __init__(self, screen, faces, height, width, near, max_slots):
+        self.h, self.w, self.hw = height, width, height * width
+        self.nb, self.nf = screen.shape[0], faces.shape[0]
+        self.max_slots = max_slots
+        self.device = screen.device
+        corner = faces.T.reshape(-1)  # (3F,) corner-major
+        tri = screen.index_select(1, corner).view(self.nb, 3, self.nf, 3)  # (B, corner, F, uvz)
+        tri = tri.permute(3, 1, 0, 2).reshape(3, 3, -1)  # (uvz, corner, B*F)
+        self.x, self.y, self.z = tri[0], tri[1], tri[2]
+        x, y = self.x, self.y
+        area = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
+        self.xmin, self.xmax = x.amin(0), x.amax(0)
+        self.ymin, self.ymax = y.amin(0), y.amax(0)
+        zmin, zmax = self.z.aminmax(dim=0)
+        finite = torch.isfinite(self.xmin + self.xmax + self.ymin + self.ymax + zmax)  # NaN propagates
+        self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA)
+        ladder = _window_ladder(max(height, width))
+        self.ladder = torch.tensor(ladder, device=self.device)
+        # window size -> ladder index (the smallest ladder size >= w), for w in [0, max(H, W)]
+        lut = torch.searchsorted(self.ladder, torch.arange(max(height, width) + 1, device=self.device))
+        self.lut = lut
+
+    def boxes(self, r: float, rows: torch.Tensor):
+        """Pixel windows ``(x0, y0, w, h)`` of ``rows``: bounding boxes grown by ``r``, clipped."""
+        x0 = torch.ceil(self.xmin.index_select(0, rows) - r).clamp(0, self.w)
+        x1 = torch.floor(self.xmax.index_select(0, rows) + r).clamp(-1, self.w - 1)
+        y0 = torch.ceil(self.ymin.index_select(0, rows) - r).clamp(0, self.h)
+        y1 = torch.floor(self.ymax.index_select(0, rows) + r).clamp(-1, self.h - 1)
+        return x0, y0, (x1 - x0 + 1).clamp_min(0), (y1 - y0 + 1).clamp_min(0)
+
+    def candidates(self, rows: torch.Tensor, r: float, pixel_ok: torch.Tensor | None = None):
+        """Yield chunks ``(pid, inv_z, row)`` of the candidate (pixel, face) pairs of ``rows``.
+
+        ``pixel_ok (B*H*W,)`` bool restricts the pixels (None: all).
+        """
+        x0, y0, bw, bh = self.boxes(r, rows)
+        keep = ((bw > 0) & (bh > 0)).nonzero().squeeze(1)
+        rows = rows.index_select(0, keep)
+        x0, y0 = x0.index_select(0, keep), y0.index_select(0, keep)
+        bw, bh = bw.index_select(0, keep).long(), bh.index_select(0, keep).long()
+        if rows.numel() == 0:
+            return
+        # per-row edge coefficients relative to the window origin: l_i = A_i dx + B_i dy + C_i,
+        # with (j, k) the corners after i
+        xr = self.x.index_select(1, rows) - x0
+        yr = self.y.index_select(1, rows) - y0
+        xj, xk, yj, yk = xr.roll(-1, 0), xr.roll(-2, 0), yr.roll(-1, 0), yr.roll(-2, 0)
+        cross = xj * yk - xk * yj  # (3, R)
+        inv_area = 1.0 / cross.sum(0)  # the three sum to twice the signed area
+        thr = (r * inv_area.abs()) * torch.sqrt((xk - xj) ** 2 + (yk - yj) ** 2) if r > 0 else cross[:0]
+        parts = [
+            (yj - yk) * inv_area,
+            (xk - xj) * inv_area,
+            cross * inv_area,
+            1.0 / self.z.index_select(1, rows),
+        ]
+        coef = torch.cat(parts + [thr])  # (12 or 15, R): A, B, C, 1/z[, thr]
+        view = torch.div(rows, self.nf, rounding_mode="floor")
+        base = view * self.hw + y0.long() * self.w + x0.long()
+        ladder = self.ladder
+        n_l = ladder.shape[0]
+        bucket = self.lut.index_select(0, bw) * n_l + self.lut.index_select(0, bh)
+        for g in torch.bincount(bucket).nonzero().squeeze(1).tolist():  # few distinct window sizes
+            members = (bucket == g).nonzero().squeeze(1)
+            sw, sh = int(ladder[g // n_l]), int(ladder[g % n_l])
+            step = max(1, self.max_slots // (sw * sh))
+            for lo in range(0, members.shape[0], step):
+                yield self._window(members[lo : lo + step], coef, base, bw, bh, sw, sh, r, pixel_ok, rows)
+
+    def _window(self, sel, coef, base, bw, bh, sw, sh, r, pixel_ok, rows):
+        device = self.device
+        dx = torch.arange(sw, device=device).repeat(sh)
+        dy = torch.arange(sh, device=device).repeat_interleave(sw)
+        c = coef.index_select(1, sel)
+        a, b, cc, iz, thr = c[0:3], c[3:6], c[6:9], c[9:12], c[12:15]  # (3, R) each
+        lam = torch.addcmul(cc[..., None], a[..., None], dx.to(c.dtype))  # (3, R, S)
+        lam.addcmul_(b[..., None], dy.to(c.dtype))
+        if r > 0:
+            keep = (lam[0] >= -thr[0, :, None]) & (lam[1] >= -thr[1, :, None]) & (lam[2] >= -thr[2, :, None])
+        else:
+            keep = (lam[0] >= 0) & (lam[1] >= 0) & (lam[2] >= 0)  # (R, S)
+        if r > 0:  # without blur, window slots beyond the box fail the inside test anyway
+            w, h = bw.index_select(0, sel), bh.index_select(0, sel)
+            if int(w.min()) < sw:
+                keep &= dx < w[:, None]
+            if int(h.min()) < sh:
+                keep &= dy < h[:, None]
+        flat = keep.view(-1).nonzero().squeeze(1)
+        r_i = torch.div(flat, sw * sh, rounding_mode="floor")
+        s_i = flat - r_i * (sw * sh)
+        pid = base.index_select(0, sel).index_select(0, r_i) + (dy * self.w + dx).index_select(0, s_i)
+        if pixel_ok is not None:
+            ok = pixel_ok.index_select(0, pid).nonzero().squeeze(1)
+            flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
+        lam = lam.view(3, -1).index_select(1, flat).clamp_min_(0)  # (3, N) clipped barycentrics
+        inv_z = (lam * iz.index_select(1, r_i)).sum(0) / lam.sum(0)
+        return pid, inv_z, rows.index_select(0, sel.index_select(0, r_i))
+
+
+def _depth_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
+    """Integer keys sorting by pixel, then nearest first (IEEE bits are monotone for positive floats)."""
+    bits = inv_z.float().view(torch.int32).long()
+    return (pid << 32) | (_DEPTH_BITS_MAX - bits)
+
+
+def _select(key: torch.Tensor, row: torch.Tensor, k: int):
+    """Sort candidates by (pixel, depth) and keep the ``k`` nearest per pixel."""
+    key, perm = torch.sort(key, stable=True)
+    row = row.index_select(0, perm)
+    pid = key >> 32
+    first = torch.ones_like(pid, dtype=torch.bool)
+    first[1:] = pid[1:] != pid[:-1]
+    pos = torch.arange(pid.shape[0], device=pid.device)
+    rank = pos - torch.where(first, pos, 0).cummax(0).values
+    keep = (rank < k).nonzero().squeeze(1)
+    return (
+        key.index_select(0, keep),
+        row.index_select(0, keep),
+        rank.index_select(0, keep),
+        first.index_select(0, keep),
+    )
+
+
+class _Pool:
+    """Accumulates candidate keys, reducing them to the K nearest per pixel when they grow large."""
+
+    def __init__(self, k: int, limit: int, device):
+        self.k, self.limit, self.device = k, limit, device
+        self.keys: list[torch.Tensor] = []
+        self.rows: list[torch.Tensor] = []
+        self.count = 0
+
+    def add(self, key: torch.Tensor, row: torch.Tensor) -> None:
+        self.keys.append(key)
+        self.rows.append(row)
+        self.count += key.shape[0]
+        if self.count > self.limit and len(self.keys) > 1:
+            key, row, _, _ = _select(*self.cat(), self.k)
+            self.keys, self.rows, self.count = [key], [row], key.shape[0]
+
+    def cat(self):
+        if not self.keys:
+            empty = torch.zeros(0, dtype=torch.long, device=self.device)
+            return empty, empty
+        return torch.cat(self.keys), torch.cat(self.rows)
+
+
+@torch.no_grad()
+def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, max_slots, max_candidates):
+    """Return the kept (pixel id, rank, first-of-pixel flag, view, face) of every (pixel, k) slot."""
+    s = _Search(screen, faces, height, width, near, max_slots)
+    rows_all = s.valid.nonzero().squeeze(1)
+    pool = _Pool(k, max_candidates, s.device)
+    pixel_ok = None
+    if opaque or r == 0:
+        # pass 1: faces covering pixel centres; covered pixels keep only these
+        inv_zbuf = torch.zeros(s.nb * s.hw, dtype=screen.dtype, device=s.device)
+        cull = math.isfinite(depth_tolerance) and k > 1
+        for pid, inv_z, row in s.candidates(rows_all, 0.0):
+            inv_zbuf.scatter_reduce_(0, pid, inv_z, "amax")
+            if cull:  # against the buffer so far (an upper bound of the final depth): bounded memory
+                pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance)
+            pool.add(_depth_key(pid, inv_z), row)
+        if cull:
+            key, row = pool.cat()
+            pid = key >> 32
+            inv_z = (_DEPTH_BITS_MAX - (key & 0xFFFFFFFF)).int().view(torch.float32)  # from the keys
+            pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance)
+            pool = _Pool(k, max_candidates, s.device)
+            pool.add(_depth_key(pid, inv_z), row)
+        if r > 0:
+            # pass 2: faces whose grown box reaches an uncovered pixel, at uncovered pixels only
+            pixel_ok = inv_zbuf == 0
+            rows_all = rows_all.index_select(0, _reaches(s, rows_all, r, pixel_ok).nonzero().squeeze(1))
+    if r > 0:
+        for pid, inv_z, row in s.candidates(rows_all, r, pixel_ok):
+            pool.add(_depth_key(pid, inv_z), row)
+    key, row, rank, first = _select(*pool.cat(), k)
+    b = torch.div(row, s.nf, rounding_mode="floor")
+    return key >> 32, rank, first, b, row - b * s.nf
+
+
+def _cull(pid, inv_z, row, inv_zbuf, depth_tolerance):
+    """Keep the candidates within ``depth_tolerance`` of the nearest covering depth of their pixel."""
+    near_z = inv_zbuf.index_select(0, pid).float()  # float32 like the depth keys, so z_0 itself stays
+    keep = (inv_z.float() >= near_z / (1 + depth_tolerance * near_z)).nonzero().squeeze(1)  # z <= z_0 + tol
+    return pid.index_select(0, keep), inv_z.index_select(0, keep), row.index_select(0, keep)
+
+
+def _reaches(s: _Search, rows: torch.Tensor, r: float, pixel_ok: torch.Tensor) -> torch.Tensor:
+    """Which ``rows`` have a grown box containing a pixel flagged in ``pixel_ok`` (integral image)."""
+    x0, y0, bw, bh = (t.long() for t in s.boxes(r, rows))
+    table = torch.zeros(s.nb, s.h + 1, s.w + 1, dtype=torch.int32, device=s.device)
+    table[:, 1:, 1:] = pixel_ok.view(s.nb, s.h, s.w).int().cumsum(1).cumsum(2)
+    flat = table.view(-1)
+    b = torch.div(rows, s.nf, rounding_mode="floor") * (s.h + 1) * (s.w + 1)
+    x1, y1 = x0 + bw, y0 + bh
+
+    def at(yy, xx):
+        return flat.index_select(0, b + yy * (s.w + 1) + xx)
+
+    count = at(y1, x1) - at(y0, x1) - at(y1, x0) + at(y0, x0)
+    return (count > 0) & (bw > 0) & (bh > 0)
+
+
+def _segment_distance2(dxj, dyj, dxk, dyk, w):
+    """Squared distances ``(3, N)`` from the pixel to the three edges (segments), from the corners
+    relative to the pixel; ``w`` are the (pixel, v_j, v_k) cross products."""
+    ex, ey = dxk - dxj, dyk - dyj  # edge opposite corner i
+    len2 = (ex * ex + ey * ey).clamp_min(1e-20)
+    t = -(dxj * ex + dyj * ey) / len2  # position of the foot of the pixel along the edge
+    excess = t - t.clamp(0.0, 1.0)
+    return w * w / len2 + len2 * excess * excess
+
+
+def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
+    """Differentiable barycentrics, signed distance, depth and facing of (face, pixel) pairs.
+
+    ``screen (B, V, 3)`` projected vertices (u, v, depth); ``b, f, px, py (N,)``.
+    Returns ``bary (N, 3)``, ``dist (N,)``, ``depth (N,)``, ``facing (N,)``. Computed
+    structure-of-arrays, ``(3 corners, N)``. ``inside_grad=False`` computes the distances of
+    pairs whose pixel lies inside the face without autograd (their gradient is then zero).
+    """
+    nv = screen.shape[1]
+    vidx = (faces.index_select(0, f).T + b * nv).reshape(-1)  # (3N,) corner-major
+    cols = screen.reshape(-1, 3).T  # (3 uvz, B*V)
+    x, y, z = (cols[i].index_select(0, vidx).view(3, -1) for i in range(3))  # (3, N) each
+    dx = x - px.to(screen.dtype)  # corner minus pixel centre
+    dy = y - py.to(screen.dtype)
+    dxj, dxk, dyj, dyk = dx.roll(-1, 0), dx.roll(-2, 0), dy.roll(-1, 0), dy.roll(-2, 0)
+    w = dxj * dyk - dxk * dyj  # twice the signed area of (p, v_j, v_k): l_i = w_i / area
+    area = w.sum(0)
+    lam = w / area
+    inside = (lam.detach() >= 0).all(0)
+    if inside_grad:
+        d = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
+        dist = torch.where(inside, -d, d)
+    else:  # only the pairs outside their face carry a distance gradient
+        out = (~inside).nonzero().squeeze(1)
+        parts = [t.index_select(1, out) for t in (dxj, dyj, dxk, dyk, w)]
+        d_out = torch.sqrt(_segment_distance2(*parts).amin(0).clamp_min(1e-12))
+        with torch.no_grad():
+            d_all = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
+        dist = torch.where(inside, -d_all, 0.0).index_put((out,), d_out)
+    lam_c = lam.clamp_min(0.0)
+    lam_c = lam_c / lam_c.sum(0)
+    q = lam_c / z  # perspective correction: 1/z is affine in screen space
+    qs = q.sum(0)
+    bary = (q / qs).T
+    depth = 1.0 / qs
+    facing = -torch.sign(area.detach())  # +1 when the right-hand normal faces the camera
+    return bary, dist, depth, facing
+
+
+def rasterize(
+    screen: torch.Tensor,
+    faces: torch.Tensor,
+    height: int,
+    width: int,
+    *,
+    blur_radius: float = 0.0,
+    faces_per_pixel: int = 1,
+    opaque: bool = True,
+    depth_tolerance: float = math.inf,
+    near: float = 1e-2,
+    max_slots: int = 1 << 22,
+    max_candidates: int = 1 << 24,
+    inside_grad: bool = True,
+) -> Fragments:
+    """Find, for every pixel, the ``faces_per_pixel`` nearest faces within ``blur_radius`` pixels.
+
+    ``screen (B, V, 3)``: projected vertices ``(u, v, depth)`` per view, e.g. from
+    :meth:`geostyle_lab.render.Views.project`; gradients flow from the fragment values back to it.
+    ``faces (F, 3)`` int64. ``blur_radius = 0`` keeps only faces that cover the pixel centre.
+    ``opaque``: covered pixels keep only their covering faces within ``depth_tolerance`` (depth
+    units) of the nearest (see the module docstring); ``False`` gives SoftRas' candidate set.
+    ``max_slots`` bounds the (face, pixel) slots evaluated at once and ``max_candidates`` the
+    candidates held before they are reduced to the K nearest, so memory stays bounded for any
+    mesh and camera. ``inside_grad=False`` skips the distance gradient of pairs whose pixel lies
+    inside the face (their distances are still reported; the renderer's opaque mode does not need
+    it). See notebooks/00_quickstart.ipynb.
+    """
+    if screen.dim() != 3 or screen.shape[-1] != 3:
+        raise MeshError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
+    faces = check_faces(faces, screen.shape[1])
+    if faces_per_pixel < 1:
+        raise MeshError(f"faces_per_pixel must be >= 1, got {faces_per_pixel}")
+    if blur_radius < 0:
+        raise MeshError(f"blur_radius must be >= 0, got {blur_radius}")
+    nb, k = screen.shape[0], int(faces_per_pixel)
+    pid, rank, first, b, f = _search(
+        screen.detach(),
+        faces,
+        height,
+        width,
+        float(blur_radius),
+        k,
+        bool(opaque),
+        float(depth_tolerance),
+        float(near),
+        int(max_slots),
+        int(max_candidates),
+    )
+    pixels = pid[first]
+    pixel = torch.cumsum(first.long(), 0) - 1
+    rem = pid - b * (height * width)
+    py = torch.div(rem, width, rounding_mode="floor")
+    px = rem - py * width
+    bary, dist, depth, facing = _pair_values(screen, faces, b, f, px, py, inside_grad)
+    return Fragments(
+        pixels=pixels,
+        pixel=pixel,
+        rank=rank,
+        view=b,
+        face=f,
+        bary=bary,
+        depth=depth,
+        dist=dist,
+        facing=facing,
+        faces_per_pixel=k,
+        batch_size=nb,
+        height=height,
+        width=width,
+    )

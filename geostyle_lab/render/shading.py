@@ -1,0 +1,224 @@
+"""Normals, soft aggregation (SoftRas) and clay / normal shading.
+
+Soft aggregation of the ``K`` faces of a pixel (``dist`` signed distance in pixels, negative inside;
+``sigma`` the edge softness in pixels; ``gamma`` the depth softness in the units of depth):
+
+* coverage, one-sided (default): ``D_k = 2 sigmoid(-max(dist_k, 0) / sigma)``: 1 on and inside
+  the face, falling off outside it. SoftRas' two-sided ``D_k = sigmoid(-dist_k / sigma)`` is 1/2 on
+  every edge, so a pixel centre on an edge *between* two faces of a surface gets alpha ~3/4: a
+  wireframe of see-through seams wherever faces are larger than ``sigma``. The one-sided profile
+  has no seams, at the price of a silhouette grown by about ``sigma`` (alpha 1/2 at
+  ``1.1 sigma`` outside);
+* silhouette ``alpha = 1 - prod_k (1 - D_k)`` (one-sided: ``1 - D = tanh(max(d, 0) / 2 sigma)``;
+  two-sided: computed as ``-expm1(sum_k logsigmoid(dist_k / sigma))``, stable near 1);
+* depth weights ``w_k = D_k exp(-(z_k - z_min) / gamma) / sum_j (...)`` (SoftRas' softmax over
+  depth; ``z_min`` cancels out);
+
+all computed per (pixel, face) entry of the :class:`Fragments` and summed per pixel with
+deterministic segment sums;
+* ``sigma = 0`` is the hard limit: ``D_k = [dist_k <= 0]`` and the nearest covering face takes
+  all the weight.
+
+SoftRas also puts the background into the depth softmax; with small ``gamma`` that makes colour
+edges hard, so the renderer composites the foreground over the background with ``alpha`` instead
+(``rgb = alpha * fg + (1 - alpha) * bg``): silhouette gradients then reach ``rgb`` as they do with
+nvdiffrast's antialiasing. Shading is deferred: normals are blended with ``w`` and shaded once
+per pixel.
+
+See notebooks/00_quickstart.ipynb.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from geostyle_lab.render.rasterizer import Fragments
+
+__all__ = [
+    "ClayMaterial",
+    "Light",
+    "blend_weights",
+    "clay_shading",
+    "coverage",
+    "face_normals",
+    "interpolate",
+    "normal_shading",
+    "segment_sum",
+    "silhouette_alpha",
+    "vertex_normals",
+]
+
+
+def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Unnormalized face normals ``(..., F, 3)`` (length = twice the area) of ``vertices (..., V, 3)``."""
+    v0, v1, v2 = (vertices.index_select(-2, faces[:, i]) for i in range(3))
+    return torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
+
+
+def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """Area-weighted unit vertex normals of ``vertices (V, 3)`` or ``(B, V, 3)``, differentiable.
+
+    Summed with a segment sum over the corners sorted by vertex (deterministic on every device).
+    Vertices in no face (or only in degenerate faces) get a zero normal.
+    """
+    fn = face_normals(vertices, faces)  # (..., F, 3)
+    corners = faces.T.reshape(-1)  # (3F,) corner-major: corner c of face f at c * F + f
+    order = torch.argsort(corners, stable=True)
+    lengths = torch.bincount(corners, minlength=vertices.shape[-2]).expand(*fn.shape[:-2], -1).contiguous()
+    per_corner = fn.repeat(*([1] * (fn.dim() - 2)), 3, 1)  # (..., 3F, 3) in corner-major order
+    acc = torch.segment_reduce(per_corner.index_select(-2, order), "sum", lengths=lengths, axis=fn.dim() - 2)
+    return F.normalize(acc, dim=-1, eps=eps)
+
+
+def interpolate(attributes: torch.Tensor, faces: torch.Tensor, fragments: Fragments) -> torch.Tensor:
+    """Per-vertex ``attributes (V, C)`` or ``(B, V, C)`` interpolated at the fragments' entries:
+    ``(N, C)`` with the perspective-correct barycentrics."""
+    vidx = faces.index_select(0, fragments.face)  # (N, 3)
+    if attributes.dim() == 3:
+        vidx = vidx + fragments.view[:, None] * attributes.shape[1]
+    flat = attributes.reshape(-1, attributes.shape[-1])
+    bary = fragments.bary
+    out = bary[:, :1] * flat.index_select(0, vidx[:, 0])
+    for j in (1, 2):
+        out = out + bary[:, j : j + 1] * flat.index_select(0, vidx[:, j])
+    return out
+
+
+def segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
+    """Sums ``(P, *C)`` of consecutive runs of ``values (N, *C)`` with ``lengths (P,)`` (deterministic)."""
+    if lengths.numel() == 0:
+        return values.new_zeros((0, *values.shape[1:]))
+    return torch.segment_reduce(values, "sum", lengths=lengths, axis=0)
+
+
+def coverage(dist: torch.Tensor, sigma: float, one_sided: bool = True) -> torch.Tensor:
+    """Coverage ``D (N,)`` in [0, 1] of entries at signed distance ``dist`` (pixels).
+
+    ``one_sided``: ``D = 2 sigmoid(-max(dist, 0) / sigma)`` (1 inside the face); otherwise
+    SoftRas' ``sigmoid(-dist / sigma)``. ``sigma = 0`` gives the hard 0/1 coverage.
+    """
+    if sigma == 0:
+        return (dist <= 0).to(dist.dtype)
+    if one_sided:
+        return 2 * torch.sigmoid(-dist.clamp_min(0) / sigma)
+    return torch.sigmoid(-dist / sigma)
+
+
+def silhouette_alpha(
+    dist: torch.Tensor, lengths: torch.Tensor, sigma: float, one_sided: bool = True
+) -> torch.Tensor:
+    """``alpha (P,) = 1 - prod_k (1 - D_k)`` over each pixel's entries (``lengths (P,)`` of them)."""
+    inside = segment_sum((dist <= 0).to(dist.dtype), lengths) > 0
+    if sigma == 0:
+        return inside.to(dist.dtype)
+    if one_sided:  # 1 - 2 sigmoid(-x) = tanh(x / 2): exactly 0 inside a face, so alpha = 1 there
+        outside = dist > 0
+        safe = torch.where(outside, dist, torch.ones_like(dist))  # no log(0) even in the unused branch
+        log_miss = torch.where(outside, torch.log(torch.tanh(safe / (2 * sigma))), torch.zeros_like(dist))
+        return torch.where(
+            inside, torch.ones_like(inside, dtype=dist.dtype), -torch.expm1(segment_sum(log_miss, lengths))
+        )
+    log_miss = F.logsigmoid(dist / sigma)  # log(1 - sigmoid(-x)) = logsigmoid(x)
+    return -torch.expm1(segment_sum(log_miss, lengths))
+
+
+def blend_weights(
+    depth: torch.Tensor,
+    cover: torch.Tensor,
+    lengths: torch.Tensor,
+    pixel: torch.Tensor,
+    gamma: float,
+    hard: bool = False,
+) -> torch.Tensor:
+    """Depth-softmax weights ``(N,)``, normalized per pixel: ``D_k exp(-(z_k - z_min) / gamma)``.
+
+    ``pixel (N,)`` is each entry's pixel (runs of ``lengths``). Pixels without coverage get
+    weights ~0. ``hard``: all the weight on each pixel's nearest entry (the first of its run).
+    """
+    if hard:
+        first = torch.cumsum(lengths, 0) - lengths
+        return torch.zeros_like(depth).index_fill(0, first, 1.0)
+    if lengths.numel() == 0:
+        return torch.zeros_like(depth)
+    z_min = torch.segment_reduce(depth.detach(), "min", lengths=lengths, axis=0).index_select(0, pixel)
+    w = cover * torch.exp(((z_min - depth) / gamma).clamp_min(-80.0))
+    return w / (segment_sum(w, lengths).index_select(0, pixel) + 1e-12)
+
+
+@dataclass(frozen=True)
+class Light:
+    """A directional light: ``direction`` points *towards* the light.
+
+    ``frame="camera"`` lights move with the camera (OpenCV frame: x right, y down, z forward, so
+    ``(0, 0, -1)`` comes from the camera); ``frame="world"`` lights are fixed (Y up).
+    """
+
+    direction: tuple[float, float, float]
+    intensity: float
+    frame: str = "camera"
+
+
+def _default_lights() -> tuple[Light, ...]:
+    return (
+        Light((-0.4, -0.6, -1.0), 0.55),  # key: from the camera, above left
+        Light((0.7, -0.1, -1.0), 0.2),  # fill: from the camera's right
+        Light((0.0, 1.0, 0.0), 0.2, frame="world"),  # sky: from above
+    )
+
+
+@dataclass(frozen=True)
+class ClayMaterial:
+    """A matte clay look: Lambertian ``albedo`` under ``ambient`` plus directional lights.
+
+    Default: the official code's diffuse ivory ``(1.0, 0.96, 0.86)``, lit from the camera and
+    from above.
+    """
+
+    albedo: tuple[float, float, float] = (1.0, 0.96, 0.86)
+    ambient: float = 0.2
+    lights: tuple[Light, ...] = field(default_factory=_default_lights)
+
+    def light_directions(self, rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """World-space unit directions ``(B, L, 3)`` and intensities ``(L,)`` for views with
+        world-to-camera ``rotation (B, 3, 3)``."""
+        dirs, power = [], []
+        for light in self.lights:
+            d = torch.as_tensor(light.direction, device=rotation.device, dtype=rotation.dtype)
+            d = F.normalize(d, dim=0)
+            if light.frame == "camera":
+                d = rotation.transpose(1, 2) @ d  # camera -> world
+            elif light.frame == "world":
+                d = d.expand(rotation.shape[0], 3)
+            else:
+                raise ValueError(f"light frame must be 'camera' or 'world', got {light.frame!r}")
+            dirs.append(d)
+            power.append(light.intensity)
+        if not dirs:
+            return rotation.new_zeros(rotation.shape[0], 0, 3), rotation.new_zeros(0)
+        return torch.stack(dirs, 1), torch.as_tensor(power, device=rotation.device, dtype=rotation.dtype)
+
+
+def clay_shading(
+    normals: torch.Tensor,
+    view: torch.Tensor,
+    light_dirs: torch.Tensor,
+    intensities: torch.Tensor,
+    albedo: torch.Tensor,
+    ambient: float,
+) -> torch.Tensor:
+    """Lambertian colour ``(P, 3)`` in [0, 1] of unit ``normals (P, 3)`` seen in views ``view (P,)``
+    lit by ``light_dirs (B, L, 3)`` (world, towards the lights) of ``intensities (L,)``."""
+    nb, nl = light_dirs.shape[:2]
+    cosines = normals @ light_dirs.reshape(nb * nl, 3).T  # (P, B*L): every light of every view
+    pick = view[:, None] * nl + torch.arange(nl, device=view.device)  # (P, L): this view's lights
+    lambert = torch.relu(torch.gather(cosines, 1, pick))
+    irradiance = ambient + lambert @ intensities[:, None]
+    return (albedo * irradiance).clamp(0.0, 1.0)
+
+
+def normal_shading(normals: torch.Tensor) -> torch.Tensor:
+    """World normals mapped to colours ``(n + 1) / 2``."""
+    return 0.5 * (normals + 1.0)
