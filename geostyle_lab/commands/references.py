@@ -1,0 +1,53 @@
+"""``geostyle references``: render a style mesh into a reference folder (RGBA PNGs + views.json).
+
+    geostyle references STYLE_MESH --views 8 --out DIR [--res 256] [--elevation 20] [--overwrite]
+
+STYLE_MESH is a mesh file or a sample name ``sample:quadruped_giraffe``. The folder can be
+given to the offline reference prior (``geostyle stylize --style DIR``), which then conditions
+on the rendered views. See notebooks/05_guidance_sds.ipynb.
+"""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "references",
+        help="render a style mesh into reference images + views.json",
+        description=__doc__.splitlines()[0],
+    )
+    p.add_argument("style_mesh", metavar="STYLE_MESH", help="mesh file, or sample:NAME")
+    p.add_argument("--out", required=True, help="output folder (refused when non-empty unless --overwrite)")
+    p.add_argument("--views", type=int, default=8, help="number of turntable views (default 8)")
+    p.add_argument("--res", type=int, default=256, help="image resolution in pixels (default 256)")
+    p.add_argument("--elevation", type=float, default=20.0, help="camera elevation in degrees (default 20)")
+    p.add_argument("--distance", type=float, default=5.0, help="camera distance (default 5)")
+    p.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees (default 30)")
+    p.add_argument(
+        "--start", type=float, default=0.0, help="azimuth of the first view in degrees (default 0)"
+    )
+    p.add_argument("--overwrite", action="store_true", help="write into a non-empty output folder")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from geostyle_lab.errors import ConfigError
+    from geostyle_lab.guidance.references_io import render_references
+
+    if args.views < 1:
+        raise ConfigError(f"--views must be >= 1, got {args.views}")
+    if args.res < 8:
+        raise ConfigError(f"--res must be >= 8, got {args.res}")
+    refs = render_references(
+        args.style_mesh,
+        n_views=args.views,
+        out_dir=args.out,
+        resolution=args.res,
+        elevation=args.elevation,
+        distance=args.distance,
+        fov=args.fov,
+        start_azimuth=args.start,
+        overwrite=args.overwrite,
+    )
+    print(f"wrote {len(refs)} reference views ({args.res}x{args.res}) and views.json to {args.out}")
+    return 0
