@@ -1,0 +1,701 @@
+"""The paper's guidance: score distillation from Stable Diffusion XL with a style LoRA.
+
+Components come from a local model folder in diffusers layout (``--model PATH``) or from the local
+Hugging Face cache (always ``local_files_only=True``; nothing is downloaded)::
+
+    model/                 (e.g. a snapshot of stabilityai/stable-diffusion-xl-base-1.0)
+      unet/ vae/ text_encoder/ text_encoder_2/ tokenizer/ tokenizer_2/ scheduler/
+
+One SDS step (DESIGN.md §3, official GeoStyle code)::
+
+    z      = E(images)                         "approx": A·[r,g,b,1] on the 128² render (LinearEncoder)
+                                                "vae":    the real VAE on the render upsampled to 1024²
+    t ~ U{20..980},  eps ~ N(0, I),  z_t = sqrt(ᾱ_t) z + sqrt(1 - ᾱ_t) eps
+    e_u, e_c = UNet(z_t, t, "" / "A TOK style sculpture", time ids (1024,1024,0,0,1024,1024))
+    eps_hat = e_c + s (e_c - e_u)               official form, s = 100  (standard form: e_u + s (e_c - e_u))
+    g = clamp(nan_to_num((1 - ᾱ_t)(eps_hat - eps)), ±2);  loss = mean ½‖z - sg(z - g)‖²
+
+The random draws happen in a fixed order from ``generator``: in "vae" mode the posterior sample
+of the VAE, then t (``sample_timesteps``), then eps (``torch.randn``). Text embeddings of both
+encoders are computed once per prompt and cached (the official code recomputes them every call).
+
+See notebooks/01_style_extraction.ipynb (LoRA and SDS), 02_approximate_encoder.ipynb (the encoder) and
+07_ablations.ipynb (approx vs VAE).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+
+from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.guidance.base import Guidance, check_images
+from geostyle_lab.guidance.sds import (
+    SDSConfig,
+    add_noise,
+    ddpm_alphas_cumprod,
+    sample_timesteps,
+    sds_from_noise_pred,
+)
+
+__all__ = [
+    "CFG_FORMS",
+    "DEFAULT_PROMPT",
+    "SDXL_LAYOUT",
+    "SDXLComponents",
+    "SDXLGuidance",
+    "SDXL_TIME_IDS",
+    "activate_lora",
+    "alphas_cumprod_of",
+    "cfg_combine",
+    "encode_prompt",
+    "load_lora",
+    "load_sdxl_components",
+    "resolve_model_folder",
+    "style_prompt",
+]
+
+#: Sub-folders of a diffusers SDXL model folder.
+SDXL_LAYOUT = ("unet", "vae", "text_encoder", "text_encoder_2", "tokenizer", "tokenizer_2", "scheduler")
+#: Prompt of the SDS stage (paper); ``style_prompt(condition)`` replaces "sculpture".
+DEFAULT_PROMPT = "A TOK style sculpture"
+#: SDXL micro-conditioning (original h, w, crop top, left, target h, w), as in the official code.
+SDXL_TIME_IDS = (1024, 1024, 0, 0, 1024, 1024)
+#: "official": e_text + s (e_text - e_uncond) (= the standard form with s + 1);
+#: "standard": e_uncond + s (e_text - e_uncond).
+CFG_FORMS = ("official", "standard")
+ENCODER_MODES = ("approx", "vae")
+LORA_ADAPTER = "style"
+
+
+def default_device() -> torch.device:
+    """CUDA when available, else CPU (used only when the caller names no device)."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def default_dtype(device: torch.device) -> torch.dtype:
+    """fp16 on CUDA (official code: UNet in fp16), fp32 on CPU."""
+    return torch.float16 if torch.device(device).type == "cuda" else torch.float32
+
+
+def style_prompt(condition: str | None = None, prompt: str = DEFAULT_PROMPT) -> str:
+    """The SDS prompt: "A TOK style sculpture", or with a text condition "A TOK style giraffe"."""
+    if not condition:
+        return prompt
+    if "sculpture" not in prompt:
+        raise ConfigError(
+            f"prompt {prompt!r} has no word 'sculpture' for the condition {condition!r} to replace"
+        )
+    return prompt.replace("sculpture", condition.strip())
+
+
+def cfg_combine(eps_uncond: torch.Tensor, eps_text: torch.Tensor, scale: float, form: str = "official"):
+    """Classifier-free guidance of two noise predictions.
+
+    "official" (GeoStyle code): ``e_text + s (e_text - e_uncond)``, which is the standard form
+    with scale ``s + 1`` (s = 100 there means 101 here); "standard": ``e_uncond + s (e_text - e_uncond)``.
+    """
+    if form == "official":
+        return eps_text + scale * (eps_text - eps_uncond)
+    if form == "standard":
+        return eps_uncond + scale * (eps_text - eps_uncond)
+    raise ConfigError(f"cfg_form must be one of {CFG_FORMS}, got {form!r}")
+
+
+# ----------------------------------------------------------------------------------------------
+# Loading
+# ----------------------------------------------------------------------------------------------
+
+
+def _layout_message() -> str:
+    return "expected a diffusers SDXL folder with " + ", ".join(f"{d}/" for d in SDXL_LAYOUT)
+
+
+def resolve_model_folder(model: str | Path) -> Path:
+    """The local folder of ``model``: a path in diffusers layout, or a model id in the local HF cache.
+
+    Raises :class:`GuidanceError` naming the expected layout when neither is found. Never downloads.
+    """
+    path = Path(model).expanduser()
+    if path.exists():
+        if not path.is_dir():
+            raise GuidanceError(f"{path}: not a folder ({_layout_message()})")
+        missing = [d for d in SDXL_LAYOUT if not (path / d).is_dir()]
+        if missing:
+            raise GuidanceError(
+                f"{path}: not an SDXL model folder, missing {', '.join(m + '/' for m in missing)} "
+                f"({_layout_message()})"
+            )
+        return path
+    model_id = str(model)
+    if model_id.count("/") == 1 and not model_id.startswith((".", "/", "~")):
+        try:
+            from huggingface_hub import snapshot_download
+
+            folder = Path(snapshot_download(model_id, local_files_only=True))
+        except Exception:  # noqa: BLE001 - any failure means "not in the local cache"
+            folder = None
+        if folder is not None:
+            return resolve_model_folder(folder)
+    raise GuidanceError(
+        f"{model}: model folder not found ({_layout_message()}, "
+        "or a model id in the local Hugging Face cache)"
+    )
+
+
+def model_config_hash(folder: str | Path) -> str:
+    """SHA-256 (16 hex digits) of the JSON configs of a model folder (model_index.json, */*config*.json)."""
+    folder = Path(folder)
+    digest = hashlib.sha256()
+    files = sorted([*folder.glob("model_index.json"), *folder.glob("*/*config*.json")])
+    for f in files:
+        digest.update(f.relative_to(folder).as_posix().encode())
+        digest.update(f.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+@dataclass
+class SDXLComponents:
+    """The loaded parts of an SDXL model (all frozen, ``requires_grad=False``)."""
+
+    unet: torch.nn.Module
+    vae: torch.nn.Module
+    text_encoder: torch.nn.Module
+    text_encoder_2: torch.nn.Module
+    tokenizer: object
+    tokenizer_2: object
+    scheduler: object
+    """A ``DDPMScheduler`` built from the model's scheduler config (as diffusers' training scripts do)."""
+    folder: Path
+    config_hash: str
+    _pipeline: object = field(default=None, repr=False)
+    _lora_state: tuple | None = field(default=None, repr=False)
+    """(adapter name or None, scale) currently applied; None = unknown (re-apply before use)."""
+
+    @property
+    def identifier(self) -> str:
+        """``"<folder>#<config hash>"``: the model as recorded in encoder-fit metadata."""
+        return f"{self.folder}#{self.config_hash}"
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.unet.parameters()).device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return next(self.unet.parameters()).dtype
+
+    def pipeline(self):
+        """A ``StableDiffusionXLPipeline`` sharing these modules (no copy): for LoRA loading and sampling."""
+        if self._pipeline is None:
+            from diffusers import StableDiffusionXLPipeline
+
+            self._pipeline = StableDiffusionXLPipeline(
+                vae=self.vae,
+                text_encoder=self.text_encoder,
+                text_encoder_2=self.text_encoder_2,
+                tokenizer=self.tokenizer,
+                tokenizer_2=self.tokenizer_2,
+                unet=self.unet,
+                scheduler=self.scheduler,
+            )
+        return self._pipeline
+
+
+@contextlib.contextmanager
+def _quiet_loading():
+    """Hide transformers' "Loading weights" bars and diffusers' LoRA-loading log lines (restored after).
+
+    A failed LoRA load is reported once, as a :class:`GuidanceError`; diffusers would also log it.
+    """
+    from diffusers.utils import logging as df_logging
+    from transformers.utils import logging as hf_logging
+
+    enabled = hf_logging.is_progress_bar_enabled()
+    verbosity = df_logging.get_verbosity()
+    hf_logging.disable_progress_bar()
+    df_logging.set_verbosity(df_logging.CRITICAL)
+    try:
+        yield
+    finally:
+        df_logging.set_verbosity(verbosity)
+        if enabled:
+            hf_logging.enable_progress_bar()
+
+
+def _from_pretrained(cls, folder: Path, subfolder: str, **kwargs):
+    """``cls.from_pretrained`` offline; falls back to the fp16 variant when only that is present."""
+    try:
+        return cls.from_pretrained(folder, subfolder=subfolder, local_files_only=True, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - missing, corrupt or mismatched files: one message
+        error = exc
+    if "variant" not in kwargs and any((folder / subfolder).glob("*.fp16.*")):
+        try:
+            return cls.from_pretrained(
+                folder, subfolder=subfolder, local_files_only=True, variant="fp16", **kwargs
+            )
+        except Exception as exc:  # noqa: BLE001
+            error = exc
+    raise GuidanceError(f"{folder / subfolder}: cannot load {cls.__name__} ({_short(error)})")
+
+
+def load_sdxl_components(
+    model: str | Path,
+    device: torch.device | str | None = None,
+    dtype: torch.dtype | None = None,
+    vae_dtype: torch.dtype | None = None,
+) -> SDXLComponents:
+    """Load the SDXL components of ``model`` (folder in diffusers layout, or id in the local HF cache).
+
+    ``dtype`` (UNet and text encoders) defaults to fp16 on CUDA, fp32 on CPU. ``vae_dtype``
+    defaults to fp32 when the VAE config says ``force_upcast`` (SDXL's VAE overflows in fp16, as
+    diffusers' pipelines assume), else ``dtype``. Everything is frozen and in eval mode.
+    """
+    from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
+    from transformers import CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer
+
+    folder = resolve_model_folder(model)
+    device = torch.device(device) if device is not None else default_device()
+    dtype = dtype or default_dtype(device)
+    try:
+        tokenizer = CLIPTokenizer.from_pretrained(folder / "tokenizer", local_files_only=True)
+        tokenizer_2 = CLIPTokenizer.from_pretrained(folder / "tokenizer_2", local_files_only=True)
+        scheduler = DDPMScheduler.from_pretrained(folder, subfolder="scheduler", local_files_only=True)
+    except Exception as exc:  # noqa: BLE001
+        raise GuidanceError(f"{folder}: cannot load the tokenizers / scheduler ({_short(exc)})") from None
+    try:
+        vae_config = json.loads((folder / "vae" / "config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise GuidanceError(f"{folder / 'vae'}: cannot read config.json ({exc})") from None
+    if vae_dtype is None:
+        vae_dtype = torch.float32 if vae_config.get("force_upcast", False) else dtype
+    with _quiet_loading():
+        unet = _from_pretrained(UNet2DConditionModel, folder, "unet", dtype=dtype)
+        vae = _from_pretrained(AutoencoderKL, folder, "vae", dtype=vae_dtype)
+        text_encoder = _from_pretrained(CLIPTextModel, folder, "text_encoder", dtype=dtype)
+        text_encoder_2 = _from_pretrained(CLIPTextModelWithProjection, folder, "text_encoder_2", dtype=dtype)
+    if getattr(unet.config, "addition_embed_type", None) != "text_time":
+        raise GuidanceError(f"{folder / 'unet'}: not an SDXL UNet (addition_embed_type must be 'text_time')")
+    for module in (unet, vae, text_encoder, text_encoder_2):
+        module.to(device).eval().requires_grad_(False)
+    return SDXLComponents(
+        unet=unet,
+        vae=vae,
+        text_encoder=text_encoder,
+        text_encoder_2=text_encoder_2,
+        tokenizer=tokenizer,
+        tokenizer_2=tokenizer_2,
+        scheduler=scheduler,
+        folder=folder.resolve(),
+        config_hash=model_config_hash(folder),
+    )
+
+
+def as_components(model, device=None, dtype=None) -> SDXLComponents:
+    """``model`` if it is already an :class:`SDXLComponents`, else :func:`load_sdxl_components` of it."""
+    if isinstance(model, SDXLComponents):
+        return model
+    return load_sdxl_components(model, device=device, dtype=dtype)
+
+
+def alphas_cumprod_of(scheduler) -> torch.Tensor:
+    """ᾱ_t of a diffusers scheduler, ``(T,)`` float64 (recomputed in float64 from its config)."""
+    cfg = scheduler.config
+    if cfg.get("trained_betas") is None and cfg.get("beta_schedule") in ("scaled_linear", "linear"):
+        return ddpm_alphas_cumprod(
+            cfg["num_train_timesteps"], cfg["beta_start"], cfg["beta_end"], cfg["beta_schedule"]
+        )
+    return torch.as_tensor(scheduler.alphas_cumprod, dtype=torch.float64)
+
+
+def encode_prompt(
+    tokenizers, text_encoders, prompts: list[str], device: torch.device | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """SDXL text conditioning of ``prompts`` (N strings).
+
+    Returns ``(embeds (N, L, D1 + D2), pooled (N, P))``: the penultimate hidden states of both
+    CLIP encoders concatenated along features, and the projected pooled output of encoder 2 —
+    what ``StableDiffusionXLPipeline.encode_prompt`` computes. Gradients flow when enabled (for
+    text-encoder LoRA training).
+    """
+    hidden, pooled = [], None
+    for tokenizer, encoder in zip(tokenizers, text_encoders):
+        ids = tokenizer(
+            prompts,
+            padding="max_length",
+            max_length=tokenizer.model_max_length,
+            truncation=True,
+            return_tensors="pt",
+        ).input_ids
+        out = encoder(ids.to(device or encoder.device), output_hidden_states=True)
+        hidden.append(out.hidden_states[-2])
+        pooled = getattr(out, "text_embeds", None)
+        if pooled is None:
+            pooled = out.pooler_output
+    return torch.cat(hidden, dim=-1), pooled
+
+
+def time_ids(batch: int, values=SDXL_TIME_IDS, device=None, dtype=None) -> torch.Tensor:
+    """SDXL ``add_time_ids`` repeated over the batch, ``(B, 6)``."""
+    return torch.tensor([list(values)], device=device, dtype=dtype).repeat(batch, 1)
+
+
+# ----------------------------------------------------------------------------------------------
+# LoRA
+# ----------------------------------------------------------------------------------------------
+
+
+def _lora_source(lora) -> tuple[object, dict]:
+    """``(argument, kwargs)`` for ``load_lora_weights`` from a file, a folder or a state dict."""
+    if isinstance(lora, dict):
+        return lora, {}
+    path = Path(lora).expanduser()
+    if path.is_file():
+        return str(path.parent), {"weight_name": path.name}
+    if path.is_dir():
+        for name in ("pytorch_lora_weights.safetensors", "pytorch_lora_weights.bin"):
+            if (path / name).is_file():
+                return str(path), {"weight_name": name}
+        candidates = sorted(path.glob("*.safetensors")) or sorted(path.glob("*.bin"))
+        if len(candidates) == 1:
+            return str(path), {"weight_name": candidates[0].name}
+        what = "no" if not candidates else "several"
+        raise GuidanceError(f"{path}: {what} LoRA weight files (*.safetensors / *.bin) in the folder")
+    raise GuidanceError(f"{lora}: LoRA file or folder not found")
+
+
+def _count_adapted(module: torch.nn.Module, adapter: str) -> int:
+    from peft.tuners.tuners_utils import BaseTunerLayer
+
+    return sum(
+        1 for m in module.modules() if isinstance(m, BaseTunerLayer) and adapter in getattr(m, "lora_A", {})
+    )
+
+
+def _loaded_adapters(components: SDXLComponents) -> set[str]:
+    names: set[str] = set()
+    for module in (components.unet, components.text_encoder, components.text_encoder_2):
+        names.update(getattr(module, "peft_config", None) or {})
+    return names
+
+
+def load_lora(components: SDXLComponents, lora, adapter_name: str | None = None) -> tuple[str, int]:
+    """Load a LoRA (file, folder, or state dict; any format ``load_lora_weights`` accepts).
+
+    Goes through ``StableDiffusionXLPipeline.load_lora_weights`` on a pipeline assembled from
+    ``components``, under a fresh adapter name ("style", "style_1", ...). Returns
+    ``(adapter name, number of adapted layers)``; activate it with :func:`activate_lora`. A file
+    that does not fit the model (unknown layers, wrong shapes, not a LoRA) raises
+    :class:`GuidanceError` and leaves the components as they were.
+    """
+    source, kwargs = _lora_source(lora)
+    name = lora if not isinstance(lora, dict) else "LoRA state dict"
+    pipe = components.pipeline()
+    modules = (components.unet, components.text_encoder, components.text_encoder_2)
+    taken = _loaded_adapters(components)
+    if adapter_name is None:
+        adapter_name = LORA_ADAPTER
+        k = 0
+        while adapter_name in taken:
+            k += 1
+            adapter_name = f"{LORA_ADAPTER}_{k}"
+    elif adapter_name in taken:
+        raise GuidanceError(f"{name}: a LoRA named {adapter_name!r} is already loaded into this model")
+    components._lora_state = None
+    try:
+        state_dict, _ = pipe.lora_state_dict(
+            source, local_files_only=True, unet_config=pipe.unet.config, **kwargs
+        )
+    except Exception as exc:  # noqa: BLE001 - unreadable or foreign files surface as one message
+        raise GuidanceError(f"{name}: cannot read LoRA weights ({type(exc).__name__}: {exc})") from None
+    if not state_dict or not any("lora" in k for k in state_dict):
+        raise GuidanceError(f"{name}: no LoRA weights in the file")
+    n_down = sum(1 for k in state_dict if _is_down_key(k))
+    try:
+        with warnings.catch_warnings(), _quiet_loading():
+            warnings.simplefilter("ignore")
+            pipe.load_lora_weights(source, adapter_name=adapter_name, local_files_only=True, **kwargs)
+    except Exception as exc:  # noqa: BLE001
+        _unload(components, adapter_name)
+        raise GuidanceError(
+            f"{name}: LoRA does not fit the model ({type(exc).__name__}: {_short(exc)})"
+        ) from None
+    adapted = sum(_count_adapted(m, adapter_name) for m in modules)
+    if adapted == 0 or (n_down and adapted != n_down):
+        _unload(components, adapter_name)
+        raise GuidanceError(
+            f"{name}: LoRA does not fit the model "
+            f"({n_down} LoRA layers in the file, {adapted} matched the model)"
+        )
+    return adapter_name, adapted
+
+
+def _is_down_key(key: str) -> bool:
+    """A LoRA "down" (A) weight in diffusers, peft or kohya naming: one per adapted layer."""
+    return key.endswith("weight") and any(
+        s in key for s in ("lora_A.", "lora.down.", "lora_down.", "lora_linear_layer.down.")
+    )
+
+
+def _short(exc: Exception, n: int = 300) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= n else text[:n] + "..."
+
+
+def _unload(components: SDXLComponents, adapter_name: str) -> None:
+    """Delete ``adapter_name`` wherever it was (partly) loaded."""
+    for module in (components.unet, components.text_encoder, components.text_encoder_2):
+        if adapter_name in (getattr(module, "peft_config", None) or {}):
+            delete = (
+                getattr(module, "delete_adapters", None) or module.delete_adapter
+            )  # diffusers / transformers
+            try:
+                delete(adapter_name)
+            except Exception:  # noqa: BLE001 - best effort cleanup after a failed load
+                pass
+    components._lora_state = None
+
+
+def activate_lora(components: SDXLComponents, adapter_name: str | None, scale: float = 1.0) -> None:
+    """Make ``adapter_name`` (None: no LoRA) the only active LoRA, with ``scale``, on all components.
+
+    Components can be shared by several guidances with different LoRAs; each call applies its own
+    (a no-op when it is already applied).
+    """
+    state = (adapter_name, float(scale))
+    if components._lora_state == state:
+        return
+    if _loaded_adapters(components):
+        pipe = components.pipeline()
+        if adapter_name is None:
+            pipe.disable_lora()
+        else:
+            pipe.enable_lora()
+            pipe.set_adapters([adapter_name], adapter_weights=[float(scale)])
+    components._lora_state = state
+
+
+# ----------------------------------------------------------------------------------------------
+# Guidance
+# ----------------------------------------------------------------------------------------------
+
+
+class SDXLGuidance(Guidance):
+    """SDS from SDXL with a style LoRA (the paper's guidance). See notebooks/01_style_extraction.ipynb.
+
+    Args:
+        model: model folder in diffusers layout, a model id in the local HF cache, or loaded
+            :class:`SDXLComponents` (shared, not copied).
+        lora: LoRA file, folder or state dict (diffusers, or any format ``load_lora_weights`` reads).
+        lora_scale: LoRA strength (0 = base model).
+        prompt: SDS prompt (paper: "A TOK style sculpture"); ``condition`` replaces "sculpture".
+        negative_prompt: unconditional prompt, "" (official code); None uses zero embeddings
+            (diffusers' ``force_zeros_for_empty_prompt``).
+        encoder: "approx" (a fitted :class:`LinearEncoder` on the render downsampled to
+            ``latent_size``; set with :meth:`fit_encoder` / :meth:`set_encoder`), "vae" (the real
+            encoder on the render upsampled to ``vae_resolution``), a :class:`LinearEncoder`, or the
+            path of a saved fit.
+        cfg_scale: guidance scale (official code: 100 in the "official" form).
+        cfg_form: "official" ``e_text + s (e_text - e_uncond)`` or
+            "standard" ``e_uncond + s (e_text - e_uncond)``.
+        sds: :class:`SDSConfig` (t range, weighting, clamp, reduction).
+        device, dtype: default CUDA + fp16 when available, else CPU + fp32 (ignored for loaded
+            components).
+        latent_size: latent resolution of the "approx" path (paper: 128).
+        vae_resolution: render size fed to the real VAE in "vae" mode (paper: 1024; latents are 1/8).
+        time_ids: SDXL micro-conditioning (official code: (1024, 1024, 0, 0, 1024, 1024)).
+        vae_gradient_checkpointing: checkpoint the VAE encoder in "vae" mode (less memory, slower;
+            set on the shared VAE module).
+
+    The device and dtypes are those of the components (``.to()`` does not move them).
+    """
+
+    def __init__(
+        self,
+        model,
+        lora=None,
+        lora_scale: float = 1.0,
+        prompt: str = DEFAULT_PROMPT,
+        condition: str | None = None,
+        negative_prompt: str | None = "",
+        encoder="approx",
+        cfg_scale: float = 100.0,
+        cfg_form: str = "official",
+        sds: SDSConfig | None = None,
+        device: torch.device | str | None = None,
+        dtype: torch.dtype | None = None,
+        latent_size: int = 128,
+        vae_resolution: int = 1024,
+        time_ids: tuple = SDXL_TIME_IDS,
+        vae_gradient_checkpointing: bool = False,
+    ):
+        super().__init__()
+        if cfg_form not in CFG_FORMS:
+            raise ConfigError(f"cfg_form must be one of {CFG_FORMS}, got {cfg_form!r}")
+        if len(time_ids) != 6:
+            raise ConfigError(f"time_ids must have 6 values, got {len(time_ids)}")
+        self.components = as_components(model, device=device, dtype=dtype)
+        unet_factor = 2 ** (len(self.components.unet.config.block_out_channels) - 1)
+        vae_factor = 2 ** (len(self.components.vae.config.block_out_channels) - 1)
+        if latent_size < 1 or latent_size % unet_factor:
+            raise ConfigError(f"latent_size must be a positive multiple of {unet_factor}, got {latent_size}")
+        if vae_resolution < 1 or vae_resolution % (vae_factor * unet_factor):
+            raise ConfigError(
+                f"vae_resolution must be a positive multiple of {vae_factor * unet_factor}, "
+                f"got {vae_resolution}"
+            )
+        self.prompt = style_prompt(condition, prompt)
+        self.negative_prompt = negative_prompt
+        self.cfg_scale = float(cfg_scale)
+        self.cfg_form = cfg_form
+        self.sds = sds if sds is not None else SDSConfig()
+        self.latent_size = int(latent_size)
+        self.vae_resolution = int(vae_resolution)
+        self.time_ids = tuple(time_ids)
+        self.alphas_cumprod = alphas_cumprod_of(self.components.scheduler)
+        self.prediction_type = self.components.scheduler.config.get("prediction_type", "epsilon")
+        if self.prediction_type not in ("epsilon", "v_prediction"):
+            raise GuidanceError(f"unsupported scheduler prediction_type {self.prediction_type!r}")
+        self._text_cache: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+        self.lora_adapter: str | None = None
+        self.lora_layers = 0
+        if lora is not None:
+            self.lora_adapter, self.lora_layers = load_lora(self.components, lora)
+        self.lora_scale = float(lora_scale)
+        self.encoder_mode = "approx"
+        self.linear_encoder = None
+        self.set_encoder(encoder)
+        if vae_gradient_checkpointing:
+            self.components.vae.enable_gradient_checkpointing()
+
+    # -- configuration ------------------------------------------------------------------------
+
+    @property
+    def device(self) -> torch.device:
+        return self.components.device
+
+    def set_encoder(self, encoder) -> None:
+        """Switch to "approx" (keeps the current fit), "vae", a :class:`LinearEncoder` or a saved fit file."""
+        from geostyle_lab.guidance.encoder import LinearEncoder
+
+        if isinstance(encoder, LinearEncoder):
+            self.encoder_mode, self.linear_encoder = "approx", encoder.to(self.device)
+        elif isinstance(encoder, str) and encoder in ENCODER_MODES:
+            self.encoder_mode = encoder
+        elif isinstance(encoder, (str, Path)):
+            self.encoder_mode = "approx"
+            self.linear_encoder = LinearEncoder.load(encoder, model=self.components).to(self.device)
+        else:
+            raise ConfigError(
+                f"encoder must be 'approx', 'vae', a LinearEncoder or a fit file, got {encoder!r}"
+            )
+
+    def fit_encoder(self, mesh, cache: str | Path | None = None, **kwargs):
+        """Fit (or load from ``cache``) the approximate encoder for ``mesh`` and use it.
+
+        ``cache``: a fit file; when it exists it is loaded and checked (a fit made for another mesh
+        or model raises :class:`GuidanceError`), else the fit is computed and saved there.
+        ``kwargs`` go to :func:`fit_linear_encoder` (``n_views``, ``resolution``, ``renderer``, ...).
+        """
+        from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
+
+        if cache is not None and Path(cache).exists():
+            encoder = LinearEncoder.load(cache, mesh=mesh, model=self.components)
+        else:
+            encoder = fit_linear_encoder(mesh, self.components, **kwargs)
+            if cache is not None:
+                encoder.save(cache)
+        self.set_encoder(encoder)
+        return encoder
+
+    def set_lora_scale(self, scale: float) -> None:
+        """Change the LoRA strength (text embeddings are cached per strength)."""
+        if self.lora_adapter is None:
+            raise ConfigError("no LoRA is loaded")
+        self.lora_scale = float(scale)
+
+    # -- building blocks ----------------------------------------------------------------------
+
+    @torch.no_grad()
+    def text_embeddings(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Cached ``(embeds (2, L, D), pooled (2, P))`` rows ``[uncond, text]`` in the UNet's dtype."""
+        key = (self.prompt, self.negative_prompt, self.lora_adapter, self.lora_scale)
+        if key not in self._text_cache:
+            c = self.components
+            activate_lora(c, self.lora_adapter, self.lora_scale)
+            prompts = [self.negative_prompt or "", self.prompt]
+            embeds, pooled = encode_prompt(
+                (c.tokenizer, c.tokenizer_2), (c.text_encoder, c.text_encoder_2), prompts
+            )
+            if self.negative_prompt is None:
+                embeds[0].zero_()
+                pooled[0].zero_()
+            self._text_cache[key] = (embeds.to(c.dtype), pooled.to(c.dtype))
+        return self._text_cache[key]
+
+    def encode(self, images: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Latents ``(B, 4, h, w)`` float32 of ``images (B, 3, H, W)`` in [0, 1], differentiable."""
+        check_images(images)
+        if self.encoder_mode == "approx":
+            if self.linear_encoder is None:
+                raise GuidanceError(
+                    "encoder 'approx' has no fitted matrix: call guidance.fit_encoder(mesh), pass "
+                    "encoder=LinearEncoder.load(path, ...) or a fit file (`geostyle fit-encoder`), "
+                    "or use encoder='vae'"
+                )
+            return self.linear_encoder(images.float(), latent_size=self.latent_size)
+        vae = self.components.vae
+        x = images
+        if x.shape[-2:] != (self.vae_resolution, self.vae_resolution):
+            x = F.interpolate(x, size=(self.vae_resolution,) * 2, mode="bilinear", align_corners=False)
+        x = (2.0 * x - 1.0).to(vae.dtype)
+        dist = vae.encode(x).latent_dist
+        z = dist.sample(generator=generator)
+        shift = getattr(vae.config, "shift_factor", None) or 0.0
+        return ((z - shift) * vae.config.scaling_factor).float()
+
+    @torch.no_grad()
+    def predict_noise(self, z_t: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """CFG-combined noise prediction ``(B, 4, h, w)`` float32 at ``z_t (B, 4, h, w)``, ``t (B,)``."""
+        c = self.components
+        b = z_t.shape[0]
+        embeds, pooled = self.text_embeddings()
+        activate_lora(c, self.lora_adapter, self.lora_scale)
+        embeds = embeds.repeat_interleave(b, dim=0)  # rows [uncond]*B + [text]*B
+        pooled = pooled.repeat_interleave(b, dim=0)
+        z_in = torch.cat([z_t, z_t]).float()
+        tt = torch.cat([t, t])
+        cond = {"text_embeds": pooled, "time_ids": time_ids(2 * b, self.time_ids, z_t.device, c.dtype)}
+        out = c.unet(
+            z_in.to(c.dtype), tt, encoder_hidden_states=embeds, added_cond_kwargs=cond
+        ).sample.float()
+        if self.prediction_type == "v_prediction":  # eps = sqrt(abar) v + sqrt(1 - abar) z_t
+            abar = self.alphas_cumprod.to(z_t.device)[tt].float().view(-1, 1, 1, 1)
+            out = abar.sqrt() * out + (1 - abar).sqrt() * z_in
+        eps_uncond, eps_text = out.chunk(2)
+        return cfg_combine(eps_uncond, eps_text, self.cfg_scale, self.cfg_form)
+
+    def sds_latents(self, z: torch.Tensor, generator: torch.Generator | None = None) -> dict:
+        """SDS on latents ``z (B, 4, h, w)``; draws t, then eps, from ``generator`` (module docstring)."""
+        if z.dim() != 4 or z.shape[1] != self.components.unet.config.in_channels:
+            raise ValueError(
+                f"latents must be (B, {self.components.unet.config.in_channels}, h, w), got {tuple(z.shape)}"
+            )
+        num_t = self.alphas_cumprod.shape[0]
+        t = sample_timesteps(z.shape[0], self.sds, generator, device=z.device, num_train_timesteps=num_t)
+        eps = torch.randn(z.shape, generator=generator, device=z.device, dtype=torch.float32)
+        z_t = add_noise(z.detach().float(), eps, t, self.alphas_cumprod)
+        eps_hat = self.predict_noise(z_t, t)
+        loss, grad = sds_from_noise_pred(z.float(), eps, eps_hat, t, self.alphas_cumprod, self.sds)
+        return {"sds": loss, "t": t, "grad_norm": float(grad.norm()), "latents": z.detach()}
+
+    def forward(self, images: torch.Tensor, views=None, generator: torch.Generator | None = None) -> dict:
+        """SDS loss of ``images (B, 3, H, W)`` in [0, 1]; ``views`` is ignored (view-agnostic prompt)."""
+        return self.sds_latents(self.encode(images, generator), generator)
