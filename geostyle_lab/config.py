@@ -341,7 +341,9 @@ def _coerce(key: str, value: typing.Any, hint: typing.Any, source: str) -> typin
                 raise ValueError(value)
             return dict(value)
     except (TypeError, ValueError):
-        raise ConfigError(f"{source}: {key}={value!r} is not a valid {getattr(hint, '__name__', hint)}") from None
+        raise ConfigError(
+            f"{source}: {key}={value!r} is not a valid {getattr(hint, '__name__', hint)}"
+        ) from None
     return value
 
 

@@ -34,7 +34,9 @@ def test_official_defaults_cited():
 
 
 def test_yaml_round_trip(tmp_path):
-    cfg = StylizeConfig().override(["lambda_sym=5", "elevation=[0, 40]", "local_parts=1,3", "cage_refit=true"])
+    cfg = StylizeConfig().override(
+        ["lambda_sym=5", "elevation=[0, 40]", "local_parts=1,3", "cage_refit=true"]
+    )
     path = tmp_path / "c.yaml"
     cfg.to_yaml(path)
     back = StylizeConfig.from_yaml(path)
@@ -56,8 +58,14 @@ def test_text_condition_replaces_sculpture():
 
 @pytest.mark.parametrize(
     "item, match",
-    [("foo=1", "unknown config key 'foo'"), ("iters=abc", "iters='abc'"), ("schedule=weird", "schedule"),
-     ("iters=0", "must be >= 1"), ("noequals", "expected key=value"), ("t_min=0.99", "t_min")],
+    [
+        ("foo=1", "unknown config key 'foo'"),
+        ("iters=abc", "iters='abc'"),
+        ("schedule=weird", "schedule"),
+        ("iters=0", "must be >= 1"),
+        ("noequals", "expected key=value"),
+        ("t_min=0.99", "t_min"),
+    ],
 )
 def test_bad_overrides(item, match):
     with pytest.raises(ConfigError, match=match):

@@ -1,0 +1,59 @@
+"""``geostyle demo``: the offline demo — a sample quadruped stylized toward a giraffe-like style.
+
+The style references are rendered from another sample mesh (``geostyle references``), with their
+views, and the view-conditioned reference prior guides the paper's coarse-to-fine loop on CPU.
+"""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    from geostyle_lab.commands.stylize import add_run_arguments
+
+    p = subparsers.add_parser("demo", help="offline demo on CPU (a few minutes)", description=__doc__)
+    p.add_argument("--out", default="demo_output", help="output folder (default: demo_output)")
+    p.add_argument("--source", default="quadruped", help="sample name of the source mesh")
+    p.add_argument(
+        "--style-sample", default="quadruped_giraffe", help="sample name the references are rendered from"
+    )
+    p.add_argument("--ref-views", type=int, default=8, help="reference views rendered from the style sample")
+    add_run_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import time
+
+    from geostyle_lab.commands.stylize import build_config, print_summary
+    from geostyle_lab.config import demo_config
+    from geostyle_lab.guidance.references_io import render_references
+    from geostyle_lab.mesh import save_mesh
+    from geostyle_lab.pipeline import prepare_output_dir, stylize
+    from geostyle_lab.samples import load_sample
+
+    t0 = time.time()
+    out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
+    cfg = build_config(args, base=demo_config())
+    source = load_sample(args.source)
+    style = load_sample(args.style_sample)
+    style_dir = out / "style"
+    if not (style_dir / "views.json").is_file():
+        render_references(style.mesh, n_views=args.ref_views, out_dir=style_dir, overwrite=True)
+    save_mesh(out / "source.obj", source.mesh)
+    cfg = cfg.override({"style": str(style_dir)}, source="demo")
+    print(
+        f"demo: {args.source} ({source.mesh.num_faces} faces) -> style of {args.style_sample}, "
+        f"{cfg.iters} iterations on {cfg.device}"
+    )
+    result = stylize(
+        cfg,
+        source.mesh,
+        face_labels=source.face_labels,
+        out_dir=out,
+        overwrite=True,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    print_summary(result, out)
+    print(f"demo finished in {time.time() - t0:.0f} s")
+    return 130 if result.interrupted else 0

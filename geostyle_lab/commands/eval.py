@@ -1,0 +1,38 @@
+"""``geostyle eval``: the metrics of metrics.json for a source mesh, a result and a style folder."""
+
+from __future__ import annotations
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a stylized mesh", description=__doc__)
+    p.add_argument("--source", required=True, help="source mesh")
+    p.add_argument("--result", required=True, help="stylized mesh (same faces)")
+    p.add_argument("--style", help="reference folder (views.json for view-matched silhouettes)")
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    import json
+
+    from geostyle_lab.mesh import load_mesh, normalize
+    from geostyle_lab.metrics import evaluate
+    from geostyle_lab.pipeline import _json_safe
+
+    src = load_mesh(args.source)
+    res = load_mesh(args.result)
+    vs, norm = normalize(src.vertices)
+    vr = norm.apply(res.vertices)
+    refs = None
+    if args.style:
+        from geostyle_lab.guidance.references_io import load_references
+
+        refs = load_references(args.style)
+    metrics = _json_safe(evaluate(vs, src.faces, vr, res.faces, refs))
+    if args.json:
+        print(json.dumps(metrics, indent=2))
+    else:
+        width = max(len(k) for k in metrics)
+        for k, v in metrics.items():
+            print(f"{k:<{width}}  {v:.4f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    return 0

@@ -1,0 +1,141 @@
+"""``geostyle stylize``: stylize a mesh toward a style (SDXL + LoRA, or the reference prior)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_run_arguments(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``stylize`` and ``demo``."""
+    p.add_argument(
+        "--config", help="YAML config (keys of StylizeConfig, optional 'preset: paper|official|demo')"
+    )
+    p.add_argument("--preset", choices=("paper", "official", "demo"), help="start from a preset")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a config key (repeatable), e.g. --set lambda_sym=5",
+    )
+    p.add_argument("--iters", type=int, help="total iterations")
+    p.add_argument("--seed", type=int, help="random seed")
+    p.add_argument("--device", choices=("cpu", "cuda"), help="device")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
+    p.add_argument("--resume", action="store_true", help="continue from the output folder's last checkpoint")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("stylize", help="stylize a mesh toward a style", description=__doc__)
+    p.add_argument("--mesh", required=True, help="source mesh (OBJ, PLY, OFF, STL, GLB) or sample:NAME")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--style", help="folder of reference images (views.json for view conditioning)")
+    src.add_argument("--lora", help="style LoRA (diffusers safetensors) for SDXL guidance")
+    p.add_argument("--model", help="SDXL model folder (diffusers layout) or a repo id in the local HF cache")
+    p.add_argument(
+        "--encoder", help="approximate encoder from 'geostyle fit-encoder' for this mesh and model"
+    )
+    p.add_argument("--prompt", help="SDS prompt (default 'A TOK style sculpture')")
+    p.add_argument("--text", dest="text_condition", help="text condition replacing 'sculpture', e.g. giraffe")
+    parts = p.add_mutually_exclusive_group()
+    parts.add_argument("--parts", help="per-face part labels (.npy, PartField format)")
+    parts.add_argument("--num-parts", type=int, help="built-in segmentation into K parts")
+    p.add_argument("--symmetry", choices=("auto", "on", "off"))
+    p.add_argument("--local-parts", help="comma-separated part ids: only their faces move")
+    p.add_argument("--out", required=True, help="output folder")
+    add_run_arguments(p)
+    p.set_defaults(func=run)
+
+
+def build_config(args, base=None):
+    """The config from --preset/--config, then explicit flags, then --set."""
+    from geostyle_lab.config import StylizeConfig, preset
+
+    cfg = base if base is not None else StylizeConfig()
+    if getattr(args, "preset", None):
+        cfg = preset(args.preset)
+    if getattr(args, "config", None):
+        cfg = StylizeConfig.from_yaml(args.config)
+    flags = {}
+    for key in (
+        "style",
+        "lora",
+        "model",
+        "encoder",
+        "prompt",
+        "text_condition",
+        "parts",
+        "num_parts",
+        "symmetry",
+        "iters",
+        "seed",
+        "device",
+    ):
+        value = getattr(args, key, None)
+        if value is not None:
+            flags[key] = value
+    if getattr(args, "local_parts", None):
+        flags["local_parts"] = args.local_parts
+    if flags:
+        cfg = cfg.override(flags, source="option")
+    if args.overrides:
+        cfg = cfg.override(args.overrides)
+    if cfg.iters < cfg.coarse_iters and cfg.schedule == "paper" and "iters" in flags:
+        cfg = cfg.override({"coarse_iters": cfg.iters // 2}, source="option")
+    return cfg
+
+
+def load_source_mesh(spec: str):
+    """A mesh file, or ``sample:NAME`` for a bundled sample (with its part labels)."""
+    from geostyle_lab.mesh import load_mesh
+
+    if spec.startswith("sample:"):
+        from geostyle_lab.samples import load_sample
+
+        sample = load_sample(spec.split(":", 1)[1])
+        return sample.mesh, sample.face_labels
+    return load_mesh(spec), None
+
+
+def run(args) -> int:
+    from pathlib import Path
+
+    from geostyle_lab.pipeline import prepare_output_dir, stylize
+
+    cfg = build_config(args)
+    mesh, labels = load_source_mesh(args.mesh)
+    if cfg.parts or cfg.num_parts > 1:
+        labels = None
+    out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
+    result = stylize(
+        cfg,
+        mesh,
+        face_labels=labels,
+        out_dir=out,
+        overwrite=True,
+        resume=args.resume,
+        progress=not args.no_progress,
+    )
+    print_summary(result, Path(out))
+    return 130 if result.interrupted else 0
+
+
+def print_summary(result, out) -> None:
+    m = result.metrics
+    keys = (
+        "silhouette_iou_source",
+        "silhouette_iou_result",
+        "chamfer_to_source",
+        "inverted_faces",
+        "faces_identical",
+        "iterations",
+        "skipped_steps",
+    )
+    width = max(len(k) for k in keys)
+    for k in keys:
+        v = m.get(k)
+        print(f"  {k:<{width}}  {v:.4f}" if isinstance(v, float) else f"  {k:<{width}}  {v}")
+    state = "interrupted; partial result" if result.interrupted else "done"
+    print(f"{state}: results in {out} (stylized mesh, metrics.json, comparison.png, turntable.gif)")

@@ -1,0 +1,584 @@
+"""The coarse-to-fine stylization loop (DESIGN.md §7) and its outputs.
+
+:class:`Stylizer` holds the state of one run — the Jacobian field, the auxiliary sphere mesh and
+its part cages, the optimizers, the random generator — and advances it one iteration at a time
+with :meth:`Stylizer.step`, so that notebooks can step through the stages. :func:`stylize` runs a
+whole job into an output folder (checkpoints, resume, pictures, metrics), as ``geostyle stylize``.
+
+One iteration, with 4 random views (the paper's schedule; the official one differs only in
+which iterations run the coarse terms, see :class:`geostyle_lab.config.StylizeConfig`)::
+
+    coarse:  cages  <- Adam(  λ1 SDS(render(aux mesh))  + λ2 L_sym(sphere centres) )
+             J      <- Adam(  λ3 SDS(render(mesh)) + λ4 L_reg + λ5 L_sym + λ6(t) L_cage )
+    fine:    J      <- Adam(  λ3 SDS(render(mesh)) + λ4 L_reg + λ5 L_sym )
+
+A non-finite loss or gradient skips the optimizer step and is logged. See
+notebooks/06_coarse_to_fine.ipynb.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
+from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
+
+Callback = Callable[["Stylizer", dict], None]
+
+__all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "build_guidance", "stylize", "prepare_output_dir"]
+
+
+# --------------------------------------------------------------------------------------------
+# guidance
+# --------------------------------------------------------------------------------------------
+def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None):
+    """The guidance the config asks for: SDXL (model set) or the offline reference prior.
+
+    ``mesh`` (normalized) is needed by SDXL to fit the approximate encoder when
+    ``cfg.encoder`` is unset; ``references`` (loaded) overrides ``cfg.style`` for the prior.
+    """
+    from geostyle_lab.guidance.sds import SDSConfig
+
+    sds = SDSConfig(
+        t_min=cfg.t_min,
+        t_max=cfg.t_max,
+        weighting=cfg.weighting,
+        grad_clamp=cfg.grad_clamp,
+        reduction=cfg.sds_reduction,
+    )
+    kind = cfg.guidance
+    if kind == "auto":
+        kind = "sdxl" if cfg.model else "reference"
+    if kind == "sdxl":
+        if not cfg.model:
+            raise ConfigError("guidance=sdxl needs a model folder (--model PATH)")
+        from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
+        from geostyle_lab.guidance.sdxl import SDXLGuidance, load_sdxl_components
+
+        components = load_sdxl_components(cfg.model, device=cfg.device)
+        encoder: object = cfg.encoder_mode
+        if cfg.encoder_mode == "approx":
+            if cfg.encoder:
+                encoder = LinearEncoder.load(cfg.encoder, mesh=mesh, model=cfg.model)
+            else:
+                if mesh is None:
+                    raise ConfigError("fitting the approximate encoder needs the mesh")
+                encoder = fit_linear_encoder(
+                    mesh,
+                    components.vae,
+                    n_views=cfg.encoder_views,
+                    model=cfg.model,
+                    generator=torch.Generator().manual_seed(cfg.seed),
+                    device=cfg.device,
+                )
+        return SDXLGuidance(
+            components,
+            lora=cfg.lora,
+            lora_scale=cfg.lora_scale,
+            prompt=cfg.full_prompt,
+            encoder=encoder,
+            cfg_scale=cfg.cfg_scale,
+            cfg_form=cfg.cfg_form,
+            sds=sds,
+            device=cfg.device,
+        )
+    from geostyle_lab.guidance.reference import ReferenceGuidance
+    from geostyle_lab.guidance.references_io import load_references
+
+    if references is None:
+        if not cfg.style:
+            raise ConfigError(
+                "the reference prior needs a style folder (--style DIR) or a model (--model PATH)"
+            )
+        references = load_references(cfg.style)
+    return ReferenceGuidance(
+        references,
+        space=cfg.reference_space,
+        resolution=cfg.reference_resolution,
+        augment=cfg.reference_augment,
+        view_window=cfg.view_window,
+        sds=sds,
+        seed=cfg.seed,
+    ).to(cfg.device)
+
+
+# --------------------------------------------------------------------------------------------
+# the run state
+# --------------------------------------------------------------------------------------------
+@dataclass
+class StylizeResult:
+    """What a run returns: the stylized mesh at the user's scale, its metrics and history."""
+
+    mesh: Mesh
+    metrics: dict
+    history: list[dict]
+    out_dir: Path | None = None
+    interrupted: bool = False
+
+
+@dataclass
+class _Losses:
+    values: dict[str, float] = field(default_factory=dict)
+
+    def add(self, name: str, value: torch.Tensor | float) -> None:
+        self.values[name] = float(value.detach()) if torch.is_tensor(value) else float(value)
+
+
+class Stylizer:
+    """State of one stylization run, advanced by :meth:`step`.
+
+    Args:
+        cfg: the run's hyperparameters.
+        mesh: the source mesh at the user's scale (it is normalized internally).
+        guidance: a guidance backend (see :mod:`geostyle_lab.guidance`), e.g. from
+            :func:`build_guidance`.
+        face_labels: ``(F,)`` part label per face; None uses ``cfg.parts`` (a .npy file), or the
+            built-in segmentation into ``cfg.num_parts`` parts (one part when 1).
+        references: the loaded references, used only for the silhouette metrics.
+    """
+
+    def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
+        from geostyle_lab.cage import Cages, build_aux_mesh
+        from geostyle_lab.deform import JacobianField
+        from geostyle_lab.parts import face_to_vertex_labels, load_part_labels, segment_parts
+        from geostyle_lab.render import Renderer
+
+        self.cfg = cfg
+        self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device=cuda but torch sees no CUDA device")
+        self.source = mesh
+        verts_n, self.normalization = normalize(mesh.vertices)
+        self.mesh = mesh.with_vertices(verts_n)
+        self.references = references
+        self.guidance = guidance
+
+        # parts
+        if face_labels is None:
+            if cfg.parts:
+                face_labels = load_part_labels(cfg.parts, self.mesh)
+            elif cfg.num_parts > 1:
+                face_labels = segment_parts(self.mesh, cfg.num_parts, seed=cfg.seed)
+            else:
+                face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
+        face_labels = np.asarray(face_labels, dtype=np.int64)
+        if face_labels.shape != (mesh.num_faces,):
+            raise PartsError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
+        self.face_labels = face_labels
+        self.vertex_labels = face_to_vertex_labels(mesh.faces, face_labels, mesh.num_vertices)
+
+        # symmetry
+        self.planes = self._detect_symmetry()
+        # one (P, 2) pair list per plane: symmetry_loss fits one plane to each and sums
+        self.pairs = [torch.as_tensor(p.pairs, device=self.device) for p in self.planes] or None
+
+        # localized deformation
+        face_mask = None
+        if cfg.local_parts:
+            unknown = sorted(set(cfg.local_parts) - set(np.unique(face_labels).tolist()))
+            if unknown:
+                raise PartsError(
+                    f"local_parts {unknown} not among the mesh's parts {sorted(set(face_labels))}"
+                )
+            face_mask = torch.as_tensor(np.isin(face_labels, cfg.local_parts))
+
+        self.field = JacobianField(self.mesh, face_mask=face_mask, device=self.device)
+        self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)
+        self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
+
+        # auxiliary mesh and cages
+        planes = self.planes if self.planes else None
+        self.aux = build_aux_mesh(
+            verts_n,
+            self.vertex_labels,
+            num_samples=min(cfg.aux_samples, mesh.num_vertices),
+            radius=cfg.aux_radius,
+            subdivisions=cfg.aux_subdivisions,
+            planes=planes,
+            seed=cfg.seed,
+            device=self.device,
+            dtype=torch.float32,
+        )
+        self.cages = Cages.fit(
+            verts_n,
+            self.vertex_labels,
+            per_axis_scale=cfg.per_axis_scale,
+            rotation=cfg.cage_rotation,
+            device=self.device,
+            dtype=torch.float32,
+        )
+        self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
+
+        self.renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma)
+        self.opt_jacobians = torch.optim.Adam(self.field.parameters(), lr=cfg.lr_jacobians)
+        self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=cfg.lr_cage)
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
+        self.view_generator = torch.Generator().manual_seed(cfg.seed + 1)
+        self.iteration = 0
+        self.history: list[dict] = []
+        self.skipped = 0
+        self._cfg_distance = cfg.distance * (2.0 if cfg.distance_relative else 1.0)
+
+    # ----------------------------------------------------------------------------------------
+    def _detect_symmetry(self):
+        if self.cfg.symmetry == "off":
+            return []
+        from geostyle_lab.symmetry import detect_symmetry
+
+        planes = detect_symmetry(self.mesh.vertices)
+        if self.cfg.symmetry == "on" and not planes:
+            raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
+        return planes
+
+    @property
+    def stage(self) -> str:
+        return self.cfg.stage(self.iteration)
+
+    def sample_views(self):
+        from geostyle_lab.render import sample_views
+
+        cfg = self.cfg
+        return sample_views(
+            cfg.views_per_iter,
+            generator=self.view_generator,
+            fov=cfg.fov,
+            distance=self._cfg_distance,
+            elevation=cfg.elevation,
+            azimuth=cfg.azimuth,
+        ).to(self.device)
+
+    def vertices(self) -> torch.Tensor:
+        """Current deformed vertices ``(V, 3)`` in the normalized frame."""
+        return self.field.vertices()
+
+    def aux_centres(self) -> torch.Tensor:
+        """Current sphere centres ``(S, 3)`` moved by the cages."""
+        return self.cages.transform_points(
+            self.aux.centres_tensor(self.device), self.aux.labels_tensor(self.device)
+        )
+
+    # ----------------------------------------------------------------------------------------
+    def _finite_step(self, loss: torch.Tensor, params: Sequence[torch.nn.Parameter], opt, name: str) -> bool:
+        if not torch.isfinite(loss):
+            opt.zero_grad(set_to_none=True)
+            self.skipped += 1
+            self._log_skip(name, "loss")
+            return False
+        for p in params:
+            if p.grad is not None and not torch.isfinite(p.grad).all():
+                opt.zero_grad(set_to_none=True)
+                self.skipped += 1
+                self._log_skip(name, "gradient")
+                return False
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        return True
+
+    def _log_skip(self, name: str, what: str) -> None:
+        import warnings
+
+        warnings.warn(
+            f"iteration {self.iteration}: non-finite {what} in the {name} step, step skipped", stacklevel=3
+        )
+
+    def step(self) -> dict[str, float]:
+        """One iteration (with ``cfg.grad_accum`` accumulated micro-batches); returns its losses."""
+        cfg = self.cfg
+        losses = _Losses()
+        coarse = self.stage == "coarse"
+        accum = cfg.grad_accum
+        t0 = time.perf_counter()
+        if coarse:
+            if cfg.cage_refit:
+                self._refit_cages()
+            for _ in range(accum):
+                views = self.sample_views()
+                centres = self.aux_centres()
+                out = self.renderer(
+                    self.aux.mesh_vertices(centres), self.aux.faces_tensor(self.device), views
+                )
+                g = self.guidance(out["rgb"], views, generator=self.generator)
+                loss_aux = cfg.lambda_aux_sds * g["sds"]
+                losses.add("aux_sds", g["sds"])
+                if self.aux_pairs is not None and cfg.lambda_aux_sym > 0:
+                    from geostyle_lab.symmetry import symmetry_loss
+
+                    sym_aux = symmetry_loss(centres, self.aux_pairs)["sym"]
+                    loss_aux = loss_aux + cfg.lambda_aux_sym * sym_aux
+                    losses.add("aux_sym", sym_aux)
+                (loss_aux / accum).backward()
+            self._finite_step(loss_aux, list(self.cages.parameters()), self.opt_cage, "cage")
+
+        lam_cage = cfg.cage_weight(self.iteration)
+        for _ in range(accum):
+            views = self.sample_views()
+            verts = self.field.vertices()
+            out = self.renderer(verts, self.faces, views)
+            g = self.guidance(out["rgb"], views, generator=self.generator)
+            reg = self.field.regularization(reduction=cfg.reg_reduction)
+            loss = cfg.lambda_sds * g["sds"] + cfg.lambda_reg * reg
+            losses.add("sds", g["sds"])
+            losses.add("reg", reg)
+            losses.add("grad_norm", g.get("grad_norm", float("nan")))
+            if self.pairs is not None and cfg.lambda_sym > 0:
+                from geostyle_lab.symmetry import symmetry_loss
+
+                sym = symmetry_loss(verts, self.pairs)["sym"]
+                loss = loss + cfg.lambda_sym * sym
+                losses.add("sym", sym)
+            if lam_cage > 0:
+                from geostyle_lab.cage import cage_loss
+
+                lc = cage_loss(verts, self.vertex_labels_tensor, self.cages, detach_cage=True)
+                loss = loss + lam_cage * lc
+                losses.add("cage", lc)
+            (loss / accum).backward()
+        losses.add("total", loss)
+        self._finite_step(loss, list(self.field.parameters()), self.opt_jacobians, "jacobian")
+        losses.add("lambda_cage", lam_cage)
+        losses.add("seconds", time.perf_counter() - t0)
+        record = {"iteration": self.iteration, "stage": "coarse" if coarse else "fine", **losses.values}
+        self.history.append(record)
+        self.iteration += 1
+        return record
+
+    @property
+    def vertex_labels_tensor(self) -> torch.Tensor:
+        if not hasattr(self, "_vlabels"):
+            self._vlabels = torch.as_tensor(self.vertex_labels, dtype=torch.long, device=self.device)
+        return self._vlabels
+
+    def _refit_cages(self) -> None:
+        """Official variant: commit the current cage motion, refit the boxes, fresh parameters."""
+        with torch.no_grad():
+            centres = self.aux_centres().detach()
+            verts = self.field.vertices().detach()
+        self.aux.set_centres(centres)
+        self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
+        self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=self.cfg.lr_cage)
+
+    # ----------------------------------------------------------------------------------------
+    def result_vertices(self) -> np.ndarray:
+        """The deformed vertices at the user's scale and position, ``(V, 3)`` float64."""
+        with torch.no_grad():
+            v = self.field.vertices().double().cpu().numpy()
+        return self.normalization.invert(v)
+
+    def result_mesh(self) -> Mesh:
+        return self.source.with_vertices(self.result_vertices())
+
+    def metrics(self) -> dict:
+        from geostyle_lab.metrics import evaluate
+
+        with torch.no_grad():
+            v = self.field.vertices().double().cpu().numpy()
+        return evaluate(
+            self.mesh.vertices,
+            self.mesh.faces,
+            v,
+            self.mesh.faces,
+            self.references,
+            jacobians=self.field.jacobians.detach(),
+        )
+
+    # --- checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "field": self.field.state_dict(),
+            "cages": self.cages.state_dict(),
+            "aux_centres": self.aux.centres_tensor(torch.device("cpu")).clone(),
+            "opt_jacobians": self.opt_jacobians.state_dict(),
+            "opt_cage": self.opt_cage.state_dict(),
+            "generator": self.generator.get_state(),
+            "view_generator": self.view_generator.get_state(),
+            "history": self.history,
+            "skipped": self.skipped,
+            "config": self.cfg.to_dict(),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.iteration = int(state["iteration"])
+        self.field.load_state_dict(state["field"])
+        self.aux.set_centres(state["aux_centres"])
+        self.cages.load_state_dict(state["cages"])
+        self.opt_jacobians.load_state_dict(state["opt_jacobians"])
+        self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=self.cfg.lr_cage)
+        self.opt_cage.load_state_dict(state["opt_cage"])
+        self.generator.set_state(state["generator"])
+        self.view_generator.set_state(state["view_generator"])
+        self.history = list(state["history"])
+        self.skipped = int(state.get("skipped", 0))
+
+    def save_checkpoint(self, folder: Path) -> Path:
+        folder.mkdir(parents=True, exist_ok=True)
+        path = folder / f"ckpt_{self.iteration:06d}.pt"
+        torch.save(self.state_dict(), path)
+        latest = folder / "latest.pt"
+        torch.save(self.state_dict(), latest)
+        return path
+
+
+# --------------------------------------------------------------------------------------------
+# the job
+# --------------------------------------------------------------------------------------------
+def prepare_output_dir(out_dir: str | Path, *, overwrite: bool = False, resume: bool = False) -> Path:
+    """Create ``out_dir``; an existing non-empty folder needs ``overwrite`` or ``resume``."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"{out}: exists and is not a folder")
+    if out.is_dir() and any(out.iterdir()) and not (overwrite or resume):
+        raise ConfigError(f"{out}: output folder exists and is not empty (use --overwrite or --resume)")
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def stylize(
+    cfg: StylizeConfig,
+    mesh: Mesh | str | Path,
+    *,
+    guidance=None,
+    references=None,
+    face_labels=None,
+    out_dir: str | Path | None = None,
+    overwrite: bool = False,
+    resume: bool = False,
+    callbacks: Sequence[Callback] = (),
+    progress: bool = True,
+) -> StylizeResult:
+    """Run a whole stylization; with ``out_dir``, write the outputs described in the README.
+
+    Ctrl-C stops the loop, writes the current mesh and returns with ``interrupted=True``.
+    """
+    if not isinstance(mesh, Mesh):
+        mesh = load_mesh(mesh)
+    out = prepare_output_dir(out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
+    torch.manual_seed(cfg.seed)
+    if references is None and cfg.style and (cfg.guidance == "reference" or not cfg.model):
+        from geostyle_lab.guidance.references_io import load_references
+
+        references = load_references(cfg.style)
+    if guidance is None:
+        verts_n, _ = normalize(mesh.vertices)
+        guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
+    st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
+    ckpt_dir = out / "checkpoints" if out is not None else None
+    if resume and ckpt_dir is not None and (ckpt_dir / "latest.pt").is_file():
+        st.load_state_dict(torch.load(ckpt_dir / "latest.pt", weights_only=False))
+    if out is not None:
+        cfg.to_yaml(out / "config.yaml")
+        _write_before(out, st)
+
+    interrupted = False
+    bar = _progress(cfg.iters, st.iteration, progress)
+    try:
+        while st.iteration < cfg.iters:
+            record = st.step()
+            for cb in callbacks:
+                cb(st, record)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(_postfix(record), refresh=False)
+            if out is not None:
+                if cfg.preview_every and st.iteration % cfg.preview_every == 0:
+                    _write_preview(out, st)
+                if cfg.checkpoint_every and st.iteration % cfg.checkpoint_every == 0:
+                    st.save_checkpoint(ckpt_dir)
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+
+    result = StylizeResult(
+        mesh=st.result_mesh(), metrics=st.metrics(), history=st.history, out_dir=out, interrupted=interrupted
+    )
+    result.metrics["iterations"] = st.iteration
+    result.metrics["skipped_steps"] = st.skipped
+    result.metrics["interrupted"] = interrupted
+    if out is not None:
+        write_outputs(out, st, result)
+        if ckpt_dir is not None:
+            st.save_checkpoint(ckpt_dir)
+    return result
+
+
+def _progress(total: int, start: int, enabled: bool):
+    if not enabled:
+        return None
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, initial=start, desc="stylize", unit="it", dynamic_ncols=True)
+
+
+def _postfix(record: dict) -> dict[str, str]:
+    keys = ("stage", "sds", "reg", "sym", "cage", "aux_sds")
+    return {
+        k: (f"{record[k]:.3g}" if isinstance(record[k], float) else str(record[k]))
+        for k in keys
+        if k in record
+    }
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, np.generic):
+        return obj.item()
+    return obj
+
+
+def _write_before(out: Path, st: Stylizer) -> None:
+    from geostyle_lab.viz import render_turntable_strip
+
+    render_turntable_strip(st.source_vertices, st.faces, out / "before.png")
+
+
+def _write_preview(out: Path, st: Stylizer) -> None:
+    from geostyle_lab.viz import render_turntable_strip
+
+    with torch.no_grad():
+        v = st.field.vertices()
+    (out / "previews").mkdir(exist_ok=True)
+    render_turntable_strip(v, st.faces, out / "previews" / f"iter_{st.iteration:06d}.png")
+
+
+def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
+    """The mesh (input format and OBJ), metrics.json, history, loss curves, GIF and grid."""
+    from geostyle_lab import viz
+
+    ext = (st.source.source.suffix.lower() if st.source.source is not None else ".obj") or ".obj"
+    if ext in (".gltf",):
+        ext = ".glb"
+    if ext not in (".obj", ".ply", ".glb", ".off", ".stl"):
+        ext = ".obj"
+    save_mesh(out / f"stylized{ext}", result.mesh)
+    if ext != ".obj":
+        save_mesh(out / "stylized.obj", result.mesh)
+    (out / "metrics.json").write_text(json.dumps(_json_safe(result.metrics), indent=2))
+    (out / "history.json").write_text(json.dumps(_json_safe(result.history)))
+    viz.plot_loss_curves(result.history, out / "loss_curves.png", cage_end=st.cfg.cage_end)
+    with torch.no_grad():
+        v = st.field.vertices()
+    viz.save_turntable_gif(v, st.faces, out / "turntable.gif", frames=st.cfg.turntable_frames)
+    viz.save_comparison_grid(
+        st.source_vertices, v, st.faces, out / "comparison.png", references=st.references
+    )
+
+
+def normalization_of(mesh: Mesh) -> Normalization:
+    """The normalization the pipeline applies to ``mesh``."""
+    return normalize(mesh.vertices)[1]
