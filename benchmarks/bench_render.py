@@ -6,7 +6,8 @@ forward and backward (of ``rgb.mean() + alpha.mean()``) times, median of the rep
 memory (CUDA: ``max_memory_allocated``; CPU: peak resident memory above the level before the case,
 sampled every millisecond). A naive dense soft rasterizer -- every pixel against every face, in
 chunks of pixels with activation checkpointing so its backward fits in memory -- renders the 5k
-mesh at 128^2 for the speed ratio.
+mesh at 128^2 for the speed ratio (timed on 1/16 of the pixels and scaled: every chunk of pixels
+costs the same; ``--dense-fraction 1`` times all of them).
 
 Targets (the lead's 2-core CPU): 20k faces, 4 views, 128^2, forward + backward <= 60 ms; time at
 most linear in faces and pixels; 320k faces within 4 GB; >= 20x faster than the dense reference.
@@ -109,11 +110,14 @@ def _time_case(render, vertices, faces, views, repeats, device):
     return statistics.median(fwd), statistics.median(bwd), peak
 
 
-def dense_soft_render(vertices, faces, views, size, sigma=0.2, gamma=1e-2, chunk=256):
+def dense_soft_render(vertices, faces, views, size, sigma=0.2, gamma=1e-2, chunk=None, fraction=1.0):
     """Reference soft rasterizer: every pixel against every face (SoftRas aggregation of the
-    normal map), in chunks of ``chunk`` pixels, each checkpointed so the backward fits."""
+    normal map), in chunks of ``chunk`` pixels (default: about 2M pixel-face pairs), each
+    checkpointed so the backward fits. ``fraction < 1`` renders only the first rows of every view
+    (every chunk costs the same, so the time scales linearly)."""
     from torch.utils.checkpoint import checkpoint
 
+    chunk = chunk or max(16, (1 << 21) // faces.shape[0])
     from geostyle_lab.render.shading import vertex_normals
 
     screen = views.project(vertices, size, size)  # (B, V, 3)
@@ -123,6 +127,7 @@ def dense_soft_render(vertices, faces, views, size, sigma=0.2, gamma=1e-2, chunk
         torch.arange(size, device=vertices.device), torch.arange(size, device=vertices.device), indexing="ij"
     )
     pix = torch.stack([xs.reshape(-1), ys.reshape(-1)], -1).to(vertices.dtype)  # (HW, 2)
+    pix = pix[: max(1, int(round(fraction * pix.shape[0])))]
 
     def block(tri_b, p):
         q = tri_b[None, :, :, :2] - p[:, None, None, :]  # (n, F, 3, 2) corners minus pixel
@@ -149,7 +154,7 @@ def dense_soft_render(vertices, faces, views, size, sigma=0.2, gamma=1e-2, chunk
     for b in range(screen.shape[0]):
         for lo in range(0, pix.shape[0], chunk):
             rows.append(checkpoint(block, tri[b], pix[lo : lo + chunk], use_reentrant=False))
-    return torch.cat(rows).view(screen.shape[0], size, size, 4)
+    return torch.cat(rows).view(screen.shape[0], 1, -1, 4)
 
 
 def main(argv=None) -> int:
@@ -161,6 +166,12 @@ def main(argv=None) -> int:
     parser.add_argument("--repeats", type=int, default=None, help="timed repeats per case (default 5)")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for this run")
     parser.add_argument("--out", type=Path, default=RESULTS, help="JSON output path")
+    parser.add_argument(
+        "--dense-fraction",
+        type=float,
+        default=1 / 16,
+        help="fraction of the pixels the dense reference renders (its time is scaled up; default 1/16)",
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -199,9 +210,16 @@ def main(argv=None) -> int:
             )
     sub, res = dense_case
     vertices, faces = _icosphere(sub, device)
+    fraction = 1.0 if args.quick else args.dense_fraction
     dense_fwd, dense_bwd, dense_peak = _time_case(
-        lambda v, f, vw: _dense_outputs(dense_soft_render(v, f, vw, res)), vertices, faces, views, 1, device
+        lambda v, f, vw: _dense_outputs(dense_soft_render(v, f, vw, res, fraction=fraction)),
+        vertices,
+        faces,
+        views,
+        1,
+        device,
     )
+    dense_fwd, dense_bwd = dense_fwd / fraction, dense_bwd / fraction
     ours = (
         next(c for c in cases if c["faces"] == faces.shape[0] and c["resolution"] == res)
         if not args.quick
@@ -218,10 +236,11 @@ def main(argv=None) -> int:
         "total_ms": 1e3 * (dense_fwd + dense_bwd),
         "peak_mb": dense_peak,
         "speedup": 1e3 * (dense_fwd + dense_bwd) / ours["total_ms"],
+        "measured_fraction_of_pixels": fraction,
     }
     print(
         f"dense reference, {dense['faces']} faces, {res}^2: {dense['total_ms']:.0f} ms forward + backward "
-        f"-> renderer {dense['speedup']:.0f}x faster"
+        f"(timed on {fraction:.3g} of the pixels, scaled) -> renderer {dense['speedup']:.0f}x faster"
     )
     targets = _targets(cases, dense, args.quick)
     for name, value in targets.items():

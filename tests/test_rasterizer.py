@@ -43,7 +43,8 @@ def dense_reference(screen, faces, height, width, *, blur_radius, faces_per_pixe
     a2, z = tri[..., :2], tri[..., 2]  # (B, F, 3, 2), (B, F, 3)
     e1, e2 = a2[:, :, 1] - a2[:, :, 0], a2[:, :, 2] - a2[:, :, 0]
     area = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]  # (B, F) twice the signed area
-    ok_face = (z > near).all(-1) & (area.abs() > 1e-8)
+    longest2 = torch.stack([((a2[:, :, i] - a2[:, :, i - 1]) ** 2).sum(-1) for i in range(3)], -1).amax(-1)
+    ok_face = (z > near).all(-1) & (area.abs() > 1e-6 + 1e-5 * longest2)  # not degenerate
     safe_area = torch.where(ok_face, area, torch.ones_like(area))
     q = a2[:, None] - p[None, :, None, None, :]  # corners minus pixel: (B, HW, F, 3, 2)
     # barycentric i = signed area of (p, corner i+1, corner i+2) / area

@@ -279,3 +279,48 @@ def test_vertex_normals_gradcheck_and_reference():
     assert torch.autograd.gradcheck(lambda x: vertex_normals(x, f), (vb,))
     lonely = torch.cat([v, torch.ones(1, 3, dtype=torch.float64)])
     assert torch.equal(vertex_normals(lonely, f)[-1], torch.zeros(3, dtype=torch.float64))
+
+
+def test_render_command_writes_views_and_gif(tmp_path, capsys):
+    from PIL import Image
+
+    from geostyle_lab.cli import main
+
+    mesh = tmp_path / "torus.obj"
+    trimesh.creation.torus(1.0, 0.4, major_sections=16, minor_sections=8).export(mesh)
+    out = tmp_path / "renders"
+    args = ["render", str(mesh), "--views", "3", "--res", "32", "--supersample", "1", "--out", str(out)]
+    assert main(args) == 0
+    assert sorted(p.name for p in out.iterdir()) == [
+        "turntable.gif",
+        "view_000.png",
+        "view_001.png",
+        "view_002.png",
+    ]
+    image = np.asarray(Image.open(out / "view_000.png"))
+    assert image.shape == (32, 32, 3) and image.min() < 200 and image[0, 0].tolist() == [255, 255, 255]
+    assert Image.open(out / "turntable.gif").n_frames == 3
+    assert main(args) == 2  # a non-empty folder is refused ...
+    assert "not empty" in capsys.readouterr().err
+    assert main(args + ["--overwrite", "--shading", "normal"]) == 0  # ... unless --overwrite
+    assert main(["render", str(tmp_path / "missing.obj"), "--out", str(tmp_path / "x")]) == 2
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.5])
+def test_mesh_larger_than_frame_keeps_pixel_ids_in_range(sigma):
+    """Regression: faces leaving the frame at the right/bottom edge once produced pixel ids past
+    the image (``scatter_reduce_`` index out of bounds) in the hard pass."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(3, radius=1.5)
+    v = torch.tensor(m.vertices, dtype=torch.float32)
+    f = torch.tensor(m.faces)
+    views = Views(
+        azimuth=torch.tensor([0.0, 33.0]),
+        elevation=torch.tensor([10.0, 25.0]),
+        distance=torch.tensor([3.0, 3.0]),
+        fov=torch.tensor([30.0, 30.0]),
+    )
+    out = Renderer(resolution=64, sigma=sigma)(v, f, views)
+    assert torch.isfinite(out["rgb"]).all()
+    assert out["alpha"].min() > 0.99  # the sphere covers the whole frame

@@ -30,7 +30,8 @@ Conventions:
   side the camera sees (+1: counter-clockwise in the image, the side the right-hand normal
   points to) so shading can flip normals towards the camera.
 * **clipping**: a face with any vertex at camera depth ``<= near`` is dropped entirely (no
-  partial clipping). Faces of (nearly) zero screen area (``< 1e-8`` px^2) and faces with
+  partial clipping). Degenerate faces (twice the screen area below ``1e-6 px^2 + 1e-5 *
+  (longest edge)^2``: zero-area, collinear, or slivers too thin for float32) and faces with
   non-finite coordinates are dropped too, so nothing divides by a vanishing depth or area.
 * barycentrics are clipped to the triangle (clamped at 0, renormalized) before the perspective
   correction, so depth and attributes of pixels just outside a face come from its boundary.
@@ -52,7 +53,10 @@ from geostyle_lab.errors import MeshError
 
 __all__ = ["Fragments", "check_faces", "rasterize"]
 
-_MIN_AREA = 1e-8  # px^2; smaller faces are degenerate and dropped
+# Faces with twice their screen area below _MIN_AREA + _MIN_ASPECT * (longest edge)^2 (px^2) are
+# degenerate and dropped: below that, float32 rounding can flip the area's sign.
+_MIN_AREA = 1e-6
+_MIN_ASPECT = 1e-5
 _DEPTH_BITS_MAX = 0x7FFFFFFF
 
 
@@ -173,7 +177,8 @@ class _Search:
         self.ymin, self.ymax = y.amin(0), y.amax(0)
         zmin, zmax = self.z.aminmax(dim=0)
         finite = torch.isfinite(self.xmin + self.xmax + self.ymin + self.ymax + zmax)  # NaN propagates
-        self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA)
+        edge2 = ((x - x.roll(1, 0)) ** 2 + (y - y.roll(1, 0)) ** 2).amax(0)
+        self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
         ladder = _window_ladder(max(height, width))
         self.ladder = torch.tensor(ladder, device=self.device)
         # window size -> ladder index (the smallest ladder size >= w), for w in [0, max(H, W)]
@@ -188,41 +193,61 @@ class _Search:
         y1 = torch.floor(self.ymax.index_select(0, rows) + r).clamp(-1, self.h - 1)
         return x0, y0, (x1 - x0 + 1).clamp_min(0), (y1 - y0 + 1).clamp_min(0)
 
-    def candidates(self, rows: torch.Tensor, r: float, pixel_ok: torch.Tensor | None = None):
-        """Yield chunks ``(pid, inv_z, row)`` of the candidate (pixel, face) pairs of ``rows``.
+    def setup(self, rows: torch.Tensor, r: float) -> dict:
+        """Windows and edge coefficients of ``rows`` (indices into B*F) for blur radius ``r``.
 
-        ``pixel_ok (B*H*W,)`` bool restricts the pixels (None: all).
+        Barycentrics relative to the window origin: ``l_i = A_i dx + B_i dy + C_i``, with (j, k)
+        the corners after i; ``coef (12, R)`` stacks A, B, C and the inverse corner depths.
         """
         x0, y0, bw, bh = self.boxes(r, rows)
-        keep = ((bw > 0) & (bh > 0)).nonzero().squeeze(1)
-        rows = rows.index_select(0, keep)
-        x0, y0 = x0.index_select(0, keep), y0.index_select(0, keep)
-        bw, bh = bw.index_select(0, keep).long(), bh.index_select(0, keep).long()
-        if rows.numel() == 0:
-            return
-        # per-row edge coefficients relative to the window origin: l_i = A_i dx + B_i dy + C_i,
-        # with (j, k) the corners after i
         xr = self.x.index_select(1, rows) - x0
         yr = self.y.index_select(1, rows) - y0
         xj, xk, yj, yk = xr.roll(-1, 0), xr.roll(-2, 0), yr.roll(-1, 0), yr.roll(-2, 0)
         cross = xj * yk - xk * yj  # (3, R)
         inv_area = 1.0 / cross.sum(0)  # the three sum to twice the signed area
-        thr = (r * inv_area.abs()) * torch.sqrt((xk - xj) ** 2 + (yk - yj) ** 2) if r > 0 else cross[:0]
         parts = [
             (yj - yk) * inv_area,
             (xk - xj) * inv_area,
             cross * inv_area,
             1.0 / self.z.index_select(1, rows),
         ]
-        coef = torch.cat(parts + [thr])  # (12 or 15, R): A, B, C, 1/z[, thr]
+        return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": torch.cat(parts)}
+
+    def regrow(self, st: dict, sub: torch.Tensor, r: float) -> dict:
+        """The setup of the rows ``st["rows"][sub]`` for another blur radius (shifted coefficients)."""
+        rows = st["rows"].index_select(0, sub)
+        x0, y0, bw, bh = self.boxes(r, rows)
+        coef = st["coef"].index_select(1, sub)
+        a, b = coef[0:3], coef[3:6]
+        shift_x, shift_y = x0 - st["x0"].index_select(0, sub), y0 - st["y0"].index_select(0, sub)
+        c = coef[6:9] + a * shift_x + b * shift_y  # same barycentrics, new window origin
+        return {
+            "rows": rows,
+            "x0": x0,
+            "y0": y0,
+            "w": bw.long(),
+            "h": bh.long(),
+            "coef": torch.cat([a, b, c, coef[9:12]]),
+        }
+
+    def candidates(self, st: dict, r: float, pixel_ok: torch.Tensor | None = None):
+        """Yield chunks ``(pid, inv_z, row)`` of the candidate (pixel, face) pairs of a setup.
+
+        A candidate pixel lies in the window and within ``r`` of every edge line (inside the
+        face when ``r = 0``); ``pixel_ok (B*H*W,)`` bool restricts the pixels (None: all).
+        """
+        rows, bw, bh = st["rows"], st["w"], st["h"]
+        coef = st["coef"]
+        if r > 0:  # distance to edge line i = -l_i * |area| / |edge i| = -l_i / |(A_i, B_i)|
+            coef = torch.cat([coef, r * torch.sqrt(coef[0:3] ** 2 + coef[3:6] ** 2)])
         view = torch.div(rows, self.nf, rounding_mode="floor")
-        base = view * self.hw + y0.long() * self.w + x0.long()
-        ladder = self.ladder
-        n_l = ladder.shape[0]
+        base = view * self.hw + st["y0"].long() * self.w + st["x0"].long()
+        n_l = self.ladder.shape[0]
         bucket = self.lut.index_select(0, bw) * n_l + self.lut.index_select(0, bh)
-        for g in torch.bincount(bucket).nonzero().squeeze(1).tolist():  # few distinct window sizes
+        bucket = torch.where((bw > 0) & (bh > 0), bucket, n_l * n_l)  # empty windows: a bucket of their own
+        for g in torch.bincount(bucket)[: n_l * n_l].nonzero().squeeze(1).tolist():  # few window sizes
             members = (bucket == g).nonzero().squeeze(1)
-            sw, sh = int(ladder[g // n_l]), int(ladder[g % n_l])
+            sw, sh = int(self.ladder[g // n_l]), int(self.ladder[g % n_l])
             step = max(1, self.max_slots // (sw * sh))
             for lo in range(0, members.shape[0], step):
                 yield self._window(members[lo : lo + step], coef, base, bw, bh, sw, sh, r, pixel_ok, rows)
@@ -239,12 +264,13 @@ class _Search:
             keep = (lam[0] >= -thr[0, :, None]) & (lam[1] >= -thr[1, :, None]) & (lam[2] >= -thr[2, :, None])
         else:
             keep = (lam[0] >= 0) & (lam[1] >= 0) & (lam[2] >= 0)  # (R, S)
-        if r > 0:  # without blur, window slots beyond the box fail the inside test anyway
-            w, h = bw.index_select(0, sel), bh.index_select(0, sel)
-            if int(w.min()) < sw:
-                keep &= dx < w[:, None]
-            if int(h.min()) < sh:
-                keep &= dy < h[:, None]
+        # window slots beyond the (image-clipped) box: a face that leaves the frame can pass the
+        # inside test there, and its pixel id would wrap to the next row or past the last pixel
+        w, h = bw.index_select(0, sel), bh.index_select(0, sel)
+        if int(w.min()) < sw:
+            keep &= dx < w[:, None]
+        if int(h.min()) < sh:
+            keep &= dy < h[:, None]
         flat = keep.view(-1).nonzero().squeeze(1)
         r_i = torch.div(flat, sw * sh, rounding_mode="floor")
         s_i = flat - r_i * (sw * sh)
@@ -316,7 +342,8 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         # pass 1: faces covering pixel centres; covered pixels keep only these
         inv_zbuf = torch.zeros(s.nb * s.hw, dtype=screen.dtype, device=s.device)
         cull = math.isfinite(depth_tolerance) and k > 1
-        for pid, inv_z, row in s.candidates(rows_all, 0.0):
+        st = s.setup(rows_all, 0.0)
+        for pid, inv_z, row in s.candidates(st, 0.0):
             inv_zbuf.scatter_reduce_(0, pid, inv_z, "amax")
             if cull:  # against the buffer so far (an upper bound of the final depth): bounded memory
                 pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance)
@@ -331,9 +358,11 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         if r > 0:
             # pass 2: faces whose grown box reaches an uncovered pixel, at uncovered pixels only
             pixel_ok = inv_zbuf == 0
-            rows_all = rows_all.index_select(0, _reaches(s, rows_all, r, pixel_ok).nonzero().squeeze(1))
+            st = s.regrow(st, _reaches(s, rows_all, r, pixel_ok).nonzero().squeeze(1), r)
+    elif r > 0:
+        st = s.setup(rows_all, r)
     if r > 0:
-        for pid, inv_z, row in s.candidates(rows_all, r, pixel_ok):
+        for pid, inv_z, row in s.candidates(st, r, pixel_ok):
             pool.add(_depth_key(pid, inv_z), row)
     key, row, rank, first = _select(*pool.cat(), k)
     b = torch.div(row, s.nf, rounding_mode="floor")
@@ -390,6 +419,7 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
     dxj, dxk, dyj, dyk = dx.roll(-1, 0), dx.roll(-2, 0), dy.roll(-1, 0), dy.roll(-2, 0)
     w = dxj * dyk - dxk * dyj  # twice the signed area of (p, v_j, v_k): l_i = w_i / area
     area = w.sum(0)
+    area = torch.where(area == 0, torch.ones_like(area), area)  # never for kept faces; no NaN regardless
     lam = w / area
     inside = (lam.detach() >= 0).all(0)
     if inside_grad:
@@ -403,9 +433,9 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
             d_all = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
         dist = torch.where(inside, -d_all, 0.0).index_put((out,), d_out)
     lam_c = lam.clamp_min(0.0)
-    lam_c = lam_c / lam_c.sum(0)
+    lam_c = lam_c / lam_c.sum(0).clamp_min(1e-30)
     q = lam_c / z  # perspective correction: 1/z is affine in screen space
-    qs = q.sum(0)
+    qs = q.sum(0).clamp_min(1e-30)
     bary = (q / qs).T
     depth = 1.0 / qs
     facing = -torch.sign(area.detach())  # +1 when the right-hand normal faces the camera
