@@ -144,8 +144,12 @@ class StylizeConfig:
     """Elevation range in degrees (paper: U[10, 30])."""
     azimuth: tuple[float, float] = (0.0, 360.0)
     """Azimuth range in degrees (paper: U[0, 360))."""
-    sigma: float = 1e-5
-    """Soft-rasterizer blur (kit)."""
+    sigma: float = 0.5
+    """Soft-rasterizer edge softness in output pixels: silhouette gradients reach about 5 sigma
+    beyond the edge (kit; nvdiffrast's antialiasing in the paper gives about one pixel)."""
+    background: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Render background (official: white). The reference prior composites its references on the
+    same colour; a dark background gives it a stronger silhouette signal against the ivory clay."""
 
     # --- auxiliary mesh, parts, symmetry (DESIGN.md §5–§6, §9) -------------------------------
     parts: str | None = None
@@ -160,6 +164,9 @@ class StylizeConfig:
     """Icosphere subdivisions (official: 0)."""
     symmetry: str = "auto"
     """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``."""
+    max_symmetry_planes: int = 3
+    """At most this many detected planes are used (best first): each adds mirrored partners to
+    the auxiliary mesh, and near-spherical shapes have many (kit)."""
     local_parts: list[int] | None = None
     """Localized deformation: only the faces of these parts move (paper §9)."""
 
@@ -243,8 +250,9 @@ class StylizeConfig:
     # --- serialization --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, typing.Any]:
         out = dataclasses.asdict(self)
-        out["elevation"] = list(self.elevation)
-        out["azimuth"] = list(self.azimuth)
+        for key, value in out.items():
+            if isinstance(value, tuple):
+                out[key] = list(value)
         return out
 
     def to_yaml(self, path: str | Path | None = None) -> str:
@@ -361,18 +369,23 @@ def preset(name: str) -> StylizeConfig:
 def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 
-    Miniature: 160 iterations instead of 3600 (coarse 80, fine 80), 2 views per iteration instead
-    of 4, 96² renders, the posterior at 48², per-axis cage scales (the prototype in DESIGN.md showed
-    the coarse stage needs them with this prior), larger learning rates to make up for the short
-    schedule. Everything else is the paper's method.
+    Miniature: 200 iterations instead of 3600 (coarse 110, fine 90), renders at 128² (the latent
+    size) with the posterior at 64², per-axis cage scales (the prototype in DESIGN.md showed the
+    coarse stage needs them with this prior), learning rates 5× (Jacobians) and 200× (cages) the
+    official ones to make up for the short schedule, a closer camera (distance 3.5 instead of 5)
+    so the shape covers more pixels, a black background and 0.5 px soft edges so that the
+    silhouette carries the signal. Everything else is the paper's method.
     """
     return StylizeConfig(
         schedule="paper",
-        iters=160,
-        coarse_iters=80,
-        views_per_iter=2,
-        resolution=96,
-        reference_resolution=48,
+        iters=200,
+        coarse_iters=110,
+        views_per_iter=4,
+        resolution=128,
+        reference_resolution=64,
+        distance=3.5,
+        background=(0.0, 0.0, 0.0),
+        sigma=0.5,
         per_axis_scale=True,
         lr_cage=0.02,
         lr_jacobians=0.01,

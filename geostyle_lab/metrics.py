@@ -65,7 +65,7 @@ def chamfer_distance(
 ) -> float:
     """Symmetric mean nearest-neighbour distance between surface samples (in vertex units)."""
     a = sample_surface(source, source_faces, samples, seed)
-    b = sample_surface(result, result_faces, samples, seed + 1)
+    b = sample_surface(result, result_faces, samples, seed)  # same seed: identical meshes give 0
     d_ab, _ = cKDTree(b).query(a)
     d_ba, _ = cKDTree(a).query(b)
     return float(0.5 * (d_ab.mean() + d_ba.mean()))

@@ -105,6 +105,7 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
         space=cfg.reference_space,
         resolution=cfg.reference_resolution,
         augment=cfg.reference_augment,
+        background=cfg.background,
         view_window=cfg.view_window,
         sds=sds,
         seed=cfg.seed,
@@ -218,7 +219,7 @@ class Stylizer:
         )
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
 
-        self.renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma)
+        self.renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
         self.opt_jacobians = torch.optim.Adam(self.field.parameters(), lr=cfg.lr_jacobians)
         self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=cfg.lr_cage)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
@@ -234,7 +235,7 @@ class Stylizer:
             return []
         from geostyle_lab.symmetry import detect_symmetry
 
-        planes = detect_symmetry(self.mesh.vertices)
+        planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.max_symmetry_planes)
         if self.cfg.symmetry == "on" and not planes:
             raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
         return planes
@@ -374,7 +375,11 @@ class Stylizer:
         return self.normalization.invert(v)
 
     def result_mesh(self) -> Mesh:
-        return self.source.with_vertices(self.result_vertices())
+        """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale)."""
+        mesh = self.source.with_vertices(self.result_vertices())
+        mesh.normals = None
+        mesh.face_normals = None
+        return mesh
 
     def metrics(self) -> dict:
         from geostyle_lab.metrics import evaluate
@@ -406,7 +411,12 @@ class Stylizer:
             "config": self.cfg.to_dict(),
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, *, source: str = "checkpoint") -> None:
+        shape = tuple(state["field"]["jacobians"].shape)
+        if shape != tuple(self.field.jacobians.shape):
+            raise ConfigError(
+                f"{source}: made for a mesh with {shape[0]} faces, this mesh has {self.mesh.num_faces}"
+            )
         self.iteration = int(state["iteration"])
         self.field.load_state_dict(state["field"])
         self.aux.set_centres(state["aux_centres"])
@@ -462,7 +472,6 @@ def stylize(
     if not isinstance(mesh, Mesh):
         mesh = load_mesh(mesh)
     out = prepare_output_dir(out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
-    torch.manual_seed(cfg.seed)
     if references is None and cfg.style and (cfg.guidance == "reference" or not cfg.model):
         from geostyle_lab.guidance.references_io import load_references
 
@@ -473,7 +482,8 @@ def stylize(
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
     ckpt_dir = out / "checkpoints" if out is not None else None
     if resume and ckpt_dir is not None and (ckpt_dir / "latest.pt").is_file():
-        st.load_state_dict(torch.load(ckpt_dir / "latest.pt", weights_only=False))
+        latest = ckpt_dir / "latest.pt"
+        st.load_state_dict(torch.load(latest, weights_only=False), source=str(latest))
     if out is not None:
         cfg.to_yaml(out / "config.yaml")
         _write_before(out, st)
@@ -566,6 +576,7 @@ def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
     if ext not in (".obj", ".ply", ".glb", ".off", ".stl"):
         ext = ".obj"
     save_mesh(out / f"stylized{ext}", result.mesh)
+    _copy_material(st.source, out)
     if ext != ".obj":
         save_mesh(out / "stylized.obj", result.mesh)
     (out / "metrics.json").write_text(json.dumps(_json_safe(result.metrics), indent=2))
@@ -577,6 +588,18 @@ def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
     viz.save_comparison_grid(
         st.source_vertices, v, st.faces, out / "comparison.png", references=st.references
     )
+
+
+def _copy_material(source: Mesh, out: Path) -> None:
+    """Copy the OBJ's material library beside the output so that ``mtllib`` resolves."""
+    import shutil
+
+    if source.mtllib and source.source is not None:
+        mtl = source.source.parent / source.mtllib
+        target = out / source.mtllib
+        if mtl.is_file() and not target.exists() and target.resolve().is_relative_to(out.resolve()):
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(mtl, target)
 
 
 def normalization_of(mesh: Mesh) -> Normalization:

@@ -1,4 +1,4 @@
-"""``geostyle demo``: the offline demo — a sample quadruped stylized toward a giraffe-like style.
+"""``geostyle demo``: the offline demo — a sample table stylized toward a tall, narrow table.
 
 The style references are rendered from another sample mesh (``geostyle references``), with their
 views, and the view-conditioned reference prior guides the paper's coarse-to-fine loop on CPU.
@@ -12,9 +12,9 @@ def register(subparsers) -> None:
 
     p = subparsers.add_parser("demo", help="offline demo on CPU (a few minutes)", description=__doc__)
     p.add_argument("--out", default="demo_output", help="output folder (default: demo_output)")
-    p.add_argument("--source", default="quadruped", help="sample name of the source mesh")
+    p.add_argument("--source", default="table", help="sample name of the source mesh")
     p.add_argument(
-        "--style-sample", default="quadruped_giraffe", help="sample name the references are rendered from"
+        "--style-sample", default="table_tall", help="sample name the references are rendered from"
     )
     p.add_argument("--ref-views", type=int, default=8, help="reference views rendered from the style sample")
     add_run_arguments(p)
@@ -38,7 +38,14 @@ def run(args) -> int:
     style = load_sample(args.style_sample)
     style_dir = out / "style"
     if not (style_dir / "views.json").is_file():
-        render_references(style.mesh, n_views=args.ref_views, out_dir=style_dir, overwrite=True)
+        render_references(
+            style.mesh,
+            n_views=args.ref_views,
+            out_dir=style_dir,
+            distance=cfg.distance,
+            fov=cfg.fov,
+            overwrite=True,
+        )
     save_mesh(out / "source.obj", source.mesh)
     cfg = cfg.override({"style": str(style_dir)}, source="demo")
     print(

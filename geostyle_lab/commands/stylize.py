@@ -82,8 +82,14 @@ def build_config(args, base=None):
         cfg = cfg.override(flags, source="option")
     if args.overrides:
         cfg = cfg.override(args.overrides)
-    if cfg.iters < cfg.coarse_iters and cfg.schedule == "paper" and "iters" in flags:
-        cfg = cfg.override({"coarse_iters": cfg.iters // 2}, source="option")
+    return fit_schedule(cfg)
+
+
+def fit_schedule(cfg):
+    """Shorter runs than the cage window keep the paper's proportions: half coarse, half fine."""
+    if cfg.iters <= cfg.cage_end:
+        key = "coarse_iters" if cfg.schedule == "paper" else "cage_iters"
+        cfg = cfg.override({key: cfg.iters // 2}, source="option")
     return cfg
 
 
