@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 # A CPU build of torch; on a CUDA machine run: make setup TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu124"
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup demo test test-unit test-notebooks lint bench clean
+.PHONY: setup demo test test-unit notebooks lint bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -27,6 +27,10 @@ test: $(STAMP)
 
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest tests
+
+# rebuild the notebooks and their stored outputs after a package change
+notebooks: $(STAMP)
+	$(BIN)/python tools/build_notebooks.py
 
 lint: $(STAMP)
 	$(BIN)/ruff check geostyle_lab tests benchmarks

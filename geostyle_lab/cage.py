@@ -28,7 +28,7 @@ centre (not the centroid). Corner ``k`` (0..7) has bits ``b_a = (k >> a) & 1`` f
 ``corner_k = center + sum_a (b_a - 1/2) extents_a axes_a``; its trilinear weight is
 ``prod_a (u_a if b_a else 1 - u_a)`` with ``u`` the point's box coordinates in [0, 1] inside the box.
 
-See notebooks/04_cages.ipynb.
+See notebooks/04_parts_and_cages.ipynb.
 """
 
 from __future__ import annotations
@@ -115,7 +115,7 @@ def farthest_point_sampling(points, num_samples: int | None = None, *, ratio: fl
     Give ``num_samples`` (K) or ``ratio`` (K = round(ratio N)); neither: K = min(N, 1000).
 
     Returns ``(K,)`` int64 indices: a numpy array for numpy input, a torch tensor on the input's
-    device for torch input. See notebooks/04_cages.ipynb.
+    device for torch input. See notebooks/04_parts_and_cages.ipynb.
     """
     is_torch = isinstance(points, torch.Tensor)
     pts = _as_points(points, "points").detach()
@@ -257,7 +257,7 @@ def build_aux_mesh(vertices, vertex_labels=None, num_samples: int | None = None,
     Tensors follow the input (torch in keeps device and dtype; numpy in gives float64 CPU tensors)
     unless ``device`` / ``dtype`` are given. Render it with
     ``renderer(aux.mesh_vertices(centres), aux.faces, views)``.
-    See notebooks/04_cages.ipynb.
+    See notebooks/04_parts_and_cages.ipynb.
     """
     import trimesh
     from scipy.spatial import cKDTree
@@ -522,7 +522,7 @@ class CageTransform(nn.Module):
     ``translation`` (L, 3). Scale is parametrized directly (s = 1 at start), as in the paper's
     ``s_l R_l p + T_l``; here it acts about the box centre c_l:
     ``p' = R_l S_l (p - c_l) + c_l + T_l`` with ``S_l = s_l I`` or ``B_l diag(s_l) B_l^T`` (B_l the box
-    axes as columns). See notebooks/04_cages.ipynb.
+    axes as columns). See notebooks/04_parts_and_cages.ipynb.
     """
 
     def __init__(self, num_parts: int, per_axis_scale: bool = False, rotation: str = "6d", *,
@@ -620,7 +620,7 @@ class Cages(nn.Module):
     of the source vertices in their source boxes), ``source_coefficients`` (V, 8) = W^aux (their
     trilinear weights), ``vertex_weights`` (V,) = 1 / (L |C_l|) with L the
     number of non-empty parts. ``transform`` is the :class:`CageTransform` whose parameters the
-    coarse step optimizes. See notebooks/04_cages.ipynb.
+    coarse step optimizes. See notebooks/04_parts_and_cages.ipynb.
     """
 
     def __init__(self, boxes: OrientedBox, source_vertices: torch.Tensor, vertex_labels,
@@ -756,7 +756,7 @@ def cage_loss(vertices: torch.Tensor, parts, cages: Cages, *, detach_cage: bool 
     part's transformed box. Zero when every vertex follows its part's cage transform; gradients reach
     the vertices, and the cage parameters unless ``detach_cage`` (default True: the paper's Jacobian
     step treats the cages as fixed). ``parts`` must be the labels the cages were built with (``None``:
-    use ``cages.labels``). See notebooks/04_cages.ipynb.
+    use ``cages.labels``). See notebooks/04_parts_and_cages.ipynb.
     """
     if vertices.ndim != 2 or vertices.shape[1] != 3:
         raise ConfigError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")

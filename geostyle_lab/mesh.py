@@ -19,7 +19,7 @@ problem. Meshes that are usable but imperfect (degenerate or duplicate faces, op
 non-manifold edges, several connected components) load with one :class:`GeoStyleWarning` that
 counts what was found.
 
-See notebooks/01_mesh_io.ipynb.
+See notebooks/00_quickstart.ipynb.
 """
 
 from __future__ import annotations
@@ -136,7 +136,7 @@ class Mesh:
             order, or None.
         source: the file the mesh was read from, or None.
 
-    See notebooks/01_mesh_io.ipynb.
+    See notebooks/00_quickstart.ipynb.
     """
 
     vertices: np.ndarray
@@ -275,7 +275,7 @@ def weld(vertices: Any, faces: Any, tol: float | None = None) -> Welding:
         :class:`Welding`. Welded vertex ``k`` is the ``k``-th distinct position in the original
         order, so a mesh without duplicates welds to itself (``index == arange(V)``).
 
-    See notebooks/01_mesh_io.ipynb.
+    See notebooks/00_quickstart.ipynb.
     """
     v = _check_points(vertices, "vertices", 3, "V")
     f = _check_index(faces, "faces", len(v), "vertices")
@@ -332,7 +332,7 @@ class Normalization:
     :meth:`apply` and :meth:`invert` take (..., 3) numpy arrays or torch tensors and follow their
     dtype and device; torch results are differentiable.
 
-    See notebooks/01_mesh_io.ipynb.
+    See notebooks/00_quickstart.ipynb.
     """
 
     center: np.ndarray
@@ -1540,7 +1540,7 @@ def load_mesh(path: str | os.PathLike, *, warn: bool = True) -> Mesh:
         MeshError: missing or unreadable file, unknown extension, garbage content, no vertices,
             no faces (a point cloud), NaN or infinite coordinates, face indices out of range.
 
-    See notebooks/01_mesh_io.ipynb.
+    See notebooks/00_quickstart.ipynb.
     """
     path = Path(path)
     suffix = path.suffix.lower()

@@ -34,7 +34,7 @@ cannot be downloaded here, so the kit reads its labels from a file and has an of
 :func:`part_miou` scores a segmentation against ground truth (Hungarian matching);
 :func:`save_parts_png` and :func:`part_colors` draw the parts.
 
-See notebooks/04_cages.ipynb (parts feed the cages).
+See notebooks/04_parts_and_cages.ipynb (parts feed the cages).
 """
 
 from __future__ import annotations

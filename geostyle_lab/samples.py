@@ -29,7 +29,7 @@ Proportions are parameters of the builders (:func:`make_table`, :func:`make_quad
 copies, so callers may modify what they get. Write a sample to disk with
 ``geostyle_lab.mesh.save_mesh``.
 
-See notebooks/00_quickstart.ipynb and notebooks/04_cages.ipynb.
+See notebooks/00_quickstart.ipynb and notebooks/04_parts_and_cages.ipynb.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``geostyle info MESH [--json]``: counts, topology and bounding box of a mesh file.
 
 Topology is computed on the welded mesh (UV seams are not boundaries); see
-:func:`geostyle_lab.mesh.mesh_stats` for the definitions. See notebooks/01_mesh_io.ipynb.
+:func:`geostyle_lab.mesh.mesh_stats` for the definitions. See notebooks/00_quickstart.ipynb.
 """
 
 from __future__ import annotations

@@ -6,7 +6,7 @@ MESH is a mesh file or ``sample:NAME`` (a procedural sample, see geostyle_lab.sa
 labels (F,) int64 follow the face order of the mesh file; a PNG of the coloured parts is written
 beside them (labels.npy -> labels.png). Existing files are refused unless --overwrite. Labels
 from PartField can be used instead of this segmentation: pass its .npy to ``--parts``.
-See notebooks/04_cages.ipynb (parts feed the cages).
+See notebooks/04_parts_and_cages.ipynb (parts feed the cages).
 """
 
 from __future__ import annotations

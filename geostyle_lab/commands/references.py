@@ -4,7 +4,7 @@
 
 STYLE_MESH is a mesh file or a sample name ``sample:quadruped_giraffe``. The folder can be
 given to the offline reference prior (``geostyle stylize --style DIR``), which then conditions
-on the rendered views. See notebooks/05_guidance_sds.ipynb.
+on the rendered views. See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations

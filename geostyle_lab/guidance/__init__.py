@@ -15,7 +15,7 @@ Backends are interchangeable in the pipeline:
   linear encoder (:func:`fit_linear_encoder`, :class:`LinearEncoder`, :func:`train_style_lora`;
   :func:`build_tiny_sdxl` builds random-weight SDXL-shaped components for offline tests).
 
-The SDS math both use is in :mod:`geostyle_lab.guidance.sds`. See notebooks/05_guidance_sds.ipynb.
+The SDS math both use is in :mod:`geostyle_lab.guidance.sds`. See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations

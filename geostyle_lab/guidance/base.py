@@ -14,7 +14,7 @@ A guidance turns rendered images into an SDS loss::
 
 It returns a dict with at least ``"sds"`` (scalar tensor whose gradient reaches ``images``),
 ``"t"`` (``(B,)`` long timesteps) and ``"grad_norm"`` (float, norm of the SDS gradient g).
-The pipeline multiplies ``out["sds"]`` by its own weight. See notebooks/05_guidance_sds.ipynb.
+The pipeline multiplies ``out["sds"]`` by its own weight. See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations

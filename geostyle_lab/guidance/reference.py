@@ -48,7 +48,7 @@ r sharpens the posterior (distances grow with D) and resolves thinner features; 
 tolerates misalignment; both cost r²·M (benchmarks/bench_guidance.py). The logits use the expansion
 −(α²‖x_i‖² − 2α x_t·x_i)/2σ² (‖x_t‖² cancels in the softmax) and a logsumexp normalization.
 
-See notebooks/05_guidance_sds.ipynb.
+See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations

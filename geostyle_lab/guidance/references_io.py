@@ -27,7 +27,7 @@ colour, and the pixels within ``tol`` of it that connect to the border become tr
 fewer than half of the border pixels are close to that colour (a busy photo) the image stays
 opaque. The guidance composites every reference on its render background.
 
-See notebooks/05_guidance_sds.ipynb.
+See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations

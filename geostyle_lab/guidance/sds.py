@@ -2,7 +2,7 @@
 
 Both backends (the SDXL UNet in :mod:`geostyle_lab.guidance.sdxl` and the offline reference
 prior in :mod:`geostyle_lab.guidance.reference`) only differ in how they predict the noise
-``eps_hat``; everything else lives here. See notebooks/05_guidance_sds.ipynb.
+``eps_hat``; everything else lives here. See notebooks/01_style_extraction.ipynb.
 
 Public API (small and stable; the SDXL backend imports it)::
 

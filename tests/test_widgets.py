@@ -1,0 +1,240 @@
+"""Notebook helpers: sizes, pyvista backend selection, VTK window, panels run headless."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from geostyle_lab import widgets as gw
+from geostyle_lab.config import demo_config
+from geostyle_lab.errors import ConfigError
+
+NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
+
+
+# --- GEOSTYLE_NB_SIZE -----------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("env", "expected"),
+    [
+        ({}, "ci"),
+        ({"GEOSTYLE_NB_SIZE": ""}, "ci"),
+        ({"GEOSTYLE_NB_SIZE": "full"}, "full"),
+        ({"GEOSTYLE_NB_SIZE": " CI "}, "ci"),
+        ({"GEOSTYLE_NB_SIZE": "Full"}, "full"),
+    ],
+)
+def test_notebook_size_parsing(env, expected):
+    assert gw.notebook_size(env) == expected
+
+
+def test_notebook_size_rejects_unknown():
+    with pytest.raises(ConfigError, match="GEOSTYLE_NB_SIZE='big'"):
+        gw.notebook_size({"GEOSTYLE_NB_SIZE": "big"})
+
+
+def test_by_size_picks_and_reads_env(monkeypatch):
+    assert gw.by_size(1, 2, "ci") == 1
+    assert gw.by_size(1, 2, "full") == 2
+    monkeypatch.setenv("GEOSTYLE_NB_SIZE", "full")
+    assert gw.by_size(1, 2) == 2
+    with pytest.raises(ConfigError):
+        gw.by_size(1, 2, "huge")
+
+
+def test_notebook_config_sizes(monkeypatch):
+    monkeypatch.delenv("GEOSTYLE_SDXL_MODEL", raising=False)
+    ci, full = gw.notebook_config("ci"), gw.notebook_config("full")
+    assert ci.iters < full.iters == demo_config().iters
+    assert 0 < ci.coarse_iters < ci.iters
+    assert gw.notebook_config("ci", iters=5).iters == 5
+    monkeypatch.setenv("GEOSTYLE_SDXL_MODEL", "/models/sdxl")
+    sdxl = gw.notebook_config("full")
+    assert (sdxl.guidance, sdxl.model, sdxl.iters) == ("sdxl", "/models/sdxl", 3600)
+
+
+# --- pyvista backend and VTK window -----------------------------------------------------------
+def test_backend_default_static_and_env():
+    assert gw.select_pyvista_backend(environ={}) == "static"
+    assert gw.select_pyvista_backend(environ={"GEOSTYLE_PYVISTA_BACKEND": "NONE"}) == "none"
+    assert gw.select_pyvista_backend("static", environ={"GEOSTYLE_PYVISTA_BACKEND": "trame"}) == "static"
+
+
+def test_backend_trame_needs_trame():
+    env = {"GEOSTYLE_PYVISTA_BACKEND": "trame"}
+    assert gw.select_pyvista_backend(environ=env, have_trame=True) == "trame"
+    assert gw.select_pyvista_backend("html", environ={}, have_trame=True) == "html"
+    with pytest.warns(UserWarning, match="needs trame"):
+        assert gw.select_pyvista_backend(environ=env, have_trame=False) == "static"
+
+
+def test_backend_unknown_is_config_error():
+    with pytest.raises(ConfigError, match="GEOSTYLE_PYVISTA_BACKEND"):
+        gw.select_pyvista_backend(environ={"GEOSTYLE_PYVISTA_BACKEND": "ipyvtk"})
+
+
+def test_vtk_window_selection():
+    env: dict[str, str] = {}
+    assert gw.configure_vtk_window(env) == "vtkEGLRenderWindow"
+    assert env["VTK_DEFAULT_OPENGL_WINDOW"] == "vtkEGLRenderWindow"
+    env = {"VTK_DEFAULT_OPENGL_WINDOW": "vtkXOpenGLRenderWindow"}  # the user's choice is kept
+    assert gw.configure_vtk_window(env) == "vtkXOpenGLRenderWindow"
+    env = {
+        "GEOSTYLE_VTK_WINDOW": "vtkOSOpenGLRenderWindow",
+        "VTK_DEFAULT_OPENGL_WINDOW": "vtkEGLRenderWindow",
+    }
+    assert gw.configure_vtk_window(env) == "vtkOSOpenGLRenderWindow"
+    assert env["VTK_DEFAULT_OPENGL_WINDOW"] == "vtkOSOpenGLRenderWindow"
+    env = {"GEOSTYLE_PYVISTA_BACKEND": "none"}  # native windows: VTK's own default
+    assert gw.configure_vtk_window(env) is None and "VTK_DEFAULT_OPENGL_WINDOW" not in env
+    with pytest.raises(ConfigError, match="GEOSTYLE_VTK_WINDOW"):
+        gw.configure_vtk_window({"GEOSTYLE_VTK_WINDOW": "vtkNope"})
+
+
+def test_show_mesh_static_renders_offscreen():
+    import trimesh
+
+    box = trimesh.creation.box()
+    img = gw.show_mesh(
+        (box.vertices, box.faces),
+        (box.vertices * 1.5, box.faces),
+        window_size=(80, 60),
+        backend="static",
+        display=False,
+    )
+    assert img.shape == (60, 160, 3) and img.dtype == np.uint8
+    assert (img < 250).any() and (img == 255).any()  # something drawn on a white background
+    with pytest.raises(ConfigError, match="faces must be"):
+        gw.to_polydata(box.vertices, box.faces[:, :2])
+
+
+# --- rounding and tables -----------------------------------------------------------------------
+def test_rounded():
+    assert gw.rounded(0.123456, 3) == 0.123
+    assert gw.rounded(123456.0, 3) == 123000.0
+    assert gw.rounded(-0.0) == 0.0 and str(gw.rounded(-1e-20, 3)) == "-1e-20"
+    assert gw.rounded({"a": torch.tensor([1.23456, 2.0]), "b": (np.float32(0.5), 3, True, None)}, 2) == {
+        "a": [1.2, 2.0],
+        "b": (0.5, 3, True, None),
+    }
+    assert gw.rounded(torch.tensor(9.876), 2) == 9.9
+
+
+def test_metrics_table():
+    text = gw.metrics_table({"full": {"iou": 0.81234, "n": 3}, "no cage": {"iou": 0.5}}, ["iou", "n"], sig=2)
+    lines = text.splitlines()
+    assert lines[0].split() == ["run", "iou", "n"]
+    assert lines[2].split() == ["full", "0.81", "3"]
+    assert lines[3].split() == ["no", "cage", "0.5", "-"]
+
+
+# --- panels ---------------------------------------------------------------------------------------
+def test_panel_run_set_and_errors():
+    calls = []
+    panel = gw.Panel(
+        "sum",
+        lambda v: calls.append(v) or v["a"] + v["b"],
+        sliders={"a": gw.slider(1.0, 0.0, 10.0), "b": gw.slider(2.0, 0.0, 10.0)},
+        show=lambda r: f"sum = {r}",
+    )
+    assert panel.sliders["a"].continuous_update is False
+    panel.sliders["a"].value = 5.0
+    assert panel.run() == 7.0 and panel.result == 7.0 and "sum = 7.0" in panel.status.value
+    panel.set(b=4.0)  # not auto: no run
+    assert len(calls) == 1
+    assert panel.run() == 9.0
+    with pytest.raises(ConfigError, match="no control 'c'"):
+        panel.set(c=1)
+
+
+def test_auto_panel_runs_once_per_set():
+    runs = []
+    panel = gw.Panel("auto", lambda v: runs.append(dict(v)), sliders=gw.matrix_sliders(), auto=True)
+    panel.set(J00=2.0, J11=0.5)
+    assert len(runs) == 1 and gw.matrix_from_values(runs[0]).tolist() == [[2, 0, 0], [0, 0.5, 0], [0, 0, 1]]
+    panel.sliders["J22"].value = 1.5  # a single widget change (a slider release) also runs
+    assert len(runs) == 2
+
+
+def test_log_slider_bounds():
+    s = gw.slider(0.001, 1e-5, 1.0, log=True)
+    assert s.value == pytest.approx(0.001) and s.continuous_update is False
+    with pytest.raises(ConfigError):
+        gw.slider(1.0, 0.0, 1.0, log=True)
+
+
+def test_config_from_values_maps_widgets():
+    base = demo_config()
+    cfg = gw.config_from_values(
+        base, {"lambda_sym": 5.0, "lambda_cage": 10.0, "iters": 80, "cage": True, "symmetry": True}
+    )
+    expected_coarse = round(base.coarse_iters * 80 / base.iters)  # the preset's coarse share kept
+    assert (cfg.lambda_sym, cfg.lambda_cage, cfg.iters, cfg.coarse_iters) == (5.0, 10.0, 80, expected_coarse)
+    off = gw.config_from_values(
+        base, {"cage": False, "symmetry": False, "local_parts": (1, 2), "text": " giraffe "}
+    )
+    assert (off.coarse_iters, off.lambda_cage, off.symmetry, off.cage_end) == (0, 0.0, "off", 0)
+    assert off.local_parts == [1, 2] and off.full_prompt == "A TOK style giraffe"
+    assert gw.config_from_values(base, {"local_parts": (), "text": ""}).local_parts is None
+
+
+def test_jacobian_panel_updates_vertices():
+    import trimesh
+
+    from geostyle_lab.samples import Sample
+
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    box = box.subdivide()
+    labels = (box.triangles_center[:, 0] > 0).astype(np.int64)
+    sample = Sample("box", None, labels, ["left", "right"], [])
+    editor = gw.JacobianEditor(box.vertices, box.faces, sample.face_labels, sample.part_names)
+    panel = gw.jacobian_panel(editor, auto=False)
+    panel._picture = None  # no rendering in this test
+    panel.set(J00=2.0)
+    result = panel.run()
+    assert np.ptp(result["vertices"][:, 0]) == pytest.approx(2.0, abs=1e-6)  # J = A on all faces: A v
+    panel.set(region="right", J00=1.0, J11=2.0)
+    right = panel.run()["vertices"]
+    assert np.ptp(right[:, 1]) > 1.2 and "det J = 2" in panel.status.value
+    with pytest.raises(ConfigError, match="unknown region"):
+        editor.region_mask("middle")
+
+
+def test_asymmetric_bump_breaks_symmetry_one_side():
+    v = np.array([[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.5, 0.2, 0.0]])
+    out = gw.asymmetric_bump(v, 0.1, width=10.0)
+    assert out[1].tolist() == v[1].tolist()  # the negative side does not move
+    assert out[0, 0] == pytest.approx(1.1)  # the farthest vertex on the positive side: full amplitude
+    assert 0.5 < out[2, 0] < 0.6 and out[2, 1:].tolist() == [0.2, 0.0]  # along the normal only
+
+
+# --- the stored notebooks ---------------------------------------------------------------------------
+def _notebooks():
+    return sorted(NOTEBOOKS.glob("*.ipynb"))
+
+
+@pytest.mark.skipif(not _notebooks(), reason="notebooks not built")
+def test_stored_notebooks_follow_the_rules():
+    for path in _notebooks():
+        nb = json.loads(path.read_text())
+        cells = nb["cells"]
+        code = ["".join(c["source"]) for c in cells if c["cell_type"] == "code"]
+        md = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
+        assert any(src.startswith("# NBVAL_CHECK_OUTPUT") for src in code), path.name
+        assert all(len(src.splitlines()) <= 20 for src in code), path.name
+        assert re.findall(r"^## (\d+)\.", md, flags=re.M)[:2] == ["0", "1"], path.name
+        assert "geostyle " in md, path.name  # the command for the full setting
+        for c in cells:
+            if c["cell_type"] != "code":
+                continue
+            if "".join(c["source"]).startswith("# NBVAL_CHECK_OUTPUT"):
+                assert c["outputs"], (
+                    f"{path.name}: checked cell without outputs (run tools/build_notebooks.py)"
+                )
+                for out in c["outputs"]:
+                    assert out.get("name") != "stderr", f"{path.name}: checked cell writes to stderr"
+                    assert out["output_type"] != "error", path.name
