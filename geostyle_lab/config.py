@@ -369,17 +369,18 @@ def preset(name: str) -> StylizeConfig:
 def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 
-    Miniature: 200 iterations instead of 3600 (coarse 110, fine 90), renders at 128² (the latent
+    Miniature: 260 iterations instead of 3600 (coarse 150, fine 110), renders at 128² (the latent
     size) with the posterior at 64², per-axis cage scales (the prototype in DESIGN.md showed the
-    coarse stage needs them with this prior), learning rates 5× (Jacobians) and 200× (cages) the
-    official ones to make up for the short schedule, a closer camera (distance 3.5 instead of 5)
+    coarse stage needs them with this prior), learning rates 2.5× (Jacobians) and 200× (cages) the
+    official ones to make up for the short schedule, a stronger Jacobian regularizer (0.2) and
+    symmetry weight (10) to keep the short, noisy run smooth, a closer camera (distance 3.5 instead of 5)
     so the shape covers more pixels, a black background and 0.5 px soft edges so that the
     silhouette carries the signal. Everything else is the paper's method.
     """
     return StylizeConfig(
         schedule="paper",
-        iters=200,
-        coarse_iters=110,
+        iters=260,
+        coarse_iters=150,
         views_per_iter=4,
         resolution=128,
         reference_resolution=64,
@@ -388,8 +389,10 @@ def demo_config() -> StylizeConfig:
         sigma=0.5,
         per_axis_scale=True,
         lr_cage=0.02,
-        lr_jacobians=0.01,
+        lr_jacobians=0.005,
         lambda_cage=100.0,
+        lambda_reg=0.2,
+        lambda_sym=10.0,
         aux_samples=128,
         aux_radius=0.06,
         checkpoint_every=0,
