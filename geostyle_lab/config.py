@@ -144,9 +144,10 @@ class StylizeConfig:
     """Elevation range in degrees (paper: U[10, 30])."""
     azimuth: tuple[float, float] = (0.0, 360.0)
     """Azimuth range in degrees (paper: U[0, 360))."""
-    sigma: float = 0.5
+    sigma: float = 0.2
     """Soft-rasterizer edge softness in output pixels: silhouette gradients reach about 5 sigma
-    beyond the edge (kit; nvdiffrast's antialiasing in the paper gives about one pixel)."""
+    beyond the edge (kit: the renderer's default; the paper's nvdiffrast antialiasing spreads
+    about one pixel; the demo uses 0.5 for a stronger silhouette signal at 96-128 px shapes)."""
     background: tuple[float, float, float] = (1.0, 1.0, 1.0)
     """Render background (official: white). The reference prior composites its references on the
     same colour; a dark background gives it a stronger silhouette signal against the ivory clay."""

@@ -11,7 +11,7 @@ are relative to its extent (the bounding-box diagonal, 2 after normalization).
   relative to the source extent (content kept).
 - :func:`normal_consistency` — mean cosine between normals of adjacent faces (1 = smooth).
 - :func:`jacobian_distortion` — per-face singular-value ratio of the in-plane deformation gradient.
-- :func:`inverted_faces` — faces whose normal turned by more than 90° once the global rotation is
+- :func:`inverted_faces` — faces whose normal turned by more than 120° once the global rotation is
   removed (and, when the optimized Jacobians are given, faces with det J ≤ 0).
 - :func:`edge_length_ratio` — the range of result / source edge lengths.
 - :func:`evaluate` — all of the above as the dict written to ``metrics.json``.
@@ -115,13 +115,23 @@ def inverted_faces(
     result: np.ndarray,
     faces: np.ndarray,
     jacobians: np.ndarray | torch.Tensor | None = None,
+    *,
+    flip_angle: float = 120.0,
 ) -> int:
-    """Faces that flipped: normal turned > 90° after removing the global rotation, or det J ≤ 0."""
+    """Faces that flipped: normal turned by more than ``flip_angle`` once the global rotation is
+    removed, or det J ≤ 0 for the optimized Jacobians when given.
+
+    An inversion turns a face's normal by about 180°; a part rotated by a pose change (a leg swung
+    forward) turns its faces by up to about 90°, which the default 120° does not count.
+    """
     _, n0 = _face_frames(source, faces)
     _, n1 = _face_frames(result, faces)
     rot = _kabsch(source, result)
     valid = (np.linalg.norm(n0, axis=1) > 0) & (np.linalg.norm(n1, axis=1) > 0)
-    flipped = valid & (np.sum((n0 @ rot.T) * n1, axis=1) < 0)
+    cos = np.sum((n0 @ rot.T) * n1, axis=1) / np.maximum(
+        np.linalg.norm(n0, axis=1) * np.linalg.norm(n1, axis=1), 1e-300
+    )
+    flipped = valid & (cos < np.cos(np.deg2rad(flip_angle)))
     if jacobians is not None:
         j = torch.as_tensor(jacobians).detach().double().cpu()
         flipped |= (torch.linalg.det(j) <= 0).numpy()

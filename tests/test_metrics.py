@@ -259,3 +259,16 @@ def test_evaluate_without_references_and_with_other_faces():
     assert out["inverted_faces"] is None
     assert out["silhouette_iou_source"] is None and out["silhouette_iou_result"] is None
     assert out["chamfer_to_source"] > 0
+
+
+def test_inverted_faces_ignores_a_part_rotated_by_ninety_degrees():
+    """A pose change (one part swung by 90°) is not an inversion; a 180° flip of the same part is."""
+    v, f = grid(10)
+    region = v[:, 0] >= 0.5 - 1e-12
+    swung = v.copy()  # rotate the strip x >= 0.5 by 90° about the line x = 0.5 (a hinge)
+    swung[region, 2] = v[region, 0] - 0.5
+    swung[region, 0] = 0.5
+    assert M.inverted_faces(v, swung, f) == 0
+    flipped = v.copy()
+    flipped[region, 0] = 1.0 - v[region, 0]
+    assert M.inverted_faces(v, flipped, f) == int((v[f].mean(axis=1)[:, 0] > 0.5).sum())
