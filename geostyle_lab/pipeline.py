@@ -56,6 +56,8 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
         reduction=cfg.sds_reduction,
     )
     kind = cfg.guidance
+    if cfg.lora and not cfg.model:
+        raise ConfigError(f"--lora {cfg.lora}: SDXL guidance needs the model it was trained on (--model PATH)")
     if kind == "auto":
         kind = "sdxl" if cfg.model else "reference"
     if kind == "sdxl":
