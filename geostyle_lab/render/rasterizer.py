@@ -47,6 +47,7 @@ import math
 from dataclasses import dataclass
 from functools import cached_property
 
+import numpy as np
 import torch
 
 from geostyle_lab.errors import MeshError
@@ -146,6 +147,25 @@ def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     return faces
 
 
+def _nonzero(mask: torch.Tensor) -> torch.Tensor:
+    """Indices ``(N,)`` int64 of the True entries of a 1-D bool ``mask`` (ascending).
+
+    On CPU through NumPy, several times faster than ``torch.nonzero`` single-threaded; same result.
+    """
+    if mask.device.type == "cpu":
+        return torch.from_numpy(np.flatnonzero(mask.contiguous().numpy()))
+    return mask.nonzero().squeeze(1)
+
+
+def _floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
+    """``a // d`` for non-negative int64 ``a`` and a positive int ``d`` (NumPy's fast path on CPU)."""
+    if d == 1:
+        return a
+    if a.device.type == "cpu":
+        return torch.from_numpy(a.numpy() // d)
+    return torch.div(a, d, rounding_mode="floor")
+
+
 def _window_ladder(limit: int) -> list[int]:
     sizes = {1, 2, 3}  # exact small windows: the work is memory-bound, so slots matter more than batches
     s = 4
@@ -171,13 +191,19 @@ class _Search:
         tri = screen.index_select(1, corner).view(self.nb, 3, self.nf, 3)  # (B, corner, F, uvz)
         tri = tri.permute(3, 1, 0, 2).reshape(3, 3, -1)  # (uvz, corner, B*F)
         self.x, self.y, self.z = tri[0], tri[1], tri[2]
-        x, y = self.x, self.y
-        area = (x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0])
-        self.xmin, self.xmax = x.amin(0), x.amax(0)
-        self.ymin, self.ymax = y.amin(0), y.amax(0)
-        zmin, zmax = self.z.aminmax(dim=0)
+        (x0, x1, x2), (y0, y1, y2) = self.x.unbind(0), self.y.unbind(0)
+        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+        self.xmin = torch.minimum(torch.minimum(x0, x1), x2)
+        self.xmax = torch.maximum(torch.maximum(x0, x1), x2)
+        self.ymin = torch.minimum(torch.minimum(y0, y1), y2)
+        self.ymax = torch.maximum(torch.maximum(y0, y1), y2)
+        z0, z1, z2 = self.z.unbind(0)
+        zmin, zmax = torch.minimum(torch.minimum(z0, z1), z2), torch.maximum(torch.maximum(z0, z1), z2)
         finite = torch.isfinite(self.xmin + self.xmax + self.ymin + self.ymax + zmax)  # NaN propagates
-        edge2 = ((x - x.roll(1, 0)) ** 2 + (y - y.roll(1, 0)) ** 2).amax(0)
+        e0 = (x0 - x2) ** 2 + (y0 - y2) ** 2
+        e1 = (x1 - x0) ** 2 + (y1 - y0) ** 2
+        e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
+        edge2 = torch.maximum(torch.maximum(e0, e1), e2)
         self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
         ladder = _window_ladder(max(height, width))
         self.ladder = torch.tensor(ladder, device=self.device)
@@ -200,18 +226,15 @@ class _Search:
         the corners after i; ``coef (12, R)`` stacks A, B, C and the inverse corner depths.
         """
         x0, y0, bw, bh = self.boxes(r, rows)
-        xr = self.x.index_select(1, rows) - x0
-        yr = self.y.index_select(1, rows) - y0
-        xj, xk, yj, yk = xr.roll(-1, 0), xr.roll(-2, 0), yr.roll(-1, 0), yr.roll(-2, 0)
-        cross = xj * yk - xk * yj  # (3, R)
-        inv_area = 1.0 / cross.sum(0)  # the three sum to twice the signed area
-        parts = [
-            (yj - yk) * inv_area,
-            (xk - xj) * inv_area,
-            cross * inv_area,
-            1.0 / self.z.index_select(1, rows),
-        ]
-        return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": torch.cat(parts)}
+        xr = [c.index_select(0, rows) - x0 for c in self.x.unbind(0)]
+        yr = [c.index_select(0, rows) - y0 for c in self.y.unbind(0)]
+        cross = [xr[(i + 1) % 3] * yr[(i + 2) % 3] - xr[(i + 2) % 3] * yr[(i + 1) % 3] for i in range(3)]
+        inv_area = 1.0 / (cross[0] + cross[1] + cross[2])  # the three sum to twice the signed area
+        parts = [(yr[(i + 1) % 3] - yr[(i + 2) % 3]) * inv_area for i in range(3)]
+        parts += [(xr[(i + 2) % 3] - xr[(i + 1) % 3]) * inv_area for i in range(3)]
+        parts += [c * inv_area for c in cross]
+        parts += [(1.0 / c.index_select(0, rows)) for c in self.z.unbind(0)]
+        return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": torch.stack(parts)}
 
     def regrow(self, st: dict, sub: torch.Tensor, r: float) -> dict:
         """The setup of the rows ``st["rows"][sub]`` for another blur radius (shifted coefficients)."""
@@ -240,13 +263,13 @@ class _Search:
         coef = st["coef"]
         if r > 0:  # distance to edge line i = -l_i * |area| / |edge i| = -l_i / |(A_i, B_i)|
             coef = torch.cat([coef, r * torch.sqrt(coef[0:3] ** 2 + coef[3:6] ** 2)])
-        view = torch.div(rows, self.nf, rounding_mode="floor")
+        view = _floordiv(rows, self.nf)
         base = view * self.hw + st["y0"].long() * self.w + st["x0"].long()
         n_l = self.ladder.shape[0]
         bucket = self.lut.index_select(0, bw) * n_l + self.lut.index_select(0, bh)
         bucket = torch.where((bw > 0) & (bh > 0), bucket, n_l * n_l)  # empty windows: a bucket of their own
-        for g in torch.bincount(bucket)[: n_l * n_l].nonzero().squeeze(1).tolist():  # few window sizes
-            members = (bucket == g).nonzero().squeeze(1)
+        for g in _nonzero(torch.bincount(bucket)[: n_l * n_l] > 0).tolist():  # few window sizes
+            members = _nonzero(bucket == g)
             sw, sh = int(self.ladder[g // n_l]), int(self.ladder[g % n_l])
             step = max(1, self.max_slots // (sw * sh))
             for lo in range(0, members.shape[0], step):
@@ -271,12 +294,12 @@ class _Search:
             keep &= dx < w[:, None]
         if int(h.min()) < sh:
             keep &= dy < h[:, None]
-        flat = keep.view(-1).nonzero().squeeze(1)
-        r_i = torch.div(flat, sw * sh, rounding_mode="floor")
+        flat = _nonzero(keep.view(-1))
+        r_i = _floordiv(flat, sw * sh)
         s_i = flat - r_i * (sw * sh)
         pid = base.index_select(0, sel).index_select(0, r_i) + (dy * self.w + dx).index_select(0, s_i)
         if pixel_ok is not None:
-            ok = pixel_ok.index_select(0, pid).nonzero().squeeze(1)
+            ok = _nonzero(pixel_ok.index_select(0, pid))
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
         lam = lam.view(3, -1).index_select(1, flat).clamp_min_(0)  # (3, N) clipped barycentrics
         inv_z = (lam * iz.index_select(1, r_i)).sum(0) / lam.sum(0)
@@ -289,16 +312,37 @@ def _depth_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
     return (pid << 32) | (_DEPTH_BITS_MAX - bits)
 
 
+def _sort_keys(key: torch.Tensor):
+    """``torch.sort(key, stable=True)``; on CPU through NumPy's vectorized sort when no two keys tie
+    (then any sort is the stable one), several times faster single-threaded."""
+    n = key.shape[0]
+    if key.device.type != "cpu" or n < 2 or n > 1 << 31:
+        return torch.sort(key, stable=True)
+    kn = key.numpy()
+    perm = np.argsort(kn)
+    sk = kn[perm]
+    eq = sk[1:] == sk[:-1]
+    if eq.any():  # runs of equal keys: order them by input position, as a stable sort does
+        tied = np.zeros(n, dtype=bool)
+        tied[1:] = eq
+        tied[:-1] |= eq
+        idx = np.flatnonzero(tied)
+        run = np.cumsum(~eq)[idx - 1]  # run id of each sorted position (idx 0 only if tied: run 0)
+        run[idx == 0] = 0
+        perm[idx] = np.sort(run * n + perm[idx]) % n
+    return torch.from_numpy(sk), torch.from_numpy(perm)
+
+
 def _select(key: torch.Tensor, row: torch.Tensor, k: int):
     """Sort candidates by (pixel, depth) and keep the ``k`` nearest per pixel."""
-    key, perm = torch.sort(key, stable=True)
+    key, perm = _sort_keys(key)
     row = row.index_select(0, perm)
     pid = key >> 32
     first = torch.ones_like(pid, dtype=torch.bool)
     first[1:] = pid[1:] != pid[:-1]
     pos = torch.arange(pid.shape[0], device=pid.device)
     rank = pos - torch.where(first, pos, 0).cummax(0).values
-    keep = (rank < k).nonzero().squeeze(1)
+    keep = _nonzero(rank < k)
     return (
         key.index_select(0, keep),
         row.index_select(0, keep),
@@ -335,7 +379,7 @@ class _Pool:
 def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, max_slots, max_candidates):
     """Return the kept (pixel id, rank, first-of-pixel flag, view, face) of every (pixel, k) slot."""
     s = _Search(screen, faces, height, width, near, max_slots)
-    rows_all = s.valid.nonzero().squeeze(1)
+    rows_all = _nonzero(s.valid)
     pool = _Pool(k, max_candidates, s.device)
     pixel_ok = None
     if opaque or r == 0:
@@ -358,21 +402,21 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         if r > 0:
             # pass 2: faces whose grown box reaches an uncovered pixel, at uncovered pixels only
             pixel_ok = inv_zbuf == 0
-            st = s.regrow(st, _reaches(s, rows_all, r, pixel_ok).nonzero().squeeze(1), r)
+            st = s.regrow(st, _nonzero(_reaches(s, rows_all, r, pixel_ok)), r)
     elif r > 0:
         st = s.setup(rows_all, r)
     if r > 0:
         for pid, inv_z, row in s.candidates(st, r, pixel_ok):
             pool.add(_depth_key(pid, inv_z), row)
     key, row, rank, first = _select(*pool.cat(), k)
-    b = torch.div(row, s.nf, rounding_mode="floor")
+    b = _floordiv(row, s.nf)
     return key >> 32, rank, first, b, row - b * s.nf
 
 
 def _cull(pid, inv_z, row, inv_zbuf, depth_tolerance):
     """Keep the candidates within ``depth_tolerance`` of the nearest covering depth of their pixel."""
     near_z = inv_zbuf.index_select(0, pid).float()  # float32 like the depth keys, so z_0 itself stays
-    keep = (inv_z.float() >= near_z / (1 + depth_tolerance * near_z)).nonzero().squeeze(1)  # z <= z_0 + tol
+    keep = _nonzero(inv_z.float() >= near_z / (1 + depth_tolerance * near_z))  # z <= z_0 + tol
     return pid.index_select(0, keep), inv_z.index_select(0, keep), row.index_select(0, keep)
 
 
@@ -382,7 +426,7 @@ def _reaches(s: _Search, rows: torch.Tensor, r: float, pixel_ok: torch.Tensor) -
     table = torch.zeros(s.nb, s.h + 1, s.w + 1, dtype=torch.int32, device=s.device)
     table[:, 1:, 1:] = pixel_ok.view(s.nb, s.h, s.w).int().cumsum(1).cumsum(2)
     flat = table.view(-1)
-    b = torch.div(rows, s.nf, rounding_mode="floor") * (s.h + 1) * (s.w + 1)
+    b = _floordiv(rows, s.nf) * (s.h + 1) * (s.w + 1)
     x1, y1 = x0 + bw, y0 + bh
 
     def at(yy, xx):
@@ -426,7 +470,7 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
         d = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
         dist = torch.where(inside, -d, d)
     else:  # only the pairs outside their face carry a distance gradient
-        out = (~inside).nonzero().squeeze(1)
+        out = _nonzero(~inside)
         parts = [t.index_select(1, out) for t in (dxj, dyj, dxk, dyk, w)]
         d_out = torch.sqrt(_segment_distance2(*parts).amin(0).clamp_min(1e-12))
         with torch.no_grad():
