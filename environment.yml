@@ -31,4 +31,5 @@ dependencies:
   - pip:
       - manifold3d>=2.4
       - cholespy>=1.0
+      - ray>=2.9
       - -e .

@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "stylize",
     "demo",
     "eval",
+    "batch",
 )
 
 

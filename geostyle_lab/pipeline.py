@@ -57,7 +57,9 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
     )
     kind = cfg.guidance
     if cfg.lora and not cfg.model:
-        raise ConfigError(f"--lora {cfg.lora}: SDXL guidance needs the model it was trained on (--model PATH)")
+        raise ConfigError(
+            f"--lora {cfg.lora}: SDXL guidance needs the model it was trained on (--model PATH)"
+        )
     if kind == "auto":
         kind = "sdxl" if cfg.model else "reference"
     if kind == "sdxl":
