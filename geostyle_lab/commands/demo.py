@@ -17,12 +17,21 @@ def register(subparsers) -> None:
         "--style-sample", default="table_tall", help="sample name the references are rendered from"
     )
     p.add_argument("--ref-views", type=int, default=8, help="reference views rendered from the style sample")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch CPU threads (default 1: the run then matches the quality test and BENCHMARKS.md;"
+        " float reductions differ between thread counts and the short run amplifies them)",
+    )
     add_run_arguments(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     import time
+
+    import torch
 
     from geostyle_lab.commands.stylize import build_config, print_summary
     from geostyle_lab.config import demo_config
@@ -31,6 +40,11 @@ def run(args) -> int:
     from geostyle_lab.pipeline import prepare_output_dir, stylize
     from geostyle_lab.samples import load_sample
 
+    if args.threads < 1:
+        from geostyle_lab.errors import ConfigError
+
+        raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
     t0 = time.time()
     out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     cfg = build_config(args, base=demo_config())
