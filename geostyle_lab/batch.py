@@ -51,6 +51,7 @@ import yaml
 
 from geostyle_lab.config import PRESETS, StylizeConfig, preset
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.metrics import SUMMARY_KEYS
 
 __all__ = [
     "BatchResult",
@@ -67,15 +68,7 @@ __all__ = [
 ]
 
 #: Metrics of each job shown in the summary table (from the job's metrics.json).
-METRIC_COLUMNS = (
-    "silhouette_iou_source",
-    "silhouette_iou_result",
-    "chamfer_to_source",
-    "inverted_faces",
-    "faces_identical",
-    "iterations",
-    "skipped_steps",
-)
+METRIC_COLUMNS = SUMMARY_KEYS
 #: Columns of summary.csv / summary.md / summary.html, in order.
 SUMMARY_COLUMNS = (
     "id",

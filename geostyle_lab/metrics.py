@@ -28,6 +28,17 @@ from scipy.spatial import cKDTree
 
 from geostyle_lab.errors import GeoStyleError
 
+#: The headline metrics of a run, in the order summaries print them (CLI, batch tables).
+SUMMARY_KEYS = (
+    "silhouette_iou_source",
+    "silhouette_iou_result",
+    "chamfer_to_source",
+    "inverted_faces",
+    "faces_identical",
+    "iterations",
+    "skipped_steps",
+)
+
 
 def _face_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Edge vectors (F, 3, 2) and unnormalized normals (F, 3) of each face."""

@@ -11,14 +11,7 @@ from geostyle_lab.errors import ConfigError, GuidanceError
 from geostyle_lab.guidance.lora import LORA_WEIGHT_NAME, train_style_lora
 from geostyle_lab.guidance.sdxl import SDXLGuidance, load_sdxl_components
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """The tiny models gain nothing from intra-op threads, which cost several times more on a busy CPU."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def gen(seed: int) -> torch.Generator:

@@ -129,16 +129,9 @@ def run(args) -> int:
 
 
 def print_summary(result, out) -> None:
+    from geostyle_lab.metrics import SUMMARY_KEYS as keys
+
     m = result.metrics
-    keys = (
-        "silhouette_iou_source",
-        "silhouette_iou_result",
-        "chamfer_to_source",
-        "inverted_faces",
-        "faces_identical",
-        "iterations",
-        "skipped_steps",
-    )
     width = max(len(k) for k in keys)
     for k in keys:
         v = m.get(k)
