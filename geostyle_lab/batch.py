@@ -49,7 +49,7 @@ from pathlib import Path
 
 import yaml
 
-from geostyle_lab.config import PRESETS, StylizeConfig, preset
+from geostyle_lab.config import PRESETS, StylizeConfig, parse_overrides, preset
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.metrics import SUMMARY_KEYS
 
@@ -364,16 +364,7 @@ def _overrides(value, source: str, where: str) -> dict[str, typing.Any]:
     if value is None:
         return {}
     if isinstance(value, list):
-        parsed = {}
-        for item in value:
-            if not isinstance(item, str) or "=" not in item:
-                raise ConfigError(f"{source}: {where}: {item!r} is not key=value")
-            key, raw = item.split("=", 1)
-            try:
-                parsed[key.strip()] = yaml.safe_load(raw) if raw.strip() else None
-            except yaml.YAMLError:
-                parsed[key.strip()] = raw
-        value = parsed
+        value = parse_overrides(value, source=f"{source}: {where}:")
     if not isinstance(value, dict):
         raise ConfigError(f"{source}: {where}: expected a mapping of config keys, got {_type(value)}")
     out = {}

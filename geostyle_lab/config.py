@@ -284,16 +284,7 @@ class StylizeConfig:
     def override(self, values: dict[str, typing.Any] | list[str], *, source: str = "--set") -> StylizeConfig:
         """A copy with ``values`` applied: a dict, or ``["key=value", ...]`` strings (YAML values)."""
         if isinstance(values, list | tuple):
-            parsed: dict[str, typing.Any] = {}
-            for item in values:
-                if "=" not in item:
-                    raise ConfigError(f"{source} {item!r}: expected key=value")
-                key, raw = item.split("=", 1)
-                try:
-                    parsed[key.strip()] = yaml.safe_load(raw) if raw.strip() else None
-                except yaml.YAMLError:
-                    parsed[key.strip()] = raw
-            values = parsed
+            values = parse_overrides(values, source=source)
         hints = typing.get_type_hints(StylizeConfig)
         changes = {}
         for key, value in values.items():
@@ -302,6 +293,21 @@ class StylizeConfig:
                 raise ConfigError(f"{source}: unknown config key {key!r} (known: {known})")
             changes[key] = _coerce(key, value, hints[key], source)
         return dataclasses.replace(self, **changes)
+
+
+def parse_overrides(items: typing.Sequence[str], *, source: str = "--set") -> dict[str, typing.Any]:
+    """``["key=value", ...]`` to a dict; values are read as YAML (``5`` -> int, ``[0, 40]`` -> list),
+    an empty value is None and unparsable YAML stays a string."""
+    parsed: dict[str, typing.Any] = {}
+    for item in items:
+        if not isinstance(item, str) or "=" not in item:
+            raise ConfigError(f"{source} {item!r}: expected key=value")
+        key, raw = item.split("=", 1)
+        try:
+            parsed[key.strip()] = yaml.safe_load(raw) if raw.strip() else None
+        except yaml.YAMLError:
+            parsed[key.strip()] = raw
+    return parsed
 
 
 def _coerce(key: str, value: typing.Any, hint: typing.Any, source: str) -> typing.Any:

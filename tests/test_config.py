@@ -81,3 +81,17 @@ def test_bad_yaml_files(tmp_path):
         StylizeConfig.from_yaml(bad)
     with pytest.raises(ConfigError, match="unknown preset"):
         preset("nope")
+
+
+def test_parse_overrides_reads_yaml_values():
+    from geostyle_lab.config import parse_overrides
+
+    assert parse_overrides(["a=5", "b=[0, 40]", "c=", "d=text", " e = 1.5"]) == {
+        "a": 5,
+        "b": [0, 40],
+        "c": None,
+        "d": "text",
+        "e": 1.5,
+    }
+    with pytest.raises(ConfigError, match="m.yaml: jobs\\[0\\]: 3: expected key=value"):
+        parse_overrides([3], source="m.yaml: jobs[0]:")
