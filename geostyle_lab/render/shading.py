@@ -61,15 +61,22 @@ def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
     """Area-weighted unit vertex normals of ``vertices (V, 3)`` or ``(B, V, 3)``, differentiable.
 
-    Summed with a segment sum over the corners sorted by vertex (deterministic on every device).
-    Vertices in no face (or only in degenerate faces) get a zero normal.
+    Deterministic on every device: on CPU the corners are accumulated with ``index_add`` (a
+    sequential loop there); elsewhere with a segment sum over the corners sorted by vertex
+    (``index_add`` uses atomics on CUDA). Vertices in no face (or only in degenerate faces) get a
+    zero normal.
     """
     fn = face_normals(vertices, faces)  # (..., F, 3)
     corners = faces.T.reshape(-1)  # (3F,) corner-major: corner c of face f at c * F + f
-    order = torch.argsort(corners, stable=True)
-    lengths = torch.bincount(corners, minlength=vertices.shape[-2]).expand(*fn.shape[:-2], -1).contiguous()
     per_corner = fn.repeat(*([1] * (fn.dim() - 2)), 3, 1)  # (..., 3F, 3) in corner-major order
-    acc = torch.segment_reduce(per_corner.index_select(-2, order), "sum", lengths=lengths, axis=fn.dim() - 2)
+    if vertices.device.type == "cpu":
+        acc = fn.new_zeros(*fn.shape[:-2], vertices.shape[-2], 3).index_add(-2, corners, per_corner)
+    else:
+        order = torch.argsort(corners, stable=True)
+        lengths = torch.bincount(corners, minlength=vertices.shape[-2])
+        lengths = lengths.expand(*fn.shape[:-2], -1).contiguous()
+        axis = fn.dim() - 2
+        acc = torch.segment_reduce(per_corner.index_select(-2, order), "sum", lengths=lengths, axis=axis)
     return F.normalize(acc, dim=-1, eps=eps)
 
 
@@ -211,10 +218,7 @@ def clay_shading(
 ) -> torch.Tensor:
     """Lambertian colour ``(P, 3)`` in [0, 1] of unit ``normals (P, 3)`` seen in views ``view (P,)``
     lit by ``light_dirs (B, L, 3)`` (world, towards the lights) of ``intensities (L,)``."""
-    nb, nl = light_dirs.shape[:2]
-    cosines = normals @ light_dirs.reshape(nb * nl, 3).T  # (P, B*L): every light of every view
-    pick = view[:, None] * nl + torch.arange(nl, device=view.device)  # (P, L): this view's lights
-    lambert = torch.relu(torch.gather(cosines, 1, pick))
+    lambert = torch.relu(torch.einsum("pc,plc->pl", normals, light_dirs.index_select(0, view)))  # (P, L)
     irradiance = ambient + lambert @ intensities[:, None]
     return (albedo * irradiance).clamp(0.0, 1.0)
 
