@@ -281,6 +281,30 @@ def test_vertex_normals_gradcheck_and_reference():
     assert torch.equal(vertex_normals(lonely, f)[-1], torch.zeros(3, dtype=torch.float64))
 
 
+def test_clay_shading_matches_a_per_pixel_loop_in_any_view_order():
+    from geostyle_lab.render.shading import ClayMaterial, clay_shading
+
+    g = torch.Generator().manual_seed(3)
+    normals = torch.nn.functional.normalize(torch.randn(50, 3, generator=g, dtype=torch.float64), dim=-1)
+    view = torch.sort(torch.randint(0, 3, (50,), generator=g)).values
+    views = Views.from_angles([0.0, 100.0, 230.0], [10.0, 25.0, -5.0], dtype=torch.float64)
+    mat = ClayMaterial()
+    dirs, power = mat.light_directions(views.rotation())
+    albedo = torch.tensor(mat.albedo, dtype=torch.float64)
+    naive = torch.stack(
+        [
+            (albedo * (mat.ambient + sum(p * max(float(n @ d), 0.0) for d, p in zip(dirs[b], power)))).clamp(
+                0, 1
+            )
+            for n, b in zip(normals, view.tolist())
+        ]
+    )
+    assert torch.allclose(clay_shading(normals, view, dirs, power, albedo, mat.ambient), naive, atol=1e-12)
+    perm = torch.randperm(50, generator=g)  # views not grouped: the general path
+    shuffled = clay_shading(normals[perm], view[perm], dirs, power, albedo, mat.ambient)
+    assert torch.allclose(shuffled, naive[perm], atol=1e-12)
+
+
 def test_render_command_writes_views_and_gif(tmp_path, capsys):
     from PIL import Image
 

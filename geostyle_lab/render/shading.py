@@ -218,7 +218,13 @@ def clay_shading(
 ) -> torch.Tensor:
     """Lambertian colour ``(P, 3)`` in [0, 1] of unit ``normals (P, 3)`` seen in views ``view (P,)``
     lit by ``light_dirs (B, L, 3)`` (world, towards the lights) of ``intensities (L,)``."""
-    lambert = torch.relu(torch.einsum("pc,plc->pl", normals, light_dirs.index_select(0, view)))  # (P, L)
+    nb = light_dirs.shape[0]
+    if view.numel() and bool((view[1:] >= view[:-1]).all()):  # grouped by view, as Fragments packs them
+        parts = torch.split(normals, torch.bincount(view, minlength=nb).tolist())
+        cosines = torch.cat([n @ light_dirs[b].T for b, n in enumerate(parts)])  # (P, L)
+    else:
+        cosines = torch.einsum("pc,plc->pl", normals, light_dirs.index_select(0, view))
+    lambert = torch.relu(cosines)
     irradiance = ambient + lambert @ intensities[:, None]
     return (albedo * irradiance).clamp(0.0, 1.0)
 
