@@ -166,6 +166,13 @@ def _floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
     return torch.div(a, d, rounding_mode="floor")
 
 
+def _argsort_small(keys: torch.Tensor) -> torch.Tensor:
+    """Stable argsort of small non-negative int64 ``keys`` (NumPy's radix sort on CPU)."""
+    if keys.device.type == "cpu" and (keys.numel() == 0 or int(keys.max()) < 1 << 15):
+        return torch.from_numpy(np.argsort(keys.numpy().astype(np.int16), kind="stable").astype(np.int64))
+    return torch.sort(keys, stable=True).indices
+
+
 def _window_ladder(limit: int) -> list[int]:
     sizes = {1, 2, 3}  # exact small windows: the work is memory-bound, so slots matter more than batches
     s = 4
@@ -187,10 +194,10 @@ class _Search:
         self.nb, self.nf = screen.shape[0], faces.shape[0]
         self.max_slots = max_slots
         self.device = screen.device
-        corner = faces.T.reshape(-1)  # (3F,) corner-major
-        tri = screen.index_select(1, corner).view(self.nb, 3, self.nf, 3)  # (B, corner, F, uvz)
-        tri = tri.permute(3, 1, 0, 2).reshape(3, 3, -1)  # (uvz, corner, B*F)
-        self.x, self.y, self.z = tri[0], tri[1], tri[2]
+        cols = screen.permute(2, 0, 1).reshape(3, -1)  # (uvz, B*V)
+        offset = torch.arange(self.nb, device=self.device)[:, None] * screen.shape[1]
+        vidx = (faces.T.contiguous()[:, None, :] + offset).view(-1)  # (3*B*F,) corner, view, face
+        self.x, self.y, self.z = (cols[i].index_select(0, vidx).view(3, -1) for i in range(3))
         (x0, x1, x2), (y0, y1, y2) = self.x.unbind(0), self.y.unbind(0)
         area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
         self.xmin = torch.minimum(torch.minimum(x0, x1), x2)
@@ -226,15 +233,21 @@ class _Search:
         the corners after i; ``coef (12, R)`` stacks A, B, C and the inverse corner depths.
         """
         x0, y0, bw, bh = self.boxes(r, rows)
-        xr = [c.index_select(0, rows) - x0 for c in self.x.unbind(0)]
-        yr = [c.index_select(0, rows) - y0 for c in self.y.unbind(0)]
-        cross = [xr[(i + 1) % 3] * yr[(i + 2) % 3] - xr[(i + 2) % 3] * yr[(i + 1) % 3] for i in range(3)]
-        inv_area = 1.0 / (cross[0] + cross[1] + cross[2])  # the three sum to twice the signed area
-        parts = [(yr[(i + 1) % 3] - yr[(i + 2) % 3]) * inv_area for i in range(3)]
-        parts += [(xr[(i + 2) % 3] - xr[(i + 1) % 3]) * inv_area for i in range(3)]
-        parts += [c * inv_area for c in cross]
-        parts += [(1.0 / c.index_select(0, rows)) for c in self.z.unbind(0)]
-        return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": torch.stack(parts)}
+        every = rows.shape[0] == self.valid.shape[0]  # all rows valid: no gathers
+        xr = [(c if every else c.index_select(0, rows)) - x0 for c in self.x.unbind(0)]
+        yr = [(c if every else c.index_select(0, rows)) - y0 for c in self.y.unbind(0)]
+        coef = xr[0].new_empty(12, rows.shape[0])
+        for i in range(3):
+            j, k = (i + 1) % 3, (i + 2) % 3
+            torch.mul(xr[j], yr[k], out=coef[6 + i]).sub_(xr[k] * yr[j])  # C_i before the scaling
+        inv_area = coef[6:9].sum(0).reciprocal_()  # the three sum to twice the signed area
+        coef[6:9].mul_(inv_area)
+        for i in range(3):
+            j, k = (i + 1) % 3, (i + 2) % 3
+            torch.sub(yr[j], yr[k], out=coef[i]).mul_(inv_area)
+            torch.sub(xr[k], xr[j], out=coef[3 + i]).mul_(inv_area)
+        torch.reciprocal(self.z if every else self.z.index_select(1, rows), out=coef[9:12])
+        return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": coef}
 
     def regrow(self, st: dict, sub: torch.Tensor, r: float) -> dict:
         """The setup of the rows ``st["rows"][sub]`` for another blur radius (shifted coefficients)."""
@@ -268,18 +281,30 @@ class _Search:
         n_l = self.ladder.shape[0]
         bucket = self.lut.index_select(0, bw) * n_l + self.lut.index_select(0, bh)
         bucket = torch.where((bw > 0) & (bh > 0), bucket, n_l * n_l)  # empty windows: a bucket of their own
-        for g in _nonzero(torch.bincount(bucket)[: n_l * n_l] > 0).tolist():  # few window sizes
-            members = _nonzero(bucket == g)
+        # group the rows by window size once: each group is a slice of the sorted order
+        counts = torch.bincount(bucket, minlength=n_l * n_l + 1)[: n_l * n_l].tolist()
+        order = _argsort_small(bucket)
+        coef, base = coef.index_select(1, order), base.index_select(0, order)
+        rows, bw, bh = rows.index_select(0, order), bw.index_select(0, order), bh.index_select(0, order)
+        start = 0
+        for g, n in enumerate(counts):  # few window sizes
+            if n == 0:
+                continue
             sw, sh = int(self.ladder[g // n_l]), int(self.ladder[g % n_l])
             step = max(1, self.max_slots // (sw * sh))
-            for lo in range(0, members.shape[0], step):
-                yield self._window(members[lo : lo + step], coef, base, bw, bh, sw, sh, r, pixel_ok, rows)
+            for lo in range(start, start + n, step):
+                part = slice(lo, min(lo + step, start + n))
+                yield self._window(
+                    coef[:, part], base[part], bw[part], bh[part], sw, sh, r, pixel_ok, rows[part]
+                )
+            start += n
 
-    def _window(self, sel, coef, base, bw, bh, sw, sh, r, pixel_ok, rows):
+    def _window(self, c, base, w, h, sw, sh, r, pixel_ok, rows):
+        """Candidates of the rows of one window-size group: coefficients ``c``, window corner
+        pixel ids ``base``, window sizes ``w, h``, all sliced to the group."""
         device = self.device
         dx = torch.arange(sw, device=device).repeat(sh)
         dy = torch.arange(sh, device=device).repeat_interleave(sw)
-        c = coef.index_select(1, sel)
         a, b, cc, iz, thr = c[0:3], c[3:6], c[6:9], c[9:12], c[12:15]  # (3, R) each
         lam = torch.addcmul(cc[..., None], a[..., None], dx.to(c.dtype))  # (3, R, S)
         lam.addcmul_(b[..., None], dy.to(c.dtype))
@@ -289,7 +314,6 @@ class _Search:
             keep = (lam[0] >= 0) & (lam[1] >= 0) & (lam[2] >= 0)  # (R, S)
         # window slots beyond the (image-clipped) box: a face that leaves the frame can pass the
         # inside test there, and its pixel id would wrap to the next row or past the last pixel
-        w, h = bw.index_select(0, sel), bh.index_select(0, sel)
         if int(w.min()) < sw:
             keep &= dx < w[:, None]
         if int(h.min()) < sh:
@@ -297,13 +321,13 @@ class _Search:
         flat = _nonzero(keep.view(-1))
         r_i = _floordiv(flat, sw * sh)
         s_i = flat - r_i * (sw * sh)
-        pid = base.index_select(0, sel).index_select(0, r_i) + (dy * self.w + dx).index_select(0, s_i)
+        pid = base.index_select(0, r_i) + (dy * self.w + dx).index_select(0, s_i)
         if pixel_ok is not None:
             ok = _nonzero(pixel_ok.index_select(0, pid))
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
         lam = lam.view(3, -1).index_select(1, flat).clamp_min_(0)  # (3, N) clipped barycentrics
         inv_z = (lam * iz.index_select(1, r_i)).sum(0) / lam.sum(0)
-        return pid, inv_z, rows.index_select(0, sel.index_select(0, r_i))
+        return pid, inv_z, rows.index_select(0, r_i)
 
 
 def _depth_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
