@@ -220,10 +220,15 @@ class _Search:
 
     def boxes(self, r: float, rows: torch.Tensor):
         """Pixel windows ``(x0, y0, w, h)`` of ``rows``: bounding boxes grown by ``r``, clipped."""
-        x0 = torch.ceil(self.xmin.index_select(0, rows) - r).clamp(0, self.w)
-        x1 = torch.floor(self.xmax.index_select(0, rows) + r).clamp(-1, self.w - 1)
-        y0 = torch.ceil(self.ymin.index_select(0, rows) - r).clamp(0, self.h)
-        y1 = torch.floor(self.ymax.index_select(0, rows) + r).clamp(-1, self.h - 1)
+        every = rows.shape[0] == self.valid.shape[0]  # all rows valid: no gathers
+
+        def take(t):
+            return t if every else t.index_select(0, rows)
+
+        x0 = torch.ceil(take(self.xmin) - r).clamp_(0, self.w)
+        x1 = torch.floor(take(self.xmax) + r).clamp_(-1, self.w - 1)
+        y0 = torch.ceil(take(self.ymin) - r).clamp_(0, self.h)
+        y1 = torch.floor(take(self.ymax) + r).clamp_(-1, self.h - 1)
         return x0, y0, (x1 - x0 + 1).clamp_min(0), (y1 - y0 + 1).clamp_min(0)
 
     def setup(self, rows: torch.Tensor, r: float) -> dict:
