@@ -161,9 +161,10 @@ def test_fragments_match_dense_reference(opaque, blur):
     for a, b in zip(got[1:], exp[1:]):
         m = valid if a.dim() == valid.dim() else valid[..., None].expand_as(a)
         assert torch.allclose(a[m], b[m], atol=1e-9)
-    # slots are sorted nearest first
+    # slots are sorted nearest first (ranked by float32 depth keys: ties within float32 rounding,
+    # as where two faces meet at an edge through the pixel, may come in either order)
     d = torch.where(mine["face"] >= 0, mine["depth"], math.inf)
-    assert (d[..., 1:] >= d[..., :-1]).all()
+    assert (d[..., 1:] >= d[..., :-1] * (1 - 1e-6)).all()
 
 
 def test_k_nearest_selection_matches_reference_depths():

@@ -245,8 +245,9 @@ class Renderer:
         weights = blend_weights(frags.depth, cover, lengths, pixel, self.gamma, hard=self.hard)[
             :, None
         ]  # (N, 1)
-        normals = interpolate(vertex_normals(vertices, faces), faces, frags) * frags.facing[:, None]
-        normal = F.normalize(segment_sum(weights * normals, lengths), dim=-1, eps=1e-12)  # (P, 3)
+        normals = interpolate(vertex_normals(vertices, faces), faces, frags)  # (N, 3), flipped below
+        facing_weights = weights * frags.facing[:, None]  # normals towards the camera
+        normal = F.normalize(segment_sum(facing_weights * normals, lengths), dim=-1, eps=1e-12)  # (P, 3)
         depth = segment_sum(weights * frags.depth[:, None], lengths)  # (P, 1)
         b_pix = frags.batch_index
         if self.shading == "clay":
