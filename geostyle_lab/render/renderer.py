@@ -221,7 +221,7 @@ class Renderer:
         ):
             raise MeshError(f"vertex_colors must be (V, 3) or (B, V, 3), got {tuple(vertex_colors.shape)}")
         frags = self._rasterize(vertices, faces, views)
-        return self.shade(frags, vertices, faces, views, generator, vertex_colors=vertex_colors)
+        return self._shade(frags, vertices, faces, views, generator, vertex_colors)
 
     def shade(
         self,
@@ -236,6 +236,9 @@ class Renderer:
         """Aggregate and shade ``frags`` (from :meth:`rasterize`, or any rasterizer producing
         :class:`Fragments` at :attr:`size`) into the output images."""
         vertices, faces, views = self._prepare(vertices, faces, views)
+        return self._shade(frags, vertices, faces, views, generator, vertex_colors)
+
+    def _shade(self, frags, vertices, faces, views, generator, vertex_colors) -> dict[str, torch.Tensor]:
         nb, size = len(views), self.size
         lengths, pixel = frags.lengths, frags.pixel
         sigma = self.sigma * self.supersample

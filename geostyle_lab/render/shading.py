@@ -189,21 +189,17 @@ class ClayMaterial:
     def light_directions(self, rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World-space unit directions ``(B, L, 3)`` and intensities ``(L,)`` for views with
         world-to-camera ``rotation (B, 3, 3)``."""
-        dirs, power = [], []
         for light in self.lights:
-            d = torch.as_tensor(light.direction, device=rotation.device, dtype=rotation.dtype)
-            d = F.normalize(d, dim=0)
-            if light.frame == "camera":
-                d = rotation.transpose(1, 2) @ d  # camera -> world
-            elif light.frame == "world":
-                d = d.expand(rotation.shape[0], 3)
-            else:
+            if light.frame not in ("camera", "world"):
                 raise ValueError(f"light frame must be 'camera' or 'world', got {light.frame!r}")
-            dirs.append(d)
-            power.append(light.intensity)
-        if not dirs:
-            return rotation.new_zeros(rotation.shape[0], 0, 3), rotation.new_zeros(0)
-        return torch.stack(dirs, 1), torch.as_tensor(power, device=rotation.device, dtype=rotation.dtype)
+        nb, opts = rotation.shape[0], {"device": rotation.device, "dtype": rotation.dtype}
+        if not self.lights:
+            return rotation.new_zeros(nb, 0, 3), rotation.new_zeros(0)
+        d = F.normalize(torch.tensor([light.direction for light in self.lights], **opts), dim=-1)  # (L, 3)
+        in_camera = torch.tensor([light.frame == "camera" for light in self.lights], device=rotation.device)
+        world = torch.where(in_camera[:, None], d @ rotation, d)  # camera -> world: R^T d, row-wise
+        power = torch.tensor([light.intensity for light in self.lights], **opts)
+        return world, power
 
 
 def clay_shading(
