@@ -284,6 +284,18 @@ def test_aggregation_formulas_on_hand_made_entries():
     assert torch.equal(hard, torch.tensor([1.0, 0.0, 1.0, 0.0], dtype=torch.float64))
 
 
+def test_segment_sum_index_add_path_matches_segment_reduce():
+    from geostyle_lab.render.shading import segment_sum
+
+    g = torch.Generator().manual_seed(4)
+    lengths = torch.randint(1, 5, (30,), generator=g)
+    index = torch.repeat_interleave(torch.arange(30), lengths)
+    values = torch.randn(int(lengths.sum()), 3, generator=g, dtype=torch.float64, requires_grad=True)
+    a, b = segment_sum(values, lengths), segment_sum(values, lengths, index)
+    assert torch.allclose(a, b, atol=1e-12)
+    assert torch.autograd.gradcheck(lambda x: segment_sum(x, lengths, index), (values,))
+
+
 def test_fragment_values_gradcheck():
     """float64 gradcheck of barycentrics, distances and depths w.r.t. the projected vertices
     (the search is piecewise constant; gradcheck's steps do not change it)."""

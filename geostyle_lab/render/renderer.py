@@ -244,19 +244,23 @@ class Renderer:
         sigma = self.sigma * self.supersample
         one_sided = self.mode == "opaque"
         cover = coverage(frags.dist, sigma, one_sided)
-        alpha = silhouette_alpha(frags.dist, lengths, sigma, one_sided)[:, None]  # (P, 1)
+        alpha = silhouette_alpha(frags.dist, lengths, sigma, one_sided, pixel)[:, None]  # (P, 1)
         weights = blend_weights(frags.depth, cover, lengths, pixel, self.gamma, hard=self.hard)[
             :, None
         ]  # (N, 1)
         normals = interpolate(vertex_normals(vertices, faces), faces, frags)  # (N, 3), flipped below
         facing_weights = weights * frags.facing[:, None]  # normals towards the camera
-        normal = F.normalize(segment_sum(facing_weights * normals, lengths), dim=-1, eps=1e-12)  # (P, 3)
-        depth = segment_sum(weights * frags.depth[:, None], lengths)  # (P, 1)
+        normal = F.normalize(
+            segment_sum(facing_weights * normals, lengths, pixel), dim=-1, eps=1e-12
+        )  # (P, 3)
+        depth = segment_sum(weights * frags.depth[:, None], lengths, pixel)  # (P, 1)
         b_pix = frags.batch_index
         if self.shading == "clay":
             dirs, power = self.material.light_directions(views.rotation())
             if vertex_colors is not None:
-                albedo = segment_sum(weights * interpolate(vertex_colors.to(vertices), faces, frags), lengths)
+                albedo = segment_sum(
+                    weights * interpolate(vertex_colors.to(vertices), faces, frags), lengths, pixel
+                )
             else:
                 albedo = vertices.new_tensor(self.material.albedo)
             colour = clay_shading(normal, b_pix, dirs, power, albedo, self.material.ambient)

@@ -92,10 +92,19 @@ def interpolate(attributes: torch.Tensor, faces: torch.Tensor, fragments: Fragme
     return (fragments.bary.T[..., None] * corners).sum(0)
 
 
-def segment_sum(values: torch.Tensor, lengths: torch.Tensor) -> torch.Tensor:
-    """Sums ``(P, *C)`` of consecutive runs of ``values (N, *C)`` with ``lengths (P,)`` (deterministic)."""
+def segment_sum(
+    values: torch.Tensor, lengths: torch.Tensor, index: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Sums ``(P, *C)`` of consecutive runs of ``values (N, *C)`` with ``lengths (P,)`` (deterministic).
+
+    ``index (N,)``, optional: the run of each value (``0, 0, 1, ...``). With it, CPU tensors are
+    summed with ``index_add``, several times faster there than ``segment_reduce`` both ways and
+    as deterministic (it accumulates in order on CPU); other devices always use the segment sum.
+    """
     if lengths.numel() == 0:
         return values.new_zeros((0, *values.shape[1:]))
+    if index is not None and values.device.type == "cpu":
+        return values.new_zeros((lengths.shape[0], *values.shape[1:])).index_add(0, index, values)
     return torch.segment_reduce(values, "sum", lengths=lengths, axis=0)
 
 
@@ -113,10 +122,15 @@ def coverage(dist: torch.Tensor, sigma: float, one_sided: bool = True) -> torch.
 
 
 def silhouette_alpha(
-    dist: torch.Tensor, lengths: torch.Tensor, sigma: float, one_sided: bool = True
+    dist: torch.Tensor,
+    lengths: torch.Tensor,
+    sigma: float,
+    one_sided: bool = True,
+    pixel: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``alpha (P,) = 1 - prod_k (1 - D_k)`` over each pixel's entries (``lengths (P,)`` of them)."""
-    inside = segment_sum((dist <= 0).to(dist.dtype), lengths) > 0
+    """``alpha (P,) = 1 - prod_k (1 - D_k)`` over each pixel's entries (``lengths (P,)`` of them;
+    ``pixel (N,)``, optional, each entry's pixel: see :func:`segment_sum`)."""
+    inside = segment_sum((dist <= 0).to(dist.dtype), lengths, pixel) > 0
     if sigma == 0:
         return inside.to(dist.dtype)
     if one_sided:  # 1 - 2 sigmoid(-x) = tanh(x / 2): exactly 0 inside a face, so alpha = 1 there
@@ -124,10 +138,12 @@ def silhouette_alpha(
         safe = torch.where(outside, dist, torch.ones_like(dist))  # no log(0) even in the unused branch
         log_miss = torch.where(outside, torch.log(torch.tanh(safe / (2 * sigma))), torch.zeros_like(dist))
         return torch.where(
-            inside, torch.ones_like(inside, dtype=dist.dtype), -torch.expm1(segment_sum(log_miss, lengths))
+            inside,
+            torch.ones_like(inside, dtype=dist.dtype),
+            -torch.expm1(segment_sum(log_miss, lengths, pixel)),
         )
     log_miss = F.logsigmoid(dist / sigma)  # log(1 - sigmoid(-x)) = logsigmoid(x)
-    return -torch.expm1(segment_sum(log_miss, lengths))
+    return -torch.expm1(segment_sum(log_miss, lengths, pixel))
 
 
 def blend_weights(
@@ -148,9 +164,12 @@ def blend_weights(
         return torch.zeros_like(depth).index_fill(0, first, 1.0)
     if lengths.numel() == 0:
         return torch.zeros_like(depth)
-    z_min = torch.segment_reduce(depth.detach(), "min", lengths=lengths, axis=0).index_select(0, pixel)
-    w = cover * torch.exp(((z_min - depth) / gamma).clamp_min(-80.0))
-    return w / (segment_sum(w, lengths).index_select(0, pixel) + 1e-12)
+    if depth.device.type == "cpu":  # a max-scatter: faster there, and exact in any order
+        z_min = depth.new_full(lengths.shape, torch.inf).scatter_reduce_(0, pixel, depth.detach(), "amin")
+    else:
+        z_min = torch.segment_reduce(depth.detach(), "min", lengths=lengths, axis=0)
+    w = cover * torch.exp(((z_min.index_select(0, pixel) - depth) / gamma).clamp_min(-80.0))
+    return w / (segment_sum(w, lengths, pixel).index_select(0, pixel) + 1e-12)
 
 
 @dataclass(frozen=True)
