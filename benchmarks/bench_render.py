@@ -3,8 +3,8 @@
 Cases: 4 views (``sample_views`` seed 0) at 128^2 and 512^2 of icospheres with 5,120, 20,480,
 81,920 and 327,680 faces (subdivisions 4-7), default settings (soft, opaque mode, clay shading);
 forward and backward (of ``rgb.mean() + alpha.mean()``) times, median of the repeats, and peak
-memory (CUDA: ``max_memory_allocated``; CPU: peak resident memory above the level before the case,
-sampled every millisecond). A naive dense soft rasterizer -- every pixel against every face, in
+memory on one more, untimed, run (CUDA: ``max_memory_allocated``; CPU: the kernel's peak resident
+size above the level before the run). A naive dense soft rasterizer -- every pixel against every face, in
 chunks of pixels with activation checkpointing so its backward fits in memory -- renders the 5k
 mesh at 128^2 for the speed ratio (timed on 1/16 of the pixels and scaled: every chunk of pixels
 costs the same; ``--dense-fraction 1`` times all of them).
@@ -27,6 +27,8 @@ import json
 import math
 import platform
 import statistics
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -45,10 +47,27 @@ def _icosphere(subdivisions: int, device):
 
 
 class _PeakRSS:
-    """Peak resident memory (MB) above the level at entry, sampled in a thread (CPU runs)."""
+    """Peak resident memory (MB) above the level at entry (CPU runs).
+
+    On Linux the kernel's high-water mark is reset at entry (``/proc/self/clear_refs``) and read
+    at exit (``VmHWM``), so nothing runs beside the measured code; elsewhere a thread samples the
+    resident size every millisecond. Either way it is used on an untimed run only: a sampling
+    thread takes the GIL from the renderer's Python between kernels and would slow the timings.
+    """
 
     def __init__(self):
         self.peak = 0.0
+
+    @staticmethod
+    def _status(field: str) -> float | None:
+        try:
+            with open("/proc/self/status") as fh:
+                for line in fh:
+                    if line.startswith(field + ":"):
+                        return int(line.split()[1]) / 1024  # kB
+        except OSError:
+            pass
+        return None
 
     @staticmethod
     def _rss() -> float:
@@ -61,9 +80,16 @@ class _PeakRSS:
     def __enter__(self):
         self.base = self._rss()
         self.peak = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        try:
+            with open("/proc/self/clear_refs", "w") as fh:
+                fh.write("5")  # reset VmHWM to the current resident size
+            self._hwm = self._status("VmHWM") is not None
+        except OSError:
+            self._hwm = False
+        if not self._hwm:
+            self._stop = threading.Event()
+            self._thread = threading.Thread(target=self._run, daemon=True)
+            self._thread.start()
         return self
 
     def _run(self):
@@ -72,6 +98,9 @@ class _PeakRSS:
             time.sleep(0.001)
 
     def __exit__(self, *exc):
+        if self._hwm:
+            self.peak = max(0.0, self._status("VmHWM") - self.base)
+            return
         self._stop.set()
         self._thread.join()
         self.peak = max(self.peak, self._rss() - self.base)
@@ -83,31 +112,62 @@ def _sync(device):
 
 
 def _time_case(render, vertices, faces, views, repeats, device):
-    """Median forward and backward seconds and peak memory (MB) of ``render``."""
+    """Median forward and backward seconds of ``render`` (memory: :func:`_peak_memory`)."""
     v = vertices.clone().requires_grad_(True)
     out = render(v, faces, views)  # warm-up
     (out["rgb"].mean() + out["alpha"].mean()).backward()
+    del out
     fwd, bwd = [], []
+    for _ in range(repeats):
+        v.grad = None
+        _sync(device)
+        t0 = time.perf_counter()
+        out = render(v, faces, views)
+        loss = out["rgb"].mean() + out["alpha"].mean()
+        _sync(device)
+        t1 = time.perf_counter()
+        loss.backward()
+        _sync(device)
+        t2 = time.perf_counter()
+        fwd.append(t1 - t0)
+        bwd.append(t2 - t1)
+        del out, loss
+    return statistics.median(fwd), statistics.median(bwd)
+
+
+def _peak_memory(render, vertices, faces, views, device) -> float:
+    """Peak memory (MB) of one forward + backward of ``render`` in this process.
+
+    CUDA: ``max_memory_allocated`` above the level before. CPU: the kernel's peak resident size
+    above the level before (see :class:`_PeakRSS`); call it in a fresh process (``--memory-case``),
+    where no freed memory of earlier cases is held for reuse.
+    """
+    v = vertices.clone().requires_grad_(True)
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats(device)
         base = torch.cuda.memory_allocated(device)
     with _PeakRSS() as rss:
-        for _ in range(repeats):
-            v.grad = None
-            _sync(device)
-            t0 = time.perf_counter()
-            out = render(v, faces, views)
-            loss = out["rgb"].mean() + out["alpha"].mean()
-            _sync(device)
-            t1 = time.perf_counter()
-            loss.backward()
-            _sync(device)
-            t2 = time.perf_counter()
-            fwd.append(t1 - t0)
-            bwd.append(t2 - t1)
-            del out, loss
-    peak = (torch.cuda.max_memory_allocated(device) - base) / 2**20 if device.type == "cuda" else rss.peak
-    return statistics.median(fwd), statistics.median(bwd), peak
+        out = render(v, faces, views)
+        (out["rgb"].mean() + out["alpha"].mean()).backward()
+        del out
+    if device.type == "cuda":
+        return (torch.cuda.max_memory_allocated(device) - base) / 2**20
+    return rss.peak
+
+
+def _peak_memory_fresh(subdivisions: int, resolution: int, device) -> float:
+    """:func:`_peak_memory` of the renderer on an icosphere, in a fresh Python process."""
+    cmd = [
+        sys.executable,
+        __file__,
+        "--memory-case",
+        str(subdivisions),
+        str(resolution),
+        "--device",
+        str(device),
+    ]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    return float(out.strip().splitlines()[-1])
 
 
 def dense_soft_render(vertices, faces, views, size, sigma=0.2, gamma=1e-2, chunk=None, fraction=1.0):
@@ -172,7 +232,17 @@ def main(argv=None) -> int:
         default=1 / 16,
         help="fraction of the pixels the dense reference renders (its time is scaled up; default 1/16)",
     )
+    parser.add_argument(
+        "--memory-case", nargs=2, type=int, metavar=("SUBDIVISIONS", "RES"), help=argparse.SUPPRESS
+    )
     args = parser.parse_args(argv)
+    if args.memory_case:  # internal: one case's peak memory, in this fresh process
+        sub, res = args.memory_case
+        device = torch.device(args.device)
+        vertices, faces = _icosphere(sub, device)
+        views = sample_views(4, generator=torch.Generator().manual_seed(0), device=device)
+        print(_peak_memory(Renderer(res), vertices, faces, views, device))
+        return 0
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -191,7 +261,8 @@ def main(argv=None) -> int:
         vertices, faces = _icosphere(sub, device)
         for res in resolutions:
             renderer = Renderer(res)
-            fwd, bwd, peak = _time_case(renderer, vertices, faces, views, repeats, device)
+            fwd, bwd = _time_case(renderer, vertices, faces, views, repeats, device)
+            peak = _peak_memory_fresh(sub, res, device)
             cases.append(
                 {
                     "faces": int(faces.shape[0]),
@@ -211,7 +282,7 @@ def main(argv=None) -> int:
     sub, res = dense_case
     vertices, faces = _icosphere(sub, device)
     fraction = 1.0 if args.quick else args.dense_fraction
-    dense_fwd, dense_bwd, dense_peak = _time_case(
+    dense_fwd, dense_bwd = _time_case(
         lambda v, f, vw: _dense_outputs(dense_soft_render(v, f, vw, res, fraction=fraction)),
         vertices,
         faces,
@@ -220,13 +291,20 @@ def main(argv=None) -> int:
         device,
     )
     dense_fwd, dense_bwd = dense_fwd / fraction, dense_bwd / fraction
+    dense_peak = _peak_memory(
+        lambda v, f, vw: _dense_outputs(dense_soft_render(v, f, vw, res, fraction=fraction)),
+        vertices,
+        faces,
+        views,
+        device,
+    )
     ours = (
         next(c for c in cases if c["faces"] == faces.shape[0] and c["resolution"] == res)
         if not args.quick
         else None
     )
     if ours is None:  # quick: time ours on the dense case too
-        fwd, bwd, _ = _time_case(Renderer(res), vertices, faces, views, repeats, device)
+        fwd, bwd = _time_case(Renderer(res), vertices, faces, views, repeats, device)
         ours = {"total_ms": 1e3 * (fwd + bwd)}
     dense = {
         "faces": int(faces.shape[0]),
