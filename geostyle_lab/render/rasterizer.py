@@ -213,7 +213,9 @@ class _Search:
         edge2 = torch.maximum(torch.maximum(e0, e1), e2)
         self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
         ladder = _window_ladder(max(height, width))
+        self.sizes = ladder
         self.ladder = torch.tensor(ladder, device=self.device)
+        self._offsets: dict = {}
         # window size -> ladder index (the smallest ladder size >= w), for w in [0, max(H, W)]
         lut = torch.searchsorted(self.ladder, torch.arange(max(height, width) + 1, device=self.device))
         self.lut = lut
@@ -295,7 +297,7 @@ class _Search:
         for g, n in enumerate(counts):  # few window sizes
             if n == 0:
                 continue
-            sw, sh = int(self.ladder[g // n_l]), int(self.ladder[g % n_l])
+            sw, sh = self.sizes[g // n_l], self.sizes[g % n_l]
             step = max(1, self.max_slots // (sw * sh))
             for lo in range(start, start + n, step):
                 part = slice(lo, min(lo + step, start + n))
@@ -307,26 +309,29 @@ class _Search:
     def _window(self, c, base, w, h, sw, sh, r, pixel_ok, rows):
         """Candidates of the rows of one window-size group: coefficients ``c``, window corner
         pixel ids ``base``, window sizes ``w, h``, all sliced to the group."""
-        device = self.device
-        dx = torch.arange(sw, device=device).repeat(sh)
-        dy = torch.arange(sh, device=device).repeat_interleave(sw)
+        if (sw, sh, c.dtype) not in self._offsets:  # slot offsets of the window, int64 and float
+            dx = torch.arange(sw, device=self.device).repeat(sh)
+            dy = torch.arange(sh, device=self.device).repeat_interleave(sw)
+            self._offsets[sw, sh, c.dtype] = dx, dy, dx.to(c.dtype), dy.to(c.dtype), dy * self.w + dx
+        dx, dy, fdx, fdy, offset = self._offsets[sw, sh, c.dtype]
         a, b, cc, iz, thr = c[0:3], c[3:6], c[6:9], c[9:12], c[12:15]  # (3, R) each
-        lam = torch.addcmul(cc[..., None], a[..., None], dx.to(c.dtype))  # (3, R, S)
-        lam.addcmul_(b[..., None], dy.to(c.dtype))
+        lam = torch.addcmul(cc[..., None], a[..., None], fdx)  # (3, R, S)
+        lam.addcmul_(b[..., None], fdy)
         if r > 0:
             keep = (lam[0] >= -thr[0, :, None]) & (lam[1] >= -thr[1, :, None]) & (lam[2] >= -thr[2, :, None])
         else:
             keep = (lam[0] >= 0) & (lam[1] >= 0) & (lam[2] >= 0)  # (R, S)
         # window slots beyond the (image-clipped) box: a face that leaves the frame can pass the
         # inside test there, and its pixel id would wrap to the next row or past the last pixel
-        if int(w.min()) < sw:
+        # (the ladder's sizes up to 3 are exact: every window of such a group fills it)
+        if sw > 3:
             keep &= dx < w[:, None]
-        if int(h.min()) < sh:
+        if sh > 3:
             keep &= dy < h[:, None]
         flat = _nonzero(keep.view(-1))
         r_i = _floordiv(flat, sw * sh)
         s_i = flat - r_i * (sw * sh)
-        pid = base.index_select(0, r_i) + (dy * self.w + dx).index_select(0, s_i)
+        pid = base.index_select(0, r_i) + offset.index_select(0, s_i)
         if pixel_ok is not None:
             ok = _nonzero(pixel_ok.index_select(0, pid))
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
