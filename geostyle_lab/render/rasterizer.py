@@ -409,6 +409,24 @@ class _Pool:
         return torch.cat(self.keys), torch.cat(self.rows)
 
 
+class _Pending:
+    """Candidate chunks ``(pid, inv_z, row)`` of a pass, concatenated once ``limit`` of them (or
+    the pass) is done: the per-candidate work then runs on a few large tensors, not per chunk."""
+
+    def __init__(self, limit: int):
+        self.limit, self.parts, self.count = limit, [], 0
+
+    def add(self, *chunk: torch.Tensor) -> bool:
+        """Keep a chunk; True when the pending candidates should be taken now."""
+        self.parts.append(chunk)
+        self.count += chunk[0].shape[0]
+        return self.count > self.limit
+
+    def take(self):
+        parts, self.parts, self.count = self.parts, [], 0
+        return tuple(torch.cat(t) for t in zip(*parts)) if len(parts) > 1 else parts[0]
+
+
 @torch.no_grad()
 def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, max_slots, max_candidates):
     """Return the kept (pixel id, rank, first-of-pixel flag, view, face) of every (pixel, k) slot."""
@@ -420,13 +438,24 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         # pass 1: faces covering pixel centres; covered pixels keep only these
         inv_zbuf = torch.zeros(s.nb * s.hw, dtype=screen.dtype, device=s.device)
         cull = math.isfinite(depth_tolerance) and k > 1
-        st = s.setup(rows_all, 0.0)
-        for pid, inv_z, row in s.candidates(st, 0.0):
+        pending, flushes = _Pending(max_candidates), 0
+
+        def flush():
+            pid, inv_z, row = pending.take()
             inv_zbuf.scatter_reduce_(0, pid, inv_z, "amax")
             if cull:  # against the buffer so far (an upper bound of the final depth): bounded memory
                 pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance)
             pool.add(_depth_key(pid, inv_z), row)
-        if cull:
+
+        st = s.setup(rows_all, 0.0)
+        for chunk in s.candidates(st, 0.0):
+            if pending.add(*chunk):
+                flush()
+                flushes += 1
+        if pending.parts:
+            flush()
+            flushes += 1
+        if cull and flushes > 1:  # earlier flushes culled against a partial buffer: once more
             key, row = pool.cat()
             pid = key >> 32
             inv_z = (_DEPTH_BITS_MAX - (key & 0xFFFFFFFF)).int().view(torch.float32)  # from the keys
@@ -440,7 +469,13 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
     elif r > 0:
         st = s.setup(rows_all, r)
     if r > 0:
-        for pid, inv_z, row in s.candidates(st, r, pixel_ok):
+        pending = _Pending(max_candidates)
+        for chunk in s.candidates(st, r, pixel_ok):
+            if pending.add(*chunk):
+                pid, inv_z, row = pending.take()
+                pool.add(_depth_key(pid, inv_z), row)
+        if pending.parts:
+            pid, inv_z, row = pending.take()
             pool.add(_depth_key(pid, inv_z), row)
     key, row, rank, first = _select(*pool.cat(), k)
     b = _floordiv(row, s.nf)
