@@ -510,10 +510,9 @@ def _segment_distance2(dxj, dyj, dxk, dyk, w):
     relative to the pixel; ``w`` are the (pixel, v_j, v_k) cross products."""
     ex, ey = dxk - dxj, dyk - dyj  # edge opposite corner i
     len2 = (ex * ex + ey * ey).clamp_min(1e-20)
-    inv_len2 = len2.reciprocal()
-    t = -(dxj * ex + dyj * ey) * inv_len2  # position of the foot of the pixel along the edge
+    t = -(dxj * ex + dyj * ey) / len2  # position of the foot of the pixel along the edge
     excess = t - t.clamp(0.0, 1.0)
-    return w * w * inv_len2 + len2 * excess * excess
+    return w * w / len2 + len2 * excess * excess
 
 
 def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
@@ -532,9 +531,10 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
     dy = y - py.to(screen.dtype)
     dxj, dxk, dyj, dyk = dx.roll(-1, 0), dx.roll(-2, 0), dy.roll(-1, 0), dy.roll(-2, 0)
     w = dxj * dyk - dxk * dyj  # twice the signed area of (p, v_j, v_k): l_i = w_i / area
-    with torch.no_grad():
-        sign = torch.where(w.sum(0) < 0, -1.0, 1.0).to(w.dtype)  # of the area: w_i * sign = |area| l_i
-        inside = (w * sign >= 0).all(0)
+    area = w.sum(0)
+    area = torch.where(area == 0, torch.ones_like(area), area)  # never for kept faces; no NaN regardless
+    lam = w / area
+    inside = (lam.detach() >= 0).all(0)
     if inside_grad:
         d = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
         dist = torch.where(inside, -d, d)
@@ -545,16 +545,16 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
         with torch.no_grad():
             d_all = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
         dist = torch.where(inside, -d_all, 0.0).index_put((out,), d_out)
-    # clipped barycentrics c_i = max(l_i, 0) / sum_j max(l_j, 0) and the perspective-correct
-    # b_i = (c_i / z_i) / sum_j (c_j / z_j), depth = 1 / sum_j (c_j / z_j) (1/z is affine in screen
-    # space): both are invariant to scaling c, so they are computed from max(w_i * sign, 0) =
-    # |area| max(l_i, 0) directly, with products instead of quotients (cheaper both ways)
-    lam_c = (w * sign).clamp_min(0.0)
-    q = lam_c * z.reciprocal()
-    inv_qs = q.sum(0).clamp_min(1e-30).reciprocal()
-    bary = (q * inv_qs).T
-    depth = lam_c.sum(0) * inv_qs
-    facing = -sign  # +1 when the right-hand normal faces the camera
+    # Kept as written (quotients): computing the same values with products (c unnormalized,
+    # reciprocals) is a few percent faster but changes float rounding, and the short demo run is
+    # chaotic enough that its result then differs (see BENCHMARKS.md, Demo).
+    lam_c = lam.clamp_min(0.0)
+    lam_c = lam_c / lam_c.sum(0).clamp_min(1e-30)
+    q = lam_c / z  # perspective correction: 1/z is affine in screen space
+    qs = q.sum(0).clamp_min(1e-30)
+    bary = (q / qs).T
+    depth = 1.0 / qs
+    facing = -torch.sign(area.detach())  # +1 when the right-hand normal faces the camera
     return bary, dist, depth, facing
 
 

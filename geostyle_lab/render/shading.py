@@ -87,9 +87,11 @@ def interpolate(attributes: torch.Tensor, faces: torch.Tensor, fragments: Fragme
     if attributes.dim() == 3:
         vidx = vidx + fragments.view[:, None] * attributes.shape[1]
     flat = attributes.reshape(-1, attributes.shape[-1])
-    n = vidx.shape[0]
-    corners = flat.index_select(0, vidx.T.reshape(-1)).view(3, n, -1)  # (3 corners, N, C)
-    return (fragments.bary.T[..., None] * corners).sum(0)
+    bary = fragments.bary
+    out = bary[:, :1] * flat.index_select(0, vidx[:, 0])
+    for j in (1, 2):
+        out = out + bary[:, j : j + 1] * flat.index_select(0, vidx[:, j])
+    return out
 
 
 def segment_sum(
