@@ -256,10 +256,11 @@ class _Search:
         torch.reciprocal(self.z if every else self.z.index_select(1, rows), out=coef[9:12])
         return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": coef}
 
-    def regrow(self, st: dict, sub: torch.Tensor, r: float) -> dict:
-        """The setup of the rows ``st["rows"][sub]`` for another blur radius (shifted coefficients)."""
+    def regrow(self, st: dict, sub: torch.Tensor, r: float, boxes=None) -> dict:
+        """The setup of the rows ``st["rows"][sub]`` for another blur radius (shifted coefficients);
+        ``boxes``: their :meth:`boxes` for ``r`` when already computed."""
         rows = st["rows"].index_select(0, sub)
-        x0, y0, bw, bh = self.boxes(r, rows)
+        x0, y0, bw, bh = self.boxes(r, rows) if boxes is None else boxes
         coef = st["coef"].index_select(1, sub)
         a, b = coef[0:3], coef[3:6]
         shift_x, shift_y = x0 - st["x0"].index_select(0, sub), y0 - st["y0"].index_select(0, sub)
@@ -465,7 +466,9 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         if r > 0:
             # pass 2: faces whose grown box reaches an uncovered pixel, at uncovered pixels only
             pixel_ok = inv_zbuf == 0
-            st = s.regrow(st, _nonzero(_reaches(s, rows_all, r, pixel_ok)), r)
+            boxes = s.boxes(r, rows_all)
+            reach = _nonzero(_reaches(s, rows_all, boxes, pixel_ok))
+            st = s.regrow(st, reach, r, tuple(t.index_select(0, reach) for t in boxes))
     elif r > 0:
         st = s.setup(rows_all, r)
     if r > 0:
@@ -489,9 +492,10 @@ def _cull(pid, inv_z, row, inv_zbuf, depth_tolerance):
     return pid.index_select(0, keep), inv_z.index_select(0, keep), row.index_select(0, keep)
 
 
-def _reaches(s: _Search, rows: torch.Tensor, r: float, pixel_ok: torch.Tensor) -> torch.Tensor:
-    """Which ``rows`` have a grown box containing a pixel flagged in ``pixel_ok`` (integral image)."""
-    x0, y0, bw, bh = (t.long() for t in s.boxes(r, rows))
+def _reaches(s: _Search, rows: torch.Tensor, boxes, pixel_ok: torch.Tensor) -> torch.Tensor:
+    """Which ``rows`` have a grown box (``boxes``, from :meth:`_Search.boxes`) containing a pixel
+    flagged in ``pixel_ok`` (integral image)."""
+    x0, y0, bw, bh = (t.long() for t in boxes)
     table = torch.zeros(s.nb, s.h + 1, s.w + 1, dtype=torch.int32, device=s.device)
     table[:, 1:, 1:] = pixel_ok.view(s.nb, s.h, s.w).int().cumsum(1).cumsum(2)
     flat = table.view(-1)
@@ -589,6 +593,27 @@ def rasterize(
     if screen.dim() != 3 or screen.shape[-1] != 3:
         raise MeshError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
     faces = check_faces(faces, screen.shape[1])
+    return _rasterize(
+        screen,
+        faces,
+        height,
+        width,
+        blur_radius=blur_radius,
+        faces_per_pixel=faces_per_pixel,
+        opaque=opaque,
+        depth_tolerance=depth_tolerance,
+        near=near,
+        max_slots=max_slots,
+        max_candidates=max_candidates,
+        inside_grad=inside_grad,
+    )
+
+
+def _rasterize(
+    screen, faces, height, width, *, blur_radius, faces_per_pixel, opaque, depth_tolerance, near, max_slots,
+    max_candidates, inside_grad,
+) -> Fragments:  # fmt: skip
+    """:func:`rasterize` for ``faces`` already checked against ``screen`` (int64, in range)."""
     if faces_per_pixel < 1:
         raise MeshError(f"faces_per_pixel must be >= 1, got {faces_per_pixel}")
     if blur_radius < 0:

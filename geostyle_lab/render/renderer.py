@@ -46,7 +46,7 @@ import torch.nn.functional as F
 
 from geostyle_lab.errors import ConfigError, MeshError
 from geostyle_lab.render.cameras import Views
-from geostyle_lab.render.rasterizer import Fragments, check_faces, rasterize
+from geostyle_lab.render.rasterizer import Fragments, _rasterize, check_faces
 from geostyle_lab.render.shading import (
     ClayMaterial,
     blend_weights,
@@ -179,7 +179,7 @@ class Renderer:
     def _rasterize(self, vertices, faces, views) -> Fragments:
         s = self.supersample
         screen = views.project(vertices, self.size, self.size)
-        return rasterize(
+        return _rasterize(  # faces were checked by _prepare
             screen,
             faces,
             self.size,
@@ -191,6 +191,7 @@ class Renderer:
             near=self.near,
             inside_grad=self.mode == "softras",  # one-sided coverage is flat inside a face
             max_slots=self.max_slots,
+            max_candidates=1 << 24,  # rasterize()'s default
         )
 
     def _background(self, nb: int, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:

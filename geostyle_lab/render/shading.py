@@ -87,10 +87,10 @@ def interpolate(attributes: torch.Tensor, faces: torch.Tensor, fragments: Fragme
     if attributes.dim() == 3:
         vidx = vidx + fragments.view[:, None] * attributes.shape[1]
     flat = attributes.reshape(-1, attributes.shape[-1])
-    bary = fragments.bary
-    out = bary[:, :1] * flat.index_select(0, vidx[:, 0])
+    bary = fragments.bary.unbind(1)  # one backward node for the three columns
+    out = bary[0][:, None] * flat.index_select(0, vidx[:, 0])
     for j in (1, 2):
-        out = out + bary[:, j : j + 1] * flat.index_select(0, vidx[:, j])
+        out = out + bary[j][:, None] * flat.index_select(0, vidx[:, j])
     return out
 
 
