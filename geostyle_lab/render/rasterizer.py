@@ -157,6 +157,18 @@ def _nonzero(mask: torch.Tensor) -> torch.Tensor:
     return mask.nonzero().squeeze(1)
 
 
+def _nonzero_divmod(mask: torch.Tensor, d: int):
+    """``(flat, flat // d, flat % d)`` for the indices ``flat`` of the True entries of a 1-D bool
+    ``mask`` (one NumPy pass on CPU)."""
+    if mask.device.type == "cpu":
+        flat = np.flatnonzero(mask.contiguous().numpy())
+        q, m = np.divmod(flat, d)
+        return torch.from_numpy(flat), torch.from_numpy(q), torch.from_numpy(m)
+    flat = mask.nonzero().squeeze(1)
+    q = torch.div(flat, d, rounding_mode="floor")
+    return flat, q, flat - q * d
+
+
 def _floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
     """``a // d`` for non-negative int64 ``a`` and a positive int ``d`` (NumPy's fast path on CPU)."""
     if d == 1:
@@ -283,7 +295,7 @@ class _Search:
         rows, bw, bh = st["rows"], st["w"], st["h"]
         coef = st["coef"]
         if r > 0:  # distance to edge line i = -l_i * |area| / |edge i| = -l_i / |(A_i, B_i)|
-            coef = torch.cat([coef, r * torch.sqrt(coef[0:3] ** 2 + coef[3:6] ** 2)])
+            coef = torch.cat([coef, -(r * torch.sqrt(coef[0:3] ** 2 + coef[3:6] ** 2))])  # minus, see _window
         view = _floordiv(rows, self.nf)
         base = view * self.hw + st["y0"].long() * self.w + st["x0"].long()
         n_l = self.ladder.shape[0]
@@ -315,13 +327,12 @@ class _Search:
             dy = torch.arange(sh, device=self.device).repeat_interleave(sw)
             self._offsets[sw, sh, c.dtype] = dx, dy, dx.to(c.dtype), dy.to(c.dtype), dy * self.w + dx
         dx, dy, fdx, fdy, offset = self._offsets[sw, sh, c.dtype]
-        a, b, cc, iz, thr = c[0:3], c[3:6], c[6:9], c[9:12], c[12:15]  # (3, R) each
-        lam = torch.addcmul(cc[..., None], a[..., None], fdx)  # (3, R, S)
-        lam.addcmul_(b[..., None], fdy)
-        if r > 0:
-            keep = (lam[0] >= -thr[0, :, None]) & (lam[1] >= -thr[1, :, None]) & (lam[2] >= -thr[2, :, None])
-        else:
-            keep = (lam[0] >= 0) & (lam[1] >= 0) & (lam[2] >= 0)  # (R, S)
+        # A, B, C, 1/z and (r > 0) minus the distance thresholds, each (3, R, 1)
+        a, b, cc, iz, *neg_thr = c.view(-1, 3, c.shape[1], 1).unbind(0)
+        lam = torch.addcmul(cc, a, fdx)  # (3, R, S)
+        lam.addcmul_(b, fdy)
+        k = lam >= neg_thr[0] if r > 0 else lam >= 0
+        keep = k[0] & k[1] & k[2]  # (R, S); far faster than k.all(0)
         # window slots beyond the (image-clipped) box: a face that leaves the frame can pass the
         # inside test there, and its pixel id would wrap to the next row or past the last pixel
         # (the ladder's sizes up to 3 are exact: every window of such a group fills it)
@@ -329,15 +340,13 @@ class _Search:
             keep &= dx < w[:, None]
         if sh > 3:
             keep &= dy < h[:, None]
-        flat = _nonzero(keep.view(-1))
-        r_i = _floordiv(flat, sw * sh)
-        s_i = flat - r_i * (sw * sh)
+        flat, r_i, s_i = _nonzero_divmod(keep.view(-1), sw * sh)
         pid = base.index_select(0, r_i) + offset.index_select(0, s_i)
         if pixel_ok is not None:
             ok = _nonzero(pixel_ok.index_select(0, pid))
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
         lam = lam.view(3, -1).index_select(1, flat).clamp_min_(0)  # (3, N) clipped barycentrics
-        inv_z = (lam * iz.index_select(1, r_i)).sum(0) / lam.sum(0)
+        inv_z = (lam * iz[..., 0].index_select(1, r_i)).sum(0) / lam.sum(0)
         return pid, inv_z, rows.index_select(0, r_i)
 
 
