@@ -224,6 +224,7 @@ class _Search:
         e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
         edge2 = torch.maximum(torch.maximum(e0, e1), e2)
         self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
+        self.inv_z = self.z.reciprocal()  # (3, B*F) inverse corner depths (affine in screen space)
         ladder = _window_ladder(max(height, width))
         self.sizes = ladder
         self.ladder = torch.tensor(ladder, device=self.device)
@@ -249,13 +250,13 @@ class _Search:
         """Windows and edge coefficients of ``rows`` (indices into B*F) for blur radius ``r``.
 
         Barycentrics relative to the window origin: ``l_i = A_i dx + B_i dy + C_i``, with (j, k)
-        the corners after i; ``coef (12, R)`` stacks A, B, C and the inverse corner depths.
+        the corners after i; ``coef (9, R)`` stacks A, B, C.
         """
         x0, y0, bw, bh = self.boxes(r, rows)
         every = rows.shape[0] == self.valid.shape[0]  # all rows valid: no gathers
         xr = [(c if every else c.index_select(0, rows)) - x0 for c in self.x.unbind(0)]
         yr = [(c if every else c.index_select(0, rows)) - y0 for c in self.y.unbind(0)]
-        coef = xr[0].new_empty(12, rows.shape[0])
+        coef = xr[0].new_empty(9, rows.shape[0])
         for i in range(3):
             j, k = (i + 1) % 3, (i + 2) % 3
             torch.mul(xr[j], yr[k], out=coef[6 + i]).sub_(xr[k] * yr[j])  # C_i before the scaling
@@ -265,7 +266,6 @@ class _Search:
             j, k = (i + 1) % 3, (i + 2) % 3
             torch.sub(yr[j], yr[k], out=coef[i]).mul_(inv_area)
             torch.sub(xr[k], xr[j], out=coef[3 + i]).mul_(inv_area)
-        torch.reciprocal(self.z if every else self.z.index_select(1, rows), out=coef[9:12])
         return {"rows": rows, "x0": x0, "y0": y0, "w": bw.long(), "h": bh.long(), "coef": coef}
 
     def regrow(self, st: dict, sub: torch.Tensor, r: float, boxes=None) -> dict:
@@ -283,11 +283,13 @@ class _Search:
             "y0": y0,
             "w": bw.long(),
             "h": bh.long(),
-            "coef": torch.cat([a, b, c, coef[9:12]]),
+            "coef": torch.cat([a, b, c]),
         }
 
     def candidates(self, st: dict, r: float, pixel_ok: torch.Tensor | None = None):
-        """Yield chunks ``(pid, inv_z, row)`` of the candidate (pixel, face) pairs of a setup.
+        """Yield chunks ``(pid, lam, row)`` of the candidate (pixel, face) pairs of a setup:
+        pixel ids, barycentrics ``(3, n)`` (unclipped) and rows; :meth:`inverse_depth` turns the
+        last two into depths (once per batch of chunks, not per chunk).
 
         A candidate pixel lies in the window and within ``r`` of every edge line (inside the
         face when ``r = 0``); ``pixel_ok (B*H*W,)`` bool restricts the pixels (None: all).
@@ -327,8 +329,8 @@ class _Search:
             dy = torch.arange(sh, device=self.device).repeat_interleave(sw)
             self._offsets[sw, sh, c.dtype] = dx, dy, dx.to(c.dtype), dy.to(c.dtype), dy * self.w + dx
         dx, dy, fdx, fdy, offset = self._offsets[sw, sh, c.dtype]
-        # A, B, C, 1/z and (r > 0) minus the distance thresholds, each (3, R, 1)
-        a, b, cc, iz, *neg_thr = c.view(-1, 3, c.shape[1], 1).unbind(0)
+        # A, B, C and (r > 0) minus the distance thresholds, each (3, R, 1)
+        a, b, cc, *neg_thr = c.view(-1, 3, c.shape[1], 1).unbind(0)
         lam = torch.addcmul(cc, a, fdx)  # (3, R, S)
         lam.addcmul_(b, fdy)
         k = lam >= neg_thr[0] if r > 0 else lam >= 0
@@ -345,9 +347,13 @@ class _Search:
         if pixel_ok is not None:
             ok = _nonzero(pixel_ok.index_select(0, pid))
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
-        lam = lam.view(3, -1).index_select(1, flat).clamp_min_(0)  # (3, N) clipped barycentrics
-        inv_z = (lam * iz[..., 0].index_select(1, r_i)).sum(0) / lam.sum(0)
-        return pid, inv_z, rows.index_select(0, r_i)
+        return pid, lam.view(3, -1).index_select(1, flat), rows.index_select(0, r_i)
+
+    def inverse_depth(self, lam: torch.Tensor, row: torch.Tensor) -> torch.Tensor:
+        """``(n,)`` inverse depths of candidates from their barycentrics ``lam (3, n)``, clipped
+        here (in place), and ``row (n,)``: ``1/z`` is affine in screen space."""
+        lam = lam.clamp_min_(0)
+        return (lam * self.inv_z.index_select(1, row)).sum(0) / lam.sum(0)
 
 
 def _depth_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
@@ -420,11 +426,12 @@ class _Pool:
 
 
 class _Pending:
-    """Candidate chunks ``(pid, inv_z, row)`` of a pass, concatenated once ``limit`` of them (or
-    the pass) is done: the per-candidate work then runs on a few large tensors, not per chunk."""
+    """Candidate chunks ``(pid, lam, row)`` of a pass (see :meth:`_Search.candidates`),
+    concatenated once ``limit`` of them (or the pass) is done: the per-candidate work then runs
+    on a few large tensors, not per chunk. :meth:`take` returns ``(pid, inv_z, row)``."""
 
-    def __init__(self, limit: int):
-        self.limit, self.parts, self.count = limit, [], 0
+    def __init__(self, search: _Search, limit: int):
+        self.search, self.limit, self.parts, self.count = search, limit, [], 0
 
     def add(self, *chunk: torch.Tensor) -> bool:
         """Keep a chunk; True when the pending candidates should be taken now."""
@@ -434,7 +441,12 @@ class _Pending:
 
     def take(self):
         parts, self.parts, self.count = self.parts, [], 0
-        return tuple(torch.cat(t) for t in zip(*parts)) if len(parts) > 1 else parts[0]
+        if len(parts) == 1:
+            pid, lam, row = parts[0]
+        else:
+            pid, lam, row = zip(*parts)
+            pid, lam, row = torch.cat(pid), torch.cat(lam, 1), torch.cat(row)
+        return pid, self.search.inverse_depth(lam, row), row
 
 
 @torch.no_grad()
@@ -448,7 +460,7 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         # pass 1: faces covering pixel centres; covered pixels keep only these
         inv_zbuf = torch.zeros(s.nb * s.hw, dtype=screen.dtype, device=s.device)
         cull = math.isfinite(depth_tolerance) and k > 1
-        pending, flushes = _Pending(max_candidates), 0
+        pending, flushes = _Pending(s, max_candidates), 0
 
         def flush():
             pid, inv_z, row = pending.take()
@@ -481,7 +493,7 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
     elif r > 0:
         st = s.setup(rows_all, r)
     if r > 0:
-        pending = _Pending(max_candidates)
+        pending = _Pending(s, max_candidates)
         for chunk in s.candidates(st, r, pixel_ok):
             if pending.add(*chunk):
                 pid, inv_z, row = pending.take()
