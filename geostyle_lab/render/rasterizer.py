@@ -43,6 +43,7 @@ See notebooks/00_quickstart.ipynb.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from functools import cached_property
@@ -195,6 +196,15 @@ def _window_ladder(limit: int) -> list[int]:
     return sorted(sizes)
 
 
+@functools.lru_cache(maxsize=256)
+def _window_offsets(sw: int, sh: int, width: int, dtype: torch.dtype, device: torch.device):
+    """Slot offsets of a ``sw x sh`` window, row-major: ``dx, dy`` (int64 and ``dtype``) and the
+    pixel-id offsets ``dy * width + dx`` (cached: the same few windows come back every render)."""
+    dx = torch.arange(sw, device=device).repeat(sh)
+    dy = torch.arange(sh, device=device).repeat_interleave(sw)
+    return dx, dy, dx.to(dtype), dy.to(dtype), dy * width + dx
+
+
 class _Search:
     """The no-grad candidate search over one batch of projected triangles.
 
@@ -228,7 +238,6 @@ class _Search:
         ladder = _window_ladder(max(height, width))
         self.sizes = ladder
         self.ladder = torch.tensor(ladder, device=self.device)
-        self._offsets: dict = {}
         # window size -> ladder index (the smallest ladder size >= w), for w in [0, max(H, W)]
         lut = torch.searchsorted(self.ladder, torch.arange(max(height, width) + 1, device=self.device))
         self.lut = lut
@@ -324,11 +333,7 @@ class _Search:
     def _window(self, c, base, w, h, sw, sh, r, pixel_ok, rows):
         """Candidates of the rows of one window-size group: coefficients ``c``, window corner
         pixel ids ``base``, window sizes ``w, h``, all sliced to the group."""
-        if (sw, sh, c.dtype) not in self._offsets:  # slot offsets of the window, int64 and float
-            dx = torch.arange(sw, device=self.device).repeat(sh)
-            dy = torch.arange(sh, device=self.device).repeat_interleave(sw)
-            self._offsets[sw, sh, c.dtype] = dx, dy, dx.to(c.dtype), dy.to(c.dtype), dy * self.w + dx
-        dx, dy, fdx, fdy, offset = self._offsets[sw, sh, c.dtype]
+        dx, dy, fdx, fdy, offset = _window_offsets(sw, sh, self.w, c.dtype, self.device)
         # A, B, C and (r > 0) minus the distance thresholds, each (3, R, 1)
         a, b, cc, *neg_thr = c.view(-1, 3, c.shape[1], 1).unbind(0)
         lam = torch.addcmul(cc, a, fdx)  # (3, R, S)
@@ -342,8 +347,12 @@ class _Search:
             keep &= dx < w[:, None]
         if sh > 3:
             keep &= dy < h[:, None]
-        flat, r_i, s_i = _nonzero_divmod(keep.view(-1), sw * sh)
-        pid = base.index_select(0, r_i) + offset.index_select(0, s_i)
+        if sw * sh == 1:
+            flat = r_i = _nonzero(keep.view(-1))
+            pid = base.index_select(0, r_i)
+        else:
+            flat, r_i, s_i = _nonzero_divmod(keep.view(-1), sw * sh)
+            pid = base.index_select(0, r_i) + offset.index_select(0, s_i)
         if pixel_ok is not None:
             ok = _nonzero(pixel_ok.index_select(0, pid))
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
@@ -516,18 +525,17 @@ def _cull(pid, inv_z, row, inv_zbuf, depth_tolerance):
 def _reaches(s: _Search, rows: torch.Tensor, boxes, pixel_ok: torch.Tensor) -> torch.Tensor:
     """Which ``rows`` have a grown box (``boxes``, from :meth:`_Search.boxes`) containing a pixel
     flagged in ``pixel_ok`` (integral image)."""
-    x0, y0, bw, bh = (t.long() for t in boxes)
-    table = torch.zeros(s.nb, s.h + 1, s.w + 1, dtype=torch.int32, device=s.device)
+    x0, y0, bw, bh = boxes
+    stride = s.w + 1
+    table = torch.zeros(s.nb, s.h + 1, stride, dtype=torch.int32, device=s.device)
     table[:, 1:, 1:] = pixel_ok.view(s.nb, s.h, s.w).int().cumsum(1).cumsum(2)
-    flat = table.view(-1)
-    b = _floordiv(rows, s.nf) * (s.h + 1) * (s.w + 1)
-    x1, y1 = x0 + bw, y0 + bh
-
-    def at(yy, xx):
-        return flat.index_select(0, b + yy * (s.w + 1) + xx)
-
-    count = at(y1, x1) - at(y0, x1) - at(y1, x0) + at(y0, x0)
-    return (count > 0) & (bw > 0) & (bh > 0)
+    corner = torch.empty(4, rows.shape[0], dtype=torch.long, device=s.device)  # table ids of the
+    # box corners (y0, x0), (y0, x1), (y1, x0), (y1, x1); an empty box (w or h 0) counts 0
+    torch.add(_floordiv(rows, s.nf) * ((s.h + 1) * stride), y0.long() * stride, out=corner[0]).add_(x0.long())
+    torch.add(corner[0], bw.long(), out=corner[1])
+    torch.add(corner[0:2], (bh.long() * stride)[None], out=corner[2:4])
+    at = table.view(-1).index_select(0, corner.view(-1)).view(4, -1)
+    return at[3] - at[1] - at[2] + at[0] > 0
 
 
 def _segment_distance2(dxj, dyj, dxk, dyk, w):
