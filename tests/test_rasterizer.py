@@ -330,6 +330,30 @@ def test_near_plane_and_degenerate_faces_are_dropped():
     assert torch.isfinite(frags.dist).all() and torch.isfinite(frags.bary).all()
 
 
+@pytest.mark.parametrize("opaque", [True, False])
+def test_dense_and_gathered_row_searches_agree(monkeypatch, opaque):
+    """The search runs over every row (invalid faces as empty windows) when most faces are valid,
+    else over the gathered valid ones: the same fragments, bit for bit, with NaN, behind-camera
+    and degenerate faces among them."""
+    import geostyle_lab.render.rasterizer as rast
+
+    v, f = _mesh(torch.float32)
+    screen = _views(torch.float32).project(v, H, W).clone()
+    screen[0, 3] = float("nan")  # every face of vertex 3 in view 0 is invalid
+    screen[1, 5, 2] = -1.0  # vertex 5 behind the camera in view 1
+    screen[1, 7, :2] = screen[1, 8, :2]  # a collapsed edge: degenerate faces
+    frags = {}
+    for name, threshold in (("dense", 0.0), ("gathered", 1.01)):
+        monkeypatch.setattr(rast, "_DENSE_ROWS", threshold)
+        frags[name] = rasterize(screen, f, H, W, blur_radius=1.5, faces_per_pixel=4, opaque=opaque)
+    a, b = frags["dense"], frags["gathered"]
+    for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert torch.isfinite(a.bary).all() and a.face.numel() > 0
+    bad = torch.isin(a.face[a.view == 0], torch.nonzero((f == 3).any(1)).squeeze(1))
+    assert not bad.any()
+
+
 def test_bad_faces_raise():
     screen = torch.zeros(1, 3, 3)
     with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64"):

@@ -60,6 +60,9 @@ __all__ = ["Fragments", "check_faces", "rasterize"]
 _MIN_AREA = 1e-6
 _MIN_ASPECT = 1e-5
 _DEPTH_BITS_MAX = 0x7FFFFFFF
+# search every row (invalid ones as empty windows) rather than gather the valid ones when at least
+# this fraction is valid: the same candidates either way, without the gathers
+_DENSE_ROWS = 0.75
 
 
 @dataclass
@@ -234,6 +237,7 @@ class _Search:
         e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
         edge2 = torch.maximum(torch.maximum(e0, e1), e2)
         self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
+        self.num_valid = int(self.valid.sum())
         self.inv_z = self.z.reciprocal()  # (3, B*F) inverse corner depths (affine in screen space)
         ladder = _window_ladder(max(height, width))
         self.sizes = ladder
@@ -242,9 +246,18 @@ class _Search:
         lut = torch.searchsorted(self.ladder, torch.arange(max(height, width) + 1, device=self.device))
         self.lut = lut
 
+    def rows(self) -> torch.Tensor:
+        """The rows to search: all of them (in order) when most are valid, so that nothing needs
+        gathering (the invalid ones get empty windows in :meth:`boxes`), else the valid ones."""
+        n = self.valid.shape[0]
+        if self.num_valid >= _DENSE_ROWS * n:
+            return torch.arange(n, device=self.device)
+        return _nonzero(self.valid)
+
     def boxes(self, r: float, rows: torch.Tensor):
-        """Pixel windows ``(x0, y0, w, h)`` of ``rows``: bounding boxes grown by ``r``, clipped."""
-        every = rows.shape[0] == self.valid.shape[0]  # all rows valid: no gathers
+        """Pixel windows ``(x0, y0, w, h)`` of ``rows``: bounding boxes grown by ``r``, clipped;
+        empty (``w = h = 0`` at the origin) for invalid rows."""
+        every = rows.shape[0] == self.valid.shape[0]  # all rows, in order: no gathers
 
         def take(t):
             return t if every else t.index_select(0, rows)
@@ -253,7 +266,12 @@ class _Search:
         x1 = torch.floor(take(self.xmax) + r).clamp_(-1, self.w - 1)
         y0 = torch.ceil(take(self.ymin) - r).clamp_(0, self.h)
         y1 = torch.floor(take(self.ymax) + r).clamp_(-1, self.h - 1)
-        return x0, y0, (x1 - x0 + 1).clamp_min(0), (y1 - y0 + 1).clamp_min(0)
+        box = x0, y0, (x1 - x0 + 1).clamp_min(0), (y1 - y0 + 1).clamp_min(0)
+        if every and self.num_valid < rows.shape[0]:  # invalid rows (maybe NaN): empty windows
+            invalid = ~self.valid
+            for t in box:
+                t.masked_fill_(invalid, 0)
+        return box
 
     def setup(self, rows: torch.Tensor, r: float) -> dict:
         """Windows and edge coefficients of ``rows`` (indices into B*F) for blur radius ``r``.
@@ -262,7 +280,7 @@ class _Search:
         the corners after i; ``coef (9, R)`` stacks A, B, C.
         """
         x0, y0, bw, bh = self.boxes(r, rows)
-        every = rows.shape[0] == self.valid.shape[0]  # all rows valid: no gathers
+        every = rows.shape[0] == self.valid.shape[0]  # all rows, in order: no gathers
         xr = [(c if every else c.index_select(0, rows)) - x0 for c in self.x.unbind(0)]
         yr = [(c if every else c.index_select(0, rows)) - y0 for c in self.y.unbind(0)]
         coef = xr[0].new_empty(9, rows.shape[0])
@@ -462,7 +480,7 @@ class _Pending:
 def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, max_slots, max_candidates):
     """Return the kept (pixel id, rank, first-of-pixel flag, view, face) of every (pixel, k) slot."""
     s = _Search(screen, faces, height, width, near, max_slots)
-    rows_all = _nonzero(s.valid)
+    rows_all = s.rows()
     pool = _Pool(k, max_candidates, s.device)
     pixel_ok = None
     if opaque or r == 0:
