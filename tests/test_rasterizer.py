@@ -354,6 +354,24 @@ def test_dense_and_gathered_row_searches_agree(monkeypatch, opaque):
     assert not bad.any()
 
 
+@pytest.mark.parametrize("opaque", [True, False])
+def test_search_split_by_views_gives_the_same_fragments(monkeypatch, opaque):
+    """Large meshes are searched a few views at a time: the fragments are those of one search."""
+    import geostyle_lab.render.rasterizer as rast
+
+    v, f = _mesh(torch.float32)
+    views = Views.from_angles([20.0, 200.0, 95.0], [15.0, -25.0, 40.0], distance=3.2, fov=40.0)
+    screen = views.project(v, H, W)
+    frags = {}
+    for rows in (1, 10**9):  # one view per search, all views in one
+        monkeypatch.setattr(rast, "_SEARCH_ROWS", rows)
+        frags[rows] = rasterize(screen, f, H, W, blur_radius=1.5, faces_per_pixel=4, opaque=opaque)
+    a, b = frags[1], frags[10**9]
+    for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+    assert set(a.view.tolist()) == {0, 1, 2}
+
+
 def test_bad_faces_raise():
     screen = torch.zeros(1, 3, 3)
     with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64"):

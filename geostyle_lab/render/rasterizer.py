@@ -63,6 +63,10 @@ _DEPTH_BITS_MAX = 0x7FFFFFFF
 # search every row (invalid ones as empty windows) rather than gather the valid ones when at least
 # this fraction is valid: the same candidates either way, without the gathers
 _DENSE_ROWS = 0.75
+# views searched at once: as many as keep the views x faces rows under this (at least one view).
+# Each pixel's candidates come from its own view only, so splitting by view gives the same
+# fragments; smaller working sets stay in cache (80k faces x 4 views: 7-14 % faster in one view each)
+_SEARCH_ROWS = 96 * 1024
 
 
 @dataclass
@@ -666,19 +670,16 @@ def _rasterize(
     if blur_radius < 0:
         raise MeshError(f"blur_radius must be >= 0, got {blur_radius}")
     nb, k = screen.shape[0], int(faces_per_pixel)
-    pid, rank, first, b, f = _search(
-        screen.detach(),
-        faces,
-        height,
-        width,
-        float(blur_radius),
-        k,
-        bool(opaque),
-        float(depth_tolerance),
-        float(near),
-        int(max_slots),
-        int(max_candidates),
-    )
+    args = (float(blur_radius), k, bool(opaque), float(depth_tolerance), float(near), int(max_slots))
+    step = max(1, _SEARCH_ROWS // max(faces.shape[0], 1))  # views per search: working set in cache
+    parts = []
+    for v0 in range(0, nb, step):
+        found = _search(screen[v0 : v0 + step].detach(), faces, height, width, *args, int(max_candidates))
+        if v0:  # the part's pixel ids and views are local to it
+            found = (found[0] + v0 * height * width, *found[1:3], found[3] + v0, found[4])
+        parts.append(found)
+    # each pixel belongs to one view, so the parts, in view order, are already sorted by pixel
+    pid, rank, first, b, f = parts[0] if len(parts) == 1 else (torch.cat(t) for t in zip(*parts))
     pixels = pid[first]
     pixel = torch.cumsum(first.long(), 0) - 1
     rem = pid - b * (height * width)
