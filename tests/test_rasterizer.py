@@ -372,6 +372,20 @@ def test_search_split_by_views_gives_the_same_fragments(monkeypatch, opaque):
     assert set(a.view.tolist()) == {0, 1, 2}
 
 
+@pytest.mark.parametrize("n, pixels, depths", [(70_000, 1 << 16, 1 << 31), (20_000, 1 << 16, 7),
+                                                (30_000, 1 << 22, 1 << 31), (1, 4, 2), (2, 1, 1)])
+def test_depth_key_sort_is_the_stable_sort(n, pixels, depths):
+    """The CPU sort of the (pixel, depth) keys (packed with positions when they fit in 64 bits,
+    else sorted then ties reordered) is torch's stable sort, ties included."""
+    from geostyle_lab.render.rasterizer import _sort_keys
+
+    g = torch.Generator().manual_seed(n)
+    key = (torch.randint(0, pixels, (n,), generator=g) << 32) | torch.randint(0, depths, (n,), generator=g)
+    values, perm = _sort_keys(key)
+    expected = torch.sort(key, stable=True)
+    assert torch.equal(values, expected.values) and torch.equal(perm, expected.indices)
+
+
 def test_bad_faces_raise():
     screen = torch.zeros(1, 3, 3)
     with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64"):

@@ -394,12 +394,24 @@ def _depth_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
 
 
 def _sort_keys(key: torch.Tensor):
-    """``torch.sort(key, stable=True)``; on CPU through NumPy's vectorized sort when no two keys tie
-    (then any sort is the stable one), several times faster single-threaded."""
+    """``torch.sort(key, stable=True)`` of non-negative depth keys (:func:`_depth_key`); on CPU
+    through NumPy's vectorized sort, several times faster single-threaded: of the keys with their
+    positions packed in when they fit in 64 bits, else of the keys, then ties put back in order."""
     n = key.shape[0]
     if key.device.type != "cpu" or n < 2 or n > 1 << 31:
         return torch.sort(key, stable=True)
     kn = key.numpy()
+    pid_bits = int(kn.max() >> 32).bit_length()  # keys are pid << 32 | a 31-bit depth key
+    index_bits = (n - 1).bit_length()
+    if pid_bits + 31 + index_bits <= 64:  # (pid, depth, position) in one uint64: a plain value sort
+        shift = np.uint64(index_bits)
+        packed = ((kn >> 32).astype(np.uint64) << np.uint64(31 + index_bits)) | (
+            (kn & 0x7FFFFFFF).astype(np.uint64) << shift
+        )
+        packed |= np.arange(n, dtype=np.uint64)
+        packed.sort()  # ties broken by position: the stable order
+        perm = (packed & np.uint64((1 << index_bits) - 1)).astype(np.int64)
+        return torch.from_numpy(kn[perm]), torch.from_numpy(perm)
     perm = np.argsort(kn)
     sk = kn[perm]
     eq = sk[1:] == sk[:-1]
