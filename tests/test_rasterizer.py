@@ -386,6 +386,35 @@ def test_depth_key_sort_is_the_stable_sort(n, pixels, depths):
     assert torch.equal(values, expected.values) and torch.equal(perm, expected.indices)
 
 
+def test_window_group_merging(monkeypatch):
+    """Consecutive small window-size groups run as one window (masked where a window is smaller)
+    while that adds few slots; the fragments are the same as group by group, bit for bit."""
+    import geostyle_lab.render.rasterizer as rast
+
+    sizes = [1, 2, 3, 4]
+    counts = [0] * 16
+    counts[0 * 4 + 0] = 6000  # 1 x 1
+    counts[1 * 4 + 1] = 10  # 2 x 2
+    counts[1 * 4 + 2] = 10  # 2 x 3
+    counts[2 * 4 + 0] = 9000  # 3 x 1
+    counts[3 * 4 + 3] = 30  # 4 x 4
+    assert list(rast._merge_groups(counts, sizes)) == [
+        (6000, 1, 1, False, False),  # alone: with the next group it would take 18,000 more slots
+        (20, 2, 3, False, True),  # 2 x 2 and 2 x 3 in one 2 x 3 window, heights masked
+        (9000, 3, 1, False, False),  # a 4 x 4 window for these would cost 117,000 more slots
+        (30, 4, 4, True, True),
+    ]
+    v, f = _mesh(torch.float32)
+    screen = _views(torch.float32).project(v, 48, 48)
+    out = {}
+    for slots in (0, 10**9):  # group by group (12 groups here); everything in one window
+        monkeypatch.setattr(rast, "_MERGE_SLOTS", slots)
+        out[slots] = rasterize(screen, f, 48, 48, blur_radius=2.5, faces_per_pixel=6, opaque=False)
+    a, b = out[0], out[10**9]
+    for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_bad_faces_raise():
     screen = torch.zeros(1, 3, 3)
     with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64"):

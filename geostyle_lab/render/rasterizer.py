@@ -67,6 +67,8 @@ _DENSE_ROWS = 0.75
 # Each pixel's candidates come from its own view only, so splitting by view gives the same
 # fragments; smaller working sets stay in cache (80k faces x 4 views: 7-14 % faster in one view each)
 _SEARCH_ROWS = 96 * 1024
+# consecutive window-size groups are evaluated as one window while that adds fewer slots than this
+_MERGE_SLOTS = 16384
 
 
 @dataclass
@@ -212,6 +214,37 @@ def _window_offsets(sw: int, sh: int, width: int, dtype: torch.dtype, device: to
     return dx, dy, dx.to(dtype), dy.to(dtype), dy * width + dx
 
 
+def _merge_groups(counts: list[int], sizes: list[int]):
+    """Runs of consecutive window-size groups evaluated as one window, as long as that adds fewer
+    than ``_MERGE_SLOTS`` slots (a small group costs a few dozen kernels whatever its size).
+
+    ``counts[i * len(sizes) + j]``: the rows of the ``sizes[i] x sizes[j]`` group, in the order the
+    rows are sorted. Yields ``(rows, width, height, mask_w, mask_h)``; ``mask_*`` is False where
+    every window of the run fills it (one group of an exact ladder size, up to 3). Merging keeps
+    the candidates' order (it breaks depth ties): the rows stay in order, and each row's slots run
+    row-major through its box whatever the window's size.
+    """
+    n_l = len(sizes)
+    run = None  # rows, width, height, slots if unmerged, widths, heights
+    for g, n in enumerate(counts):
+        if n == 0:
+            continue
+        sw, sh = sizes[g // n_l], sizes[g % n_l]
+        if run is not None:
+            w, h = max(run[1], sw), max(run[2], sh)
+            if (run[0] + n) * w * h - (run[3] + n * sw * sh) < _MERGE_SLOTS:
+                run = (run[0] + n, w, h, run[3] + n * sw * sh, run[4] | {sw}, run[5] | {sh})
+                continue
+            yield _run_window(*run)
+        run = (n, sw, sh, n * sw * sh, {sw}, {sh})
+    if run is not None:
+        yield _run_window(*run)
+
+
+def _run_window(n, w, h, _slots, widths, heights):
+    return n, w, h, w > 3 or len(widths) > 1, h > 3 or len(heights) > 1
+
+
 class _Search:
     """The no-grad candidate search over one batch of projected triangles.
 
@@ -340,21 +373,21 @@ class _Search:
         coef, base = coef.index_select(1, order), base.index_select(0, order)
         rows, bw, bh = rows.index_select(0, order), bw.index_select(0, order), bh.index_select(0, order)
         start = 0
-        for g, n in enumerate(counts):  # few window sizes
-            if n == 0:
-                continue
-            sw, sh = self.sizes[g // n_l], self.sizes[g % n_l]
+        for n, sw, sh, mask_w, mask_h in _merge_groups(counts, self.sizes):
             step = max(1, self.max_slots // (sw * sh))
             for lo in range(start, start + n, step):
                 part = slice(lo, min(lo + step, start + n))
                 yield self._window(
-                    coef[:, part], base[part], bw[part], bh[part], sw, sh, r, pixel_ok, rows[part]
-                )
+                    coef[:, part], base[part], bw[part], bh[part], sw, sh, r, pixel_ok, rows[part], mask_w,
+                    mask_h,
+                )  # fmt: skip
             start += n
 
-    def _window(self, c, base, w, h, sw, sh, r, pixel_ok, rows):
-        """Candidates of the rows of one window-size group: coefficients ``c``, window corner
-        pixel ids ``base``, window sizes ``w, h``, all sliced to the group."""
+    def _window(self, c, base, w, h, sw, sh, r, pixel_ok, rows, mask_w, mask_h):
+        """Candidates of the rows of one run of window-size groups: coefficients ``c``, window
+        corner pixel ids ``base``, window sizes ``w, h``, all sliced to the run, evaluated in a
+        ``sw x sh`` window; ``mask_w`` / ``mask_h``: whether some window of the run is narrower /
+        lower than that."""
         dx, dy, fdx, fdy, offset = _window_offsets(sw, sh, self.w, c.dtype, self.device)
         # A, B, C and (r > 0) minus the distance thresholds, each (3, R, 1)
         a, b, cc, *neg_thr = c.view(-1, 3, c.shape[1], 1).unbind(0)
@@ -364,10 +397,9 @@ class _Search:
         keep = k[0] & k[1] & k[2]  # (R, S); far faster than k.all(0)
         # window slots beyond the (image-clipped) box: a face that leaves the frame can pass the
         # inside test there, and its pixel id would wrap to the next row or past the last pixel
-        # (the ladder's sizes up to 3 are exact: every window of such a group fills it)
-        if sw > 3:
+        if mask_w:
             keep &= dx < w[:, None]
-        if sh > 3:
+        if mask_h:
             keep &= dy < h[:, None]
         if sw * sh == 1:
             flat = r_i = _nonzero(keep.view(-1))
