@@ -415,6 +415,14 @@ def test_window_group_merging(monkeypatch):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
 
 
+def test_no_views_and_no_faces_give_empty_fragments():
+    v, f = _mesh(torch.float32)
+    full = _views(torch.float32).project(v, H, W)
+    for screen, faces in ((full[:0], f), (full, f[:0])):  # no views; no faces
+        frags = rasterize(screen, faces, H, W, blur_radius=1.0, faces_per_pixel=2)
+        assert frags.pixels.numel() == 0 and frags.face.numel() == 0 and frags.bary.shape == (0, 3)
+
+
 def test_bad_faces_raise():
     screen = torch.zeros(1, 3, 3)
     with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64"):

@@ -4,9 +4,10 @@ Two passes, SoftRas / PyTorch3D style, no custom kernels:
 
 1. **Search (no autograd).** A face's screen bounding box (grown by the blur radius ``r`` and
    clipped to the image) is enumerated as a small dense window of pixel centres. Faces are grouped
-   by window size (a ladder 1, 2, 3, 4, 6, 8, 12, ...) and evaluated in chunks of at most
-   ``max_slots`` (face, pixel) slots, so memory stays bounded and no pixels x faces matrix is
-   ever built. A pixel is a *candidate* of a face when its centre lies in the grown box and
+   by window size (a ladder 1, 2, 3, 4, 6, 8, 12, ...; consecutive small groups share one
+   window) and evaluated in chunks of at most ``max_slots`` (face, pixel) slots, so memory stays
+   bounded and no pixels x faces matrix is ever built; large meshes are searched a few views at a
+   time. A pixel is a *candidate* of a face when its centre lies in the grown box and
    within ``r`` of each edge line (the triangle offset outward by ``r``): this region holds every
    pixel within distance ``r`` of the face, plus a little near sharp corners, where the exact
    distance reported, and so the coverage, is small anyway. The candidates of each pixel are
@@ -43,10 +44,9 @@ See notebooks/00_quickstart.ipynb.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass
-from functools import cached_property
+from functools import cached_property, lru_cache
 
 import numpy as np
 import torch
@@ -205,7 +205,7 @@ def _window_ladder(limit: int) -> list[int]:
     return sorted(sizes)
 
 
-@functools.lru_cache(maxsize=256)
+@lru_cache(maxsize=256)
 def _window_offsets(sw: int, sh: int, width: int, dtype: torch.dtype, device: torch.device):
     """Slot offsets of a ``sw x sh`` window, row-major: ``dx, dy`` (int64 and ``dtype``) and the
     pixel-id offsets ``dy * width + dx`` (cached: the same few windows come back every render)."""
@@ -595,8 +595,8 @@ def _reaches(s: _Search, rows: torch.Tensor, boxes, pixel_ok: torch.Tensor) -> t
     stride = s.w + 1
     table = torch.zeros(s.nb, s.h + 1, stride, dtype=torch.int32, device=s.device)
     table[:, 1:, 1:] = pixel_ok.view(s.nb, s.h, s.w).int().cumsum(1).cumsum(2)
-    corner = torch.empty(4, rows.shape[0], dtype=torch.long, device=s.device)  # table ids of the
-    # box corners (y0, x0), (y0, x1), (y1, x0), (y1, x1); an empty box (w or h 0) counts 0
+    # table ids of the box corners (y0, x0), (y0, x1), (y1, x0), (y1, x1); an empty box counts 0
+    corner = torch.empty(4, rows.shape[0], dtype=torch.long, device=s.device)
     torch.add(_floordiv(rows, s.nf) * ((s.h + 1) * stride), y0.long() * stride, out=corner[0]).add_(x0.long())
     torch.add(corner[0], bw.long(), out=corner[1])
     torch.add(corner[0:2], (bh.long() * stride)[None], out=corner[2:4])
@@ -717,7 +717,7 @@ def _rasterize(
     args = (float(blur_radius), k, bool(opaque), float(depth_tolerance), float(near), int(max_slots))
     step = max(1, _SEARCH_ROWS // max(faces.shape[0], 1))  # views per search: working set in cache
     parts = []
-    for v0 in range(0, nb, step):
+    for v0 in range(0, max(nb, 1), step):  # (one search even for no views)
         found = _search(screen[v0 : v0 + step].detach(), faces, height, width, *args, int(max_candidates))
         if v0:  # the part's pixel ids and views are local to it
             found = (found[0] + v0 * height * width, *found[1:3], found[3] + v0, found[4])
