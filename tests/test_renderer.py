@@ -202,6 +202,15 @@ def test_hard_render_and_supersampling():
         assert torch.allclose(ss[k], torch.nn.functional.avg_pool2d(big[k], 2), atol=1e-6)
 
 
+@pytest.mark.parametrize("supersample", [1, 2])
+def test_no_views_give_empty_images(supersample):
+    v, f = _sphere(1, torch.float32)
+    out = Renderer(16, supersample=supersample)(v, f, sample_views(0))
+    assert {k: tuple(t.shape) for k, t in out.items()} == {
+        "rgb": (0, 3, 16, 16), "alpha": (0, 1, 16, 16), "normals": (0, 3, 16, 16), "depth": (0, 1, 16, 16)
+    }
+
+
 def test_batched_vertices_and_colours():
     v, f = _sphere(1, torch.float32)
     views = sample_views(2, generator=torch.Generator().manual_seed(3))

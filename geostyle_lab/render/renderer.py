@@ -284,5 +284,5 @@ class Renderer:
 def _scatter(frags: Fragments, values: torch.Tensor, base: torch.Tensor) -> torch.Tensor:
     """Packed ``(P, C)`` values over per-view ``base (B, H*W, C)`` -> ``(B, H, W, C)``."""
     nb, h, w = frags.batch_size, frags.height, frags.width
-    flat = base.reshape(nb * h * w, -1).index_copy(0, frags.pixels, values)
-    return flat.view(nb, h, w, -1)
+    flat = base.reshape(nb * h * w, base.shape[-1]).index_copy(0, frags.pixels, values)
+    return flat.view(nb, h, w, base.shape[-1])
