@@ -369,7 +369,7 @@ class _Search:
         bucket = torch.where((bw > 0) & (bh > 0), bucket, n_l * n_l)  # empty windows: a bucket of their own
         # group the rows by window size once: each group is a slice of the sorted order
         counts = torch.bincount(bucket, minlength=n_l * n_l + 1)[: n_l * n_l].tolist()
-        order = _argsort_small(bucket)
+        order = _argsort_small(bucket)[: sum(counts)]  # the empty windows (sorted last) need nothing
         coef, base = coef.index_select(1, order), base.index_select(0, order)
         rows, bw, bh = rows.index_select(0, order), bw.index_select(0, order), bh.index_select(0, order)
         start = 0
