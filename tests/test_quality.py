@@ -4,9 +4,10 @@ Runs the demo preset end to end on the sample table toward references rendered f
 table, single-threaded so the run is reproducible. Measured on the 2-core CPU machine: IoU
 0.112 -> 0.213, chamfer 0.053 of the extent, no inverted face (see BENCHMARKS.md).
 
-This checks one trajectory, the default seed's, and that trajectory is fragile: other seeds give
-IoU gains of -0.01 to +0.19, and a change to the renderer's float rounding (same math) moved
-this one to +0.02 with 197 inverted faces (BENCHMARKS.md, Demo). A failure here after a numeric
+This checks one trajectory, the default seed's, and that trajectory is fragile and the best case:
+seeds 1-6 give IoU gains of -0.01 to +0.045 with 3 to 152 inverted faces, and a change to the
+renderer's float rounding (same math) moved this one to +0.02 with 197 inverted faces
+(BENCHMARKS.md, Demo). A failure here after a numeric
 change in the render path means the run moved, not necessarily that the change is wrong.
 """
 
