@@ -256,6 +256,31 @@ def test_bad_inputs_raise():
         Renderer(16, mode="fuzzy")
 
 
+@pytest.mark.parametrize("mode", ["opaque", "softras"])
+def test_device_generic_code_matches_the_cpu_fast_paths(monkeypatch, mode):
+    """The torch code CUDA runs (nonzero, stable torch.sort, segment_reduce) instead of the CPU fast
+    paths (NumPy, index_add, scatter_reduce), run here on CPU: the same fragments bit for bit, the
+    same images and vertex gradients to float rounding (sums may accumulate in another order)."""
+    import geostyle_lab.render.rasterizer as rast
+
+    v, f = _sphere(3, torch.float32)
+    views = sample_views(4, generator=torch.Generator().manual_seed(4))
+    renderer = Renderer(64, mode=mode, sigma=0.5)
+    results = []
+    for fast in (True, False):
+        monkeypatch.setattr(rast, "_CPU_FAST_PATHS", fast)
+        vv = v.clone().requires_grad_(True)
+        out = renderer(vv, f, views)
+        (out["rgb"].sum() + out["alpha"].sum() + out["depth"].sum() + out["normals"].sum()).backward()
+        results.append((renderer.rasterize(v, f, views), out, vv.grad))
+    (fa, oa, ga), (fb, ob, gb) = results
+    for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
+        assert torch.equal(getattr(fa, name), getattr(fb, name)), name
+    for k in oa:
+        assert torch.allclose(oa[k], ob[k], atol=1e-6), k
+    assert torch.allclose(ga, gb, rtol=1e-4, atol=1e-6 * ga.abs().max())
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cpu_and_cuda_agree():
     v, f = _sphere(3, torch.float32)

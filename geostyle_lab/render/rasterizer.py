@@ -69,6 +69,14 @@ _DENSE_ROWS = 0.75
 _SEARCH_ROWS = 96 * 1024
 # consecutive window-size groups are evaluated as one window while that adds fewer slots than this
 _MERGE_SLOTS = 16384
+# CPU fast paths (NumPy, index_add, scatter_reduce) in place of the device-generic torch code that
+# CUDA runs; off (tests), the generic code runs on CPU too
+_CPU_FAST_PATHS = True
+
+
+def _fast_cpu(t: torch.Tensor) -> bool:
+    """Whether ``t`` takes the CPU fast paths (see ``_CPU_FAST_PATHS``)."""
+    return _CPU_FAST_PATHS and t.device.type == "cpu"
 
 
 @dataclass
@@ -162,7 +170,7 @@ def _nonzero(mask: torch.Tensor) -> torch.Tensor:
 
     On CPU through NumPy, several times faster than ``torch.nonzero`` single-threaded; same result.
     """
-    if mask.device.type == "cpu":
+    if _fast_cpu(mask):
         return torch.from_numpy(np.flatnonzero(mask.contiguous().numpy()))
     return mask.nonzero().squeeze(1)
 
@@ -170,7 +178,7 @@ def _nonzero(mask: torch.Tensor) -> torch.Tensor:
 def _nonzero_divmod(mask: torch.Tensor, d: int):
     """``(flat, flat // d, flat % d)`` for the indices ``flat`` of the True entries of a 1-D bool
     ``mask`` (one NumPy pass on CPU)."""
-    if mask.device.type == "cpu":
+    if _fast_cpu(mask):
         flat = np.flatnonzero(mask.contiguous().numpy())
         q, m = np.divmod(flat, d)
         return torch.from_numpy(flat), torch.from_numpy(q), torch.from_numpy(m)
@@ -183,14 +191,14 @@ def _floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
     """``a // d`` for non-negative int64 ``a`` and a positive int ``d`` (NumPy's fast path on CPU)."""
     if d == 1:
         return a
-    if a.device.type == "cpu":
+    if _fast_cpu(a):
         return torch.from_numpy(a.numpy() // d)
     return torch.div(a, d, rounding_mode="floor")
 
 
 def _argsort_small(keys: torch.Tensor) -> torch.Tensor:
     """Stable argsort of small non-negative int64 ``keys`` (NumPy's radix sort on CPU)."""
-    if keys.device.type == "cpu" and (keys.numel() == 0 or int(keys.max()) < 1 << 15):
+    if _fast_cpu(keys) and (keys.numel() == 0 or int(keys.max()) < 1 << 15):
         return torch.from_numpy(np.argsort(keys.numpy().astype(np.int16), kind="stable").astype(np.int64))
     return torch.sort(keys, stable=True).indices
 
@@ -430,7 +438,7 @@ def _sort_keys(key: torch.Tensor):
     through NumPy's vectorized sort, several times faster single-threaded: of the keys with their
     positions packed in when they fit in 64 bits, else of the keys, then ties put back in order."""
     n = key.shape[0]
-    if key.device.type != "cpu" or n < 2 or n > 1 << 31:
+    if not _fast_cpu(key) or n < 2 or n > 1 << 31:
         return torch.sort(key, stable=True)
     kn = key.numpy()
     pid_bits = int(kn.max() >> 32).bit_length()  # keys are pid << 32 | a 31-bit depth key

@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.render.rasterizer import Fragments
+from geostyle_lab.render.rasterizer import Fragments, _fast_cpu
 
 __all__ = [
     "ClayMaterial",
@@ -69,7 +69,7 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-
     fn = face_normals(vertices, faces)  # (..., F, 3)
     corners = faces.T.reshape(-1)  # (3F,) corner-major: corner c of face f at c * F + f
     per_corner = fn.repeat(*([1] * (fn.dim() - 2)), 3, 1)  # (..., 3F, 3) in corner-major order
-    if vertices.device.type == "cpu":
+    if _fast_cpu(vertices):
         acc = fn.new_zeros(*fn.shape[:-2], vertices.shape[-2], 3).index_add(-2, corners, per_corner)
     else:
         order = torch.argsort(corners, stable=True)
@@ -105,7 +105,7 @@ def segment_sum(
     """
     if lengths.numel() == 0:
         return values.new_zeros((0, *values.shape[1:]))
-    if index is not None and values.device.type == "cpu":
+    if index is not None and _fast_cpu(values):
         return values.new_zeros((lengths.shape[0], *values.shape[1:])).index_add(0, index, values)
     return torch.segment_reduce(values, "sum", lengths=lengths, axis=0)
 
@@ -166,7 +166,7 @@ def blend_weights(
         return torch.zeros_like(depth).index_fill(0, first, 1.0)
     if lengths.numel() == 0:
         return torch.zeros_like(depth)
-    if depth.device.type == "cpu":  # a max-scatter: faster there, and exact in any order
+    if _fast_cpu(depth):  # a max-scatter: faster there, and exact in any order
         z_min = depth.new_full(lengths.shape, torch.inf).scatter_reduce_(0, pixel, depth.detach(), "amin")
     else:
         z_min = torch.segment_reduce(depth.detach(), "min", lengths=lengths, axis=0)
