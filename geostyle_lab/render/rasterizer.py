@@ -233,24 +233,29 @@ def _merge_groups(counts: list[int], sizes: list[int]):
     row-major through its box whatever the window's size.
     """
     n_l = len(sizes)
-    run = None  # rows, width, height, slots if unmerged, widths, heights
+    run = []  # the (rows, width, height) groups of the current run
     for g, n in enumerate(counts):
         if n == 0:
             continue
-        sw, sh = sizes[g // n_l], sizes[g % n_l]
-        if run is not None:
-            w, h = max(run[1], sw), max(run[2], sh)
-            if (run[0] + n) * w * h - (run[3] + n * sw * sh) < _MERGE_SLOTS:
-                run = (run[0] + n, w, h, run[3] + n * sw * sh, run[4] | {sw}, run[5] | {sh})
-                continue
-            yield _run_window(*run)
-        run = (n, sw, sh, n * sw * sh, {sw}, {sh})
-    if run is not None:
-        yield _run_window(*run)
+        group = (n, sizes[g // n_l], sizes[g % n_l])
+        if run and _slots(run + [group]) - sum(_slots([grp]) for grp in run + [group]) >= _MERGE_SLOTS:
+            yield _run_window(run)
+            run = []
+        run.append(group)
+    if run:
+        yield _run_window(run)
 
 
-def _run_window(n, w, h, _slots, widths, heights):
-    return n, w, h, w > 3 or len(widths) > 1, h > 3 or len(heights) > 1
+def _slots(groups) -> int:
+    """Slots of ``(rows, width, height)`` groups evaluated in one window (the largest of each)."""
+    return sum(n for n, _, _ in groups) * max(w for _, w, _ in groups) * max(h for _, _, h in groups)
+
+
+def _run_window(groups):
+    widths, heights = {w for _, w, _ in groups}, {h for _, _, h in groups}
+    width, height = max(widths), max(heights)
+    rows = sum(n for n, _, _ in groups)
+    return rows, width, height, width > 3 or len(widths) > 1, height > 3 or len(heights) > 1
 
 
 class _Search:
