@@ -233,29 +233,46 @@ def _merge_groups(counts: list[int], sizes: list[int]):
     row-major through its box whatever the window's size.
     """
     n_l = len(sizes)
-    run = []  # the (rows, width, height) groups of the current run
+    run = None
     for g, n in enumerate(counts):
         if n == 0:
             continue
-        group = (n, sizes[g // n_l], sizes[g % n_l])
-        if run and _slots(run + [group]) - sum(_slots([grp]) for grp in run + [group]) >= _MERGE_SLOTS:
-            yield _run_window(run)
-            run = []
-        run.append(group)
-    if run:
-        yield _run_window(run)
+        sw, sh = sizes[g // n_l], sizes[g % n_l]
+        if run is not None and run.extra_slots(n, sw, sh) < _MERGE_SLOTS:
+            run.add(n, sw, sh)
+            continue
+        if run is not None:
+            yield run.window()
+        run = _Run(n, sw, sh)
+    if run is not None:
+        yield run.window()
 
 
-def _slots(groups) -> int:
-    """Slots of ``(rows, width, height)`` groups evaluated in one window (the largest of each)."""
-    return sum(n for n, _, _ in groups) * max(w for _, w, _ in groups) * max(h for _, _, h in groups)
+class _Run:
+    """Consecutive window-size groups evaluated in one window (the largest width and height)."""
 
+    def __init__(self, rows: int, width: int, height: int):
+        self.rows, self.width, self.height = rows, width, height
+        self.separate = rows * width * height  # slots if each group had its own window
+        self.widths, self.heights = {width}, {height}
 
-def _run_window(groups):
-    widths, heights = {w for _, w, _ in groups}, {h for _, _, h in groups}
-    width, height = max(widths), max(heights)
-    rows = sum(n for n, _, _ in groups)
-    return rows, width, height, width > 3 or len(widths) > 1, height > 3 or len(heights) > 1
+    def extra_slots(self, rows: int, width: int, height: int) -> int:
+        """Slots that adding a group would cost beyond evaluating every group in its own window."""
+        merged = (self.rows + rows) * max(self.width, width) * max(self.height, height)
+        return merged - (self.separate + rows * width * height)
+
+    def add(self, rows: int, width: int, height: int) -> None:
+        self.rows += rows
+        self.separate += rows * width * height
+        self.width, self.height = max(self.width, width), max(self.height, height)
+        self.widths.add(width)
+        self.heights.add(height)
+
+    def window(self):
+        """``(rows, width, height, mask_w, mask_h)`` (see :func:`_merge_groups`)."""
+        mask_w = self.width > 3 or len(self.widths) > 1
+        mask_h = self.height > 3 or len(self.heights) > 1
+        return self.rows, self.width, self.height, mask_w, mask_h
 
 
 class _Search:
