@@ -7,13 +7,17 @@ STAMP   := $(VENV)/.installed
 # A CPU build of torch; on a CUDA machine run: make setup TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu124"
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup demo test test-unit notebooks lint bench clean
+.PHONY: setup demo test test-unit test-latest lock notebooks lint bench bench-quality clean
 
-$(STAMP): pyproject.toml
+# Everything but torch comes from the lock (requirements-lock.txt, made by `make lock`), so a fresh
+# machine gets the versions the suite was last run with; the package itself goes in without deps.
+LOCK    := requirements-lock.txt
+
+$(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
-	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q $(TORCH_SPEC)
-	$(BIN)/python -m pip install -q -e '.[all]'
+	$(BIN)/python -m pip install -q -r $(LOCK)
+	$(BIN)/python -m pip install -q --no-deps -e .
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -37,6 +41,25 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+
+# regenerate the lock from pyproject.toml's ranges and requirements-pins.in (uv, for this
+# Python and platform; torch is left out, the Makefile installs it first from TORCH_SPEC)
+lock:
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/python -m pip install -q uv
+	$(BIN)/uv pip compile pyproject.toml requirements-pins.in --all-extras \
+	    --python-version 3.11 --python-platform x86_64-manylinux_2_28 --find-links /opt/wheels \
+	    --no-emit-package torch --no-emit-find-links --custom-compile-command "make lock" -o $(LOCK)
+
+# the suite against the newest releases, no lock: finds drift before users do (not part of CI)
+LATEST  := .venv-latest
+test-latest:
+	rm -rf $(LATEST) && $(PY) -m venv $(LATEST)
+	$(LATEST)/bin/python -m pip install -q $(TORCH_SPEC)
+	$(LATEST)/bin/python -m pip install -q --upgrade -e '.[all]'
+	$(LATEST)/bin/python -m pip freeze > $(LATEST)/versions.txt
+	-$(LATEST)/bin/python -m pytest tests -p no:cacheprovider
+	-$(LATEST)/bin/python -m pytest --nbval-lax notebooks -p no:cacheprovider
 
 clean:
 	rm -rf $(VENV) .pytest_cache

@@ -26,7 +26,10 @@ Proportions are parameters of the builders (:func:`make_table`, :func:`make_quad
 :func:`make_humanoid`); the named variants in :func:`list_samples` are presets of them, and
 ``load_sample(name, **params)`` overrides a preset. Builds are cached in memory
 (``functools.lru_cache`` keyed on the name and the parameters); ``load_sample`` returns fresh
-copies, so callers may modify what they get. Write a sample to disk with
+copies, so callers may modify what they get. The named variants with their preset parameters are
+read from files shipped in the package (``geostyle_lab/data/samples/<name>.npz``, written by
+``tools/make_samples.py``), so they are the same whatever manifold3d release is installed; other
+parameters run the generator. Write a sample to disk with
 ``geostyle_lab.mesh.save_mesh``.
 
 See notebooks/00_quickstart.ipynb and notebooks/04_parts_and_cages.ipynb.
@@ -36,9 +39,11 @@ from __future__ import annotations
 
 import functools
 import inspect
+import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -56,6 +61,7 @@ __all__ = [
     "make_quadruped",
     "make_table",
     "sample_parameters",
+    "sample_path",
 ]
 
 #: Number of triangles the edge length is chosen for (the union removes some; results stay in 2k-20k).
@@ -551,10 +557,62 @@ def _lookup(name: str):
     return _VARIANTS[name]
 
 
+#: Folder of the shipped sample files (``<name>.npz``), written by ``tools/make_samples.py``.
+SAMPLES_DIR = Path(__file__).parent / "data" / "samples"
+
+
+def sample_path(name: str) -> Path:
+    """The shipped file of the named sample (its preset parameters), ``<SAMPLES_DIR>/<name>.npz``."""
+    _lookup(name)
+    return SAMPLES_DIR / f"{name}.npz"
+
+
+def save_shape_file(path: str | Path, shape: _Shape, params: dict) -> Path:
+    """Write a built shape as the shipped ``.npz`` format (vertices float64, faces int32, labels int16)."""
+    path = Path(path)
+    np.savez_compressed(
+        path,
+        vertices=np.asarray(shape.vertices, np.float64),
+        faces=np.asarray(shape.faces, np.int32),
+        face_labels=np.asarray(shape.face_labels, np.int16),
+        part_names=np.array(shape.part_names, dtype=str),
+        symmetry_normals=np.asarray(shape.symmetry_normals, np.float64).reshape(-1, 3),
+        params=np.array(json.dumps(params, sort_keys=True)),
+    )
+    return path
+
+
+def _read_shape_file(path: Path) -> _Shape:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return _Shape(
+                vertices=np.array(data["vertices"], np.float64),
+                faces=np.array(data["faces"], np.int64),
+                face_labels=np.array(data["face_labels"], np.int64),
+                part_names=tuple(str(n) for n in data["part_names"]),
+                symmetry_normals=tuple(tuple(float(x) for x in n) for n in data["symmetry_normals"]),
+            )
+    except (OSError, KeyError, ValueError) as exc:
+        raise ConfigError(f"{path}: not a readable sample file ({exc})") from None
+
+
+def build_shape(name: str, **params: float) -> _Shape:
+    """Build a sample with the procedural generator (needs manifold3d), in world units."""
+    builder, _ = _lookup(name)
+    return builder(**params)
+
+
 @functools.lru_cache(maxsize=32)
 def _build(name: str, params: tuple[tuple[str, float], ...]) -> _Shape:
-    builder, _ = _VARIANTS[name]
-    return builder(**dict(params))
+    """The shipped file when ``params`` are the preset's, else a fresh procedural build.
+
+    The named samples ship as files so that they do not change with manifold3d's release
+    (a new release re-triangulates the booleans); other parameters need the generator.
+    """
+    path = SAMPLES_DIR / f"{name}.npz"
+    if path.is_file() and dict(params) == {k: float(v) for k, v in sample_parameters(name).items()}:
+        return _read_shape_file(path)
+    return build_shape(name, **dict(params))
 
 
 def load_sample(name: str, **params: float) -> Sample:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.metadata
 import math
 
 import manifold3d
@@ -218,3 +219,52 @@ def test_revolution_primitive_is_a_closed_uniform_sphere():
     tm = trimesh.Trimesh(cap.vertices, cap.faces, process=False)
     assert tm.is_watertight and tm.euler_number == 2
     assert tm.volume == pytest.approx(math.pi * 0.25 * 3.0 + 4.0 / 3.0 * math.pi * 0.125, rel=0.02)
+
+
+def _pinned_manifold3d() -> str:
+    pins = (samples.Path(__file__).parents[1] / "requirements-pins.in").read_text()
+    return next(line.split("==")[1].strip() for line in pins.splitlines() if line.startswith("manifold3d=="))
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_shipped_sample_file_loads_with_its_labels(name):
+    path = samples.sample_path(name)
+    assert path.is_file() and path.stat().st_size < 200_000
+    with np.load(path, allow_pickle=False) as data:
+        assert data["faces"].max() < len(data["vertices"])
+        assert len(data["face_labels"]) == len(data["faces"])
+        part_names = list(data["part_names"])
+    s = load_sample(name)
+    assert s.part_names == part_names
+    assert s.face_labels.shape == (s.mesh.num_faces,)
+    assert set(np.unique(s.face_labels)) == set(range(len(part_names)))
+
+
+def test_named_samples_do_not_run_the_generator(monkeypatch):
+    """A named sample is the shipped file: the (manifold3d-dependent) builders are never called."""
+    samples._build.cache_clear()
+
+    def refuse(name, **params):
+        raise AssertionError("the generator ran for a shipped sample")
+
+    monkeypatch.setattr(samples, "build_shape", refuse)
+    try:
+        assert load_sample("table").mesh.num_faces > 1000
+        with pytest.raises(AssertionError, match="generator ran"):
+            load_sample("table", leg_length=1.7)  # other parameters do build
+    finally:
+        samples._build.cache_clear()
+
+
+@pytest.mark.skipif(
+    importlib.metadata.version("manifold3d") != _pinned_manifold3d(),
+    reason="the shipped samples are reproducible only with the pinned manifold3d release",
+)
+@pytest.mark.parametrize("name", ["table", "quadruped"])
+def test_regenerating_a_sample_gives_the_shipped_file(name, tmp_path):
+    params = sample_parameters(name)
+    rebuilt = samples.save_shape_file(tmp_path / f"{name}.npz", samples.build_shape(name, **params), params)
+    with np.load(rebuilt) as new, np.load(samples.sample_path(name)) as old:
+        assert set(new.files) == set(old.files)
+        for key in old.files:
+            np.testing.assert_array_equal(new[key], old[key], err_msg=key)
