@@ -33,6 +33,7 @@ See notebooks/04_parts_and_cages.ipynb.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -49,7 +50,9 @@ __all__ = [
     "OrientedBox",
     "build_aux_mesh",
     "cage_loss",
+    "attachment_loss",
     "cage_weight_schedule",
+    "part_junctions",
     "corner_bits",
     "farthest_point_sampling",
     "fit_obb",
@@ -526,15 +529,23 @@ class CageTransform(nn.Module):
     """
 
     def __init__(self, num_parts: int, per_axis_scale: bool = False, rotation: str = "6d", *,
-                 device=None, dtype=None):
+                 bounds: tuple[float, float, float] | None = None, device=None, dtype=None):
         super().__init__()
         if num_parts < 1:
             raise ConfigError(f"num_parts must be >= 1, got {num_parts}")
         if rotation not in ("6d", "axis_angle"):
             raise ConfigError(f"rotation must be '6d' or 'axis_angle', got {rotation!r}")
+        if bounds is not None:
+            if len(bounds) != 3 or not all(float(b) > 0 for b in bounds):
+                raise ConfigError(f"bounds must be three positive numbers (max scale factor, max angle in "
+                                  f"degrees, max translation), got {bounds!r}")
+            if float(bounds[0]) <= 1.0:
+                raise ConfigError(f"the max scale factor of the bounds must be > 1, got {bounds[0]}")
+            rotation = "axis_angle"  # the bounded rotation is an axis-angle vector with bounded entries
         self.num_parts = int(num_parts)
         self.per_axis_scale = bool(per_axis_scale)
         self.rotation_kind = rotation
+        self.bounds = None if bounds is None else tuple(float(b) for b in bounds)
         kw = {"device": device, "dtype": dtype}
         self.scale = nn.Parameter(torch.ones(num_parts, 3 if per_axis_scale else 1, **kw))
         self.rotation = nn.Parameter(torch.zeros(num_parts, 6 if rotation == "6d" else 3, **kw))
@@ -544,22 +555,39 @@ class CageTransform(nn.Module):
     @torch.no_grad()
     def reset_parameters(self) -> None:
         """Back to the identity (the official loop starts each iteration from fresh parameters)."""
-        self.scale.fill_(1.0)
+        self.scale.fill_(0.0 if self.bounds else 1.0)
         self.rotation.zero_()
         if self.rotation_kind == "6d":
             self.rotation[:, 0] = 1.0
             self.rotation[:, 4] = 1.0
         self.translation.zero_()
 
+    # With ``bounds = (s_max, a_max, t_max)`` the parameters are unconstrained and map to
+    # s = s_max^tanh(u) in [1/s_max, s_max], axis-angle entries a_max tanh(u) (degrees), and
+    # translation entries t_max tanh(u); all are the identity at u = 0 with unit slope there
+    # (up to the bound's scale), so small steps act as in the direct parametrization.
+    def _scale_values(self) -> torch.Tensor:
+        if self.bounds is None:
+            return self.scale
+        return torch.exp(math.log(self.bounds[0]) * torch.tanh(self.scale))
+
+    def translations(self) -> torch.Tensor:
+        """(L, 3) translations T_l."""
+        if self.bounds is None:
+            return self.translation
+        return self.bounds[2] * torch.tanh(self.translation)
+
     def rotations(self) -> torch.Tensor:
         """(L, 3, 3) rotation matrices R_l (acting on column vectors)."""
         if self.rotation_kind == "6d":
             return rotation_6d_to_matrix(self.rotation)
-        return axis_angle_to_matrix(self.rotation)
+        if self.bounds is None:
+            return axis_angle_to_matrix(self.rotation)
+        return axis_angle_to_matrix(math.radians(self.bounds[1]) * torch.tanh(self.rotation))
 
     def scales(self) -> torch.Tensor:
         """(L, 3) scale along each box axis (equal entries for the uniform scale)."""
-        return self.scale.expand(self.num_parts, 3)
+        return self._scale_values().expand(self.num_parts, 3)
 
     def _check(self, boxes: OrientedBox) -> None:
         if boxes.center.ndim != 2 or boxes.center.shape[0] != self.num_parts:
@@ -571,7 +599,7 @@ class CageTransform(nn.Module):
         self._check(boxes)
         rot = self.rotations().to(boxes.axes)
         if not self.per_axis_scale:
-            return rot * self.scale.to(boxes.axes)[:, :, None]
+            return rot * self._scale_values().to(boxes.axes)[:, :, None]
         frame = boxes.axes.transpose(-1, -2)  # columns = box axes
         stretch = frame @ (self.scales().to(boxes.axes)[:, :, None] * boxes.axes)  # B diag(s) B^T
         return rot @ stretch
@@ -581,7 +609,7 @@ class CageTransform(nn.Module):
         differentiable in the parameters. Negative scales give negative extents (still valid)."""
         self._check(boxes)
         rot = self.rotations().to(boxes.axes)
-        return OrientedBox(boxes.center + self.translation.to(boxes.center),
+        return OrientedBox(boxes.center + self.translations().to(boxes.center),
                            boxes.axes @ rot.transpose(-1, -2),
                            boxes.extents * self.scales().to(boxes.extents))
 
@@ -594,7 +622,7 @@ class CageTransform(nn.Module):
         maps = self.linear_maps(boxes)
         center = boxes.center[labels]
         moved = (maps[labels] @ (points - center)[..., None])[..., 0]
-        return moved + center + self.translation.to(points)[labels]
+        return moved + center + self.translations().to(points)[labels]
 
     def forward(self, points: torch.Tensor, labels: torch.Tensor, boxes: OrientedBox) -> torch.Tensor:
         return self.transform_points(points, labels, boxes)
@@ -625,7 +653,8 @@ class Cages(nn.Module):
 
     def __init__(self, boxes: OrientedBox, source_vertices: torch.Tensor, vertex_labels,
                  transform: CageTransform | None = None, *, per_axis_scale: bool = False,
-                 rotation: str = "6d", min_extent: float = 0.01):
+                 rotation: str = "6d", min_extent: float = 0.01,
+                 bounds: tuple[float, float, float] | None = None):
         super().__init__()
         verts = _as_points(source_vertices).detach()
         self.min_extent = float(min_extent)
@@ -652,7 +681,7 @@ class Cages(nn.Module):
                                       torch.zeros_like(counts))
         self.register_buffer("vertex_weights", weight_per_part[labels])
         if transform is None:
-            transform = CageTransform(num_parts, per_axis_scale, rotation, device=verts.device,
+            transform = CageTransform(num_parts, per_axis_scale, rotation, bounds=bounds, device=verts.device,
                                       dtype=verts.dtype)
         elif transform.num_parts != num_parts:
             raise PartsError(f"transform has {transform.num_parts} parts, boxes {num_parts}")
@@ -660,15 +689,16 @@ class Cages(nn.Module):
 
     @classmethod
     def fit(cls, vertices, vertex_labels, num_parts: int | None = None, *, min_extent: float = 0.01,
-            per_axis_scale: bool = False, rotation: str = "6d", device=None, dtype=None) -> Cages:
+            per_axis_scale: bool = False, rotation: str = "6d", bounds: tuple[float, float, float] | None = None,
+            device=None, dtype=None) -> Cages:
         """Fit one box per part (:func:`fit_part_boxes`) and build the cages of ``vertices: (V, 3)``
         with identity transforms. Tensors follow ``vertices`` unless ``device`` / ``dtype`` are given
-        (numpy in: float64)."""
+        (numpy in: float64). ``bounds``: see :class:`CageTransform`."""
         verts = _as_points(vertices).detach()
         verts = verts.to(device=device or verts.device, dtype=dtype or verts.dtype)
         boxes = fit_part_boxes(verts, vertex_labels, num_parts, min_extent=min_extent)
         return cls(boxes, verts, vertex_labels, per_axis_scale=per_axis_scale, rotation=rotation,
-                   min_extent=min_extent)
+                   min_extent=min_extent, bounds=bounds)
 
     def refit(self, vertices, vertex_labels=None) -> Cages:
         """New cages fitted to ``vertices: (V, 3)`` (e.g. the current deformed mesh) with fresh,
@@ -677,7 +707,8 @@ class Cages(nn.Module):
         labels = self.labels if vertex_labels is None else vertex_labels
         verts = _as_points(vertices).detach().to(self.center)
         return Cages.fit(verts, labels, self.num_parts, min_extent=self.min_extent,
-                         per_axis_scale=self.transform.per_axis_scale, rotation=self.transform.rotation_kind)
+                         per_axis_scale=self.transform.per_axis_scale, rotation=self.transform.rotation_kind,
+                         bounds=self.transform.bounds)
 
     @property
     def num_parts(self) -> int:
@@ -769,6 +800,43 @@ def cage_loss(vertices: torch.Tensor, parts, cages: Cages, *, detach_cage: bool 
     local = cages.target_local(vertices, detach_cage)
     per_vertex = _trilinear_sq_distance(local, cages.source_local.to(local))  # ||W^tgt - W^aux||^2
     return (per_vertex * cages.vertex_weights.to(local)).sum()
+
+
+def part_junctions(vertices, faces, vertex_labels) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Where adjacent parts meet: the midpoints of the mesh edges whose two vertices have different
+    part labels.
+
+    ``vertices: (V, 3)``, ``faces: (F, 3)``, ``vertex_labels: (V,)``. Returns ``points: (J, 3)`` (same
+    dtype and device as ``vertices`` when a tensor, else float64), and the two parts ``a, b: (J,)``
+    long of each junction edge (``a < b``), each undirected edge once. Empty when the parts never
+    touch (e.g. one part per connected component).
+    """
+    verts = _as_points(vertices).detach()
+    f = torch.as_tensor(np.asarray(faces if not torch.is_tensor(faces) else faces.cpu()), dtype=torch.long)
+    labels = _as_labels(vertex_labels, verts.shape[0], torch.device("cpu"))
+    edges = torch.cat([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]).sort(dim=1).values.unique(dim=0)
+    la, lb = labels[edges[:, 0]], labels[edges[:, 1]]
+    cut = (la != lb) & (la >= 0) & (lb >= 0)
+    edges, la, lb = edges[cut].to(verts.device), la[cut].to(verts.device), lb[cut].to(verts.device)
+    points = 0.5 * (verts[edges[:, 0]] + verts[edges[:, 1]])
+    return points, torch.minimum(la, lb), torch.maximum(la, lb)
+
+
+def attachment_loss(cages: Cages, points: torch.Tensor, part_a: torch.Tensor, part_b: torch.Tensor) -> torch.Tensor:
+    """How far adjacent part cages pull apart where their parts meet (a kit term, not the paper's).
+
+    ``L_attach = mean_j ||A_a(p_j) - A_b(p_j)||^2 / d^2`` over the junction points ``p_j`` of
+    :func:`part_junctions`, with ``A_l`` the cage transform of part ``l`` and ``d`` the cages' mean box
+    diagonal, so the term is scale-free. Zero when the two transforms agree on every junction (the
+    parts stay attached: a leg may stretch, but its top stays under the table top). Differentiable
+    in the cage parameters; 0 (still in the graph) without junctions.
+    """
+    if points.shape[0] == 0:
+        return cages.transform.translation.sum() * 0.0
+    a = cages.transform_points(points, part_a)
+    b = cages.transform_points(points, part_b)
+    diag2 = cages.extents.square().sum(-1).mean().clamp_min(1e-12)
+    return (a - b).square().sum(-1).mean() / diag2
 
 
 def cage_weight_schedule(it: int, total: int, weight: float, kind: str = "paper", stop: int = 1000) -> float:

@@ -83,6 +83,42 @@ class StylizeConfig:
     """Cage scale per box axis instead of one scalar (paper: scalar)."""
     cage_rotation: str = "6d"
     """Rotation parametrization of the cages: ``6d`` or ``axis_angle`` (kit)."""
+    cage_bounds: tuple[float, float, float] | None = None
+    """Bounded cage transforms (kit): ``(s_max, angle_max, t_max)`` limits each scale to
+    [1/s_max, s_max], each axis-angle entry to ±angle_max degrees and each translation entry to
+    ±t_max (normalized units) through tanh maps; None (paper) leaves s, R, T free."""
+    lambda_attach: float = 0.0
+    """λ_attach, keeps adjacent part cages attached where their parts meet (kit; the paper has no
+    such term, so 0 in the ``paper`` and ``official`` presets)."""
+    aux_render: str = "spheres"
+    """What the cage step renders: ``spheres`` (the paper's auxiliary sphere mesh), ``surface``
+    (kit: the source surface moved by the cages vertex by vertex, parts free to come apart) or
+    ``glued`` (kit: the surface whose per-face Jacobians are the linear maps of the part cages,
+    integrated by the Poisson solve, so parts stay attached; solid, like the references)."""
+    cage_loss_kind: str = "trilinear"
+    """How the cage pulls the mesh: ``trilinear`` (paper: trilinear cage coordinates of every
+    vertex) or ``jacobian`` (kit: mean over faces of ‖J_f − A_l(f)‖², each face's Jacobian toward
+    the linear map of its part's cage; the Poisson solve glues the parts)."""
+    view_sampling: str = "random"
+    """``random`` (paper: elevation and azimuth ranges) or ``references`` (kit, for the reference
+    prior: each view is one of the references' own cameras, so every render has a reference of
+    exactly its view; falls back to ``random`` with a warning when the references carry no views)."""
+    sds_blur: tuple[float, float] = (0.0, 0.0)
+    """Std of the Gaussian blur of the SDS gradient, as a fraction of the image side, at the first
+    and at the last iteration (linear in between; kit, coarse to fine). A blurred gradient reaches
+    residuals a few std away from a silhouette edge: large part changes need it. (0, 0) = off."""
+    lambda_sds_coarse: float | None = None
+    """λ3 during the coarse stage (kit; None = ``lambda_sds``, as the paper)."""
+    aux_views_per_iter: int = 0
+    """Views of the auxiliary render per cage step (kit; 0 = ``views_per_iter``)."""
+    optimizer: str = "adam"
+    """Optimizer of the Jacobians: ``adam`` (paper, official) or ``uniform_adam`` (one second
+    moment per tensor, "Large Steps", Nicolet et al. 2021; kit)."""
+    cage_optimizer: str = "adam"
+    """Optimizer of the cage parameters: ``adam`` (official) or ``uniform_adam`` (kit)."""
+    jacobian_smoothing: float = 0.0
+    """λ of the face-graph preconditioner (I + λ L)⁻¹ applied to the Jacobians' gradient before
+    each step ("Large Steps"; kit). 0 = off (paper, official)."""
 
     # --- score distillation (DESIGN.md §3) ---------------------------------------------------
     guidance: str = "auto"
@@ -203,6 +239,11 @@ class StylizeConfig:
             "sds_reduction": ("mean", "sum"),
             "reference_space": ("pixel", "latent"),
             "symmetry": ("auto", "on", "off"),
+            "optimizer": ("adam", "uniform_adam"),
+            "aux_render": ("spheres", "surface", "glued"),
+            "cage_loss_kind": ("trilinear", "jacobian"),
+            "view_sampling": ("random", "references"),
+            "cage_optimizer": ("adam", "uniform_adam"),
         }
         for name, allowed in choices.items():
             value = getattr(self, name)
@@ -211,9 +252,19 @@ class StylizeConfig:
         for name in ("iters", "views_per_iter", "grad_accum", "resolution", "aux_samples", "num_parts"):
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 1")
-        for name in ("coarse_iters", "cage_iters", "checkpoint_every", "preview_every"):
+        for name in ("coarse_iters", "cage_iters", "checkpoint_every", "preview_every", "aux_views_per_iter"):
             if int(getattr(self, name)) < 0:
                 raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 0")
+        for name in ("lambda_attach", "jacobian_smoothing"):
+            if not float(getattr(self, name)) >= 0.0:
+                raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 0")
+        if not all(0.0 <= float(b) <= 0.5 for b in self.sds_blur):
+            raise ConfigError(f"config sds_blur={self.sds_blur!r}: each value must be in [0, 0.5]")
+        if self.cage_bounds is not None and (
+            len(self.cage_bounds) != 3 or not self.cage_bounds[0] > 1.0 or not min(self.cage_bounds[1:]) > 0.0
+        ):
+            raise ConfigError(f"config cage_bounds={self.cage_bounds!r}: expected (s_max > 1, angle_max > 0, "
+                              "t_max > 0)")
         if not 0.0 <= self.t_min < self.t_max <= 1.0:
             raise ConfigError(f"config t_min={self.t_min}, t_max={self.t_max}: need 0 <= t_min < t_max <= 1")
         if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
@@ -238,6 +289,12 @@ class StylizeConfig:
         if self.cage_decay == "constant":
             return float(self.lambda_cage)
         return float(self.lambda_cage) * (1.0 - 0.99 * it / end)
+
+    def blur(self, it: int) -> float:
+        """The SDS-gradient blur at iteration ``it``: linear from ``sds_blur[0]`` to ``sds_blur[1]``."""
+        start, end = (float(b) for b in self.sds_blur)
+        frac = min(max(it / max(self.iters - 1, 1), 0.0), 1.0)
+        return start + (end - start) * frac
 
     @property
     def full_prompt(self) -> str:

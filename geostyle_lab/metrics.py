@@ -14,6 +14,11 @@ are relative to its extent (the bounding-box diagonal, 2 after normalization).
 - :func:`inverted_faces` — faces whose normal turned by more than 120° once the global rotation is
   removed (and, when the optimized Jacobians are given, faces with det J ≤ 0).
 - :func:`edge_length_ratio` — the range of result / source edge lengths.
+- :func:`chamfer_to_target` — for pairs whose target shape is known (the quality benchmark):
+  Chamfer distance between the result and the target, each normalized on its own (bounding-box
+  centre at the origin, unit diagonal), so it measures shape, not placement or size.
+- :func:`roughness` — edge-length-weighted mean dihedral angle (radians) of the welded surface:
+  folds and crumpling raise it; compare it with the target's.
 - :func:`evaluate` — all of the above as the dict written to ``metrics.json``.
 
 FID/KID need Inception weights, which cannot be downloaded here: :func:`evaluate` records
@@ -80,6 +85,63 @@ def chamfer_distance(
     d_ab, _ = cKDTree(b).query(a)
     d_ba, _ = cKDTree(a).query(b)
     return float(0.5 * (d_ab.mean() + d_ba.mean()))
+
+
+def unit_diagonal(vertices: np.ndarray) -> np.ndarray:
+    """``vertices: (V, 3)`` moved to their bounding-box centre and scaled to a unit diagonal."""
+    v = np.asarray(vertices, dtype=np.float64)
+    lo, hi = v.min(0), v.max(0)
+    diag = float(np.linalg.norm(hi - lo)) or 1.0
+    return (v - 0.5 * (lo + hi)) / diag
+
+
+def chamfer_to_target(
+    result: np.ndarray,
+    result_faces: np.ndarray,
+    target: np.ndarray,
+    target_faces: np.ndarray,
+    *,
+    samples: int = 20000,
+    seed: int = 0,
+) -> float:
+    """Chamfer distance (:func:`chamfer_distance`) between ``result`` and ``target`` meshes, each
+    normalized by :func:`unit_diagonal` (so in units of the bounding-box diagonal)."""
+    return chamfer_distance(
+        unit_diagonal(result), np.asarray(result_faces), unit_diagonal(target), np.asarray(target_faces),
+        samples=samples, seed=seed,
+    )
+
+
+def roughness(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Edge-length-weighted mean dihedral angle (radians) over the interior edges of the welded mesh.
+
+    The angle of an edge is the one between the normals of its two faces (0 when they are
+    coplanar), so the measure is scale-invariant; seam duplicates are welded first, so a UV seam
+    counts as the smooth edge it is. Edges with more than two faces are skipped.
+    """
+    from geostyle_lab.mesh import weld
+
+    welded = weld(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
+    v, f = welded.vertices, welded.faces
+    _, n = _face_frames(v, f)
+    n = _unit(n)
+    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+    face_of = np.tile(np.arange(len(f)), 3)
+    order = np.lexsort((edges[:, 1], edges[:, 0]))
+    e, fo = edges[order], face_of[order]
+    same = np.all(e[1:] == e[:-1], axis=1)
+    # an edge with exactly two faces: its pair is (k, k+1) and neither k-1 nor k+2 repeats it
+    prev = np.concatenate([[False], same[:-1]])
+    nxt = np.concatenate([same[1:], [False]])
+    two = same & ~prev & ~nxt
+    if not two.any():
+        return 0.0
+    a, b = fo[:-1][two], fo[1:][two]
+    cos = np.clip(np.sum(n[a] * n[b], axis=1), -1.0, 1.0)
+    angle = np.arccos(cos)
+    ek = e[:-1][two]
+    length = np.linalg.norm(v[ek[:, 0]] - v[ek[:, 1]], axis=1)
+    return float(np.sum(angle * length) / max(np.sum(length), 1e-300))
 
 
 def normal_consistency(vertices: np.ndarray, faces: np.ndarray) -> float:

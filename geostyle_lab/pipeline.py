@@ -28,9 +28,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geostyle_lab import objective
+from geostyle_lab.cage import part_junctions
 from geostyle_lab.config import StylizeConfig
+from geostyle_lab.deform.smoothing import FaceSmoother
 from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
 from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
+from geostyle_lab.optim import make_optimizer
 
 Callback = Callable[["Stylizer", dict], None]
 
@@ -218,20 +222,36 @@ class Stylizer:
             self.vertex_labels,
             per_axis_scale=cfg.per_axis_scale,
             rotation=cfg.cage_rotation,
+            bounds=cfg.cage_bounds,
             device=self.device,
             dtype=torch.float32,
         )
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
+        self.junctions = part_junctions(self.source_vertices, mesh.faces, self.vertex_labels)
+        self.smoother = FaceSmoother(self.field.index[self.field.faces].cpu().numpy(), cfg.jacobian_smoothing)
 
         self.renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
-        self.opt_jacobians = torch.optim.Adam(self.field.parameters(), lr=cfg.lr_jacobians)
-        self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=cfg.lr_cage)
+        self.opt_jacobians = make_optimizer(cfg.optimizer, self.field.parameters(), cfg.lr_jacobians)
+        self.opt_cage = make_optimizer(cfg.cage_optimizer, self.cages.parameters(), cfg.lr_cage)
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self.view_generator = torch.Generator().manual_seed(cfg.seed + 1)
         self.iteration = 0
         self.history: list[dict] = []
         self.skipped = 0
         self._cfg_distance = cfg.distance * (2.0 if cfg.distance_relative else 1.0)
+        self._reference_views = self._views_of_references()
+
+    def _views_of_references(self):
+        if self.cfg.view_sampling != "references":
+            return None
+        views = getattr(self.references, "views", None)
+        if views is None or len(views) == 0:
+            import warnings
+
+            warnings.warn("view_sampling=references: the references carry no views (views.json), "
+                          "so the views are sampled at random", stacklevel=3)
+            return None
+        return views
 
     # ----------------------------------------------------------------------------------------
     def _detect_symmetry(self):
@@ -248,12 +268,19 @@ class Stylizer:
     def stage(self) -> str:
         return self.cfg.stage(self.iteration)
 
-    def sample_views(self):
+    def sample_views(self, count: int | None = None):
+        """``count`` (default ``cfg.views_per_iter``) views drawn from the view generator: random
+        in the config's ranges, or (``view_sampling="references"``) among the references' cameras."""
         from geostyle_lab.render import sample_views
 
         cfg = self.cfg
+        count = cfg.views_per_iter if count is None else count
+        if self._reference_views is not None:
+            views = self._reference_views
+            pick = torch.randint(len(views), (count,), generator=self.view_generator)
+            return views[pick].to(self.device)
         return sample_views(
-            cfg.views_per_iter,
+            count,
             generator=self.view_generator,
             fov=cfg.fov,
             distance=self._cfg_distance,
@@ -296,65 +323,55 @@ class Stylizer:
         )
 
     def step(self) -> dict[str, float]:
-        """One iteration (with ``cfg.grad_accum`` accumulated micro-batches); returns its losses."""
+        """One iteration (with ``cfg.grad_accum`` accumulated micro-batches); returns its losses.
+
+        The terms and their weights come from :mod:`geostyle_lab.objective`.
+        """
         cfg = self.cfg
         losses = _Losses()
         coarse = self.stage == "coarse"
         accum = cfg.grad_accum
         t0 = time.perf_counter()
+        self.guidance.blur = cfg.blur(self.iteration)
         if coarse:
             if cfg.cage_refit:
                 self._refit_cages()
+            weights = objective.aux_weights(cfg)
             for _ in range(accum):
-                views = self.sample_views()
-                centres = self.aux_centres()
-                out = self.renderer(
-                    self.aux.mesh_vertices(centres), self.aux.faces_tensor(self.device), views
-                )
-                g = self.guidance(out["rgb"], views, generator=self.generator)
-                loss_aux = cfg.lambda_aux_sds * g["sds"]
-                losses.add("aux_sds", g["sds"])
-                if self.aux_pairs is not None and cfg.lambda_aux_sym > 0:
-                    from geostyle_lab.symmetry import symmetry_loss
-
-                    sym_aux = symmetry_loss(centres, self.aux_pairs)["sym"]
-                    loss_aux = loss_aux + cfg.lambda_aux_sym * sym_aux
-                    losses.add("aux_sym", sym_aux)
+                views = self.sample_views(cfg.aux_views_per_iter or None)
+                terms, _ = objective.aux_terms(self, views)
+                loss_aux = objective.weighted_sum(terms, weights)
+                for name, value in terms.items():
+                    losses.add(name, value)
                 (loss_aux / accum).backward()
             self._finite_step(loss_aux, list(self.cages.parameters()), self.opt_cage, "cage")
 
-        lam_cage = cfg.cage_weight(self.iteration)
+        weights = objective.mesh_weights(cfg, self.iteration)
         for _ in range(accum):
             views = self.sample_views()
-            verts = self.field.vertices()
-            out = self.renderer(verts, self.faces, views)
-            g = self.guidance(out["rgb"], views, generator=self.generator)
-            reg = self.field.regularization(reduction=cfg.reg_reduction)
-            loss = cfg.lambda_sds * g["sds"] + cfg.lambda_reg * reg
-            losses.add("sds", g["sds"])
-            losses.add("reg", reg)
+            terms, g = objective.mesh_terms(self, views, self.iteration)
+            loss = objective.weighted_sum(terms, weights)
+            for name, value in terms.items():
+                losses.add(name, value)
             losses.add("grad_norm", g.get("grad_norm", float("nan")))
-            if self.pairs is not None and cfg.lambda_sym > 0:
-                from geostyle_lab.symmetry import symmetry_loss
-
-                sym = symmetry_loss(verts, self.pairs)["sym"]
-                loss = loss + cfg.lambda_sym * sym
-                losses.add("sym", sym)
-            if lam_cage > 0:
-                from geostyle_lab.cage import cage_loss
-
-                lc = cage_loss(verts, self.vertex_labels_tensor, self.cages, detach_cage=True)
-                loss = loss + lam_cage * lc
-                losses.add("cage", lc)
             (loss / accum).backward()
         losses.add("total", loss)
+        grad = self.field.jacobians.grad
+        if grad is not None and self.smoother.strength > 0:
+            self.field.jacobians.grad = self.smoother(grad)
         self._finite_step(loss, list(self.field.parameters()), self.opt_jacobians, "jacobian")
-        losses.add("lambda_cage", lam_cage)
+        losses.add("lambda_cage", weights["cage"])
         losses.add("seconds", time.perf_counter() - t0)
         record = {"iteration": self.iteration, "stage": "coarse" if coarse else "fine", **losses.values}
         self.history.append(record)
         self.iteration += 1
         return record
+
+    @property
+    def face_labels_tensor(self) -> torch.Tensor:
+        if not hasattr(self, "_flabels"):
+            self._flabels = torch.as_tensor(self.face_labels, dtype=torch.long, device=self.device)
+        return self._flabels
 
     @property
     def vertex_labels_tensor(self) -> torch.Tensor:
@@ -369,7 +386,7 @@ class Stylizer:
             verts = self.field.vertices().detach()
         self.aux.set_centres(centres)
         self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
-        self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=self.cfg.lr_cage)
+        self.opt_cage = make_optimizer(self.cfg.cage_optimizer, self.cages.parameters(), self.cfg.lr_cage)
 
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:

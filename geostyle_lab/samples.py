@@ -66,6 +66,8 @@ __all__ = [
 
 #: Number of triangles the edge length is chosen for (the union removes some; results stay in 2k-20k).
 TARGET_FACES = 9000
+#: The TARGET_FACES the shipped files were built with (another value builds procedurally).
+_SHIPPED_TARGET_FACES = 9000
 
 
 @dataclass(eq=False)
@@ -610,7 +612,8 @@ def _build(name: str, params: tuple[tuple[str, float], ...]) -> _Shape:
     (a new release re-triangulates the booleans); other parameters need the generator.
     """
     path = SAMPLES_DIR / f"{name}.npz"
-    if path.is_file() and dict(params) == {k: float(v) for k, v in sample_parameters(name).items()}:
+    preset = {k: float(v) for k, v in sample_parameters(name).items()}
+    if path.is_file() and TARGET_FACES == _SHIPPED_TARGET_FACES and dict(params) == preset:
         return _read_shape_file(path)
     return build_shape(name, **dict(params))
 

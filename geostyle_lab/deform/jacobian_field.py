@@ -104,7 +104,17 @@ class JacobianField(nn.Module):
 
     def vertices(self) -> torch.Tensor:
         """Deformed vertices ``(V, 3)`` in the mesh's original layout (dtype/device of the module)."""
-        welded = self.solver.vertices(self.effective_jacobians(), center=self.center)  # (W, 3)
+        return self._integrate(self.effective_jacobians())
+
+    def integrate(self, jacobians: torch.Tensor) -> torch.Tensor:
+        """Vertices ``(V, 3)`` that the given Jacobians ``(F, 3, 3)`` integrate to (the same solve as
+        :meth:`vertices`, differentiable in ``jacobians``; masked faces keep the identity)."""
+        if self.face_mask is not None:
+            jacobians = torch.where(self.face_mask[:, None, None], jacobians, self.identity.to(jacobians))
+        return self._integrate(jacobians)
+
+    def _integrate(self, jacobians: torch.Tensor) -> torch.Tensor:
+        welded = self.solver.vertices(jacobians, center=self.center)  # (W, 3)
         if self._welds:
             return welded.index_select(0, self.index)
         return welded

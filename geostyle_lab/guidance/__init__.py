@@ -11,6 +11,8 @@ Backends are interchangeable in the pipeline:
 
 - :class:`ReferenceGuidance` (offline default): the closed-form denoiser of an augmented
   reference image set. It memorizes the references; it is not the paper's prior.
+- :class:`OracleGuidance` (benchmarks, tests): the L2 to a known target mesh rendered from the
+  same views; the ceiling the priors are measured against.
 - :class:`SDXLGuidance`: the paper's SDXL UNet with a DreamBooth LoRA and the approximate
   linear encoder (:func:`fit_linear_encoder`, :class:`LinearEncoder`, :func:`train_style_lora`;
   :func:`build_tiny_sdxl` builds random-weight SDXL-shaped components for offline tests).
@@ -29,6 +31,7 @@ from geostyle_lab.guidance.sds import SDSConfig
 # diffusers / transformers imports of the SDXL backend happen only when it is used.
 _LAZY = {
     "ReferenceGuidance": "geostyle_lab.guidance.reference",
+    "OracleGuidance": "geostyle_lab.guidance.oracle",
     "References": "geostyle_lab.guidance.references_io",
     "load_references": "geostyle_lab.guidance.references_io",
     "render_references": "geostyle_lab.guidance.references_io",
@@ -42,6 +45,7 @@ _LAZY = {
 __all__ = [
     "Guidance",
     "LinearEncoder",
+    "OracleGuidance",
     "ReferenceGuidance",
     "References",
     "SDSConfig",

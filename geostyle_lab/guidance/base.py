@@ -36,7 +36,14 @@ def check_images(images: torch.Tensor) -> None:
 
 
 class Guidance(nn.Module, abc.ABC):
-    """Abstract base class of guidance backends (see the module docstring for the contract)."""
+    """Abstract base class of guidance backends (see the module docstring for the contract).
+
+    ``blur`` (float, fraction of the image side, default 0) is the std of the Gaussian blur the
+    backend applies to its SDS gradient (:func:`geostyle_lab.guidance.sds.blur_gradient`); the
+    pipeline sets it every iteration from ``StylizeConfig.sds_blur`` (coarse to fine).
+    """
+
+    blur: float = 0.0
 
     @abc.abstractmethod
     def forward(

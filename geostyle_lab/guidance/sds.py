@@ -37,9 +37,11 @@ the pipeline's ``lambda_sds`` (λ3, and λ1 for the auxiliary mesh), not this fi
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 
 from geostyle_lab.errors import ConfigError
 
@@ -168,6 +170,30 @@ def add_noise(
     return _per_sample(abar.sqrt(), z) * z + _per_sample((1.0 - abar).sqrt(), z) * eps
 
 
+def blur_gradient(grad: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Gaussian blur (std ``sigma`` as a fraction of the image side) of ``grad: (B, C, H, W)``.
+
+    Used on the SDS gradient g (:attr:`Guidance.blur`): the loss then acts like an L2 between
+    blurred images, whose gradient at a silhouette edge sees residuals up to a few ``sigma``
+    away; an un-blurred loss sees only the pixels its soft edges touch, so a part whose target
+    lies farther than that (a leg to be twice as long) gets no pull. A coarse-to-fine schedule
+    of ``sigma`` (``StylizeConfig.sds_blur``) gives the long reach first and the detail last.
+    ``sigma <= 0`` returns ``grad`` unchanged. Separable kernel, replicate padding.
+    """
+    if sigma <= 0:
+        return grad
+    std = float(sigma) * grad.shape[-1]
+    radius = max(1, int(math.ceil(3.0 * std)))
+    x = torch.arange(-radius, radius + 1, dtype=grad.dtype, device=grad.device)
+    k = torch.exp(-0.5 * (x / std) ** 2)
+    k = k / k.sum()
+    b, c, h, w = grad.shape
+    flat = grad.reshape(b * c, 1, h, w)
+    flat = F.conv2d(F.pad(flat, (radius, radius, 0, 0), mode="replicate"), k.reshape(1, 1, 1, -1))
+    flat = F.conv2d(F.pad(flat, (0, 0, radius, radius), mode="replicate"), k.reshape(1, 1, -1, 1))
+    return flat.reshape(b, c, h, w)
+
+
 def sds_from_noise_pred(
     z: torch.Tensor,
     eps: torch.Tensor,
@@ -175,13 +201,15 @@ def sds_from_noise_pred(
     t: torch.Tensor,
     alphas_cumprod: torch.Tensor,
     cfg: SDSConfig,
+    blur: float = 0.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """SDS loss of latents ``z: (B, C, H, W)`` (with grad) from a noise prediction.
 
     ``eps`` is the noise that was added, ``eps_hat`` the backend's prediction (both detached,
     same shape as ``z``), ``t: (B,)`` the timesteps. Returns ``(loss, grad)``: a scalar whose
     gradient with respect to ``z`` is ``cfg.weight * g`` (reduction "sum") or
-    ``cfg.weight * g / z.numel()`` ("mean"), and the detached ``g = clamp(nan_to_num(w(t)(eps_hat - eps)))``.
+    ``cfg.weight * g / z.numel()`` ("mean"), and the detached ``g = clamp(nan_to_num(w(t)(eps_hat - eps)))``,
+    blurred by :func:`blur_gradient` when ``blur > 0``.
     """
     if not (z.shape == eps.shape == eps_hat.shape):
         raise ValueError(
@@ -192,6 +220,8 @@ def sds_from_noise_pred(
     grad = torch.nan_to_num(w * (eps_hat.detach() - eps.detach()))
     if cfg.grad_clamp is not None:
         grad = grad.clamp(-cfg.grad_clamp, cfg.grad_clamp)
+    if blur > 0 and z.dim() == 4:
+        grad = blur_gradient(grad, blur)
     # Detached-target trick: loss = 1/2 ||z - sg(z - g)||^2, so d loss / d z = g ("sum")
     # or g / numel(z) ("mean"); the backend itself is never differentiated.
     target = (z - grad).detach()

@@ -693,7 +693,7 @@ class SDXLGuidance(Guidance):
         eps = torch.randn(z.shape, generator=generator, device=z.device, dtype=torch.float32)
         z_t = add_noise(z.detach().float(), eps, t, self.alphas_cumprod)
         eps_hat = self.predict_noise(z_t, t)
-        loss, grad = sds_from_noise_pred(z.float(), eps, eps_hat, t, self.alphas_cumprod, self.sds)
+        loss, grad = sds_from_noise_pred(z.float(), eps, eps_hat, t, self.alphas_cumprod, self.sds, blur=self.blur)
         return {"sds": loss, "t": t, "grad_norm": float(grad.norm()), "latents": z.detach()}
 
     def forward(self, images: torch.Tensor, views=None, generator: torch.Generator | None = None) -> dict:

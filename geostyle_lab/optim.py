@@ -1,0 +1,66 @@
+"""Optimizers of the kit beyond torch's.
+
+:class:`UniformAdam` is the Adam variant of "Large Steps in Inverse Rendering of Geometry"
+(Nicolet et al. 2021): the second moment is one number per parameter tensor (the running mean of
+the largest squared gradient entry) instead of one per entry. Adam's per-entry normalization
+gives every entry a step of about the learning rate, whatever the size of its gradient: a
+smooth gradient field then becomes a non-smooth step, and an entry with nothing but noise walks
+as fast as one with signal. With one normalizer the step keeps the gradient's shape (smoothed by
+:class:`geostyle_lab.deform.smoothing.FaceSmoother`, it stays smooth) and its relative sizes.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["UniformAdam", "make_optimizer"]
+
+
+class UniformAdam(torch.optim.Optimizer):
+    """Adam with a per-tensor second moment ``v = β2 v + (1 − β2) max(g²)``.
+
+    Step: ``p -= lr · m̂ / (√v̂ + eps)`` with the bias-corrected first moment ``m̂`` (per entry) and
+    second moment ``v̂`` (per tensor). Same arguments as :class:`torch.optim.Adam` (no weight decay).
+    """
+
+    def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+        if not lr > 0:
+            raise ValueError(f"lr must be > 0, got {lr}")
+        if not (0.0 <= betas[0] < 1.0 and 0.0 <= betas[1] < 1.0):
+            raise ValueError(f"betas must be in [0, 1), got {betas}")
+        super().__init__(params, {"lr": lr, "betas": tuple(betas), "eps": eps})
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        loss = None
+        if closure is not None:
+            with torch.enable_grad():
+                loss = closure()
+        for group in self.param_groups:
+            b1, b2 = group["betas"]
+            for p in group["params"]:
+                if p.grad is None:
+                    continue
+                g = p.grad
+                state = self.state[p]
+                if not state:
+                    state["step"] = torch.zeros((), dtype=torch.float64)
+                    state["exp_avg"] = torch.zeros_like(p)
+                    state["exp_avg_sq"] = torch.zeros((), dtype=p.dtype, device=p.device)
+                state["step"] += 1
+                t = float(state["step"])
+                state["exp_avg"].mul_(b1).add_(g, alpha=1 - b1)
+                state["exp_avg_sq"].mul_(b2).add_(g.square().max(), alpha=1 - b2)
+                m_hat = state["exp_avg"] / (1 - b1**t)
+                v_hat = state["exp_avg_sq"] / (1 - b2**t)
+                p.sub_(group["lr"] * m_hat / (v_hat.sqrt() + group["eps"]))
+        return loss
+
+
+def make_optimizer(kind: str, params, lr: float, betas: tuple[float, float] = (0.9, 0.999)):
+    """``"adam"`` (torch's, the paper's and the official code's) or ``"uniform_adam"``."""
+    if kind == "adam":
+        return torch.optim.Adam(params, lr=lr, betas=betas)
+    if kind == "uniform_adam":
+        return UniformAdam(params, lr=lr, betas=betas)
+    raise ValueError(f"optimizer must be 'adam' or 'uniform_adam', got {kind!r}")

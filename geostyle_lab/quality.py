@@ -1,0 +1,225 @@
+"""Pairs with a known target, and the runs and measures of the quality benchmark.
+
+A :class:`Pair` is a source mesh with part labels and a target whose shape is known: a part
+lengthened, a part widened, a whole shape stretched; among the sources one with several
+connected components and one with an open boundary. The references are rendered from the
+target with their views (as ``geostyle references`` does), so a stylization can be scored by
+its Chamfer distance to the target, not only by silhouettes.
+
+:func:`run_pair` stylizes a pair with a config and a guidance kind (``"reference"``, the
+offline prior; ``"oracle"``, the L2 to the target rendered from the same views, the ceiling) and
+returns the measures of :func:`measure`. ``benchmarks/bench_quality.py`` runs them over pairs,
+seeds and presets, and draws the gallery. See notebooks/07_ablations.ipynb.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.mesh import Mesh, normalize
+from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
+
+__all__ = ["PAIRS", "Pair", "list_pairs", "load_pair", "measure", "run_pair"]
+
+
+@dataclass(eq=False)
+class Pair:
+    """A source with its part labels, and the known target (both in normalized coordinates).
+
+    ``change`` says in words what maps the source to the target.
+    """
+
+    name: str
+    source: Mesh
+    face_labels: np.ndarray
+    target: Mesh
+    change: str
+
+
+def _sample_pair(name: str, source: str, target: str, change: str, **target_params) -> Pair:
+    from geostyle_lab.samples import load_sample
+
+    src = load_sample(source)
+    tgt = load_sample(target, **target_params)
+    return Pair(name, src.mesh, src.face_labels, tgt.mesh, change)
+
+
+def _stretched(name: str, source: str, factors: tuple[float, float, float], change: str) -> Pair:
+    from geostyle_lab.samples import load_sample
+
+    src = load_sample(source)
+    v, _ = normalize(src.mesh.vertices * np.asarray(factors))
+    return Pair(name, src.mesh, src.face_labels, Mesh(vertices=v, faces=src.mesh.faces.copy()), change)
+
+
+def _uv_sphere(center, radii, n_theta: int = 48, n_phi: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """Closed UV-sphere (ellipsoid with ``radii``) with poles, ``2 n_theta (n_phi - 1)`` faces."""
+    theta = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
+    phi = np.linspace(0, np.pi, n_phi + 1)[1:-1]
+    ring = np.stack(
+        [np.outer(np.sin(phi), np.cos(theta)), np.repeat(np.cos(phi)[:, None], n_theta, 1),
+         np.outer(np.sin(phi), np.sin(theta))], axis=-1
+    ).reshape(-1, 3)
+    verts = np.concatenate([ring, [[0, 1, 0], [0, -1, 0]]]) * np.asarray(radii) + np.asarray(center)
+    top, bottom = len(ring), len(ring) + 1
+    faces = []
+    for i in range(n_phi - 2):
+        for j in range(n_theta):
+            a, b = i * n_theta + j, i * n_theta + (j + 1) % n_theta
+            c, d = a + n_theta, b + n_theta
+            faces += [[a, c, b], [b, c, d]]
+    last = (n_phi - 2) * n_theta
+    for j in range(n_theta):
+        faces.append([top, j, (j + 1) % n_theta])
+        faces.append([bottom, last + (j + 1) % n_theta, last + j])
+    return verts, np.asarray(faces, dtype=np.int64)
+
+
+def _two_blobs() -> Pair:
+    """Two separate spheres (two connected components, one part each); the right one widens."""
+    va, fa = _uv_sphere((-0.7, 0.0, 0.0), (0.45, 0.45, 0.45))
+    vb, fb = _uv_sphere((0.7, 0.0, 0.0), (0.45, 0.45, 0.45))
+    tb, _ = _uv_sphere((0.7, 0.0, 0.0), (0.45, 0.75, 0.45))
+    faces = np.concatenate([fa, fb + len(va)])
+    labels = np.repeat([0, 1], [len(fa), len(fb)])
+    src, _ = normalize(np.concatenate([va, vb]))
+    tgt, _ = normalize(np.concatenate([va, tb]))
+    return Pair("blobs_taller", Mesh(vertices=src, faces=faces), labels, Mesh(vertices=tgt, faces=faces.copy()),
+                "two components; the right sphere 1.67x taller")
+
+
+def _open_tube() -> Pair:
+    """An open-ended tube (two boundary loops); the target is 1.6x longer along its axis."""
+    n_theta, n_h = 64, 24
+    theta = np.linspace(0, 2 * np.pi, n_theta, endpoint=False)
+
+    def tube(height: float) -> np.ndarray:
+        y = np.linspace(-height / 2, height / 2, n_h + 1)
+        return np.stack(
+            [np.tile(0.4 * np.cos(theta), n_h + 1), np.repeat(y, n_theta), np.tile(0.4 * np.sin(theta), n_h + 1)], 1
+        )
+
+    faces = []
+    for i in range(n_h):
+        for j in range(n_theta):
+            a, b = i * n_theta + j, i * n_theta + (j + 1) % n_theta
+            faces += [[a, b, a + n_theta], [b, b + n_theta, a + n_theta]]
+    faces = np.asarray(faces, dtype=np.int64)
+    src, _ = normalize(tube(0.9))
+    tgt, _ = normalize(tube(1.44))
+    return Pair("tube_longer", Mesh(vertices=src, faces=faces), np.zeros(len(faces), np.int64),
+                Mesh(vertices=tgt, faces=faces.copy()), "open tube (2 boundary loops) 1.6x longer")
+
+
+#: name -> builder of each benchmark pair.
+PAIRS: dict[str, Callable[[], Pair]] = {
+    "legs_longer": lambda: _sample_pair("legs_longer", "table", "table_tall", "table legs lengthened"),
+    "neck_longer": lambda: _sample_pair("neck_longer", "quadruped", "quadruped_giraffe", "quadruped neck lengthened"),
+    "arms_longer": lambda: _sample_pair("arms_longer", "humanoid", "humanoid_long_arms", "humanoid arms lengthened"),
+    "top_wider": lambda: _sample_pair("top_wider", "table", "table", "table top widened 1.4 -> 2.0", top_width=2.0),
+    "body_stretched": lambda: _stretched("body_stretched", "quadruped", (1.0, 1.0, 1.5),
+                                         "whole quadruped stretched 1.5x front to back"),
+    "blobs_taller": _two_blobs,
+    "tube_longer": _open_tube,
+}
+
+
+def list_pairs() -> list[str]:
+    """Names accepted by :func:`load_pair`."""
+    return list(PAIRS)
+
+
+@functools.lru_cache(maxsize=16)
+def _load(name: str) -> Pair:
+    return PAIRS[name]()
+
+
+def load_pair(name: str) -> Pair:
+    """The benchmark pair ``name`` (cached; treat the arrays as read-only)."""
+    if name not in PAIRS:
+        raise ConfigError(f"unknown pair {name!r}; available: {', '.join(PAIRS)}")
+    return _load(name)
+
+
+@functools.lru_cache(maxsize=16)
+def references_for(name: str, n_views: int, distance: float, fov: float):
+    """The references of a pair: the target rendered from ``n_views`` turntable views."""
+    from geostyle_lab.guidance.references_io import render_references
+
+    return render_references(load_pair(name).target, n_views=n_views, distance=distance, fov=fov)
+
+
+def build_pair_guidance(cfg: StylizeConfig, pair: Pair, kind: str, references):
+    """``"reference"``: the offline prior on the pair's references; ``"oracle"``: the L2 to the
+    target rendered from the same views with the run's renderer settings."""
+    if kind == "oracle":
+        from geostyle_lab.guidance.oracle import OracleGuidance
+        from geostyle_lab.render import Renderer
+
+        renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
+        return OracleGuidance(pair.target.vertices, pair.target.faces, renderer)
+    if kind == "reference":
+        from geostyle_lab.pipeline import build_guidance
+
+        return build_guidance(cfg.override({"guidance": "reference"}), references=references)
+    raise ConfigError(f"guidance kind must be 'reference' or 'oracle', got {kind!r}")
+
+
+def measure(pair: Pair, result_vertices: np.ndarray, references=None) -> dict[str, float]:
+    """The benchmark's measures of a result ``(V, 3)`` (in the source's normalized frame)."""
+    src, faces = pair.source.vertices, pair.source.faces
+    rough_target = roughness(pair.target.vertices, pair.target.faces)
+    out = {
+        "chamfer_source": chamfer_to_target(src, faces, pair.target.vertices, pair.target.faces),
+        "chamfer_result": chamfer_to_target(result_vertices, faces, pair.target.vertices, pair.target.faces),
+        "inverted_faces": inverted_faces(src, result_vertices, faces),
+        "roughness_target": rough_target,
+        "roughness_ratio": roughness(result_vertices, faces) / max(rough_target, 1e-12),
+        "finite": bool(np.isfinite(result_vertices).all()),
+    }
+    out["chamfer_ratio"] = out["chamfer_result"] / max(out["chamfer_source"], 1e-12)
+    if references is not None:
+        out["iou_source"] = silhouette_iou(src, faces, references)
+        out["iou_result"] = silhouette_iou(result_vertices, faces, references)
+    return out
+
+
+def run_pair(
+    name: str,
+    cfg: StylizeConfig,
+    *,
+    guidance: str = "reference",
+    ref_views: int = 8,
+    callback: Callable | None = None,
+) -> tuple[np.ndarray, dict]:
+    """Stylize pair ``name`` with ``cfg`` (its seed included) and measure the result.
+
+    Returns the result vertices ``(V, 3)`` (normalized frame of the source) and the measures
+    (:func:`measure`, plus ``seconds`` and ``faces_identical``).
+    """
+    from geostyle_lab.pipeline import Stylizer
+
+    pair = load_pair(name)
+    refs = references_for(name, ref_views, float(cfg.distance), float(cfg.fov))
+    t0 = time.perf_counter()
+    g = build_pair_guidance(cfg, pair, guidance, refs)
+    st = Stylizer(cfg, pair.source, g, face_labels=pair.face_labels, references=refs)
+    for _ in range(cfg.iters):
+        st.step()
+        if callback is not None:
+            callback(st)
+    with torch.no_grad():
+        verts = st.field.vertices().double().cpu().numpy()
+    seconds = time.perf_counter() - t0
+    out = measure(pair, verts, refs)
+    out["seconds"] = seconds
+    out["faces_identical"] = bool(np.array_equal(st.mesh.faces, pair.source.faces))
+    return verts, out

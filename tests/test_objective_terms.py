@@ -1,0 +1,261 @@
+"""The terms and tools added for stable stylization: roughness and target Chamfer, the oracle
+guidance, bounded cage transforms, part attachment, the face-graph smoother, UniformAdam, and
+the objective's assembly of named terms."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from geostyle_lab import metrics as M
+from geostyle_lab.cage import CageTransform, Cages, attachment_loss, part_junctions
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.deform.smoothing import FaceSmoother, face_graph_laplacian
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.guidance.oracle import OracleGuidance
+from geostyle_lab.objective import MESH_TERMS, mesh_weights, weighted_sum
+from geostyle_lab.optim import UniformAdam
+from geostyle_lab.render import Renderer, sample_views
+from geostyle_lab.samples import load_sample
+
+
+# --- metrics ---------------------------------------------------------------------------------
+
+
+def test_roughness_of_a_cube_and_of_a_plane():
+    box = trimesh.creation.box()
+    # 12 cube edges (length 1, angle pi/2) and 6 face diagonals (length sqrt 2, angle 0)
+    expected = 12 * (math.pi / 2) / (12 + 6 * math.sqrt(2))
+    assert M.roughness(box.vertices, box.faces) == pytest.approx(expected, rel=1e-9)
+    grid = trimesh.creation.box(extents=(1, 1, 1)).subdivide().subdivide()
+    flat = grid.vertices.copy()
+    flat[:, 2] = 0.0  # squash: every interior edge of the two z-faces is flat, but sides fold
+    plane_v = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0], [2, 1, 0]], float)
+    plane_f = np.array([[0, 1, 2], [0, 2, 3], [1, 4, 5], [1, 5, 2]])
+    assert M.roughness(plane_v, plane_f) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_roughness_welds_seams_and_is_scale_invariant():
+    sphere = trimesh.creation.icosphere(3)
+    v, f = sphere.vertices, sphere.faces
+    r = M.roughness(v, f)
+    # split every face into its own three vertices (a "seam" everywhere): welding restores it
+    split_v = v[f].reshape(-1, 3)
+    split_f = np.arange(len(split_v)).reshape(-1, 3)
+    assert M.roughness(split_v, split_f) == pytest.approx(r, rel=1e-12)
+    assert M.roughness(7.0 * v + 3.0, f) == pytest.approx(r, rel=1e-9)
+    noisy = v + np.random.default_rng(0).normal(scale=0.02, size=v.shape)
+    assert M.roughness(noisy, f) > 1.5 * r
+
+
+def test_chamfer_to_target_ignores_placement_and_size():
+    a = trimesh.creation.icosphere(3)
+    b = trimesh.creation.box(extents=(1.0, 2.0, 0.5))
+    base = M.chamfer_to_target(a.vertices, a.faces, b.vertices, b.faces)
+    moved = M.chamfer_to_target(3.0 * a.vertices + 5.0, a.faces, 0.1 * b.vertices - 2.0, b.faces)
+    assert moved == pytest.approx(base, rel=1e-9)
+    assert M.chamfer_to_target(a.vertices, a.faces, 2 * a.vertices, a.faces) == pytest.approx(0.0, abs=1e-12)
+    assert base > 0.02
+
+
+# --- oracle guidance -------------------------------------------------------------------------
+
+
+def test_oracle_gradient_is_the_image_difference():
+    sphere = trimesh.creation.icosphere(2)
+    renderer = Renderer(resolution=24, background=(0.0, 0.0, 0.0))
+    oracle = OracleGuidance(sphere.vertices, sphere.faces, renderer)
+    views = sample_views(2, torch.Generator().manual_seed(0), distance=3.0)
+    target = renderer(torch.as_tensor(sphere.vertices, dtype=torch.float32),
+                      torch.as_tensor(sphere.faces), views)["rgb"]
+    same = target.clone().requires_grad_(True)
+    out = oracle(same, views)
+    out["sds"].backward()
+    assert float(out["sds"].detach()) == pytest.approx(0.0, abs=1e-12)
+    assert same.grad.abs().max() == 0.0
+    other = torch.rand_like(target, generator=torch.Generator().manual_seed(1)).requires_grad_(True)
+    oracle(other, views)["sds"].backward()
+    torch.testing.assert_close(other.grad, (other.detach() - target) / target.numel())
+    with pytest.raises(Exception, match="views"):
+        oracle(other, None)
+
+
+# --- bounded cages ---------------------------------------------------------------------------
+
+
+def test_bounded_cage_transform_is_identity_at_start_and_stays_in_bounds():
+    sample = load_sample("table")
+    labels = np.asarray(sample.face_labels)
+    from geostyle_lab.parts import face_to_vertex_labels
+
+    vlabels = face_to_vertex_labels(sample.mesh.faces, labels, sample.mesh.num_vertices)
+    cages = Cages.fit(sample.mesh.vertices, vlabels, per_axis_scale=True, bounds=(2.0, 15.0, 0.3),
+                      dtype=torch.float64)
+    pts = torch.as_tensor(sample.mesh.vertices)
+    lab = torch.as_tensor(vlabels)
+    torch.testing.assert_close(cages.transform_points(pts, lab), pts)
+    t = cages.transform
+    with torch.no_grad():
+        for p in t.parameters():
+            p.normal_(generator=torch.Generator().manual_seed(0)).mul_(50.0)
+    s = t.scales()
+    assert float(s.max()) <= 2.0 + 1e-12 and float(s.min()) >= 0.5 - 1e-12
+    assert float(t.translations().abs().max()) <= 0.3 + 1e-12
+    r = t.rotations()
+    angles = torch.arccos(((r.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+    assert float(angles.max()) <= math.radians(15.0) * math.sqrt(3) + 1e-9
+
+
+def test_bounded_cage_transform_gradcheck():
+    t = CageTransform(2, per_axis_scale=True, bounds=(1.5, 20.0, 0.2), dtype=torch.float64)
+    with torch.no_grad():
+        for p in t.parameters():
+            p.uniform_(-0.5, 0.5, generator=torch.Generator().manual_seed(3))
+    from geostyle_lab.cage import fit_part_boxes
+
+    pts = torch.randn(12, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    lab = torch.tensor([0] * 6 + [1] * 6)
+    boxes = fit_part_boxes(pts, lab, 2)
+    params = list(t.parameters())
+
+    def f(scale, rotation, translation):
+        state = {"scale": scale, "rotation": rotation, "translation": translation}
+        return torch.func.functional_call(t, state, (pts, lab, boxes))
+
+    inputs = tuple(p.detach().clone().requires_grad_(True) for p in params)
+    assert torch.autograd.gradcheck(f, inputs)
+
+
+def test_bounds_are_validated():
+    with pytest.raises(ConfigError, match="bounds"):
+        CageTransform(1, bounds=(0.9, 10.0, 0.1))
+    with pytest.raises(ConfigError, match="cage_bounds"):
+        StylizeConfig(cage_bounds=(2.0, -1.0, 0.1))
+
+
+# --- attachment ------------------------------------------------------------------------------
+
+
+def _table_cages(per_axis_scale: bool = True, **kw):
+    from geostyle_lab.parts import face_to_vertex_labels
+
+    s = load_sample("table")
+    vl = face_to_vertex_labels(s.mesh.faces, s.face_labels, s.mesh.num_vertices)
+    cages = Cages.fit(s.mesh.vertices, vl, per_axis_scale=per_axis_scale, dtype=torch.float64, **kw)
+    return s, vl, cages
+
+
+def test_part_junctions_lie_where_parts_meet():
+    s, vl, _ = _table_cages()
+    pts, a, b = part_junctions(torch.as_tensor(s.mesh.vertices), s.mesh.faces, vl)
+    assert len(pts) > 20 and bool((a < b).all())
+    top = s.part_names.index("top")
+    assert bool(((a == top) | (b == top)).all())  # legs touch the top, never each other
+    assert len(set(torch.cat([a, b]).tolist())) == s.num_parts
+
+
+def test_attachment_is_zero_for_one_global_affine_map_and_positive_when_parts_split():
+    s, vl, cages = _table_cages(per_axis_scale=False)
+    pts, a, b = part_junctions(torch.as_tensor(s.mesh.vertices), s.mesh.faces, vl)
+    t = cages.transform
+    with torch.no_grad():
+        assert float(attachment_loss(cages, pts, a, b)) < 1e-25
+        # T_l = (A - I)(c_l - c0) makes A (p - c_l) + c_l + T_l = A (p - c0) + c0 for every part
+        t.scale.fill_(1.3)  # the same scale for every part, about one common centre c0
+        maps = t.linear_maps(cages.boxes)
+        c0 = torch.zeros(3, dtype=torch.float64)
+        t.translation.copy_(((maps[0] - torch.eye(3, dtype=torch.float64)) @ (cages.center - c0).T).T)
+        assert float(attachment_loss(cages, pts, a, b)) < 1e-20
+        t.translation[0, 1] += 0.2  # one part moves alone
+        assert float(attachment_loss(cages, pts, a, b)) > 1e-3
+
+
+# --- smoothing and UniformAdam ---------------------------------------------------------------
+
+
+def test_face_graph_laplacian_and_smoother_against_a_dense_solve():
+    sphere = trimesh.creation.icosphere(2)
+    lap = face_graph_laplacian(sphere.faces)
+    dense = lap.toarray()
+    np.testing.assert_allclose(dense, dense.T)
+    np.testing.assert_allclose(dense.sum(1), 0.0, atol=1e-12)
+    np.testing.assert_array_equal(np.diag(dense), 3.0)  # a closed triangle mesh: 3 neighbours
+    smoother = FaceSmoother(sphere.faces, 4.0)
+    g = torch.randn(len(sphere.faces), 3, 3, generator=torch.Generator().manual_seed(0))
+    out = smoother(g)
+    ref = np.linalg.solve(np.eye(len(dense)) + 4.0 * dense, g.reshape(len(dense), -1).numpy())
+    np.testing.assert_allclose(out.reshape(len(dense), -1).numpy(), ref, rtol=1e-5, atol=1e-6)
+    ones = torch.ones(len(sphere.faces), 2, dtype=torch.float64)
+    torch.testing.assert_close(smoother(ones), ones)  # constants pass unchanged
+    assert float((out.reshape(len(dense), -1) ** 2).sum()) < 0.2 * float((g ** 2).sum())  # noise damped
+    assert FaceSmoother(sphere.faces, 0.0)(g) is g
+
+
+def test_uniform_adam_matches_adam_for_one_entry_and_a_naive_reference():
+    torch.manual_seed(0)
+    a = torch.nn.Parameter(torch.tensor([0.7], dtype=torch.float64))
+    b = torch.nn.Parameter(torch.tensor([0.7], dtype=torch.float64))
+    oa, ob = torch.optim.Adam([a], lr=0.01), UniformAdam([b], lr=0.01)
+    for k in range(20):
+        for p, o in ((a, oa), (b, ob)):
+            o.zero_grad()
+            ((p - 0.1 * k) ** 2).sum().backward()
+            o.step()
+    torch.testing.assert_close(a, b)
+    # several entries: one second moment, the max of g^2
+    x = torch.nn.Parameter(torch.tensor([1.0, -2.0, 0.5], dtype=torch.float64))
+    opt = UniformAdam([x], lr=0.1, betas=(0.8, 0.9))
+    ref, m, v = x.detach().clone(), torch.zeros(3, dtype=torch.float64), 0.0
+    for t in range(1, 6):
+        opt.zero_grad()
+        (x ** 2 * torch.tensor([1.0, 3.0, 0.2], dtype=torch.float64)).sum().backward()
+        opt.step()
+        g = 2 * ref * torch.tensor([1.0, 3.0, 0.2], dtype=torch.float64)
+        m = 0.8 * m + 0.2 * g
+        v = 0.9 * v + 0.1 * float((g ** 2).max())
+        ref = ref - 0.1 * (m / (1 - 0.8**t)) / (math.sqrt(v / (1 - 0.9**t)) + 1e-8)
+    torch.testing.assert_close(x.detach(), ref)
+
+
+# --- assembly --------------------------------------------------------------------------------
+
+
+def test_mesh_weights_name_every_term_and_weighted_sum_skips_zero_weights():
+    cfg = StylizeConfig(iters=10, coarse_iters=5, lambda_sds_coarse=0.0)
+    assert set(mesh_weights(cfg, 0)) == set(MESH_TERMS)
+    assert mesh_weights(cfg, 0)["sds"] == 0.0 and mesh_weights(cfg, 7)["sds"] == cfg.lambda_sds
+    assert mesh_weights(cfg, 0)["cage"] == cfg.cage_weight(0) and mesh_weights(cfg, 7)["cage"] == 0.0
+    x = torch.tensor(2.0, requires_grad=True)
+    total = weighted_sum({"sds": x, "reg": torch.tensor(float("nan"))}, {"sds": 3.0, "reg": 0.0})
+    assert float(total) == 6.0
+
+
+def test_blur_gradient_is_a_normalized_self_adjoint_gaussian():
+    from geostyle_lab.guidance.sds import blur_gradient
+
+    g = torch.zeros(1, 1, 33, 33, dtype=torch.float64)
+    g[0, 0, 16, 16] = 1.0
+    out = blur_gradient(g, 2.0 / 33)
+    assert float(out.sum()) == pytest.approx(1.0, abs=1e-12)  # an interior impulse keeps its mass
+    row = out[0, 0, 16]
+    torch.testing.assert_close(row, row.flip(0))
+    sd = math.sqrt(float((row / row.sum() * (torch.arange(33) - 16.0) ** 2).sum()))
+    assert sd == pytest.approx(2.0, rel=0.05)
+    a = torch.randn(2, 3, 20, 20, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    b = torch.randn(2, 3, 20, 20, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    pad = (slice(None), slice(None), slice(6, 14), slice(6, 14))  # away from the border: <Ba, b> = <a, Bb>
+    am, bm = torch.zeros_like(a), torch.zeros_like(b)
+    am[pad], bm[pad] = a[pad], b[pad]
+    assert float((blur_gradient(am, 0.05) * bm).sum()) == pytest.approx(float((am * blur_gradient(bm, 0.05)).sum()))
+    assert blur_gradient(a, 0.0) is a
+
+
+def test_blur_schedule_runs_from_start_to_end():
+    cfg = StylizeConfig(iters=11, sds_blur=(0.1, 0.0))
+    assert cfg.blur(0) == pytest.approx(0.1) and cfg.blur(10) == 0.0 and cfg.blur(5) == pytest.approx(0.05)
+    with pytest.raises(ConfigError, match="sds_blur"):
+        StylizeConfig(sds_blur=(0.7, 0.0))
