@@ -39,8 +39,12 @@ notebooks: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check geostyle_lab tests benchmarks
 
+# the quality benchmark: every pair, 5 seeds, the cpu preset (about an hour on 2 cores); see BENCHMARKS.md
+bench-quality: $(STAMP)
+	$(BIN)/python benchmarks/bench_quality.py --trace
+
 bench: $(STAMP)
-	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
+	for b in $(filter-out benchmarks/bench_quality.py,$(wildcard benchmarks/bench_*.py)); do $(BIN)/python $$b || exit 1; done
 
 # regenerate the lock from pyproject.toml's ranges and requirements-pins.in (uv, for this
 # Python and platform; torch is left out, the Makefile installs it first from TORCH_SPEC)

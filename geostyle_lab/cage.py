@@ -373,10 +373,16 @@ def _fix_sign(axis: torch.Tensor, proj: torch.Tensor) -> torch.Tensor:
     return axis if axis[int(torch.argmax(axis.abs()))] > 0 else -axis
 
 
+#: Relative gap between two PCA variances under which :func:`fit_obb` takes world axes (kit).
+AMBIGUOUS_PCA_GAP = 0.05
+
+
 def fit_obb(points, *, min_extent: float = 0.01, scale: float | None = None) -> OrientedBox:
     """Oriented bounding box of ``points: (N, 3)`` from PCA (not differentiable; source boxes).
 
-    Axes: covariance eigenvectors in descending variance (rows). Signs: the first two axes so that
+    Axes: covariance eigenvectors in descending variance (rows); when two variances are within
+    ``AMBIGUOUS_PCA_GAP`` of the largest (a round part, whose PCA frame is arbitrary), the world
+    axes in descending variance instead. Signs: the first two axes so that
     the third moment of the points along them is positive (falling back, for symmetric spreads, to
     "largest component positive"); the third is ``axes[0] x axes[1]`` (right-handed). Extents: the
     full extent of the points along each axis, at least ``min_extent * scale`` (``scale`` defaults to
@@ -390,8 +396,15 @@ def fit_obb(points, *, min_extent: float = 0.01, scale: float | None = None) -> 
     mean = x.mean(dim=0)
     centred = x - mean
     cov = centred.T @ centred / x.shape[0]
-    _, vecs = torch.linalg.eigh(cov)
+    evals, vecs = torch.linalg.eigh(cov)
     axes = vecs.flip(1).T.contiguous()  # rows, descending variance
+    gaps = evals.diff() / evals[-1].clamp_min(1e-300)
+    if bool((gaps < AMBIGUOUS_PCA_GAP).any()):
+        # Two variances (nearly) equal: the eigenvectors in their plane are arbitrary, set by
+        # rounding. Take the world axes instead, in descending variance along them, so that a
+        # round part (a sphere, a disc) gets a box its scales can stretch along X, Y or Z.
+        order = torch.argsort(cov.diagonal(), descending=True)
+        axes = torch.eye(3, dtype=x.dtype, device=x.device)[order]
     a0 = _fix_sign(axes[0], centred @ axes[0])
     a1 = _fix_sign(axes[1], centred @ axes[1])
     a2 = torch.linalg.cross(a0, a1)

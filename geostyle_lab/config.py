@@ -10,8 +10,11 @@ Presets (:func:`preset`):
   loss weight decaying linearly to 1 %, then a fine stage to N2 = 3600.
 - ``official``: the authors' code — Jacobians updated every iteration for 3600 iterations, the cage
   loss and the auxiliary (cage) steps only during the first 1000, overlapping with the fine updates.
-- ``demo``: a miniature of ``paper`` for the offline reference prior on a 2-core CPU
-  (``geostyle demo``); what is miniature is listed in its docstring.
+- ``cpu``: the offline reference prior on a CPU in a few minutes (``geostyle demo``), chosen on
+  the quality benchmark (benchmarks/bench_quality.py); its departures from the paper are listed in
+  :func:`cpu_config`.
+- ``demo``: the earlier miniature of ``paper`` (kept for comparison; its coarse stage folds and
+  tears, see BENCHMARKS.md).
 
 A config round-trips through YAML (:meth:`StylizeConfig.to_yaml`, :meth:`StylizeConfig.from_yaml`)
 and takes ``key=value`` overrides (:meth:`StylizeConfig.override`), as ``geostyle stylize --set``.
@@ -29,7 +32,7 @@ import yaml
 
 from geostyle_lab.errors import ConfigError
 
-PRESETS = ("paper", "official", "demo")
+PRESETS = ("paper", "official", "demo", "cpu")
 
 
 @dataclass
@@ -95,6 +98,12 @@ class StylizeConfig:
     (kit: the source surface moved by the cages vertex by vertex, parts free to come apart) or
     ``glued`` (kit: the surface whose per-face Jacobians are the linear maps of the part cages,
     integrated by the Poisson solve, so parts stay attached; solid, like the references)."""
+    render_normalized: bool = False
+    """Render the mesh (and the auxiliary render) moved to its bounding-box centre and scaled to a
+    bounding-box diagonal of 2 (factors detached), as the references' meshes were (kit). The
+    optimization then ignores a global translation or scale, which the Poisson solve (it keeps
+    each component's centroid) cannot express; the result is returned at the source's size
+    and position. False: the paper's fixed frame."""
     cage_loss_kind: str = "trilinear"
     """How the cage pulls the mesh: ``trilinear`` (paper: trilinear cage coordinates of every
     vertex) or ``jacobian`` (kit: mean over faces of ‖J_f − A_l(f)‖², each face's Jacobian toward
@@ -427,6 +436,8 @@ def preset(name: str) -> StylizeConfig:
         return StylizeConfig(schedule="official", iters=3600, cage_iters=1000, cage_decay="linear")
     if name == "demo":
         return demo_config()
+    if name == "cpu":
+        return cpu_config()
     raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
 
 
@@ -457,6 +468,67 @@ def demo_config() -> StylizeConfig:
         lambda_cage=100.0,
         lambda_reg=0.2,
         lambda_sym=10.0,
+        aux_samples=128,
+        aux_radius=0.06,
+        checkpoint_every=0,
+        preview_every=0,
+        turntable_frames=12,
+    )
+
+
+def cpu_config() -> StylizeConfig:
+    """The offline reference prior on a 2-core CPU: the ``cpu`` preset, used by ``geostyle demo``.
+
+    The paper's two stages, with what the quality benchmark (benchmarks/bench_quality.py, see
+    BENCHMARKS.md) showed a short noisy run needs. Departures from the paper, each a named option:
+
+    - the coarse stage renders the *glued* cage surface (``aux_render="glued"``: each face takes the
+      linear map of its part's cage and the Poisson solve integrates them, so parts stay attached)
+      instead of the sparse sphere cloud, and pulls the mesh with the Jacobian-space cage loss
+      (``cage_loss_kind="jacobian"``);
+    - bounded cage transforms (``cage_bounds``: scales in [1/2, 2], rotations ±10° per axis-angle
+      entry, translations ±0.3) with per-axis scales;
+    - renders are re-framed to the mesh's bounding box (``render_normalized``), as the references'
+      meshes were, so no stage has to express a global move or scale;
+    - views drawn among the references' own cameras (``view_sampling="references"``), references
+      without augmentation, and a blurred SDS gradient, coarse to fine (``sds_blur``), so that
+      a part whose target is far away still gets a pull;
+    - no mesh SDS during the coarse stage (``lambda_sds_coarse=0``: the mesh follows its cages),
+      and no fine stage (``iters == coarse_iters``): on the benchmark, 60 fine iterations (even
+      with the gradients smoothed over the face graph, ``jacobian_smoothing``, and ``uniform_adam``
+      steps, "Large Steps", Nicolet et al. 2021, both kept on for a fine stage added with
+      ``--set iters=...``) took the table from 0.23 to 0.65 of the source's Chamfer distance to the
+      target and bent its legs (BENCHMARKS.md, Quality);
+    - 64² renders (the posterior's size), a 3.5 camera distance, a black background and 0.5 px
+      soft edges, as the ``demo`` preset.
+    """
+    return StylizeConfig(
+        schedule="paper",
+        iters=180,
+        coarse_iters=180,
+        views_per_iter=4,
+        resolution=64,
+        reference_resolution=64,
+        distance=3.5,
+        background=(0.0, 0.0, 0.0),
+        sigma=0.5,
+        per_axis_scale=True,
+        cage_rotation="axis_angle",
+        cage_bounds=(2.0, 10.0, 0.3),
+        aux_render="glued",
+        cage_loss_kind="jacobian",
+        render_normalized=True,
+        view_sampling="references",
+        reference_augment=False,
+        sds_blur=(0.1, 0.02),
+        lambda_sds_coarse=0.0,
+        lambda_cage=10.0,
+        lambda_reg=0.001,
+        lambda_sym=10.0,
+        lr_cage=0.03,
+        lr_jacobians=0.005,
+        optimizer="uniform_adam",
+        jacobian_smoothing=10.0,
         aux_samples=128,
         aux_radius=0.06,
         checkpoint_every=0,

@@ -97,11 +97,11 @@ def aux_terms(st, views) -> tuple[dict[str, torch.Tensor], dict]:
     centres = st.aux_centres()
     if cfg.aux_render == "surface":
         moved = st.cages.transform_points(st.source_vertices, st.vertex_labels_tensor)
-        out = st.renderer(moved, st.faces, views)
+        out = st.renderer(st.framed(moved), st.faces, views)
     elif cfg.aux_render == "glued":
-        out = st.renderer(st.field.integrate(cage_jacobians(st)), st.faces, views)
+        out = st.renderer(st.framed(st.field.integrate(cage_jacobians(st))), st.faces, views)
     else:
-        out = st.renderer(st.aux.mesh_vertices(centres), st.aux.faces_tensor(st.device), views)
+        out = st.renderer(st.framed(st.aux.mesh_vertices(centres)), st.aux.faces_tensor(st.device), views)
     g = st.guidance(out["rgb"], views, generator=st.generator)
     terms = {"aux_sds": g["sds"]}
     if st.aux_pairs is not None and cfg.lambda_aux_sym > 0:
@@ -118,7 +118,7 @@ def mesh_terms(st, views, iteration: int) -> tuple[dict[str, torch.Tensor], dict
     verts = st.field.vertices()
     terms, g = {}, {}
     if mesh_weights(cfg, iteration)["sds"] != 0:
-        out = st.renderer(verts, st.faces, views)
+        out = st.renderer(st.framed(verts), st.faces, views)
         g = st.guidance(out["rgb"], views, generator=st.generator)
         terms["sds"] = g["sds"]
     terms["reg"] = st.field.regularization(reduction=cfg.reg_reduction)

@@ -288,6 +288,16 @@ class Stylizer:
             azimuth=cfg.azimuth,
         ).to(self.device)
 
+    def framed(self, points: torch.Tensor) -> torch.Tensor:
+        """``points (N, 3)`` as rendered: unchanged, or (``cfg.render_normalized``) moved to their
+        bounding-box centre and scaled to a diagonal of 2 with detached factors."""
+        if not self.cfg.render_normalized:
+            return points
+        with torch.no_grad():
+            lo, hi = points.min(0).values, points.max(0).values
+            scale = 2.0 / (hi - lo).norm().clamp_min(1e-12)
+        return (points - 0.5 * (lo + hi)) * scale
+
     def vertices(self) -> torch.Tensor:
         """Current deformed vertices ``(V, 3)`` in the normalized frame."""
         return self.field.vertices()
@@ -391,9 +401,14 @@ class Stylizer:
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:
         """The deformed vertices at the user's scale and position, ``(V, 3)`` float64."""
+        return self.normalization.invert(self.normalized_result())
+
+    def normalized_result(self) -> np.ndarray:
+        """The deformed vertices ``(V, 3)`` float64 in the source's normalized frame (re-framed to
+        the source's centre and size when ``cfg.render_normalized``)."""
         with torch.no_grad():
-            v = self.field.vertices().double().cpu().numpy()
-        return self.normalization.invert(v)
+            v = self.field.vertices().double()
+            return (self.framed(v) if self.cfg.render_normalized else v).cpu().numpy()
 
     def result_mesh(self) -> Mesh:
         """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale)."""
@@ -405,8 +420,7 @@ class Stylizer:
     def metrics(self) -> dict:
         from geostyle_lab.metrics import evaluate
 
-        with torch.no_grad():
-            v = self.field.vertices().double().cpu().numpy()
+        v = self.normalized_result()
         return evaluate(
             self.mesh.vertices,
             self.mesh.faces,
@@ -603,8 +617,7 @@ def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
     (out / "metrics.json").write_text(json.dumps(_json_safe(result.metrics), indent=2))
     (out / "history.json").write_text(json.dumps(_json_safe(result.history)))
     viz.plot_loss_curves(result.history, out / "loss_curves.png", cage_end=st.cfg.cage_end)
-    with torch.no_grad():
-        v = st.field.vertices()
+    v = torch.as_tensor(st.normalized_result(), dtype=torch.float32)
     viz.save_turntable_gif(v, st.faces, out / "turntable.gif", frames=st.cfg.turntable_frames)
     viz.save_comparison_grid(
         st.source_vertices, v, st.faces, out / "comparison.png", references=st.references

@@ -216,10 +216,71 @@ def run_pair(
         st.step()
         if callback is not None:
             callback(st)
-    with torch.no_grad():
-        verts = st.field.vertices().double().cpu().numpy()
+    verts = st.normalized_result()
     seconds = time.perf_counter() - t0
     out = measure(pair, verts, refs)
     out["seconds"] = seconds
     out["faces_identical"] = bool(np.array_equal(st.mesh.faces, pair.source.faces))
     return verts, out
+
+
+class CoarseTrace:
+    """A :func:`run_pair` / ``Stylizer`` callback that records the coarse stage per iteration.
+
+    Per coarse iteration: each part's cage scales ``(L, 3)``, rotation angle (degrees) and
+    translation ``(L, 3)``; how far the auxiliary sphere centres moved from the source (mean,
+    max); how far the cage loss pulls the vertices (mean and max of ‖A_l(v) − v‖ over the
+    source vertices, the positions each vertex is pulled toward). :meth:`plot` draws them.
+    """
+
+    def __init__(self) -> None:
+        self.rows: list[dict] = []
+
+    @torch.no_grad()
+    def __call__(self, st, record: dict | None = None) -> None:
+        if st.stage != "coarse" and st.iteration > st.cfg.cage_end:
+            return
+        t = st.cages.transform
+        rot = t.rotations()
+        angle = torch.rad2deg(torch.arccos(((rot.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1)))
+        centres = st.aux_centres()
+        moved_c = (centres - st.aux.centres_tensor(st.device)).norm(dim=-1)
+        targets = st.cages.transform_points(st.source_vertices, st.vertex_labels_tensor)
+        pull = (targets - st.source_vertices).norm(dim=-1)
+        self.rows.append({
+            "iteration": st.iteration,
+            "scales": t.scales().tolist(),
+            "angles": angle.tolist(),
+            "translations": t.translations().tolist(),
+            "aux_moved_mean": float(moved_c.mean()), "aux_moved_max": float(moved_c.max()),
+            "pull_mean": float(pull.mean()), "pull_max": float(pull.max()),
+        })
+
+    def plot(self, path, title: str = ""):
+        """Three panels over the iterations: scales, angles and translations per part."""
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        its = [r["iteration"] for r in self.rows]
+        fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
+        s = np.array([r["scales"] for r in self.rows])
+        a = np.array([r["angles"] for r in self.rows])
+        tr = np.array([r["translations"] for r in self.rows])
+        for part in range(s.shape[1]):
+            axes[0].plot(its, s[:, part, :])
+            axes[1].plot(its, a[:, part])
+            axes[2].plot(its, np.linalg.norm(tr[:, part], axis=-1))
+        axes[3].plot(its, [r["pull_mean"] for r in self.rows], label="cage pull, mean")
+        axes[3].plot(its, [r["pull_max"] for r in self.rows], label="cage pull, max")
+        axes[3].plot(its, [r["aux_moved_max"] for r in self.rows], label="aux centres moved, max")
+        axes[3].legend(fontsize=7)
+        for ax, name in zip(axes, ["scale per box axis", "rotation (deg)", "|translation|", "distances"]):
+            ax.set_title(name, fontsize=9)
+            ax.set_xlabel("iteration", fontsize=8)
+        fig.suptitle(title, fontsize=10)
+        fig.tight_layout()
+        fig.savefig(path, dpi=80)
+        plt.close(fig)
+        return path

@@ -97,8 +97,8 @@ def save_comparison_grid(
     frames: int = 4,
     resolution: int = 160,
 ) -> Path:
-    """Rows: source, result, and (when given) up to ``frames`` reference images."""
-    from PIL import Image
+    """Rows labelled on the left: source, result, and (when given) up to ``frames`` references."""
+    from PIL import Image, ImageDraw
 
     rows = [
         np.concatenate(
@@ -108,6 +108,7 @@ def save_comparison_grid(
             list(turntable_images(result_vertices, faces, frames=frames, resolution=resolution)), axis=1
         ),
     ]
+    names = ["source", "result"]
     if references is not None:
         imgs = torch.as_tensor(references.images)[:frames].float()
         rgb, alpha = imgs[:, :3], imgs[:, 3:4]
@@ -117,5 +118,13 @@ def save_comparison_grid(
         while len(tiles) < frames:
             tiles.append(np.full_like(tiles[0], 255))
         rows.append(np.concatenate(tiles, axis=1))
+        names.append("references")
+    margin = 96
+    labelled = []
+    for name, row in zip(names, rows):
+        column = Image.new("RGB", (margin, row.shape[0]), (255, 255, 255))
+        ImageDraw.Draw(column).text((8, row.shape[0] // 2 - 6), name, fill=(40, 40, 40))
+        labelled.append(np.concatenate([np.asarray(column), row], axis=1))
+    rows = labelled
     Image.fromarray(np.concatenate(rows, axis=0)).save(path)
     return Path(path)

@@ -259,3 +259,17 @@ def test_blur_schedule_runs_from_start_to_end():
     assert cfg.blur(0) == pytest.approx(0.1) and cfg.blur(10) == 0.0 and cfg.blur(5) == pytest.approx(0.05)
     with pytest.raises(ConfigError, match="sds_blur"):
         StylizeConfig(sds_blur=(0.7, 0.0))
+
+
+def test_a_round_part_gets_a_world_axis_box():
+    from geostyle_lab.cage import fit_obb
+
+    sphere = trimesh.creation.icosphere(3)
+    rot = torch.as_tensor(trimesh.transformations.random_rotation_matrix(np.random.default_rng(0).random(3))[:3, :3])
+    for pts in (torch.as_tensor(sphere.vertices), torch.as_tensor(sphere.vertices) * 1.001):
+        axes = fit_obb(pts).axes
+        torch.testing.assert_close(axes.abs() @ axes.abs().T, torch.eye(3, dtype=axes.dtype))
+        assert bool(((axes.abs() - 1).abs() < 1e-12).sum() == 3)  # each row a world axis
+    elongated = (torch.as_tensor(sphere.vertices) * torch.tensor([3.0, 1.0, 0.5], dtype=torch.float64)) @ rot.T
+    axes = fit_obb(elongated).axes  # a clear PCA frame is kept: the long axis is the rotated X
+    assert abs(float(axes[0] @ rot[:, 0])) > 0.999

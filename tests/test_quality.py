@@ -1,44 +1,42 @@
-"""The quality bar of the offline pipeline (issue: silhouette IoU gain, no damage, same faces).
+"""The quality bar of the offline pipeline, as a statistic over seeds (issue: clean stylization).
 
-Runs the demo preset end to end on the sample table toward references rendered from the tall
-table, single-threaded so the run is reproducible. Measured on the 2-core CPU machine: IoU
-0.112 -> 0.213, chamfer 0.053 of the extent, no inverted face (see BENCHMARKS.md).
-
-This checks one trajectory, the default seed's, and that trajectory is fragile and the best case:
-seeds 1-6 give IoU gains of -0.01 to +0.045 with 3 to 152 inverted faces, and a change to the
-renderer's float rounding (same math) moved this one to +0.02 with 197 inverted faces
-(BENCHMARKS.md, Demo). A failure here after a numeric
-change in the render path means the run moved, not necessarily that the change is wrong.
+A short ``cpu``-preset run of the table toward references of the tall table (the demo's pair,
+geostyle_lab/quality.py ``legs_longer``), over 3 seeds, once with 1 torch thread and once with 2,
+so that a different float rounding gives other trajectories. What is asserted holds for the
+median over seeds with a margin (Chamfer to the target), or for every run (no inverted face,
+no crumpling, same faces): not one pinned trajectory. The full bar (every pair, 5 seeds, the
+whole preset) is the quality benchmark's, benchmarks/bench_quality.py; see BENCHMARKS.md.
 """
+
+from __future__ import annotations
+
+import statistics
 
 import pytest
 import torch
 
-from geostyle_lab.config import demo_config
-from geostyle_lab.guidance.references_io import load_references, render_references
-from geostyle_lab.pipeline import stylize
-from geostyle_lab.samples import load_sample
+from geostyle_lab.config import preset
+from geostyle_lab.quality import run_pair
+
+SEEDS = (0, 1, 2)
+#: a shorter run than the preset's (the test's time), measured in BENCHMARKS.md
+SHORT = {"iters": 120, "coarse_iters": 120}
 
 
 @pytest.mark.slow
-def test_demo_preset_moves_table_toward_tall_table(tmp_path):
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+@pytest.mark.parametrize("threads", [1, 2])
+def test_cpu_preset_moves_the_table_toward_the_tall_table_over_seeds(threads):
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
     try:
-        cfg = demo_config()
-        style = load_sample("table_tall")
-        render_references(
-            style.mesh, n_views=8, out_dir=tmp_path / "style", distance=cfg.distance, fov=cfg.fov
-        )
-        refs = load_references(tmp_path / "style")
-        source = load_sample("table")
-        result = stylize(cfg, source.mesh, references=refs, face_labels=source.face_labels, progress=False)
+        runs = [run_pair("legs_longer", preset("cpu").override({**SHORT, "seed": s}))[1] for s in SEEDS]
     finally:
-        torch.set_num_threads(threads)
-    m = result.metrics
-    gain = m["silhouette_iou_result"] - m["silhouette_iou_source"]
-    assert gain >= 0.09, m  # issue bar 0.10; measured 0.101 here, margin for other CPUs' rounding
-    assert m["chamfer_to_source"] <= 0.10
-    assert m["inverted_faces"] <= 2  # issue bar 0; measured 0 here, margin for other CPUs
-    assert m["faces_identical"] and m["skipped_steps"] == 0
-    assert (result.mesh.faces == source.mesh.faces).all()
+        torch.set_num_threads(before)
+    ratios = [r["chamfer_ratio"] for r in runs]
+    assert statistics.median(ratios) <= 0.8, ratios  # measured about 0.6 (BENCHMARKS.md, Quality)
+    assert max(ratios) < 1.0, ratios  # no seed ends further from the target than the source
+    for r in runs:
+        assert r["inverted_faces"] == 0, r
+        assert r["roughness_ratio"] <= 1.15, r
+        assert r["finite"] and r["faces_identical"], r
+    assert statistics.median(r["iou_result"] for r in runs) > runs[0]["iou_source"] + 0.05

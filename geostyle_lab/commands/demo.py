@@ -34,7 +34,7 @@ def run(args) -> int:
     import torch
 
     from geostyle_lab.commands.stylize import build_config, print_summary
-    from geostyle_lab.config import demo_config
+    from geostyle_lab.config import cpu_config
     from geostyle_lab.guidance.references_io import render_references
     from geostyle_lab.mesh import save_mesh
     from geostyle_lab.pipeline import prepare_output_dir, stylize
@@ -47,7 +47,7 @@ def run(args) -> int:
     torch.set_num_threads(args.threads)
     t0 = time.time()
     out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
-    cfg = build_config(args, base=demo_config())
+    cfg = build_config(args, base=cpu_config())
     source = load_sample(args.source)
     style = load_sample(args.style_sample)
     style_dir = out / "style"

@@ -8,9 +8,9 @@ import argparse
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``stylize`` and ``demo``."""
     p.add_argument(
-        "--config", help="YAML config (keys of StylizeConfig, optional 'preset: paper|official|demo')"
+        "--config", help="YAML config (keys of StylizeConfig, optional 'preset: paper|official|demo|cpu')"
     )
-    p.add_argument("--preset", choices=("paper", "official", "demo"), help="start from a preset")
+    p.add_argument("--preset", choices=("paper", "official", "demo", "cpu"), help="start from a preset")
     p.add_argument(
         "--set",
         dest="overrides",
@@ -78,18 +78,20 @@ def build_config(args, base=None):
             flags[key] = value
     if getattr(args, "local_parts", None):
         flags["local_parts"] = args.local_parts
+    coarse_fraction = cfg.cage_end / max(cfg.iters, 1)  # the preset's (or config's) proportions
     if flags:
         cfg = cfg.override(flags, source="option")
     if args.overrides:
         cfg = cfg.override(args.overrides)
-    return fit_schedule(cfg)
+    return fit_schedule(cfg, coarse_fraction)
 
 
-def fit_schedule(cfg):
-    """Shorter runs than the cage window keep the paper's proportions: half coarse, half fine."""
-    if cfg.iters <= cfg.cage_end:
-        key = "coarse_iters" if cfg.schedule == "paper" else "cage_iters"
-        cfg = cfg.override({key: cfg.iters // 2}, source="option")
+def fit_schedule(cfg, coarse_fraction: float = 0.5):
+    """A run shorter than its cage window keeps the preset's proportions: ``coarse_fraction`` of
+    it coarse (the paper's preset: half; the coarse-only ``cpu`` preset: all of it)."""
+    key = "coarse_iters" if cfg.schedule == "paper" else "cage_iters"
+    if cfg.iters < cfg.cage_end or (cfg.iters == cfg.cage_end and coarse_fraction < 1.0):
+        cfg = cfg.override({key: int(cfg.iters * min(coarse_fraction, 1.0))}, source="option")
     return cfg
 
 

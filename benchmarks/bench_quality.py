@@ -1,0 +1,178 @@
+"""Quality benchmark: stylization of pairs with a known target, over seeds, presets and ablations.
+
+    .venv/bin/python benchmarks/bench_quality.py                      # every pair, 5 seeds, cpu preset
+    .venv/bin/python benchmarks/bench_quality.py --rows cpu,oracle,no_cages,no_symmetry --seeds 0,1
+    .venv/bin/python benchmarks/bench_quality.py --pairs legs_longer --seeds 0 --threads 1,2
+
+Each pair (geostyle_lab/quality.py) is a source and a target whose shape is known; the
+references are the target rendered from 8 turntable views (with their views, as
+``geostyle references`` writes them). A *row* is a way of running: ``cpu`` (the cpu preset with
+the offline reference prior), ``oracle`` (the same preset with the oracle guidance: the L2 to
+the target rendered from the very cameras of each step, the ceiling), and the ablations
+``no_cages`` (Jacobians only), ``no_symmetry``, ``paper_cage`` (the paper's sphere render and
+trilinear cage loss inside the cpu preset). Per run: Chamfer result->target and source->target
+(both normalized: bbox centre, unit diagonal), silhouette IoU to the references, inverted
+faces, roughness relative to the target's, time.
+
+Writes benchmarks/results/quality.json (every run) and benchmarks/results/quality_gallery.png
+(per pair: source, the result of each seed, target; one block per row), and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+import time
+from datetime import date
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geostyle_lab.config import preset
+from geostyle_lab.quality import CoarseTrace, list_pairs, load_pair, run_pair
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+#: row name -> (guidance kind, overrides of the cpu preset)
+ROWS = {
+    "cpu": ("reference", {}),
+    "oracle": ("oracle", {}),
+    "no_cages": ("reference", {"coarse_iters": 0}),
+    "no_symmetry": ("reference", {"symmetry": "off"}),
+    "paper_cage": ("reference", {"aux_render": "spheres", "cage_loss_kind": "trilinear", "lambda_cage": 100.0}),
+    "paper_steps": ("reference", {"optimizer": "adam", "jacobian_smoothing": 0.0, "sds_blur": [0.0, 0.0]}),
+}
+
+
+def _images(vertices, faces, resolution=96):
+    from geostyle_lab.viz import turntable_images
+
+    return np.concatenate(list(turntable_images(vertices, faces, frames=2, resolution=resolution)), axis=1)
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    from PIL import Image, ImageDraw
+
+    im = Image.fromarray(img)
+    ImageDraw.Draw(im).text((4, 2), text, fill=(200, 30, 30))
+    return np.asarray(im)
+
+
+def gallery(blocks: list[tuple[str, list[np.ndarray]]], path: Path) -> Path:
+    """Rows of labelled tiles: one row per (row, pair), tiles source / seeds... / target."""
+    from PIL import Image
+
+    width = max(sum(t.shape[1] for t in tiles) for _, tiles in blocks)
+    rows = []
+    for _title, tiles in blocks:
+        row = np.concatenate(tiles, axis=1)
+        if row.shape[1] < width:
+            row = np.concatenate([row, np.full((row.shape[0], width - row.shape[1], 3), 255, np.uint8)], 1)
+        rows.append(row)
+    Image.fromarray(np.concatenate(rows, axis=0)).save(path)
+    return path
+
+
+def summarize(runs: list[dict]) -> list[dict]:
+    table = []
+    keys = sorted({(r["row"], r["pair"], r["threads"]) for r in runs}, key=lambda k: (list(ROWS).index(k[0]), k[1], k[2]))
+    for row, pair, threads in keys:
+        rs = [r for r in runs if (r["row"], r["pair"], r["threads"]) == (row, pair, threads)]
+        ratios = [r["chamfer_ratio"] for r in rs]
+        table.append({
+            "row": row, "pair": pair, "threads": threads, "seeds": len(rs),
+            "chamfer_source": rs[0]["chamfer_source"],
+            "chamfer_ratio_median": statistics.median(ratios), "chamfer_ratio_max": max(ratios),
+            "iou_source": rs[0].get("iou_source"),
+            "iou_result_median": statistics.median(r["iou_result"] for r in rs),
+            "inverted_max": max(r["inverted_faces"] for r in rs),
+            "roughness_ratio_max": max(r["roughness_ratio"] for r in rs),
+            "seconds_median": statistics.median(r["seconds"] for r in rs),
+            "meets_bar": bool(max(ratios) <= 0.6 and statistics.median(ratios) <= 0.4
+                              and max(r["inverted_faces"] for r in rs) == 0
+                              and max(r["roughness_ratio"] for r in rs) <= 1.15
+                              and all(r["finite"] and r["faces_identical"] for r in rs)),
+        })
+    return table
+
+
+def print_table(table: list[dict]) -> str:
+    head = ("| row | pair | thr | seeds | Chamfer src | ratio med | ratio max | IoU src -> med | inv max "
+            "| rough/target max | s med | bar |")
+    lines = [head, "|" + "---|" * 12]
+    for t in table:
+        lines.append(
+            f"| {t['row']} | {t['pair']} | {t['threads']} | {t['seeds']} | {t['chamfer_source']:.4f} | "
+            f"{t['chamfer_ratio_median']:.2f} | {t['chamfer_ratio_max']:.2f} | "
+            f"{t['iou_source']:.2f} -> {t['iou_result_median']:.2f} | {t['inverted_max']} | "
+            f"{t['roughness_ratio_max']:.2f} | {t['seconds_median']:.0f} | {'yes' if t['meets_bar'] else 'no'} |"
+        )
+    text = "\n".join(lines)
+    print(text)
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", default=",".join(list_pairs()))
+    parser.add_argument("--seeds", default="0,1,2,3,4")
+    parser.add_argument("--rows", default="cpu")
+    parser.add_argument("--threads", default="1")
+    parser.add_argument("--preset", default="cpu")
+    parser.add_argument("--set", nargs="*", default=[], help="key=value overrides of the preset")
+    parser.add_argument("--out", type=Path, default=RESULTS / "quality.json")
+    parser.add_argument("--gallery", type=Path, default=RESULTS / "quality_gallery.png")
+    parser.add_argument("--trace", action="store_true",
+                        help="record the coarse stage of each pair's first seed (cage parameters, pulls) "
+                             "and plot it next to the gallery")
+    args = parser.parse_args(argv)
+    pairs = [p for p in args.pairs.split(",") if p]
+    seeds = [int(s) for s in args.seeds.split(",") if s]
+    rows = [r for r in args.rows.split(",") if r]
+    unknown = [r for r in rows if r not in ROWS]
+    if unknown:
+        parser.error(f"unknown rows {unknown}; known: {', '.join(ROWS)}")
+    base = preset(args.preset).override(args.set) if args.set else preset(args.preset)
+    runs, blocks = [], []
+    t_all = time.time()
+    for threads in [int(t) for t in args.threads.split(",")]:
+        torch.set_num_threads(threads)
+        for row in rows:
+            kind, overrides = ROWS[row]
+            for name in pairs:
+                pair = load_pair(name)
+                tiles = [_label(_images(pair.source.vertices, pair.source.faces), f"{name}: source")]
+                for seed in seeds:
+                    cfg = base.override({**overrides, "seed": seed})
+                    trace = CoarseTrace() if args.trace and seed == seeds[0] else None
+                    verts, m = run_pair(name, cfg, guidance=kind, callback=trace)
+                    if trace is not None:
+                        stem = args.gallery.with_suffix("")
+                        trace.plot(f"{stem}_trace_{row}_{name}.png", f"{row} / {name} / seed {seed}")
+                    runs.append({"row": row, "pair": name, "seed": seed, "threads": threads, **m})
+                    print(f"{row:12s} {name:15s} seed {seed} thr {threads}: chamfer x{m['chamfer_ratio']:.2f} "
+                          f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} "
+                          f"iou {m['iou_source']:.2f}->{m['iou_result']:.2f} {m['seconds']:.0f}s", flush=True)
+                    tiles.append(_label(_images(verts, pair.source.faces),
+                                        f"{row} s{seed} x{m['chamfer_ratio']:.2f} inv{m['inverted_faces']}"))
+                tiles.append(_label(_images(pair.target.vertices, pair.target.faces), "target"))
+                blocks.append((f"{row}/{name}/{threads}", tiles))
+    table = summarize(runs)
+    print_table(table)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({
+        "date": date.today().isoformat(), "machine": f"{platform.machine()}, {torch.get_num_threads()} threads max",
+        "torch": torch.__version__, "preset": args.preset, "overrides": args.set, "seconds": time.time() - t_all,
+        "table": table, "runs": runs,
+    }, indent=1))
+    gallery(blocks, args.gallery)
+    print(f"wrote {args.out} and {args.gallery}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
