@@ -54,14 +54,37 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    _one_line_warnings(args.command)
     try:
         return int(args.func(args) or 0)
     except GeoStyleError as exc:
         print(f"geostyle {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except OSError as exc:  # a failed read or write the command did not name itself
+        import errno
+
+        from geostyle_lab.errors import describe_write_error
+
+        if getattr(exc, "filename", None) is None:
+            raise
+        writing = (errno.ENOSPC, errno.EFBIG, errno.EROFS, errno.EDQUOT, errno.ENOTDIR, errno.EISDIR)
+        line = describe_write_error(exc) if exc.errno in writing else f"{exc.filename}: {exc.strerror}"
+        print(f"geostyle {args.command}: error: {line}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         print(f"geostyle {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _one_line_warnings(command: str) -> None:
+    """Warnings print as one stderr line ``geostyle CMD: warning: message`` (no source line)."""
+    import warnings
+
+    def format_warning(message, category, filename, lineno, line=None):
+        text = " ".join(str(message).split())
+        return f"geostyle {command}: warning: {text}\n"
+
+    warnings.formatwarning = format_warning
 
 
 if __name__ == "__main__":  # pragma: no cover

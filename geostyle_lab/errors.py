@@ -26,3 +26,55 @@ class PartsError(GeoStyleError):
 
 class GuidanceError(GeoStyleError):
     """A guidance backend cannot be built (missing model folder, bad images, bad LoRA...)."""
+
+
+class OutputError(GeoStyleError):
+    """An output file or folder cannot be written (read-only, full disk, a file in the way...)."""
+
+
+def describe_write_error(exc: BaseException, path=None) -> str:
+    """One line for a failed write: ``PATH: cannot write (reason); what to do``.
+
+    ``exc`` is the OSError (or torch's RuntimeError for a failed ``torch.save``); ``path`` the
+    file or folder being written (the exception's own ``filename`` wins when it has one).
+    """
+    import errno as _errno
+
+    target = getattr(exc, "filename", None) or path
+    code = getattr(exc, "errno", None)
+    text = str(exc)
+    if code in (_errno.ENOSPC, _errno.EFBIG, _errno.EDQUOT) or "enforce fail" in text or (
+        isinstance(exc, RuntimeError) and "file write failed" in text
+    ):
+        reason, hint = "disk full or file too large", "free some space or choose another --out"
+    elif code == _errno.EROFS:
+        reason, hint = "read-only file system", "choose a writable --out"
+    elif code in (_errno.EACCES, _errno.EPERM):
+        reason, hint = "permission denied", "choose a writable --out or fix the permissions"
+    elif code == _errno.ENOTDIR or isinstance(exc, NotADirectoryError):
+        reason, hint = "a parent of it is a file, not a folder", "choose another --out"
+    elif code == _errno.EISDIR or isinstance(exc, IsADirectoryError):
+        reason, hint = "it is a folder", "choose a file name for --out"
+    else:
+        strerror = getattr(exc, "strerror", None) or (text.splitlines()[0] if text.strip() else "")
+        reason, hint = strerror or type(exc).__name__, "check the output path"
+    return f"{target}: cannot write ({reason}); {hint}"
+
+
+class write_guard:  # noqa: N801 - used as a context manager, like contextlib's
+    """``with write_guard(path): ...`` turns OSError (and torch's write RuntimeError) into
+    :class:`OutputError` with the one-line message of :func:`describe_write_error`."""
+
+    def __init__(self, path=None, *, runtime: bool = False):
+        self.path = path
+        self.runtime = runtime
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, exc, tb):
+        if exc is None or isinstance(exc, GeoStyleError):
+            return False
+        if isinstance(exc, OSError) or (self.runtime and isinstance(exc, RuntimeError)):
+            raise OutputError(describe_write_error(exc, self.path)) from None
+        return False

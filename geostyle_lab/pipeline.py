@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
+from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError, write_guard
 from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
 
 Callback = Callable[["Stylizer", dict], None]
@@ -413,9 +413,13 @@ class Stylizer:
             "history": self.history,
             "skipped": self.skipped,
             "config": self.cfg.to_dict(),
+            "identity": run_identity(self.cfg, self.source, self.face_labels),
         }
 
     def load_state_dict(self, state: dict, *, source: str = "checkpoint") -> None:
+        """Restore a :meth:`state_dict`; refuses (ConfigError naming ``source``) a state of
+        another run: another mesh, seed or trajectory setting (see :func:`run_identity`)."""
+        check_identity(state, run_identity(self.cfg, self.source, self.face_labels), source=source)
         shape = tuple(state["field"]["jacobians"].shape)
         if shape != tuple(self.field.jacobians.shape):
             raise ConfigError(
@@ -434,26 +438,290 @@ class Stylizer:
         self.skipped = int(state.get("skipped", 0))
 
     def save_checkpoint(self, folder: Path) -> Path:
-        folder.mkdir(parents=True, exist_ok=True)
+        """Write ``ckpt_NNNNNN.pt`` and ``latest.pt`` atomically (temp file, fsync, ``os.replace``):
+        a kill or a full disk during the write leaves the previous files intact. A failed write
+        raises :class:`~geostyle_lab.errors.OutputError` naming the file."""
+        import io
+
+        folder = Path(folder)
         path = folder / f"ckpt_{self.iteration:06d}.pt"
-        torch.save(self.state_dict(), path)
-        latest = folder / "latest.pt"
-        torch.save(self.state_dict(), latest)
+        buffer = io.BytesIO()
+        torch.save(self.state_dict(), buffer)  # in memory: a full disk cannot tear it
+        data = buffer.getvalue()
+        with write_guard(folder):
+            folder.mkdir(parents=True, exist_ok=True)
+        for target in (path, folder / "latest.pt"):
+            _atomic_write_bytes(target, data)
         return path
 
 
 # --------------------------------------------------------------------------------------------
-# the job
+# run identity (what a checkpoint must match to be resumed)
 # --------------------------------------------------------------------------------------------
+#: Config fields that do not change the trajectory of the iterations a checkpoint holds: the
+#: run length (its effect on the schedule is covered by ``cage_end``) and output-only settings.
+NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntable_frames", "extra")
+
+
+def _sha256(*parts: bytes) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    for part in parts:
+        h.update(len(part).to_bytes(8, "little"))
+        h.update(part)
+    return h.hexdigest()
+
+
+def run_identity(cfg: StylizeConfig, mesh: Mesh, face_labels=None) -> dict:
+    """What makes two runs' checkpoints interchangeable: ``{"config_hash", "seed", "mesh_hash",
+    "config"}``.
+
+    ``config`` holds the fields that change the trajectory (every field but
+    :data:`NON_TRAJECTORY_FIELDS`, plus the effective ``cage_end``); ``mesh_hash`` covers the
+    source vertices ``(V, 3)``, faces ``(F, 3)`` and the part labels ``(F,)``.
+    """
+    traj = {k: v for k, v in cfg.to_dict().items() if k not in NON_TRAJECTORY_FIELDS}
+    traj["cage_end"] = cfg.cage_end
+    labels = b"" if face_labels is None else np.ascontiguousarray(face_labels, dtype=np.int64).tobytes()
+    return {
+        "config_hash": _sha256(json.dumps(_json_safe(traj), sort_keys=True, default=str).encode()),
+        "seed": int(cfg.seed),
+        "mesh_hash": _sha256(
+            np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes(),
+            np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes(),
+            labels,
+        ),
+        "config": traj,
+    }
+
+
+def check_identity(state: dict, identity: dict, *, source: str = "checkpoint") -> None:
+    """Raise :class:`ConfigError` naming ``source`` when ``state`` was written by another run."""
+    what = "resume with the run's own settings, or pass --overwrite to start over"
+    saved = state.get("identity") if isinstance(state, dict) else None
+    if not isinstance(saved, dict):
+        raise ConfigError(f"{source}: checkpoint carries no run identity (older version); {what}")
+    diffs = []
+    if saved.get("seed") != identity["seed"]:
+        diffs.append(f"seed {saved.get('seed')} vs {identity['seed']}")
+    if saved.get("config_hash") != identity["config_hash"]:
+        old, new = saved.get("config") or {}, identity["config"]
+        keys = [k for k in sorted(set(old) | set(new)) if k != "seed" and old.get(k) != new.get(k)]
+        diffs.extend(f"{k} {_short_value(old.get(k))} vs {_short_value(new.get(k))}" for k in keys[:3])
+        if len(keys) > 3:
+            diffs.append(f"{len(keys) - 3} more settings")
+        if not keys and saved.get("seed") == identity["seed"]:
+            diffs.append("settings differ")
+    if saved.get("mesh_hash") != identity["mesh_hash"]:
+        diffs.append("another mesh or part labels")
+    if diffs:
+        raise ConfigError(f"{source}: checkpoint belongs to another run ({'; '.join(diffs)}); {what}")
+
+
+def _short_value(value) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+# --------------------------------------------------------------------------------------------
+# files: atomic writes, checkpoints, the output folder
+# --------------------------------------------------------------------------------------------
+#: What a run writes into its output folder (``stylized.*`` besides); ``--overwrite`` removes these
+#: and nothing else, so a user's own files in the folder survive.
+OUTPUT_NAMES = (
+    "config.yaml", "before.png", "metrics.json", "history.json", "loss_curves.png", "turntable.gif",
+    "comparison.png", "previews", "checkpoints", ".staging",
+)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to a temp file beside ``path``, fsync it and ``os.replace`` it onto ``path``;
+    on any failure the temp file is removed, ``path`` is untouched and OSError becomes
+    :class:`~geostyle_lab.errors.OutputError`."""
+    import os
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    try:
+        with write_guard(path):
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+
+
+def _checkpoint_files(folder: Path) -> list[Path]:
+    """``latest.pt``, then ``ckpt_NNNNNN.pt`` newest first (those present)."""
+    files = sorted(folder.glob("ckpt_*.pt"), key=lambda p: p.name, reverse=True)
+    latest = folder / "latest.pt"
+    return ([latest] if latest.is_file() else []) + [p for p in files if p.is_file()]
+
+
+def load_checkpoint(folder: str | Path) -> tuple[dict, Path] | None:
+    """The newest readable checkpoint of ``folder`` and its path, or None when it holds none.
+
+    A torn or truncated file (a kill or a full disk during an older, non-atomic write) is
+    skipped with a warning naming it and the checkpoint used instead; when every file is
+    unreadable, :class:`ConfigError` says so.
+    """
+    import warnings
+
+    folder = Path(folder)
+    files = _checkpoint_files(folder) if folder.is_dir() else []
+    if not files:
+        return None
+    bad: list[Path] = []
+    for path in files:
+        try:
+            state = torch.load(path, map_location="cpu", weights_only=False)
+        except Exception:  # noqa: BLE001 - any unreadable file is skipped
+            bad.append(path)
+            continue
+        if not isinstance(state, dict) or "iteration" not in state or "field" not in state:
+            bad.append(path)
+            continue
+        if bad:
+            warnings.warn(
+                f"{bad[0]}: unreadable checkpoint (torn write?); resuming from {path.name} "
+                f"(iteration {int(state['iteration'])})",
+                stacklevel=2,
+            )
+        return state, path
+    raise ConfigError(
+        f"{folder}: no readable checkpoint ({', '.join(p.name for p in bad)} are torn or not checkpoints); "
+        "pass --overwrite to start over"
+    )
+
+
 def prepare_output_dir(out_dir: str | Path, *, overwrite: bool = False, resume: bool = False) -> Path:
-    """Create ``out_dir``; an existing non-empty folder needs ``overwrite`` or ``resume``."""
+    """Create ``out_dir``; an existing non-empty folder needs ``overwrite`` or ``resume``.
+
+    ``overwrite`` without ``resume`` removes the previous run's outputs and checkpoints
+    (:data:`OUTPUT_NAMES`, ``stylized.*``) and keeps any other file. Failures to create or
+    clear the folder raise :class:`~geostyle_lab.errors.OutputError` naming the path.
+    """
+    import shutil
+
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (overwrite or resume):
         raise ConfigError(f"{out}: output folder exists and is not empty (use --overwrite or --resume)")
-    out.mkdir(parents=True, exist_ok=True)
+    with write_guard(out):
+        if overwrite and not resume and out.is_dir():
+            for path in [*(out / n for n in OUTPUT_NAMES), *out.glob("stylized.*")]:
+                if path.is_dir() and not path.is_symlink():
+                    shutil.rmtree(path)
+                elif path.exists() or path.is_symlink():
+                    path.unlink()
+        out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+class _SigintGuard:
+    """Defers Ctrl-C (SIGINT) so that the run's state is only ever saved between iterations.
+
+    While installed, a first SIGINT sets :attr:`pending` (the driver stops after the current
+    iteration, or finishes writing the outputs); a second one raises KeyboardInterrupt at once,
+    except inside :meth:`masked` sections (the final renames), where it is only recorded. Only
+    the main thread can install signal handlers; elsewhere the guard does nothing.
+    """
+
+    def __init__(self):
+        self.pending = False
+        self.aborted = False  # a second Ctrl-C: stop at once, save nothing
+        self.masked_depth = 0
+        self.previous = None
+        self.installed = False
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            try:
+                self.previous = signal.signal(signal.SIGINT, self._handle)
+                self.installed = True
+            except (ValueError, OSError):  # pragma: no cover - embedded interpreters
+                self.installed = False
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.installed:
+            signal.signal(signal.SIGINT, self.previous)
+            self.installed = False
+        return False
+
+    def _handle(self, signum, frame):
+        import sys
+
+        if self.pending and self.masked_depth == 0:
+            self.aborted = True
+            raise KeyboardInterrupt
+        if not self.pending:
+            print("\nCtrl-C: stopping after this iteration and saving (Ctrl-C again to abort)",
+                  file=sys.stderr, flush=True)
+        self.pending = True
+
+    def masked(self):
+        import contextlib
+
+        @contextlib.contextmanager
+        def section():
+            self.masked_depth += 1
+            try:
+                yield
+            finally:
+                self.masked_depth -= 1
+
+        return section()
+
+
+def _commit_staged(stage: Path, out: Path) -> None:
+    """Move every file of ``stage`` to the same place under ``out`` (``os.replace``), metrics.json
+    last, then remove ``stage``."""
+    import os
+    import shutil
+
+    files = sorted((p for p in stage.rglob("*") if p.is_file()), key=lambda p: p.name == "metrics.json")
+    with write_guard(out):
+        for path in files:
+            target = out / path.relative_to(stage)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(path, target)
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _remove_failed_output(out: Path | None, created: bool) -> None:
+    """After a failed run: remove the output folder this run created, unless it holds a checkpoint
+    (the user's computing time) or a file this run did not write."""
+    import shutil
+
+    if out is None or not created or not out.is_dir():
+        return
+    if (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")):
+        shutil.rmtree(out / ".staging", ignore_errors=True)
+        return
+    names = {p.name for p in out.iterdir()}
+    if names <= {"config.yaml", "before.png", "previews", "checkpoints", ".staging"}:
+        shutil.rmtree(out, ignore_errors=True)
+
+
+def _check_device(cfg: StylizeConfig) -> None:
+    if cfg.device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise ConfigError(f"device={cfg.device}: torch sees no CUDA device (use --device cpu)")
+        try:
+            torch.empty(0, device=cfg.device)
+        except (RuntimeError, AssertionError) as exc:
+            raise ConfigError(f"device={cfg.device} is not available: {str(exc).splitlines()[0]}") from None
 
 
 def stylize(
@@ -471,8 +739,36 @@ def stylize(
 ) -> StylizeResult:
     """Run a whole stylization; with ``out_dir``, write the outputs described in the README.
 
-    Ctrl-C stops the loop, writes the current mesh and returns with ``interrupted=True``.
+    Ctrl-C stops the loop after the current iteration, saves that state (checkpoint and outputs,
+    so resuming gives the uninterrupted result) and returns with ``interrupted=True``; a second
+    Ctrl-C aborts at once, without saving a half-done iteration. The outputs are written into a
+    staging folder and moved into place together, so an aborted write leaves the previous
+    outputs. ``resume`` continues from the newest readable checkpoint of the same run (same
+    mesh, seed and trajectory settings, else :class:`ConfigError`); ``overwrite`` clears the
+    previous run's outputs. A run whose every optimizer step was skipped (non-finite losses)
+    raises :class:`GeoStyleError`. Write failures raise :class:`~geostyle_lab.errors.OutputError`.
     """
+    out = None
+    created = False
+    if out_dir is not None:
+        created = not Path(out_dir).exists()
+    try:
+        return _stylize(
+            cfg, mesh, guidance=guidance, references=references, face_labels=face_labels,
+            out_dir=out_dir, overwrite=overwrite, resume=resume, callbacks=callbacks, progress=progress,
+        )
+    except BaseException:
+        out = Path(out_dir) if out_dir is not None else None
+        _remove_failed_output(out, created)
+        raise
+
+
+def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite, resume, callbacks,
+             progress) -> StylizeResult:
+    import shutil
+
+    cfg.validate()
+    _check_device(cfg)
     if not isinstance(mesh, Mesh):
         mesh = load_mesh(mesh)
     out = prepare_output_dir(out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
@@ -485,44 +781,79 @@ def stylize(
         guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
     ckpt_dir = out / "checkpoints" if out is not None else None
-    if resume and ckpt_dir is not None and (ckpt_dir / "latest.pt").is_file():
-        latest = ckpt_dir / "latest.pt"
-        st.load_state_dict(torch.load(latest, weights_only=False), source=str(latest))
+    if resume and ckpt_dir is not None:
+        found = load_checkpoint(ckpt_dir)
+        if found is not None:
+            state, path = found
+            st.load_state_dict(state, source=str(path))
+            if st.iteration > cfg.iters:
+                raise ConfigError(
+                    f"{path}: checkpoint is at iteration {st.iteration}, past iters={cfg.iters}; "
+                    f"resume with --iters {st.iteration} or more, or pass --overwrite to start over"
+                )
     if out is not None:
-        cfg.to_yaml(out / "config.yaml")
-        _write_before(out, st)
+        with write_guard(out / "config.yaml"):
+            _atomic_write_bytes(out / "config.yaml", cfg.to_yaml().encode())
+            _write_before(out, st)
 
     interrupted = False
     bar = _progress(cfg.iters, st.iteration, progress)
-    try:
-        while st.iteration < cfg.iters:
-            record = st.step()
-            for cb in callbacks:
-                cb(st, record)
+    guard = _SigintGuard()
+    in_step = False
+    with guard:
+        try:
+            while st.iteration < cfg.iters:
+                if guard.pending:
+                    raise KeyboardInterrupt
+                in_step = True
+                record = st.step()  # an interrupt inside leaves a half-done state: never saved
+                in_step = False
+                for cb in callbacks:
+                    cb(st, record)
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(_postfix(record), refresh=False)
+                if out is not None:
+                    if cfg.preview_every and st.iteration % cfg.preview_every == 0:
+                        with write_guard(out / "previews"):
+                            _write_preview(out, st)
+                    if cfg.checkpoint_every and st.iteration % cfg.checkpoint_every == 0:
+                        st.save_checkpoint(ckpt_dir)
+            if guard.pending:
+                raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            if guard.aborted or in_step:
+                raise
+            interrupted = True
+        finally:
             if bar is not None:
-                bar.update(1)
-                bar.set_postfix(_postfix(record), refresh=False)
-            if out is not None:
-                if cfg.preview_every and st.iteration % cfg.preview_every == 0:
-                    _write_preview(out, st)
-                if cfg.checkpoint_every and st.iteration % cfg.checkpoint_every == 0:
-                    st.save_checkpoint(ckpt_dir)
-    except KeyboardInterrupt:
-        interrupted = True
-    finally:
-        if bar is not None:
-            bar.close()
+                bar.close()
 
-    result = StylizeResult(
-        mesh=st.result_mesh(), metrics=st.metrics(), history=st.history, out_dir=out, interrupted=interrupted
-    )
-    result.metrics["iterations"] = st.iteration
-    result.metrics["skipped_steps"] = st.skipped
-    result.metrics["interrupted"] = interrupted
-    if out is not None:
-        write_outputs(out, st, result)
-        if ckpt_dir is not None:
-            st.save_checkpoint(ckpt_dir)
+        if not interrupted and st.iteration > 0 and st.skipped >= st.iteration:
+            raise GeoStyleError(
+                f"every one of the {st.iteration} iterations had a non-finite loss or gradient, so no "
+                "step was taken; lower the loss weights or learning rates (e.g. lambda_sds, lr_jacobians)"
+            )
+        result = StylizeResult(
+            mesh=st.result_mesh(), metrics=st.metrics(), history=st.history, out_dir=out,
+            interrupted=interrupted,
+        )
+        result.metrics["iterations"] = st.iteration
+        result.metrics["skipped_steps"] = st.skipped
+        result.metrics["interrupted"] = interrupted
+        if out is not None:
+            stage = out / ".staging"
+            try:
+                with write_guard(stage):
+                    shutil.rmtree(stage, ignore_errors=True)
+                    stage.mkdir()
+                    write_outputs(stage, st, result)
+                st.save_checkpoint(stage / "checkpoints")
+                with guard.masked():
+                    _commit_staged(stage, out)
+            except BaseException:
+                shutil.rmtree(stage, ignore_errors=True)
+                raise
     return result
 
 

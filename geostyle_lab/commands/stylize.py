@@ -108,23 +108,22 @@ def load_source_mesh(spec: str):
 def run(args) -> int:
     from pathlib import Path
 
-    from geostyle_lab.pipeline import prepare_output_dir, stylize
+    from geostyle_lab.pipeline import stylize
 
     cfg = build_config(args)
     mesh, labels = load_source_mesh(args.mesh)
     if cfg.parts or cfg.num_parts > 1:
         labels = None
-    out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     result = stylize(
         cfg,
         mesh,
         face_labels=labels,
-        out_dir=out,
-        overwrite=True,
+        out_dir=args.out,
+        overwrite=args.overwrite,
         resume=args.resume,
         progress=not args.no_progress,
     )
-    print_summary(result, Path(out))
+    print_summary(result, Path(args.out))
     return 130 if result.interrupted else 0
 
 
