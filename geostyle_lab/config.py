@@ -21,6 +21,7 @@ See notebooks/06_coarse_to_fine.ipynb.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -190,34 +191,8 @@ class StylizeConfig:
         self.validate()
 
     def validate(self) -> None:
-        """Raise :class:`ConfigError` for inconsistent values."""
-        choices = {
-            "schedule": ("paper", "official"),
-            "cage_decay": ("linear", "constant"),
-            "reg_reduction": ("entry", "face"),
-            "cage_rotation": ("6d", "axis_angle"),
-            "guidance": ("auto", "sdxl", "reference"),
-            "encoder_mode": ("approx", "vae"),
-            "cfg_form": ("official", "standard"),
-            "weighting": ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m"),
-            "sds_reduction": ("mean", "sum"),
-            "reference_space": ("pixel", "latent"),
-            "symmetry": ("auto", "on", "off"),
-        }
-        for name, allowed in choices.items():
-            value = getattr(self, name)
-            if value not in allowed:
-                raise ConfigError(f"config {name}={value!r}: expected one of {', '.join(allowed)}")
-        for name in ("iters", "views_per_iter", "grad_accum", "resolution", "aux_samples", "num_parts"):
-            if int(getattr(self, name)) < 1:
-                raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 1")
-        for name in ("coarse_iters", "cage_iters", "checkpoint_every", "preview_every"):
-            if int(getattr(self, name)) < 0:
-                raise ConfigError(f"config {name}={getattr(self, name)!r}: must be >= 0")
-        if not 0.0 <= self.t_min < self.t_max <= 1.0:
-            raise ConfigError(f"config t_min={self.t_min}, t_max={self.t_max}: need 0 <= t_min < t_max <= 1")
-        if self.device not in ("cpu", "cuda") and not self.device.startswith("cuda:"):
-            raise ConfigError(f"config device={self.device!r}: expected cpu or cuda")
+        """Raise :class:`ConfigError` (one line naming the field) for any invalid or inconsistent value."""
+        _validate(self)
 
     # --- schedule helpers -----------------------------------------------------------------------
     @property
@@ -274,7 +249,11 @@ class StylizeConfig:
         if not path.is_file():
             raise ConfigError(f"{path}: config file not found")
         try:
-            data = yaml.safe_load(path.read_text()) or {}
+            data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        except UnicodeDecodeError:
+            raise ConfigError(f"{path}: not a text (UTF-8) YAML file") from None
+        except OSError as exc:
+            raise ConfigError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
         except yaml.YAMLError as exc:
             raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
         if not isinstance(data, dict):
@@ -406,3 +385,142 @@ def demo_config() -> StylizeConfig:
         preview_every=0,
         turntable_frames=12,
     )
+
+
+# --- validation ---------------------------------------------------------------------------------
+_CHOICES = {
+    "schedule": ("paper", "official"),
+    "cage_decay": ("linear", "constant"),
+    "reg_reduction": ("entry", "face"),
+    "cage_rotation": ("6d", "axis_angle"),
+    "guidance": ("auto", "sdxl", "reference"),
+    "encoder_mode": ("approx", "vae"),
+    "cfg_form": ("official", "standard"),
+    "weighting": ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m"),
+    "sds_reduction": ("mean", "sum"),
+    "reference_space": ("pixel", "latent"),
+    "symmetry": ("auto", "on", "off"),
+}
+#: Integer fields: (lowest, highest) allowed value.
+_INT_RANGES = {
+    "iters": (1, 10**9),
+    "coarse_iters": (0, 10**9),
+    "cage_iters": (0, 10**9),
+    "views_per_iter": (1, 1024),
+    "grad_accum": (1, 1024),
+    "encoder_views": (1, 10**6),
+    "reference_resolution": (4, 4096),
+    "resolution": (8, 4096),
+    "num_parts": (1, 10**6),
+    "aux_samples": (1, 10**7),
+    "aux_subdivisions": (0, 6),
+    "max_symmetry_planes": (0, 100),
+    "seed": (0, 2**63 - 2),  # seed + 1 seeds the view generator; both must fit torch's int64
+    "checkpoint_every": (0, 10**9),
+    "preview_every": (0, 10**9),
+    "turntable_frames": (1, 10000),
+}
+#: Float fields: (lowest, highest, lowest allowed itself); all must be finite.
+_FLOAT_RANGES = {
+    "lambda_aux_sds": (0.0, math.inf, True),
+    "lambda_aux_sym": (0.0, math.inf, True),
+    "lambda_sds": (0.0, math.inf, True),
+    "lambda_reg": (0.0, math.inf, True),
+    "lambda_sym": (0.0, math.inf, True),
+    "lambda_cage": (0.0, math.inf, True),
+    "lr_jacobians": (0.0, math.inf, True),
+    "lr_cage": (0.0, math.inf, True),
+    "lora_scale": (-math.inf, math.inf, True),
+    "cfg_scale": (0.0, math.inf, True),
+    "t_min": (0.0, 1.0, True),
+    "t_max": (0.0, 1.0, False),
+    "view_window": (0.0, 360.0, False),
+    "fov": (0.0, 180.0, False),
+    "distance": (0.0, math.inf, False),
+    "sigma": (0.0, math.inf, False),
+    "aux_radius": (0.0, math.inf, False),
+}
+_BOOLS = ("cage_refit", "per_axis_scale", "reference_augment", "distance_relative")
+_OPTIONAL_STRINGS = ("model", "lora", "encoder", "text_condition", "style", "parts")
+
+
+def _bad(name: str, value, expected: str) -> ConfigError:
+    return ConfigError(f"config {name}={value!r}: {expected}")
+
+
+def _is_int(value) -> bool:
+    import numbers
+
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_real(value) -> bool:
+    import numbers
+
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+def _validate(cfg: StylizeConfig) -> None:
+    """Every field of ``cfg``: type, range, choices, and the consistency of related fields."""
+    for name, allowed in _CHOICES.items():
+        value = getattr(cfg, name)
+        if value not in allowed:
+            raise _bad(name, value, f"expected one of {', '.join(allowed)}")
+    for name, (lo, hi) in _INT_RANGES.items():
+        value = getattr(cfg, name)
+        if not _is_int(value):
+            raise _bad(name, value, "must be an integer")
+        if value < lo:
+            raise _bad(name, value, f"must be >= {lo}")
+        if value > hi:
+            raise _bad(name, value, f"must be <= {hi}")
+    for name, (lo, hi, closed) in _FLOAT_RANGES.items():
+        value = getattr(cfg, name)
+        if not _is_real(value) or not math.isfinite(value):
+            raise _bad(name, value, "must be a finite number")
+        if not (lo <= value if closed else lo < value) or value > hi:
+            left = "[" if closed else "("
+            raise _bad(name, value, f"must lie in {left}{lo:g}, {hi:g}]")
+    if not cfg.t_min < cfg.t_max:
+        raise ConfigError(f"config t_min={cfg.t_min}, t_max={cfg.t_max}: need 0 <= t_min < t_max <= 1")
+    if cfg.grad_clamp is not None and (
+        not _is_real(cfg.grad_clamp) or not math.isfinite(cfg.grad_clamp) or cfg.grad_clamp <= 0
+    ):
+        raise _bad("grad_clamp", cfg.grad_clamp, "must be a finite number > 0, or null for no clamp")
+    for name in _BOOLS:
+        if not isinstance(getattr(cfg, name), bool):
+            raise _bad(name, getattr(cfg, name), "must be true or false")
+    for name in _OPTIONAL_STRINGS:
+        value = getattr(cfg, name)
+        if value is not None and (not isinstance(value, str) or not value.strip()):
+            raise _bad(name, value, "must be a non-empty string or null")
+    if not isinstance(cfg.prompt, str) or not cfg.prompt.strip():
+        raise _bad("prompt", cfg.prompt, "must be a non-empty string")
+    for name, lo, hi in (("elevation", -90.0, 90.0), ("azimuth", -720.0, 720.0)):
+        value = getattr(cfg, name)
+        if (
+            not isinstance(value, tuple | list)
+            or len(value) != 2
+            or not all(_is_real(v) and math.isfinite(v) for v in value)
+        ):
+            raise _bad(name, value, "must be two finite numbers (low, high) in degrees")
+        if not lo <= value[0] <= value[1] <= hi:
+            raise _bad(name, value, f"need {lo:g} <= low <= high <= {hi:g}")
+    bg = cfg.background
+    if (
+        not isinstance(bg, tuple | list)
+        or len(bg) != 3
+        or not all(_is_real(c) and math.isfinite(c) and 0.0 <= c <= 1.0 for c in bg)
+    ):
+        raise _bad("background", bg, "must be three numbers R, G, B in [0, 1]")
+    lp = cfg.local_parts
+    if lp is not None:
+        if not isinstance(lp, list) or not lp or not all(_is_int(v) and v >= 0 for v in lp):
+            raise _bad("local_parts", lp, "must be a non-empty list of part ids >= 0, or null")
+    if not isinstance(cfg.device, str) or not (
+        cfg.device in ("cpu", "cuda")
+        or (cfg.device.startswith("cuda:") and cfg.device[5:].isdigit())
+    ):
+        raise _bad("device", cfg.device, "expected cpu, cuda or cuda:N")
+    if not isinstance(cfg.extra, dict):
+        raise _bad("extra", cfg.extra, "must be a mapping")
