@@ -50,7 +50,7 @@ from pathlib import Path
 import yaml
 
 from geostyle_lab.config import PRESETS, StylizeConfig, parse_overrides, preset
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.metrics import SUMMARY_KEYS
 
 __all__ = [
@@ -141,7 +141,11 @@ def load_manifest(path: str | Path) -> Manifest:
     if not path.is_file():
         raise ConfigError(f"{path}: manifest file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) YAML manifest") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the manifest ({exc.strerror or exc})") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
     return expand_manifest(data, source=str(path), root=path.parent)
@@ -413,7 +417,6 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
     timestamps, run count, host) next to the pipeline's outputs. Returns the summary row.
     """
     job_dir = Path(job_dir)
-    job_dir.mkdir(parents=True, exist_ok=True)
     previous = _read_json(job_dir / "job.json") or {}
     record = {
         **job.describe(),
@@ -427,9 +430,15 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
         "pid": os.getpid(),
         "resumed_from": None,
     }
-    _write_json(job_dir / "job.json", record)
     t0 = time.perf_counter()
     metrics: dict = {}
+    try:
+        with write_guard(job_dir):
+            job_dir.mkdir(parents=True, exist_ok=True)
+            _write_json(job_dir / "job.json", record)
+    except OutputError as exc:  # nothing can be recorded in the folder: report it in the row only
+        record.update(status="failed", error=one_line_error(exc), finished=time.time())
+        return _row(job, record, job_dir.parent.parent)
     try:
         import torch
 
@@ -467,7 +476,11 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
     record["finished"] = time.time()
     record["seconds"] = round(time.perf_counter() - t0, 3)
     record["metrics"] = {k: metrics.get(k) for k in METRIC_COLUMNS if k in metrics}
-    _write_json(job_dir / "job.json", record)
+    try:
+        with write_guard(job_dir / "job.json"):
+            _write_json(job_dir / "job.json", record)
+    except OutputError as exc:
+        record.update(status="failed", error=one_line_error(exc))
     return _row(job, record, job_dir.parent.parent)
 
 
@@ -553,7 +566,8 @@ def prepare_batch_dir(out_dir: str | Path, *, overwrite: bool = False) -> Path:
         raise ConfigError(f"{out}: exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not (out / "batch.json").is_file() and not overwrite:
         raise ConfigError(f"{out}: folder exists, is not empty and holds no batch (use --overwrite)")
-    (out / "jobs").mkdir(parents=True, exist_ok=True)
+    with write_guard(out):
+        (out / "jobs").mkdir(parents=True, exist_ok=True)
     return out
 
 
@@ -587,21 +601,23 @@ def run_batch(
         _check_sort(sort)
     t0 = time.perf_counter()
     out = prepare_batch_dir(out_dir, overwrite=overwrite)
-    _write_json(
-        out / "batch.json",
-        {
-            "manifest": str(manifest.path),
-            "created": time.time(),
-            "jobs": [j.describe() for j in manifest.jobs],
-        },
-    )
+    with write_guard(out / "batch.json"):
+        _write_json(
+            out / "batch.json",
+            {
+                "manifest": str(manifest.path),
+                "created": time.time(),
+                "jobs": [j.describe() for j in manifest.jobs],
+            },
+        )
     rows: dict[str, dict] = {}
     todo: list[Job] = []
     skipped: list[str] = []
     for job in manifest.jobs:
         job_dir = out / "jobs" / job.id
         if overwrite and job_dir.exists():
-            shutil.rmtree(job_dir)
+            with write_guard(job_dir):
+                shutil.rmtree(job_dir)
         if job_is_done(job_dir):
             rows[job.id] = _row(job, _read_json(job_dir / "job.json"), out)
             skipped.append(job.id)
@@ -633,7 +649,8 @@ def run_batch(
                 )
                 rows[job.id] = _row(job, record, out)
             ordered.append(rows[job.id])
-        write_summary(ordered, out, sort=sort)
+        with write_guard(out):
+            write_summary(ordered, out, sort=sort)
     failed = [r["id"] for r in ordered if r["status"] != "done"]
     return BatchResult(out, ordered, ran, skipped, failed, time.perf_counter() - t0)
 
@@ -722,7 +739,6 @@ def _job_task(job: Job, job_dir: str, device: str | None, threads: int) -> dict:
 
 def _record_crash(job: Job, out: Path, exc: BaseException) -> dict:
     job_dir = out / "jobs" / job.id
-    job_dir.mkdir(parents=True, exist_ok=True)
     record = _read_json(job_dir / "job.json") or {**job.describe(), "runs": 1}
     cause = getattr(exc, "cause", None)
     record.update(
@@ -730,7 +746,12 @@ def _record_crash(job: Job, out: Path, exc: BaseException) -> dict:
         error=one_line_error(cause if isinstance(cause, BaseException) else exc),
         finished=time.time(),
     )
-    _write_json(job_dir / "job.json", record)
+    try:
+        with write_guard(job_dir):
+            job_dir.mkdir(parents=True, exist_ok=True)
+            _write_json(job_dir / "job.json", record)
+    except OutputError:
+        pass  # the row still carries the error
     return _row(job, record, out)
 
 

@@ -165,6 +165,17 @@ def euler_characteristic(num_vertices: int, faces: np.ndarray) -> int:
     return int(num_vertices - len(np.unique(edges, axis=0)) + len(faces))
 
 
+def welded_euler_characteristic(vertices: np.ndarray, faces: np.ndarray) -> int:
+    """V − E + F of the welded mesh (coincident vertices merged, so UV seams are no boundaries),
+    as ``geostyle info`` reports it (:func:`geostyle_lab.mesh.mesh_stats`); ``vertices: (V, 3)``,
+    ``faces: (F, 3)``."""
+    from geostyle_lab.mesh import _topology
+
+    return int(_topology(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64))[
+        "euler_characteristic"
+    ])
+
+
 def silhouette_iou(
     vertices: torch.Tensor | np.ndarray,
     faces: torch.Tensor | np.ndarray,
@@ -237,8 +248,8 @@ def evaluate(
     out: dict[str, object] = {
         "faces_identical": same_faces,
         "vertex_count_identical": src.shape == res.shape,
-        "euler_source": euler_characteristic(len(src), f0),
-        "euler_result": euler_characteristic(len(res), f1),
+        "euler_source": welded_euler_characteristic(src, f0),
+        "euler_result": welded_euler_characteristic(res, f1),
         "chamfer_to_source": chamfer_distance(src, f0, res, f1) / extent,
         "normal_consistency_source": normal_consistency(src, f0),
         "normal_consistency_result": normal_consistency(res, f1),

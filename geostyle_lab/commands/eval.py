@@ -5,8 +5,8 @@ from __future__ import annotations
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("eval", help="evaluate a stylized mesh", description=__doc__)
-    p.add_argument("--source", required=True, help="source mesh")
-    p.add_argument("--result", required=True, help="stylized mesh (same faces)")
+    p.add_argument("--source", required=True, help="source mesh, or sample:NAME")
+    p.add_argument("--result", required=True, help="stylized mesh (same faces), or sample:NAME")
     p.add_argument("--style", help="reference folder (views.json for view-matched silhouettes)")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run)
@@ -15,12 +15,14 @@ def register(subparsers) -> None:
 def run(args) -> int:
     import json
 
-    from geostyle_lab.mesh import load_mesh, normalize
+    from geostyle_lab.commands.stylize import load_source_mesh
+    from geostyle_lab.mesh import normalize
     from geostyle_lab.metrics import evaluate
     from geostyle_lab.pipeline import _json_safe
 
-    src = load_mesh(args.source)
-    res = load_mesh(args.result)
+    src = load_source_mesh(args.source)[0]
+    res = load_source_mesh(args.result)[0]
+
     vs, norm = normalize(src.vertices)
     vr = norm.apply(res.vertices)
     refs = None

@@ -16,7 +16,7 @@ def register(subparsers) -> None:
         description="Print vertex/face counts, topology (on the welded mesh) and bounding box of a mesh "
         "file (OBJ, PLY, OFF, STL, GLB, GLTF).",
     )
-    p.add_argument("mesh", metavar="MESH", help="mesh file")
+    p.add_argument("mesh", metavar="MESH", help="mesh file, or sample:NAME for a bundled sample")
     p.add_argument("--json", action="store_true", help="print a JSON object instead of a table")
     p.set_defaults(func=run)
 
@@ -45,7 +45,12 @@ def run(args: argparse.Namespace) -> int:
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        mesh = load_mesh(args.mesh, warn=False)  # the table reports the topology itself
+        if args.mesh.startswith("sample:"):
+            from geostyle_lab.samples import load_sample
+
+            mesh = load_sample(args.mesh[len("sample:") :]).mesh
+        else:
+            mesh = load_mesh(args.mesh, warn=False)  # the table reports the topology itself
     for w in caught:
         print(f"geostyle info: warning: {w.message}", file=sys.stderr)
     stats = mesh_stats(mesh)

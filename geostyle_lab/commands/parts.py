@@ -31,13 +31,16 @@ def run(args) -> int:
 
     import numpy as np
 
-    from geostyle_lab.errors import ConfigError
+    from geostyle_lab.errors import ConfigError, write_guard
     from geostyle_lab.parts import save_parts_png, segment_parts
 
     out = Path(args.out)
     if out.suffix != ".npy":
         raise ConfigError(f"--out must end in .npy, got {out}")
     png = out.with_suffix(".png")
+    for path in (out, png):
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a folder; --out must name a .npy file")
     if not args.overwrite:
         for path in (out, png):
             if path.exists():
@@ -58,8 +61,10 @@ def run(args) -> int:
     if args.num_parts > mesh.num_faces:
         raise ConfigError(f"--num-parts ({args.num_parts}) exceeds the mesh's {mesh.num_faces} faces")
     labels = segment_parts(mesh, args.num_parts, seed=args.seed)
-    np.save(out, labels)
-    save_parts_png(png, mesh.vertices, mesh.faces, labels)
+    with write_guard(out):
+        np.save(out, labels)
+    with write_guard(png):
+        save_parts_png(png, mesh.vertices, mesh.faces, labels)
     counts = np.bincount(labels, minlength=args.num_parts)
     summary = ", ".join(f"{k}: {int(c)}" for k, c in enumerate(counts))
     print(f"{args.mesh}: {mesh.num_faces} faces in {args.num_parts} parts (faces per part: {summary})")

@@ -9,6 +9,9 @@ on the rendered views. See notebooks/01_style_extraction.ipynb.
 
 from __future__ import annotations
 
+#: Most views one command renders (each is a PNG; more is almost surely a typo).
+MAX_VIEWS = 1000
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -27,6 +30,7 @@ def register(subparsers) -> None:
         "--start", type=float, default=0.0, help="azimuth of the first view in degrees (default 0)"
     )
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty output folder")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -34,10 +38,10 @@ def run(args) -> int:
     from geostyle_lab.errors import ConfigError
     from geostyle_lab.guidance.references_io import render_references
 
-    if args.views < 1:
-        raise ConfigError(f"--views must be >= 1, got {args.views}")
-    if args.res < 8:
-        raise ConfigError(f"--res must be >= 8, got {args.res}")
+    if not 1 <= args.views <= MAX_VIEWS:
+        raise ConfigError(f"--views must lie in [1, {MAX_VIEWS}], got {args.views}")
+    if not 8 <= args.res <= 4096:
+        raise ConfigError(f"--res must lie in [8, 4096], got {args.res}")
     refs = render_references(
         args.style_mesh,
         n_views=args.views,
@@ -48,6 +52,7 @@ def run(args) -> int:
         fov=args.fov,
         start_azimuth=args.start,
         overwrite=args.overwrite,
+        progress=not args.no_progress,
     )
     print(f"wrote {len(refs)} reference views ({args.res}x{args.res}) and views.json to {args.out}")
     return 0

@@ -13,6 +13,9 @@ non-empty DIR is refused unless ``--overwrite``. See notebooks/00_quickstart.ipy
 
 from __future__ import annotations
 
+#: Most views one command renders (each is a PNG; more is almost surely a typo).
+MAX_VIEWS = 1000
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
@@ -33,6 +36,7 @@ def register(subparsers) -> None:
     p.add_argument("--fps", type=float, default=8.0, help="GIF frames per second (default 8)")
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty DIR, replacing files")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -53,18 +57,26 @@ def run(args) -> int:
 
     import torch
 
-    from geostyle_lab.errors import ConfigError
+    from tqdm.auto import tqdm
+
+    from geostyle_lab.errors import ConfigError, write_guard
     from geostyle_lab.mesh import normalize
     from geostyle_lab.render import Renderer, turntable_views
     from geostyle_lab.render.io import save_gif, save_png
 
-    if args.views < 1:
-        raise ConfigError(f"--views must be >= 1, got {args.views}")
+    import math
+
+    if not 1 <= args.views <= MAX_VIEWS:
+        raise ConfigError(f"--views must lie in [1, {MAX_VIEWS}], got {args.views}")
+    if not (math.isfinite(args.fps) and 0 < args.fps <= 100):
+        raise ConfigError(f"--fps must lie in (0, 100], got {args.fps:g}")
+    if not (math.isfinite(args.elevation) and -90 <= args.elevation <= 90):
+        raise ConfigError(f"--elevation must lie in [-90, 90], got {args.elevation:g}")
     if args.res < 8 or args.res > 4096:
         raise ConfigError(f"--res must lie in [8, 4096], got {args.res}")
     if args.supersample < 1 or args.supersample > 8:
         raise ConfigError(f"--supersample must lie in [1, 8], got {args.supersample}")
-    if args.distance <= 0 or not 0 < args.fov < 180:
+    if not (math.isfinite(args.distance) and args.distance > 0) or not 0 < args.fov < 180:
         raise ConfigError("--distance must be > 0 and --fov in (0, 180)")
     background = _background(args.background)
     out = Path(args.out)
@@ -94,13 +106,19 @@ def run(args) -> int:
     )
     renderer = Renderer(args.res, shading=args.shading, background=background, supersample=args.supersample)
     frames = []
+    bar = None if args.no_progress else tqdm(total=len(views), desc="render", unit="view", dynamic_ncols=True)
     with torch.no_grad():
         for i in range(0, len(views), 4):
             frames.append(renderer(vertices, faces, views[i : i + 4])["rgb"].cpu())
+            if bar is not None:
+                bar.update(len(frames[-1]))
+    if bar is not None:
+        bar.close()
     frames = torch.cat(frames)
-    out.mkdir(parents=True, exist_ok=True)
-    for i, frame in enumerate(frames):
-        save_png(out / f"view_{i:03d}.png", frame, overwrite=True)
-    save_gif(out / "turntable.gif", frames, fps=args.fps, overwrite=True)
+    with write_guard(out):
+        out.mkdir(parents=True, exist_ok=True)
+        for i, frame in enumerate(frames):
+            save_png(out / f"view_{i:03d}.png", frame, overwrite=True)
+        save_gif(out / "turntable.gif", frames, fps=args.fps, overwrite=True)
     print(f"wrote {len(frames)} views and turntable.gif to {out}")
     return 0

@@ -140,15 +140,32 @@ def _read_image(path: Path) -> tuple[torch.Tensor, bool]:
     try:
         with Image.open(path) as im:
             im.load()
-            has_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
-            arr = np.asarray(im.convert("RGBA" if has_alpha else "RGB"), dtype=np.float32) / 255.0
+            return _pil_to_chw(im)
     except (OSError, UnidentifiedImageError, ValueError) as exc:
         raise GuidanceError(f"{path}: cannot read image ({exc})") from exc
+
+
+def _is_pil(item) -> bool:
+    try:
+        from PIL import Image
+    except ImportError:  # pragma: no cover - PIL is a dependency
+        return False
+    return isinstance(item, Image.Image)
+
+
+def _pil_to_chw(im) -> tuple[torch.Tensor, bool]:
+    """A PIL image as (C, H, W) float32 in [0, 1], C = 4 when it has transparency, else 3."""
+    has_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+    arr = np.asarray(im.convert("RGBA" if has_alpha else "RGB"), dtype=np.float32) / 255.0
     return torch.from_numpy(arr.copy()).permute(2, 0, 1), has_alpha
 
 
 def _to_chw(item, name: str) -> torch.Tensor:
-    """An array (H, W, C) / tensor (C, H, W), C in {3, 4}, as float32 (C, H, W) in [0, 1]."""
+    """An array (H, W, C) / tensor (C, H, W), C in {3, 4}, or a PIL image, as float32 (C, H, W) in [0, 1]."""
+    if _is_pil(item):
+        if item.width < 1 or item.height < 1:
+            raise GuidanceError(f"{name}: empty image")
+        return _pil_to_chw(item)[0]
     if isinstance(item, np.ndarray):
         if item.ndim != 3 or item.shape[2] not in (3, 4):
             raise GuidanceError(f"{name}: arrays must be (H, W, 3|4), got {item.shape}")
@@ -159,7 +176,7 @@ def _to_chw(item, name: str) -> torch.Tensor:
             raise GuidanceError(f"{name}: tensors must be (3|4, H, W), got {tuple(item.shape)}")
         t = item.detach().cpu().float() / (255.0 if item.dtype == torch.uint8 else 1.0)
     else:
-        raise GuidanceError(f"{name}: expected a path, an array (H, W, C) or a tensor (C, H, W)")
+        raise GuidanceError(f"{name}: expected a path, a PIL image, an array (H, W, C) or a tensor (C, H, W)")
     if not torch.isfinite(t).all() or float(t.min()) < -1e-3 or float(t.max()) > 1 + 1e-3:
         raise GuidanceError(f"{name}: values must be finite and in [0, 1] (or uint8)")
     return t.clamp(0, 1)
@@ -208,8 +225,8 @@ def _make_views(cols: dict[str, list[float]]):
 def load_references(source, size: int | None = None, tol: float = 0.08) -> References:
     """Load style references.
 
-    ``source``: a folder (images + optional views.json), a list of image paths, arrays
-    ``(H, W, 3|4)`` (uint8 or float in [0, 1]) or tensors ``(3|4, H, W)``, a tensor
+    ``source``: a folder (images + optional views.json), a list of image paths, PIL images,
+    arrays ``(H, W, 3|4)`` (uint8 or float in [0, 1]) or tensors ``(3|4, H, W)``, a tensor
     ``(N, 3|4, H, W)``, or a :class:`References` (returned as is, resized when ``size`` is given).
     Every image is padded to a centred square and resized to ``size`` (default: the largest
     side, at most 512). Raises :class:`GuidanceError` naming the file for a missing or empty
@@ -246,6 +263,8 @@ def load_references(source, size: int | None = None, tol: float = 0.08) -> Refer
         if source.dim() != 4:
             raise GuidanceError(f"reference tensor must be (N, 3|4, H, W), got {tuple(source.shape)}")
         items, names = list(source), [f"<image {i}>" for i in range(source.shape[0])]
+    elif _is_pil(source):
+        items, names = [source], ["<image 0>"]
     elif isinstance(source, (list, tuple)):
         items = list(source)
         names = [str(x) if isinstance(x, (str, Path)) else f"<image {i}>" for i, x in enumerate(items)]
@@ -282,11 +301,20 @@ def save_references(refs: References, out_dir, overwrite: bool = False) -> list[
     """
     from PIL import Image
 
+    from geostyle_lab.errors import write_guard
+
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise GuidanceError(f"{out}: exists and is not a folder")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise GuidanceError(f"{out}: folder exists and is not empty (use --overwrite)")
+    with write_guard(out):
+        return _write_references(refs, out, overwrite)
+
+
+def _write_references(refs: References, out: Path, overwrite: bool) -> list[Path]:
+    from PIL import Image
+
     out.mkdir(parents=True, exist_ok=True)
     if overwrite:  # stale views of an earlier, larger set would break load_references
         for old in [*out.glob("view_[0-9][0-9][0-9].png"), out / VIEWS_FILE]:
@@ -362,6 +390,7 @@ def render_references(
     supersample: int = 2,
     overwrite: bool = False,
     device=None,
+    progress: bool = False,
 ) -> References:
     """Render a style mesh from ``n_views`` turntable views into view-tagged references.
 
@@ -372,14 +401,18 @@ def render_references(
     ``fov``. Images are straight RGBA with the renderer's alpha (``shading`` "clay" or
     "normal"), rendered hard (``sigma=0``: interior alpha exactly 1, no soft-edge halo) and
     antialiased by ``supersample``. With ``out_dir`` they are written as PNGs plus views.json
-    (a non-empty folder is refused unless ``overwrite``). Returns the :class:`References`.
+    (a non-empty folder is refused unless ``overwrite``; a failed write raises
+    :class:`~geostyle_lab.errors.OutputError` naming the path). ``progress``: a tqdm bar.
+    Returns the :class:`References`.
     """
     from geostyle_lab.render import Renderer, turntable_views
 
     if n_views < 1:
         raise GuidanceError(f"n_views must be >= 1, got {n_views}")
     out = Path(out_dir) if out_dir is not None else None
-    if out is not None and out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
+    if out is not None and out.exists() and not out.is_dir():
+        raise GuidanceError(f"{out}: exists and is not a folder (choose a folder for --out)")
+    if out is not None and out.is_dir() and any(out.iterdir()) and not overwrite:
         raise GuidanceError(f"{out}: folder exists and is not empty (use --overwrite)")
     vertices, faces = _style_geometry(style)
     if normalize:
@@ -395,12 +428,21 @@ def render_references(
         resolution=resolution, sigma=0.0, background=(0.0, 0.0, 0.0), shading=shading, supersample=supersample
     )
     chunks = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_views, desc="references", unit="view", dynamic_ncols=True)
     with torch.no_grad():
         for i in range(0, n_views, 4):
             r = renderer(vertices, faces, views[i : i + 4])
+            if bar is not None:
+                bar.update(len(views[i : i + 4]))
             a = r["alpha"].clamp(0, 1)
             rgb = torch.where(a > 1e-6, r["rgb"] / a.clamp_min(1e-6), torch.zeros_like(r["rgb"])).clamp(0, 1)
             chunks.append(torch.cat([rgb, a], dim=1).cpu().float())
+    if bar is not None:
+        bar.close()
     refs = References(torch.cat(chunks), views.to("cpu"), [f"view_{i:03d}.png" for i in range(n_views)])
     if out is not None:
         save_references(refs, out, overwrite=overwrite)
