@@ -152,8 +152,12 @@ def face_to_vertex_labels(faces: np.ndarray, face_labels: np.ndarray, num_vertic
     return out
 
 
-def load_part_labels(path: str | Path, mesh) -> np.ndarray:
+def load_part_labels(path: str | Path, mesh, *, return_ids: bool = False):
     """Read part labels from a ``.npy`` file: (F,) int64 per-face labels relabelled to 0..K-1.
+
+    With ``return_ids``, returns ``(labels, ids)``: ``ids: (K,)`` int64 the file's own label of
+    each renumbered part (``ids[labels]`` are the file's per-face labels), so that part ids a user
+    gives (``--local-parts``) can be read in the file's numbering (:func:`local_part_mask`).
 
     The array holds one integer per face (PartField's format) or one per vertex (converted with
     :func:`vertex_to_face_labels`; when F == V it is read as per-face). Labels are renumbered
@@ -197,8 +201,26 @@ def load_part_labels(path: str | Path, mesh) -> np.ndarray:
             f"{path}: {len(labels)} labels match neither the mesh's {num_faces} faces "
             f"nor its {num_vertices} vertices"
         )
-    _, relabelled = np.unique(face_labels, return_inverse=True)
-    return relabelled.reshape(-1).astype(np.int64)
+    ids, relabelled = np.unique(face_labels, return_inverse=True)
+    relabelled = relabelled.reshape(-1).astype(np.int64)
+    return (relabelled, ids.astype(np.int64)) if return_ids else relabelled
+
+
+def local_part_mask(face_labels, local_parts, ids=None) -> np.ndarray:
+    """(F,) bool: the faces whose part is in ``local_parts``.
+
+    ``face_labels: (F,)`` int; ``ids: (K,)`` maps those labels to the user's part ids (from
+    :func:`load_part_labels` with ``return_ids``; None: the labels are the ids). Raises
+    :class:`PartsError` listing the known ids (plain ints) for an unknown one.
+    """
+    labels = np.asarray(face_labels, dtype=np.int64)
+    user = labels if ids is None else np.asarray(ids, dtype=np.int64)[labels]
+    known = sorted(int(k) for k in np.unique(user))
+    wanted = sorted({int(k) for k in local_parts})
+    unknown = [k for k in wanted if k not in set(known)]
+    if unknown:
+        raise PartsError(f"local_parts {unknown} not among the mesh's parts {known}")
+    return np.isin(user, wanted)
 
 
 # ---------------------------------------------------------------------------------------------

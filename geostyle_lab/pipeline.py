@@ -154,7 +154,7 @@ class Stylizer:
     def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
         from geostyle_lab.cage import Cages, build_aux_mesh
         from geostyle_lab.deform import JacobianField
-        from geostyle_lab.parts import face_to_vertex_labels, load_part_labels, segment_parts
+        from geostyle_lab.parts import face_to_vertex_labels, load_part_labels, local_part_mask, segment_parts
         from geostyle_lab.render import Renderer
 
         self.cfg = cfg
@@ -168,9 +168,10 @@ class Stylizer:
         self.guidance = guidance
 
         # parts
+        part_ids = None  # the user's id of each part when labels were renumbered
         if face_labels is None:
             if cfg.parts:
-                face_labels = load_part_labels(cfg.parts, self.mesh)
+                face_labels, part_ids = load_part_labels(cfg.parts, self.mesh, return_ids=True)
             elif cfg.num_parts > 1:
                 face_labels = segment_parts(self.mesh, cfg.num_parts, seed=cfg.seed)
             else:
@@ -188,13 +189,8 @@ class Stylizer:
 
         # localized deformation
         face_mask = None
-        if cfg.local_parts:
-            unknown = sorted(set(cfg.local_parts) - set(np.unique(face_labels).tolist()))
-            if unknown:
-                raise PartsError(
-                    f"local_parts {unknown} not among the mesh's parts {sorted(set(face_labels))}"
-                )
-            face_mask = torch.as_tensor(np.isin(face_labels, cfg.local_parts))
+        if cfg.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
+            face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.local_parts, part_ids))
 
         self.field = JacobianField(self.mesh, face_mask=face_mask, device=self.device)
         self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)

@@ -27,7 +27,9 @@ class JacobianField(nn.Module):
             (F, 3)``) or a ``(vertices, faces)`` tuple of numpy arrays or torch tensors.
         face_mask: optional ``(F,)`` bool; only these faces deform (localized deformation,
             DESIGN.md §9). The others use the identity whatever their parameter holds, so their
-            gradient is exactly zero and they stay undeformed.
+            gradient is exactly zero, and every vertex of theirs is pinned in the Poisson solve
+            (bitwise at its source position, seam duplicates included): the unselected parts do
+            not move at all, and the selected faces deform with the shared boundary held.
         dtype: float32 or float64 of the parameters and of the output.
         device: where the parameters live; default: the mesh's device when it is given as torch
             tensors, else CPU. The module follows ``.to()``; the solver's factor for a new device
@@ -75,12 +77,16 @@ class JacobianField(nn.Module):
         else:
             welded, index = v, np.arange(len(v), dtype=np.int64)
         self.center = center
-        self.solver = PoissonSolver(welded, index[f], backend=solver, eps=eps)
+        num_faces = len(f)
+        mask = _face_mask(face_mask, num_faces)
+        fixed = None
+        if mask is not None:  # localized edit: every vertex of a frozen face stays exactly put
+            fixed = np.zeros(len(welded), dtype=bool)
+            fixed[index[f[~mask]].reshape(-1)] = True
+        self.solver = PoissonSolver(welded, index[f], backend=solver, eps=eps, fixed=fixed)
         self.solver.factor(device, dtype)  # factor (and the constants) now, not in the first step
         self.solver.tensors(device, dtype)
-        num_faces = len(f)
 
-        mask = _face_mask(face_mask, num_faces)
         self.jacobians = nn.Parameter(torch.eye(3, dtype=dtype, device=device).repeat(num_faces, 1, 1))
         # Non-persistent: derived from the mesh and the constructor arguments, not state to save.
         self.register_buffer("eye", torch.eye(3, dtype=dtype, device=device), persistent=False)

@@ -181,14 +181,21 @@ class PoissonSolver:
 
     Attributes:
         laplacian: (W, W) CSR ``Gᵀ M G``. ``matrix``: the pinned CSR matrix that is factored.
-        labels: (W,) component of every vertex; ``pins``: (C,) pinned vertex per component.
+        labels: (W,) component of every vertex; ``pins``: the pinned vertices (the fixed ones, and
+        the lowest vertex of every component without a fixed vertex).
         degenerate: (F,) bool faces with zero weight.
+        fixed: (W,) bool vertices held exactly at their source position (Dirichlet constraints,
+        for localized edits); ``anchored``: (C,) bool components holding a fixed vertex.
+
+    ``fixed`` (constructor): optional (W,) bool mask or index array of vertices that keep their
+    source position exactly; the free vertices then minimise the Poisson energy with those
+    held, and an anchored component gets no centring translation.
 
     The factor (and the torch constants) for a ``(device, dtype)`` are built on first use and
     cached; :meth:`factor` builds them eagerly. See notebooks/03_jacobian_deformer.ipynb.
     """
 
-    def __init__(self, vertices, faces, *, backend: str = "auto", eps: float = DEGENERATE_EPS):
+    def __init__(self, vertices, faces, *, backend: str = "auto", eps: float = DEGENERATE_EPS, fixed=None):
         if backend not in BACKENDS:
             raise ConfigError(f"solver backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
         v, f = as_mesh_arrays(vertices, faces)
@@ -199,7 +206,13 @@ class PoissonSolver:
         ops = discrete_operators(v, f, eps)
         self.degenerate = ops.degenerate
         self.num_components, self.labels = connected_components(len(v), f[~self.degenerate])
-        self.pins = component_pins(self.labels)
+        self.fixed = _fixed_mask(fixed, len(v))
+        # components holding a fixed vertex are anchored by it: no pin of their own, no shift
+        self.anchored = np.zeros(self.num_components, dtype=bool)
+        self.anchored[self.labels[self.fixed]] = True
+        free_pins = component_pins(self.labels)
+        free_pins = free_pins[~self.anchored[self.labels[free_pins]]]
+        self.pins = np.union1d(np.nonzero(self.fixed)[0], free_pins).astype(np.int64)
         self.laplacian = ops.laplacian
         self.matrix = pinned_system(self.laplacian, self.pins)
         self.rhs_operator = _kron_rhs(ops.grad_t_mass)  # (3W, 9F)
@@ -231,6 +244,7 @@ class PoissonSolver:
                 "labels": labels,
                 "counts": torch.bincount(labels, minlength=self.num_components),
                 "pins": torch.as_tensor(self.pins, device=dev),
+                "free_component": torch.as_tensor(~self.anchored, device=dev),
             }
             # Gᵀ M vec(I) (= L @ source): subtracted so that the solve yields the displacement.
             eye = torch.eye(3, dtype=dtype, device=dev).repeat(self.num_faces, 1, 1)
@@ -264,7 +278,12 @@ class PoissonSolver:
             raise ConfigError(f"center must be one of {', '.join(CENTERS)}; got {center!r}")
         t = self.tensors(jacobians.device, jacobians.dtype)
         d = self.solve(self.rhs(jacobians) - t["rhs_identity"])  # displacement from the source, 0 at the pins
-        if center == "mean" or self.num_components == 1:
+        if self.anchored.any():  # fixed vertices: no translation where they hold the component
+            if center == "mean":
+                return t["source"] + d
+            shift = component_shift(d, t["labels"], t["counts"])
+            shift = shift * t["free_component"][t["labels"]][:, None].to(d.dtype)
+        elif center == "mean" or self.num_components == 1:
             shift = d.mean(0, keepdim=True)
         else:
             shift = component_shift(d, t["labels"], t["counts"])
@@ -338,6 +357,22 @@ def _track(solver: PoissonSolver) -> None:
 def _release_factors() -> None:
     for solver in list(_LIVE_SOLVERS):
         solver._factors.clear()
+
+
+def _fixed_mask(fixed, num_vertices: int) -> np.ndarray:
+    """(W,) bool from None, a (W,) bool mask or an index array."""
+    if fixed is None:
+        return np.zeros(num_vertices, dtype=bool)
+    m = fixed.detach().cpu().numpy() if isinstance(fixed, torch.Tensor) else np.asarray(fixed)
+    if m.dtype == np.bool_:
+        if m.shape != (num_vertices,):
+            raise ConfigError(f"fixed must be a ({num_vertices},) bool mask, got shape {m.shape}")
+        return m.copy()
+    if m.size and (not np.issubdtype(m.dtype, np.integer) or m.min() < 0 or m.max() >= num_vertices):
+        raise ConfigError(f"fixed indices must be integers in [0, {num_vertices})")
+    out = np.zeros(num_vertices, dtype=bool)
+    out[m.astype(np.int64).reshape(-1)] = True
+    return out
 
 
 def _key(device: torch.device, dtype: torch.dtype) -> tuple[torch.device, torch.dtype]:
