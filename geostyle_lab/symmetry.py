@@ -12,14 +12,16 @@ polished by a pattern search on the mean mirror distance and refitted to all the
 is accepted by thresholds relative to the bounding-box diagonal ("extent"); three rule sets are
 available (``mode``):
 
-- ``"tolerant"`` (default): pair tolerance 0.02 * extent, accept when >= 90 % of the vertices pair
-  and the mean mirror distance is <= 0.015 * extent. Finds the planes (to well under 1 degree)
-  with Gaussian vertex noise of sigma = 0.5 % of the extent, whose mean mirror distance is about
-  0.01 * extent; rejects shapes whose best plane pairs fewer than 90 % of the vertices.
+- ``"tolerant"`` (default): pair tolerance 0.02 * extent, accept when >= 90 % of the vertices pair,
+  EVERY vertex's mirror image lies within tau1 = 0.035 * extent of a vertex, and the mean mirror
+  distance is <= 0.015 * extent. Finds the planes (to well under 1 degree) with Gaussian vertex
+  noise of sigma = 0.5 % of the extent (mean mirror distance about 0.01 * extent, largest about
+  0.023 * extent); rejects a plane that some part breaks (a head forward of the body, an extra
+  part on one side) as soon as that part's mirror image is farther than tau1 from the surface.
 - ``"official"``: the official code's rule, pair tolerance 0.001 * extent, accept when >= 10 % of
   the vertices pair. Exact meshes only.
-- ``"paper"``: every mirror distance < tau1 (``pair_tol``, default 0.01) and their sum < tau2,
-  written as a mean (``max_mean_tol``, default 0.005); the paper does not state tau1, tau2.
+- ``"paper"``: every mirror distance < tau1 (``pair_tol`` = ``max_tol``, default 0.01) and their
+  sum < tau2, written as a mean (``max_mean_tol``, default 0.005); the paper does not state tau1, tau2.
 
 Pairs convention: ``SymmetryPlane.pairs`` is (P, 2) int64, each unordered pair once with
 ``i <= j``; a vertex whose mirror image is itself (a vertex on the plane) gives a self-pair
@@ -56,15 +58,17 @@ __all__ = [
     "symmetry_loss",
 ]
 
-#: Acceptance rules: pair tolerance, minimum fraction of paired vertices, maximum mean mirror
-#: distance; the tolerances are relative to the bounding-box diagonal. ``None``: not checked.
+#: Acceptance rules: pair tolerance, minimum fraction of paired vertices, largest mirror distance
+#: allowed for any vertex (tau1), maximum mean mirror distance (tau2 / V); the tolerances are
+#: relative to the bounding-box diagonal. ``None``: not checked.
 MODES: dict[str, dict[str, float | None]] = {
-    # kit default: robust to noise of 0.5 % of the extent (mean mirror distance ~ 2.3 sigma)
-    "tolerant": {"pair_tol": 0.02, "min_pair_fraction": 0.9, "max_mean_tol": 0.015},
+    # kit default: robust to noise of 0.5 % of the extent (mean mirror distance ~ 2.3 sigma,
+    # largest ~ 4.6 sigma), every vertex must have a mirror partner within 0.035
+    "tolerant": {"pair_tol": 0.02, "min_pair_fraction": 0.9, "max_tol": 0.035, "max_mean_tol": 0.015},
     # official code: pair threshold 0.001 * extent, accept when >= 10 % of the vertices pair
-    "official": {"pair_tol": 0.001, "min_pair_fraction": 0.1, "max_mean_tol": None},
+    "official": {"pair_tol": 0.001, "min_pair_fraction": 0.1, "max_tol": None, "max_mean_tol": None},
     # paper: every mirror distance < tau1 and sum < tau2 (values not stated in the paper)
-    "paper": {"pair_tol": 0.01, "min_pair_fraction": 1.0, "max_mean_tol": 0.005},
+    "paper": {"pair_tol": 0.01, "min_pair_fraction": 1.0, "max_tol": 0.01, "max_mean_tol": 0.005},
 }
 
 
@@ -342,6 +346,7 @@ def detect_symmetry(
     pair_tol: float | None = None,
     min_pair_fraction: float | None = None,
     max_mean_tol: float | None = None,
+    max_tol: float | None = None,
     refine_iterations: int = 8,
     final_iterations: int = 2,
     degenerate_tol: float = 0.15,
@@ -354,14 +359,17 @@ def detect_symmetry(
 
     Args:
         mode: ``"tolerant"`` (default), ``"official"`` or ``"paper"``: the acceptance rules of
-            :data:`MODES`. ``pair_tol``, ``min_pair_fraction`` and ``max_mean_tol`` override single
-            values (``max_mean_tol=math.inf`` switches the mean test off).
+            :data:`MODES`. ``pair_tol``, ``min_pair_fraction``, ``max_tol`` and ``max_mean_tol``
+            override single values (``math.inf`` switches the max or mean test off).
         pair_tol: tau1, the largest mirror distance of a pair, relative to the bounding-box diagonal.
             Vertex-to-vertex: it must exceed the vertex noise and, for meshes whose triangulation is
             not itself symmetric, half the vertex spacing.
         min_pair_fraction: accept when at least this fraction of the vertices pair.
         max_mean_tol: accept only when the mean mirror distance over all vertices (tau2 / V) is at
             most this, relative to the bounding-box diagonal.
+        max_tol: tau1, accept only when EVERY vertex's mirror image lies within this distance of a
+            vertex (relative to the bounding-box diagonal): one part that breaks the plane rejects
+            it. In ``paper`` mode it equals ``pair_tol`` (unless given).
         refine_iterations: mirrored-ICP iterations per candidate, on ``subset_size`` vertices drawn
             with ``seed``; an accepted plane is then polished by a pattern search on the mean mirror
             distance and refitted ``final_iterations`` times to all its pairs within ``pair_tol``.
@@ -379,9 +387,13 @@ def detect_symmetry(
         raise ConfigError(f"symmetry mode must be one of {sorted(MODES)}, got {mode!r}")
     rule = dict(MODES[mode])
     for key, value in (("pair_tol", pair_tol), ("min_pair_fraction", min_pair_fraction),
-                       ("max_mean_tol", max_mean_tol)):
+                       ("max_mean_tol", max_mean_tol), ("max_tol", max_tol)):
         if value is not None:
             rule[key] = value
+    if mode == "paper" and pair_tol is not None and max_tol is None:
+        rule["max_tol"] = pair_tol
+    if rule["max_tol"] is not None and not rule["max_tol"] > 0:
+        raise ConfigError(f"max_tol must be > 0, got {rule['max_tol']}")
     if not rule["pair_tol"] > 0:
         raise ConfigError(f"pair_tol must be > 0, got {rule['pair_tol']}")
     if not 0.0 <= rule["min_pair_fraction"] <= 1.0:
@@ -393,11 +405,15 @@ def detect_symmetry(
         return []
     tol_abs = rule["pair_tol"] * diag
     mean_abs = math.inf if rule["max_mean_tol"] is None else rule["max_mean_tol"] * diag
+    max_abs = math.inf if rule["max_tol"] is None else rule["max_tol"] * diag
     search_bound = max(0.05 * diag, 4.0 * tol_abs)  # ICP / pre-score horizon; far points don't pair
 
-    def accepted(dist: np.ndarray, slack: float) -> bool:
-        """The rule on mirror distances (inf: beyond the query bound); ``slack`` < 1 loosens it."""
+    def accepted(dist: np.ndarray, slack: float, final: bool = False) -> bool:
+        """The rule on mirror distances (inf: beyond the query bound); ``slack`` < 1 loosens it.
+        The every-vertex test (tau1) is applied to the ``final`` (polished, refitted) plane only."""
         if float(np.mean(dist <= tol_abs)) < slack * rule["min_pair_fraction"]:
+            return False
+        if final and float(np.max(dist)) > max_abs:
             return False
         return float(np.minimum(dist, search_bound).mean()) <= mean_abs / slack
 
@@ -436,7 +452,7 @@ def detect_symmetry(
             normal, point = _fit_plane(v[ok], v[idx[ok]], normal)
         normal = _canonical_sign(normal)
         pairs, dist = _mirror_pairs(matcher, v, normal, point, rule["pair_tol"])
-        if accepted(dist, 1.0):
+        if accepted(dist, 1.0, final=True):
             planes.append(SymmetryPlane(
                 normal=normal, point=point, pairs=pairs, score=float(np.mean(dist <= tol_abs)),
                 mean_distance=float(dist.mean()) / diag, max_distance=float(dist.max()) / diag,

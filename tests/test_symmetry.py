@@ -124,7 +124,7 @@ def test_asymmetric_shapes_have_no_plane(make):
     for mode in MODES if make is irregular_boxes else ["tolerant"]:
         assert detect_symmetry(v, mode=mode) == []
     # the rejection is not marginal: even the best candidate pairs few vertices
-    best = detect_symmetry(v, min_pair_fraction=0.0, max_mean_tol=math.inf)
+    best = detect_symmetry(v, min_pair_fraction=0.0, max_mean_tol=math.inf, max_tol=math.inf)
     assert best and best[0].score < 0.8
 
 
@@ -327,3 +327,59 @@ def test_cli_json_reports_points_in_original_coordinates(tmp_path, capsys):
     assert main(["symmetry", str(tmp_path / "missing.obj")]) == 2
     err = capsys.readouterr().err
     assert "missing.obj" in err and len(err.strip().splitlines()) == 1
+
+
+# ----------------------------------------------------------------------------------------------
+# near-symmetric shapes: small noise keeps a plane, one asymmetric part rejects it (issue #17)
+# ----------------------------------------------------------------------------------------------
+
+
+def body_with_head(noise: float = 0.0, seed: int = 3):
+    """A box body symmetric about x = 0, y = 0 and z = 0, plus a head forward (+z) on the x = 0
+    plane and above the centre: only x = 0 is a mirror plane."""
+    v = union([((0, 0, 0), (0.3, 0.25, 0.8)), ((0, 0.1, 0.95), (0.08, 0.08, 0.12))])
+    return posed(v, [(1, 0, 0)], seed=seed, noise=noise)
+
+
+def table_with_side_part(with_part: bool, noise: float = 0.0, seed: int = 4):
+    """A rectangular table (planes x = 0, z = 0), with a small bar sticking out on the +x side
+    (breaks x = 0)."""
+    parts = [((0, 0, 0), (0.8, 0.05, 0.5))]
+    parts += [((sx * 0.7, -0.45, sz * 0.4), (0.05, 0.4, 0.05)) for sx in (-1, 1) for sz in (-1, 1)]
+    if with_part:
+        parts.append(((0.95, 0.0, 0.0), (0.1, 0.04, 0.04)))
+    normals = [(0, 0, 1)] if with_part else [(1, 0, 0), (0, 0, 1)]
+    return posed(union(parts), normals, seed=seed, noise=noise)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_a_part_off_the_second_plane_rejects_that_plane(noise):
+    v, truth, centre = body_with_head(noise)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    planes = detect_symmetry(v)
+    assert_planes_match(planes, truth, centre, diag)  # x = 0 only: the head breaks y = 0 and z = 0
+    # the rejected planes pair most vertices: the fraction test alone would accept them
+    loose = detect_symmetry(v, max_tol=math.inf)
+    assert len(loose) > len(planes)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_small_extra_part_on_one_side_rejects_its_plane(noise):
+    v, truth, centre = table_with_side_part(True, noise)
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    assert_planes_match(detect_symmetry(v), truth, centre, diag)
+    # without the part both planes are accepted, with the same noise
+    v, truth, centre = table_with_side_part(False, noise)
+    assert_planes_match(detect_symmetry(v), truth, centre, diag)
+
+
+def test_every_vertex_must_have_a_partner_within_tau1():
+    v, truth, centre = table_with_side_part(False, noise=0.002)
+    (first, *_) = detect_symmetry(v)
+    assert first.max_distance <= MODES["tolerant"]["max_tol"]
+    # a single stray vertex far from its mirror image rejects the planes
+    diag = float(np.linalg.norm(v.max(0) - v.min(0)))
+    stray = np.concatenate([v, (centre + 0.3 * diag * (truth[0] + truth[1]))[None]])
+    assert detect_symmetry(stray) == []
+    with pytest.raises(ConfigError, match="max_tol"):
+        detect_symmetry(v, max_tol=0.0)
