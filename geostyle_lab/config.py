@@ -481,6 +481,8 @@ def _validate(cfg: StylizeConfig) -> None:
         if not (lo <= value if closed else lo < value) or value > hi:
             left = "[" if closed else "("
             raise _bad(name, value, f"must lie in {left}{lo:g}, {hi:g}]")
+    if cfg.fov >= 180.0:
+        raise _bad("fov", cfg.fov, "must lie in (0, 180) degrees")
     if not cfg.t_min < cfg.t_max:
         raise ConfigError(f"config t_min={cfg.t_min}, t_max={cfg.t_max}: need 0 <= t_min < t_max <= 1")
     if cfg.grad_clamp is not None and (
