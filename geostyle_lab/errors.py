@@ -73,7 +73,12 @@ class write_guard:  # noqa: N801 - used as a context manager, like contextlib's
         return self
 
     def __exit__(self, kind, exc, tb):
-        if exc is None or isinstance(exc, GeoStyleError):
+        if exc is None:
+            return False
+        if isinstance(exc, GeoStyleError):  # e.g. save_mesh's own "cannot write file" over an OSError
+            cause = exc.__cause__ or exc.__context__
+            if not isinstance(exc, OutputError) and isinstance(cause, OSError) and "cannot write" in str(exc):
+                raise OutputError(describe_write_error(cause, self.path)) from None
             return False
         if isinstance(exc, OSError) or (self.runtime and isinstance(exc, RuntimeError)):
             raise OutputError(describe_write_error(exc, self.path)) from None

@@ -761,6 +761,7 @@ def stylize(
 
 def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite, resume, callbacks,
              progress) -> StylizeResult:
+    import os
     import shutil
 
     cfg.validate()
@@ -847,6 +848,10 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
                 st.save_checkpoint(stage / "checkpoints")
                 with guard.masked():
                     _commit_staged(stage, out)
+            except GeoStyleError as exc:  # name the final path, not the staging folder
+                shutil.rmtree(stage, ignore_errors=True)
+                message = str(exc).replace(f"{stage}{os.sep}", f"{out}{os.sep}").replace(str(stage), str(out))
+                raise type(exc)(message) from None
             except BaseException:
                 shutil.rmtree(stage, ignore_errors=True)
                 raise
@@ -906,10 +911,12 @@ def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
         ext = ".glb"
     if ext not in (".obj", ".ply", ".glb", ".off", ".stl"):
         ext = ".obj"
-    save_mesh(out / f"stylized{ext}", result.mesh)
+    with write_guard(out / f"stylized{ext}"):
+        save_mesh(out / f"stylized{ext}", result.mesh)
     _copy_material(st.source, out)
     if ext != ".obj":
-        save_mesh(out / "stylized.obj", result.mesh)
+        with write_guard(out / "stylized.obj"):
+            save_mesh(out / "stylized.obj", result.mesh)
     (out / "metrics.json").write_text(json.dumps(_json_safe(result.metrics), indent=2))
     (out / "history.json").write_text(json.dumps(_json_safe(result.history)))
     viz.plot_loss_curves(result.history, out / "loss_curves.png", cage_end=st.cfg.cage_end)

@@ -53,18 +53,16 @@ def _background(text: str) -> tuple[float, float, float]:
 
 
 def run(args) -> int:
+    import math
     from pathlib import Path
 
     import torch
-
     from tqdm.auto import tqdm
 
     from geostyle_lab.errors import ConfigError, write_guard
     from geostyle_lab.mesh import normalize
     from geostyle_lab.render import Renderer, turntable_views
     from geostyle_lab.render.io import save_gif, save_png
-
-    import math
 
     if not 1 <= args.views <= MAX_VIEWS:
         raise ConfigError(f"--views must lie in [1, {MAX_VIEWS}], got {args.views}")

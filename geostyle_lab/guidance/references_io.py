@@ -297,10 +297,9 @@ def load_references(source, size: int | None = None, tol: float = 0.08) -> Refer
 def save_references(refs: References, out_dir, overwrite: bool = False) -> list[Path]:
     """Write ``refs`` as RGBA PNGs ``view_000.png``... (+ views.json when they carry views).
 
-    Refuses a non-empty ``out_dir`` unless ``overwrite``. Returns the written paths.
+    Refuses a non-empty ``out_dir`` unless ``overwrite``; a failed write raises
+    :class:`~geostyle_lab.errors.OutputError` naming the path. Returns the written paths.
     """
-    from PIL import Image
-
     from geostyle_lab.errors import write_guard
 
     out = Path(out_dir)

@@ -1,0 +1,414 @@
+"""Fault injection (issue #17): torn checkpoints, unwritable outputs, a full disk, Ctrl-C at a
+random moment followed by resume, a second Ctrl-C while writing, and resuming another run.
+
+Tiny runs throughout (the 320-face ellipsoid of test_pipeline, 32² renders, 1 view per
+iteration): each run takes well under a second once the modules are imported.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import io
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from geostyle_lab.cli import main
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.guidance.base import Guidance
+from geostyle_lab.guidance.references_io import render_references
+from geostyle_lab.mesh import Mesh
+from geostyle_lab.pipeline import build_guidance, stylize
+from geostyle_lab.samples import load_sample
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+REPO = Path(__import__("geostyle_lab").__file__).resolve().parents[1]  # the package under test
+
+
+@pytest.fixture(autouse=True)
+def quick_loss_curves(monkeypatch):
+    """matplotlib's loss-curve figure takes seconds on a busy CPU and is not under test here."""
+    from geostyle_lab import viz
+
+    def plot_loss_curves(history, path, **kwargs):
+        Path(path).write_bytes(b"loss curves")
+        return Path(path)
+
+    monkeypatch.setattr(viz, "plot_loss_curves", plot_loss_curves)
+
+
+@pytest.fixture(scope="module")
+def style_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("faults_style") / "giraffe"
+    render_references(load_sample("quadruped_giraffe").mesh, n_views=4, out_dir=out, resolution=32)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cfg(style_dir):
+    return StylizeConfig().override({
+        "iters": 8, "coarse_iters": 4, "resolution": 32, "reference_resolution": 16,
+        "views_per_iter": 1, "aux_samples": 16, "style": str(style_dir), "checkpoint_every": 2,
+        "preview_every": 0, "turntable_frames": 2,
+    })
+
+
+@pytest.fixture(scope="module")
+def guidance(cfg):
+    return build_guidance(cfg)
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    s = trimesh.creation.icosphere(subdivisions=2)
+    return Mesh(vertices=np.asarray(s.vertices) * [1.0, 0.6, 0.8] * 10 + [3.0, -2.0, 5.0],
+                faces=np.asarray(s.faces, dtype=np.int64))
+
+
+@pytest.fixture(scope="module")
+def straight(cfg, mesh, guidance):
+    """The uninterrupted run's stylized vertices."""
+    return stylize(cfg, mesh, guidance=guidance, progress=False).mesh.vertices
+
+
+def run(cfg, mesh, guidance, out, **kw):
+    return stylize(cfg, mesh, guidance=guidance, out_dir=out, progress=False, **kw)
+
+
+def one_error_line(err: str, command: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"geostyle {command}: error: ") and "Traceback" not in err, err
+    return lines[0]
+
+
+def checkpoint_iteration(path: Path) -> int:
+    return int(torch.load(path, weights_only=False)["iteration"])
+
+
+# --- torn checkpoints ------------------------------------------------------------------------------
+def test_torn_latest_falls_back_to_the_newest_intact_checkpoint(cfg, mesh, guidance, straight, tmp_path):
+    out = tmp_path / "run"
+    run(cfg, mesh, guidance, out)
+    ckpts = out / "checkpoints"
+    for name in ("latest.pt", f"ckpt_{cfg.iters:06d}.pt"):  # a kill or full disk during the write
+        data = (ckpts / name).read_bytes()
+        (ckpts / name).write_bytes(data[: len(data) // 3])
+    torn = r"latest\.pt: unreadable checkpoint.*ckpt_000006\.pt \(iteration 6\)"
+    with pytest.warns(UserWarning, match=torn):
+        resumed = run(cfg, mesh, guidance, out, resume=True)
+    assert resumed.metrics["iterations"] == cfg.iters
+    np.testing.assert_array_equal(resumed.mesh.vertices, straight)
+    assert checkpoint_iteration(ckpts / "latest.pt") == cfg.iters  # rewritten intact
+
+
+def test_every_checkpoint_torn_is_one_line_error(cfg, mesh, guidance, tmp_path, capsys):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    (out / "checkpoints" / "latest.pt").write_bytes(b"PK\x03\x04 torn")
+    with pytest.raises(ConfigError, match="no readable checkpoint.*--overwrite"):
+        run(cfg, mesh, guidance, out, resume=True)
+
+
+def test_checkpoint_write_is_atomic(cfg, mesh, guidance, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    run(cfg, mesh, guidance, out)
+    latest = out / "checkpoints" / "latest.pt"
+    before = latest.read_bytes()
+
+    def full_disk(fd):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(os, "fsync", full_disk)
+    from geostyle_lab.errors import OutputError
+    from geostyle_lab.pipeline import Stylizer
+
+    st = Stylizer(cfg, mesh, guidance)
+    with pytest.raises(OutputError, match=r"ckpt_000000\.pt: cannot write \(disk full"):
+        st.save_checkpoint(out / "checkpoints")
+    assert latest.read_bytes() == before  # untouched
+    assert not [p for p in (out / "checkpoints").iterdir() if ".tmp" in p.name]
+
+
+# --- unwritable outputs ------------------------------------------------------------------------------
+def _chmod_blocks_writes(folder: Path) -> bool:
+    folder.chmod(0o500)
+    try:
+        (folder / "probe").write_text("x")
+    except PermissionError:
+        return True
+    (folder / "probe").unlink()
+    return False
+
+
+def test_read_only_output_is_one_line_error(style_dir, tmp_path, capsys):
+    parent = tmp_path / "ro"
+    parent.mkdir()
+    if not _chmod_blocks_writes(parent):
+        parent.chmod(0o700)
+        pytest.skip("running as root: chmod does not stop writes (see the file-in-the-way tests)")
+    try:
+        code = main(["render", "sample:table", "--out", str(parent / "r"), "--views", "1", "--res", "16",
+                     "--no-progress"])
+        line = one_error_line(capsys.readouterr().err, "render")
+        assert code == 2 and str(parent / "r") in line and "permission denied" in line
+    finally:
+        parent.chmod(0o700)
+
+
+@pytest.fixture
+def blocker(tmp_path):
+    """A file where the commands expect a folder: FILE/sub cannot be created (NotADirectoryError)."""
+    path = tmp_path / "afile"
+    path.write_text("not a folder")
+    return path
+
+
+SMALL = ["--set", "resolution=32", "--set", "reference_resolution=16", "--set", "views_per_iter=1",
+         "--set", "aux_samples=16", "--set", "turntable_frames=2", "--no-progress"]
+
+
+def test_out_below_a_file_is_one_line_error_in_every_command(style_dir, blocker, tmp_path, capsys):
+    target = blocker / "sub"
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(f"base:\n  style: {style_dir}\njobs:\n  - mesh: sample:table\n")
+    commands = {
+        "stylize": ["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(target),
+                    "--iters", "2", *SMALL],
+        "render": ["render", "sample:table", "--out", str(target), "--views", "1", "--res", "16",
+                   "--no-progress"],
+        "references": ["references", "sample:table", "--out", str(target), "--views", "1", "--res", "16",
+                       "--no-progress"],
+        "parts": ["parts", "sample:table", "--num-parts", "2", "--out", str(target / "labels.npy")],
+        "batch": ["batch", str(manifest), "--out", str(target), "--no-progress"],
+    }
+    for command, argv in commands.items():
+        code = main(argv)
+        line = one_error_line(capsys.readouterr().err, command)
+        assert code == 2 and str(blocker) in line, (command, line)
+    assert blocker.read_text() == "not a folder"
+
+
+def test_parts_out_is_an_existing_folder(tmp_path, capsys):
+    folder = tmp_path / "labels.npy"
+    folder.mkdir()
+    code = main(["parts", "sample:table", "--num-parts", "2", "--out", str(folder), "--overwrite"])
+    line = one_error_line(capsys.readouterr().err, "parts")
+    assert code == 2 and "is a folder" in line and folder.is_dir()
+
+
+FULL_DISK = r"""
+import contextlib, io, json, resource, sys
+from geostyle_lab.cli import main
+hard = resource.getrlimit(resource.RLIMIT_FSIZE)[1]
+results = {}
+for name, (limit, argv) in json.loads(sys.argv[1]).items():
+    resource.setrlimit(resource.RLIMIT_FSIZE, (limit, hard))
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(argv)
+    results[name] = [code, err.getvalue()]
+print(json.dumps(results))
+"""
+
+
+def test_full_disk_is_one_line_error(style_dir, tmp_path):
+    """RLIMIT_FSIZE makes every write past the limit fail (EFBIG), like a full disk; Python ignores
+    SIGXFSZ, so the writes raise in the process instead of killing it."""
+    out = tmp_path / "out"
+    commands = {  # name: (largest file in bytes, argv)
+        "stylize": (150_000, ["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out",
+                              str(out / "s"), "--iters", "2", "--set", "checkpoint_every=1", *SMALL]),
+        "render": (2_000, ["render", "sample:table", "--out", str(out / "r"), "--views", "2", "--res", "128",
+                           "--no-progress"]),
+        "references": (2_000, ["references", "sample:table", "--out", str(out / "f"), "--views", "2", "--res",
+                               "128", "--no-progress"]),
+    }
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK, json.dumps(commands)],
+                          capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    results = json.loads(proc.stdout.strip().splitlines()[-1])
+    for name, (code, err) in results.items():
+        line = one_error_line(err, name)
+        assert code == 2 and "cannot write (disk full" in line and str(out) in line, (name, line)
+    assert not list(out.rglob("*.tmp*")) and not (out / "s" / ".staging").exists()
+
+
+# --- Ctrl-C ------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def sigint_catcher():
+    """SIGINTs outside the run's own handler are caught here instead of stopping pytest."""
+    stray: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda *a: stray.append(1))
+    try:
+        yield stray
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+class SigintGuidance(Guidance):
+    """Sends SIGINT to this process in the middle of guidance call ``at`` (inside a step)."""
+
+    def __init__(self, inner, at):
+        super().__init__()
+        self.inner, self.at, self.calls = inner, at, 0
+
+    def forward(self, images, views=None, generator=None):
+        if self.calls == self.at:
+            os.kill(os.getpid(), signal.SIGINT)
+        self.calls += 1
+        return self.inner(images, views, generator=generator)
+
+
+def test_ctrl_c_inside_a_step_saves_the_completed_iteration(cfg, mesh, guidance, straight, tmp_path):
+    out = tmp_path / "run"
+    cfg_long = cfg.override({"checkpoint_every": 0})
+    with sigint_catcher() as stray:
+        # call 2 is iteration 1's aux (cage) SDS: the interrupt lands before that iteration's cage step
+        part = run(cfg_long, mesh, SigintGuidance(guidance, at=2), out)
+    assert not stray
+    assert part.interrupted and part.metrics["iterations"] == 2  # iteration 1 finished, then stopped
+    assert checkpoint_iteration(out / "checkpoints" / "latest.pt") == 2
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == 2
+    resumed = run(cfg_long, mesh, guidance, out, resume=True)
+    np.testing.assert_array_equal(resumed.mesh.vertices, straight)
+
+
+def test_sigint_at_a_random_moment_then_resume_equals_the_straight_run(
+    cfg, mesh, guidance, straight, tmp_path
+):
+    rng = random.Random(int.from_bytes(os.urandom(4), "little"))
+    start, delay = rng.randrange(0, cfg.iters - 3), rng.uniform(0.0, 0.3)
+    reached = threading.Event()
+    in_loop = [False]
+
+    def note(st, record):
+        in_loop[0] = True
+        if st.iteration > start:
+            reached.set()
+
+    def interrupter():
+        if reached.wait(60):
+            threading.Event().wait(delay)
+            os.kill(os.getpid(), signal.SIGINT)
+
+    stray: list[int] = []
+
+    def fallback(signum, frame):  # reached only when the run has no SIGINT handler of its own
+        if in_loop[0]:
+            raise KeyboardInterrupt
+        stray.append(signum)
+
+    out = tmp_path / "run"
+    previous = signal.signal(signal.SIGINT, fallback)
+    try:
+        thread = threading.Thread(target=interrupter, daemon=True)
+        thread.start()
+        part = run(cfg, mesh, guidance, out, callbacks=[note])
+        in_loop[0] = False
+        thread.join(60)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if stray or not part.interrupted:
+        pytest.skip(f"the SIGINT (after iteration {start} + {delay:.2f} s) came after the loop")
+    done = part.metrics["iterations"]
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == done
+    assert checkpoint_iteration(out / "checkpoints" / "latest.pt") == done
+    resumed = run(cfg, mesh, guidance, out, resume=True)
+    assert np.array_equal(resumed.mesh.vertices, straight), (start, delay)
+    assert [h["iteration"] for h in resumed.history] == list(range(cfg.iters))
+
+
+def test_second_ctrl_c_while_writing_leaves_the_previous_outputs(cfg, mesh, guidance, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+
+    def stop_at(n):
+        def cb(st, record):
+            if st.iteration == n:
+                raise KeyboardInterrupt
+
+        return cb
+
+    run(cfg, mesh, guidance, out, callbacks=[stop_at(2)])
+    snapshot = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    from geostyle_lab import viz
+
+    def second_ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(viz, "save_turntable_gif", second_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        run(cfg, mesh, guidance, out, resume=True, callbacks=[stop_at(4)])
+    after = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    # the periodic checkpoint of iteration 4 may be new; every output is still iteration 2's
+    new = set(after) - set(snapshot)
+    assert new <= {Path("checkpoints/ckpt_000004.pt")}, new
+    for name in ("stylized.obj", "metrics.json", "history.json", "turntable.gif", "comparison.png"):
+        assert after[Path(name)] == snapshot[Path(name)], name
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == 2
+    assert checkpoint_iteration(out / "checkpoints" / "latest.pt") in (2, 4)
+    assert not (out / ".staging").exists()
+
+
+# --- resuming another run ------------------------------------------------------------------------------
+def test_resume_refuses_another_runs_checkpoint(cfg, mesh, guidance, tmp_path):
+    out = tmp_path / "run"
+    run(cfg, mesh, guidance, out)
+    latest = out / "checkpoints" / "latest.pt"
+    other_run = rf"{latest}: checkpoint belongs to another run \(lambda_sym 1.0 vs 5.0\)"
+    with pytest.raises(ConfigError, match=other_run):
+        run(cfg.override({"lambda_sym": 5}), mesh, guidance, out, resume=True)
+    with pytest.raises(ConfigError, match=r"another run \(seed 0 vs 3"):
+        run(cfg.override({"seed": 3}), mesh, guidance, out, resume=True)
+    other = mesh.with_vertices(mesh.vertices * 1.01)
+    with pytest.raises(ConfigError, match=r"another run \(another mesh"):
+        run(cfg, other, guidance, out, resume=True)
+    with pytest.raises(ConfigError, match=r"iteration 8, past iters=4; resume with --iters 8"):
+        run(cfg.override({"iters": 4}), mesh, guidance, out, resume=True)
+    # a longer run with the same trajectory settings continues the checkpoint
+    longer = run(cfg.override({"iters": 10}), mesh, guidance, out, resume=True)
+    assert longer.metrics["iterations"] == 10 and len(longer.history) == 10
+
+
+def test_overwrite_clears_the_previous_run(cfg, mesh, guidance, tmp_path):
+    out = tmp_path / "run"
+    run(cfg, mesh, guidance, out)
+    (out / "notes.txt").write_text("mine")
+    new = cfg.override({"lambda_sym": 5.0, "checkpoint_every": 100})
+
+    def crash(st, record):
+        raise RuntimeError("killed before the first checkpoint")
+
+    with pytest.raises(RuntimeError):
+        run(new, mesh, guidance, out, overwrite=True, callbacks=[crash])
+    assert not list((out / "checkpoints").glob("*.pt")) if (out / "checkpoints").exists() else True
+    assert not (out / "stylized.obj").exists() and not (out / "metrics.json").exists()
+    assert (out / "notes.txt").read_text() == "mine"  # not ours: kept
+    resumed = run(new, mesh, guidance, out, resume=True)  # nothing to resume: starts afresh
+    fresh = stylize(new, mesh, guidance=guidance, progress=False)
+    np.testing.assert_array_equal(resumed.mesh.vertices, fresh.mesh.vertices)
+    assert StylizeConfig.from_yaml(out / "config.yaml") == new
+
+
+def test_cli_mismatched_resume_names_the_file(style_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out), "--iters", "2",
+            *SMALL]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(base) == 0
+    assert main([*base, "--resume", "--seed", "1"]) == 2
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert str(out / "checkpoints" / "latest.pt") in line and "seed 0 vs 1" in line and "--overwrite" in line
