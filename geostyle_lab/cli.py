@@ -54,7 +54,17 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    import warnings
+
+    saved_format = warnings.formatwarning
     _one_line_warnings(args.command)
+    try:
+        return _run(args)
+    finally:
+        warnings.formatwarning = saved_format
+
+
+def _run(args) -> int:
     try:
         return int(args.func(args) or 0)
     except GeoStyleError as exc:

@@ -1,0 +1,278 @@
+"""Reliability fixes of issue #17 outside the fault-injection module: localized edits that keep
+the other parts exactly in place and take the --parts file's own ids, runs whose every step was
+skipped, and the smaller command-line fixes (bounds, progress bars, one-line warnings, samples
+in info/eval, welded Euler characteristic, PIL references)."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+from PIL import Image
+
+from geostyle_lab.cli import main
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.deform import JacobianField
+from geostyle_lab.errors import GeoStyleError, PartsError
+from geostyle_lab.guidance.base import Guidance
+from geostyle_lab.guidance.references_io import render_references
+from geostyle_lab.mesh import Mesh, load_mesh, mesh_stats, save_mesh
+from geostyle_lab.pipeline import Stylizer, build_guidance, stylize
+from geostyle_lab.samples import load_sample
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
+SMALL = ["--set", "resolution=32", "--set", "reference_resolution=16", "--set", "views_per_iter=1",
+         "--set", "aux_samples=16", "--set", "turntable_frames=2", "--no-progress"]
+
+
+def one_error_line(err: str, command: str) -> str:
+    lines = [line for line in err.splitlines() if line.strip()]
+    assert len(lines) == 1, err
+    assert lines[0].startswith(f"geostyle {command}: error: ") and "Traceback" not in err, err
+    return lines[0]
+
+
+def seamed_sphere(n_lat: int = 10, n_lon: int = 16) -> Mesh:
+    """A latitude-longitude sphere (about ``(n_lat + 1)(n_lon + 1)`` vertices) with a UV seam: the last column
+    and the pole rows are exact copies of positions (welded by JacobianField), with UVs."""
+    theta = np.linspace(0.0, np.pi, n_lat + 1)
+    phi = np.linspace(0.0, 2.0 * np.pi, n_lon + 1)
+    t, p = np.meshgrid(theta, phi, indexing="ij")
+    v = np.stack([np.sin(t) * np.cos(p), np.cos(t), np.sin(t) * np.sin(p)], -1)
+    v[:, -1] = v[:, 0]  # the seam: bit-identical duplicates
+    v[0, :], v[-1, :] = v[0, 0], v[-1, 0]  # the poles
+    idx = np.arange(v.shape[0] * v.shape[1]).reshape(v.shape[:2])
+    faces = []
+    for i in range(n_lat):
+        for j in range(n_lon):
+            a, b, c, d = idx[i, j], idx[i + 1, j], idx[i + 1, j + 1], idx[i, j + 1]
+            if i > 0:
+                faces.append((a, b, d))
+            if i < n_lat - 1:
+                faces.append((b, c, d))
+    uv = np.stack([p / (2 * np.pi), 1.0 - t / np.pi], -1).reshape(-1, 2)
+    used, faces = np.unique(np.asarray(faces, np.int64), return_inverse=True)  # drop unused pole copies
+    faces = faces.reshape(-1, 3)
+    verts = v.reshape(-1, 3)[used] * [1.0, 0.7, 0.9]
+    return Mesh(vertices=verts, faces=faces, uvs=uv[used], face_uvs=faces.copy())
+
+
+def upper_part(mesh: Mesh, low: int = 0, high: int = 1) -> np.ndarray:
+    centres = mesh.vertices[mesh.faces].mean(axis=1)
+    return np.where(centres[:, 1] > 0.2, high, low).astype(np.int64)
+
+
+@pytest.fixture(scope="module")
+def style_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("rel_style") / "giraffe"
+    render_references(load_sample("quadruped_giraffe").mesh, n_views=4, out_dir=out, resolution=32)
+    return out
+
+
+@pytest.fixture(scope="module")
+def cfg(style_dir):
+    return StylizeConfig().override({
+        "iters": 4, "coarse_iters": 2, "resolution": 32, "reference_resolution": 16, "views_per_iter": 1,
+        "aux_samples": 16, "style": str(style_dir), "checkpoint_every": 0, "preview_every": 0,
+        "turntable_frames": 2, "lr_jacobians": 0.05,
+    })
+
+
+@pytest.fixture(scope="module")
+def guidance(cfg):
+    return build_guidance(cfg)
+
+
+# --- localized edits ---------------------------------------------------------------------------------
+def random_jacobians(field: JacobianField, seed: int = 0) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        field.jacobians.add_(0.3 * torch.randn(field.jacobians.shape, generator=g))
+
+
+@pytest.mark.parametrize("which", ["table", "seamed_sphere"])
+def test_unselected_vertices_stay_bitwise_in_place(which):
+    if which == "table":
+        sample = load_sample("table")
+        mesh, labels = sample.mesh, sample.face_labels
+        selected = labels == 0  # the top moves, the legs must not
+    else:
+        mesh = seamed_sphere()
+        labels = upper_part(mesh)
+        selected = labels == 1
+    field = JacobianField(mesh, face_mask=torch.as_tensor(selected))
+    random_jacobians(field)
+    v = field.vertices().detach()
+    source = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    frozen = np.zeros(mesh.num_vertices, dtype=bool)
+    frozen[mesh.faces[~selected].reshape(-1)] = True
+    assert torch.equal(v[frozen], source[frozen])  # bitwise, seam duplicates included
+    moved = np.zeros(mesh.num_vertices, dtype=bool)
+    moved[mesh.faces[selected].reshape(-1)] = True
+    moved &= ~frozen
+    assert (v[moved] - source[moved]).abs().max() > 1e-2  # the selected part does deform
+    # the seam stays closed
+    w = mesh.vertices
+    dup = [(i, j) for i in range(len(w)) for j in range(i + 1, min(i + 40, len(w))) if np.all(w[i] == w[j])]
+    for i, j in dup:
+        assert torch.equal(v[i], v[j])
+
+
+def test_unselected_part_is_unmoved_by_a_stylize_run(cfg, guidance):
+    mesh = seamed_sphere()
+    labels = upper_part(mesh)
+    run_cfg = cfg.override({"local_parts": [1], "symmetry": "off"})
+    untouched = Stylizer(run_cfg, mesh, guidance, face_labels=labels).result_vertices()
+    result = stylize(run_cfg, mesh, guidance=guidance, face_labels=labels, progress=False)
+    frozen = np.zeros(mesh.num_vertices, dtype=bool)
+    frozen[mesh.faces[labels == 0].reshape(-1)] = True
+    np.testing.assert_array_equal(result.mesh.vertices[frozen], untouched[frozen])
+    assert np.abs(result.mesh.vertices[~frozen] - untouched[~frozen]).max() > 0
+
+
+def test_local_parts_use_the_ids_of_the_parts_file(cfg, guidance, tmp_path):
+    mesh = seamed_sphere()
+    labels = upper_part(mesh, low=5, high=7)
+    path = tmp_path / "labels.npy"
+    np.save(path, labels)
+    st = Stylizer(cfg.override({"parts": str(path), "local_parts": [7], "symmetry": "off"}), mesh, guidance)
+    assert torch.equal(st.field.face_mask, torch.as_tensor(labels == 7))
+    with pytest.raises(PartsError, match=r"^local_parts \[1\] not among the mesh's parts \[5, 7\]$"):
+        Stylizer(cfg.override({"parts": str(path), "local_parts": [1], "symmetry": "off"}), mesh, guidance)
+
+
+# --- every step skipped ---------------------------------------------------------------------------------
+class NaNGuidance(Guidance):
+    def __init__(self, inner):
+        super().__init__()
+        self.inner = inner
+
+    def forward(self, images, views=None, generator=None):
+        out = dict(self.inner(images, views, generator=generator))
+        out["sds"] = out["sds"] * float("nan")
+        return out
+
+
+def test_a_run_whose_every_step_was_skipped_fails(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with pytest.raises(GeoStyleError, match="every one of the 4 iterations had a non-finite"):
+            stylize(cfg, seamed_sphere(), guidance=NaNGuidance(guidance), out_dir=out, progress=False)
+    assert not out.exists()  # the folder it created is gone, nothing of value was in it
+
+
+def test_cli_all_steps_skipped_exits_2_with_one_line(style_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out),
+                 "--iters", "2", "--set", "lambda_sds=1e39", *SMALL])
+    captured = capsys.readouterr()
+    assert code == 2 and "done" not in captured.out
+    assert "non-finite" in one_error_line(captured.err, "stylize")
+
+
+# --- smaller fixes -------------------------------------------------------------------------------------
+def test_failed_stylize_leaves_no_empty_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(tmp_path / "nowhere"), "--out", str(out),
+                 *SMALL])
+    assert code == 2 and "nowhere" in one_error_line(capsys.readouterr().err, "stylize")
+    assert not out.exists()
+
+
+def test_references_out_existing_file(tmp_path, capsys):
+    target = tmp_path / "file.txt"
+    target.write_text("mine")
+    assert main(["references", "sample:table", "--out", str(target), "--views", "1", "--res", "16"]) == 2
+    assert "exists and is not a folder" in one_error_line(capsys.readouterr().err, "references")
+    assert target.read_text() == "mine"
+
+
+@pytest.mark.parametrize("command", ["render", "references"])
+def test_views_are_bounded_and_progress_is_shown(command, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main([command, "sample:table", "--out", str(out), "--views", "5000", "--res", "8"]) == 2
+    assert "--views must lie in [1, 1000]" in one_error_line(capsys.readouterr().err, command)
+    assert not out.exists()
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main([command, "sample:table", "--out", str(out), "--views", "2", "--res", "16"]) == 0
+    err = capsys.readouterr().err
+    assert f"{command}:" in err and "2/2" in err  # the tqdm bar
+
+
+def test_render_fps_zero_is_refused_before_writing(tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["render", "sample:table", "--out", str(out), "--views", "2", "--res", "16", "--fps", "0",
+                 "--no-progress"]) == 2
+    assert "--fps" in one_error_line(capsys.readouterr().err, "render")
+    assert not out.exists()
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a CPU-only torch")
+def test_stylize_on_missing_cuda_is_one_line(style_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out),
+                 "--device", "cuda", *SMALL])
+    assert code == 2 and "cuda" in one_error_line(capsys.readouterr().err, "stylize")
+    assert not out.exists()
+
+
+def test_binary_manifest_is_one_line(tmp_path, capsys):
+    path = tmp_path / "m.yaml"
+    path.write_bytes(b"\xff\xfe\x00\x81" * 50)
+    assert main(["batch", str(path), "--out", str(tmp_path / "o"), "--dry-run"]) == 2
+    assert "not a text" in one_error_line(capsys.readouterr().err, "batch")
+
+
+def test_info_and_eval_take_samples(capsys):
+    assert main(["info", "sample:table", "--json"]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["faces"] == load_sample("table").mesh.num_faces
+    assert main(["eval", "--source", "sample:table", "--result", "sample:table", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert metrics["chamfer_to_source"] == 0.0 and metrics["euler_source"] == stats["euler_characteristic"]
+
+
+def test_warnings_print_as_one_line():
+    from geostyle_lab.cli import _one_line_warnings
+    from geostyle_lab.mesh import GeoStyleWarning
+
+    saved = warnings.formatwarning
+    try:
+        _one_line_warnings("render")
+        text = warnings.formatwarning("m.obj: 3 boundary edges\n(open mesh)", GeoStyleWarning,
+                                      "/src/mesh.py", 547, "    warnings.warn(")
+    finally:
+        warnings.formatwarning = saved
+    assert text == "geostyle render: warning: m.obj: 3 boundary edges (open mesh)\n"
+
+
+def test_metrics_euler_counts_the_welded_mesh(tmp_path):
+    from geostyle_lab.metrics import evaluate
+
+    mesh = load_mesh("geostyle_lab/data/meshes/uv_cube.obj")
+    m = evaluate(mesh.vertices, mesh.faces, mesh.vertices, mesh.faces)
+    assert m["euler_source"] == m["euler_result"] == mesh_stats(mesh)["euler_characteristic"] == 2
+    sphere = seamed_sphere()
+    save_mesh(tmp_path / "s.obj", sphere)
+    assert evaluate(sphere.vertices, sphere.faces, sphere.vertices, sphere.faces)["euler_source"] == 2
+
+
+def test_reference_guidance_takes_pil_images():
+    from geostyle_lab.guidance.reference import ReferenceGuidance
+    from geostyle_lab.guidance.references_io import load_references
+
+    refs = render_references(load_sample("table").mesh, n_views=2, resolution=16)
+    pil = [Image.fromarray((im.permute(1, 2, 0).numpy() * 255).astype(np.uint8), "RGBA")
+           for im in refs.images]
+    loaded = load_references(pil)
+    assert loaded.images.shape == (2, 4, 16, 16)
+    assert load_references(pil[0]).images.shape == (1, 4, 16, 16)
+    guidance = ReferenceGuidance(pil, resolution=8, augment=False)
+    out = guidance(torch.rand(1, 3, 16, 16, requires_grad=True), generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(out["sds"])
