@@ -782,12 +782,13 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
         found = load_checkpoint(ckpt_dir)
         if found is not None:
             state, path = found
-            st.load_state_dict(state, source=str(path))
-            if st.iteration > cfg.iters:
+            done = int(state["iteration"])
+            if done > cfg.iters:
                 raise ConfigError(
-                    f"{path}: checkpoint is at iteration {st.iteration}, past iters={cfg.iters}; "
-                    f"resume with --iters {st.iteration} or more, or pass --overwrite to start over"
+                    f"{path}: checkpoint is at iteration {done}, past iters={cfg.iters}; "
+                    f"resume with --iters {done} or more, or pass --overwrite to start over"
                 )
+            st.load_state_dict(state, source=str(path))
     if out is not None:
         with write_guard(out / "config.yaml"):
             _atomic_write_bytes(out / "config.yaml", cfg.to_yaml().encode())
