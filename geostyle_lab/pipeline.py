@@ -682,14 +682,19 @@ class _SigintGuard:
 
 def _commit_staged(stage: Path, out: Path) -> None:
     """Move every file of ``stage`` to the same place under ``out`` (``os.replace``), metrics.json
-    last, then remove ``stage``."""
+    last, then remove ``stage``. A file that is not a run output (the copied material library)
+    never replaces an existing file of the same name."""
     import os
     import shutil
 
     files = sorted((p for p in stage.rglob("*") if p.is_file()), key=lambda p: p.name == "metrics.json")
     with write_guard(out):
         for path in files:
-            target = out / path.relative_to(stage)
+            rel = path.relative_to(stage)
+            target = out / rel
+            ours = rel.parts[0] in OUTPUT_NAMES or rel.parts[0].startswith("stylized.")
+            if not ours and (target.exists() or target.is_symlink()):
+                continue
             target.parent.mkdir(parents=True, exist_ok=True)
             os.replace(path, target)
         shutil.rmtree(stage, ignore_errors=True)

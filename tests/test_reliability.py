@@ -276,3 +276,13 @@ def test_reference_guidance_takes_pil_images():
     guidance = ReferenceGuidance(pil, resolution=8, augment=False)
     out = guidance(torch.rand(1, 3, 16, 16, requires_grad=True), generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(out["sds"])
+
+
+def test_a_users_file_beside_the_outputs_is_never_replaced(cfg, guidance, tmp_path):
+    src = load_mesh("geostyle_lab/data/meshes/uv_cube.obj")
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / src.mtllib).write_text("# the user's own material library\n")
+    stylize(cfg, src, guidance=guidance, out_dir=out, overwrite=True, progress=False)
+    assert (out / src.mtllib).read_text() == "# the user's own material library\n"
+    assert (out / "stylized.obj").is_file() and not (out / ".staging").exists()
