@@ -494,7 +494,7 @@ def run_identity(cfg: StylizeConfig, mesh: Mesh, face_labels=None) -> dict:
 
 def check_identity(state: dict, identity: dict, *, source: str = "checkpoint") -> None:
     """Raise :class:`ConfigError` naming ``source`` when ``state`` was written by another run."""
-    what = "resume with the run's own settings, or pass --overwrite to start over"
+    what = "resume with the run's own settings, use another --out, or pass --overwrite to start over"
     saved = state.get("identity") if isinstance(state, dict) else None
     if not isinstance(saved, dict):
         raise ConfigError(f"{source}: checkpoint carries no run identity (older version); {what}")

@@ -22,8 +22,17 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=int, help="total iterations")
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--device", choices=("cpu", "cuda"), help="device")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
-    p.add_argument("--resume", action="store_true", help="continue from the output folder's last checkpoint")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start afresh in a non-empty output folder: the previous run's outputs and checkpoints are "
+        "removed, other files kept",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the newest intact checkpoint of the output folder (same mesh, seed and settings)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
