@@ -22,8 +22,17 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--iters", type=int, help="total iterations")
     p.add_argument("--seed", type=int, help="random seed")
     p.add_argument("--device", choices=("cpu", "cuda"), help="device")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing non-empty output folder")
-    p.add_argument("--resume", action="store_true", help="continue from the output folder's last checkpoint")
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start afresh in a non-empty output folder: the previous run's outputs and checkpoints are "
+        "removed, other files kept",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from the newest intact checkpoint of the output folder (same mesh, seed and settings)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -110,23 +119,22 @@ def load_source_mesh(spec: str):
 def run(args) -> int:
     from pathlib import Path
 
-    from geostyle_lab.pipeline import prepare_output_dir, stylize
+    from geostyle_lab.pipeline import stylize
 
     cfg = build_config(args)
     mesh, labels = load_source_mesh(args.mesh)
     if cfg.parts or cfg.num_parts > 1:
         labels = None
-    out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
     result = stylize(
         cfg,
         mesh,
         face_labels=labels,
-        out_dir=out,
-        overwrite=True,
+        out_dir=args.out,
+        overwrite=args.overwrite,
         resume=args.resume,
         progress=not args.no_progress,
     )
-    print_summary(result, Path(out))
+    print_summary(result, Path(args.out))
     return 130 if result.interrupted else 0
 
 
