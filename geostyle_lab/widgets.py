@@ -13,11 +13,14 @@ Environment variables
 ``GEOSTYLE_NB_SIZE`` = ``ci`` (default) | ``full``
     Problem sizes of the notebooks (:func:`notebook_size`, :func:`by_size`): ``ci`` is the
     miniature that runs on a 2-core CPU in CI; ``full`` is the paper's setting for a GPU.
-``GEOSTYLE_PYVISTA_BACKEND`` = ``static`` (default) | ``trame`` | ``server`` | ``client`` | ``html``
-    | ``none``
-    How :func:`show_mesh` displays 3D views (:func:`select_pyvista_backend`). ``static`` renders
-    off screen to a PNG (headless, CI). The trame backends are interactive in JupyterLab and need
-    ``pip install "pyvista[jupyter]"``; without trame the static backend is used, with a warning.
+``GEOSTYLE_PYVISTA_BACKEND`` = ``canvas`` (default) | ``static`` | ``trame`` | ``server`` | ``client``
+    | ``html`` | ``none``
+    How :func:`show_mesh` displays 3D views (:func:`select_pyvista_backend`). ``canvas`` is the
+    kit's own interactive view (:func:`geostyle_lab.viz.interactive_view_html`): self-contained
+    HTML that turns with the mouse in JupyterLab, offline and in a saved notebook, with the static
+    picture as its fallback where scripts do not run. ``static`` renders off screen to a PNG only.
+    The trame backends need ``pip install "pyvista[jupyter]"`` (a live kernel, or for ``html``
+    several MB of vtk.js per view); without trame the canvas view is used, with a warning.
     ``none`` opens native VTK windows (a desktop with a display).
 ``GEOSTYLE_VTK_WINDOW``
     The VTK render window class (:func:`configure_vtk_window`). By default the kit sets
@@ -51,7 +54,7 @@ ENV_SIZE = "GEOSTYLE_NB_SIZE"
 ENV_BACKEND = "GEOSTYLE_PYVISTA_BACKEND"
 ENV_VTK_WINDOW = "GEOSTYLE_VTK_WINDOW"
 SIZES = ("ci", "full")
-PYVISTA_BACKENDS = ("static", "trame", "server", "client", "html", "none")
+PYVISTA_BACKENDS = ("canvas", "static", "trame", "server", "client", "html", "none")
 TRAME_BACKENDS = ("trame", "server", "client", "html")
 DEFAULT_VTK_WINDOW = "vtkEGLRenderWindow"
 VTK_WINDOWS = (
@@ -133,13 +136,13 @@ def trame_available() -> bool:
 def select_pyvista_backend(
     requested: str | None = None, environ: Mapping[str, str] | None = None, *, have_trame: bool | None = None
 ) -> str:
-    """The pyvista jupyter backend to use: ``requested``, else ``GEOSTYLE_PYVISTA_BACKEND``, else static.
+    """The 3D backend to use: ``requested``, else ``GEOSTYLE_PYVISTA_BACKEND``, else ``canvas``.
 
-    A trame backend without trame installed falls back to ``static`` with a warning (a notebook
+    A trame backend without trame installed falls back to ``canvas`` with a warning (a notebook
     must still show its pictures); an unknown name is a :class:`ConfigError`.
     """
     env = os.environ if environ is None else environ
-    name = (requested if requested is not None else env.get(ENV_BACKEND, "")) or "static"
+    name = (requested if requested is not None else env.get(ENV_BACKEND, "")) or "canvas"
     name = str(name).strip().lower()
     if name not in PYVISTA_BACKENDS:
         raise ConfigError(
@@ -149,10 +152,10 @@ def select_pyvista_backend(
         ok = trame_available() if have_trame is None else have_trame
         if not ok:
             warnings.warn(
-                f"pyvista backend {name!r} needs trame (pip install 'pyvista[jupyter]'); using 'static'",
+                f"pyvista backend {name!r} needs trame (pip install 'pyvista[jupyter]'); using 'canvas'",
                 stacklevel=2,
             )
-            return "static"
+            return "canvas"
     return name
 
 
@@ -196,6 +199,8 @@ class MeshItem:
     title: str = ""
     color: str = "lightgray"
     cmap: str = "tab10"
+    clim: tuple[float, float] | None = None
+    """Colour range of the scalars (default: their min and max)."""
     opacity: float = 1.0
     show_edges: bool = False
     points: Any = None
@@ -220,7 +225,9 @@ def mesh_plotter(
         poly = to_polydata(it.vertices, it.faces, it.scalars)
         kwargs = dict(opacity=it.opacity, show_edges=it.show_edges, smooth_shading=True)
         if it.scalars is not None:
-            plotter.add_mesh(poly, scalars="values", cmap=it.cmap, show_scalar_bar=False, **kwargs)
+            plotter.add_mesh(
+                poly, scalars="values", cmap=it.cmap, clim=it.clim, show_scalar_bar=False, **kwargs
+            )
         else:
             plotter.add_mesh(poly, color=it.color, **kwargs)
         for pts, edges, color in it.lines:
@@ -252,22 +259,39 @@ def _kit_camera(plotter, azimuth: float = 30.0, elevation: float = 20.0, distanc
 
 
 def show_mesh(
-    *items, backend: str | None = None, window_size=(360, 300), display: bool = True, **item_kwargs
+    *items,
+    backend: str | None = None,
+    window_size=(360, 300),
+    display: bool = True,
+    titles: Sequence[str] | None = None,
+    **item_kwargs,
 ):
-    """Show meshes side by side with pyvista; returns the screenshot ``(H, W, 3)`` uint8 (static backend).
+    """Show meshes side by side; returns the static picture ``(H, W, 3)`` uint8 (canvas, static backends).
 
-    Items are :class:`MeshItem` or ``(vertices, faces)`` tuples (``item_kwargs`` then apply to each).
-    The static backend renders off screen and displays a PNG (CI, headless); an interactive
-    backend (``GEOSTYLE_PYVISTA_BACKEND``) returns the viewer pyvista builds.
+    Items are :class:`MeshItem` or ``(vertices, faces)`` tuples (``item_kwargs`` then apply to each);
+    ``titles`` labels them. The ``canvas`` backend (default) displays the kit's interactive view
+    (drag to turn, :func:`geostyle_lab.viz.interactive_view_html`) with the off-screen pyvista
+    picture as its fallback; ``static`` displays the picture only (CI, headless); a trame backend
+    (``GEOSTYLE_PYVISTA_BACKEND``) returns the viewer pyvista builds.
     """
     meshes = [it if isinstance(it, MeshItem) else MeshItem(it[0], it[1], **item_kwargs) for it in items]
+    for it, title in zip(meshes, titles or ()):
+        it.title = title
     backend = select_pyvista_backend(backend)
-    if backend == "static":
+    if backend in ("static", "canvas"):
         plotter = mesh_plotter(meshes, window_size=window_size, off_screen=True)
         image = plotter.screenshot(return_img=True)
         plotter.close()
-        if display:
+        if display and backend == "static":
             _display_image(image)
+        elif display:
+            from IPython.display import display as ipy_display
+
+            from geostyle_lab.viz import interactive_view_html
+
+            view = interactive_view_html(meshes, width=window_size[0], height=window_size[1], poster=image)
+            names = ", ".join(it.title or f"mesh {k}" for k, it in enumerate(meshes))
+            ipy_display({"text/html": view, "text/plain": f"<3D view: {names}>"}, raw=True)
         return image
     plotter = mesh_plotter(meshes, window_size=window_size, off_screen=False)
     return plotter.show(jupyter_backend=backend)
@@ -441,10 +465,17 @@ def rounded(x, sig: int = 3):
     return x
 
 
-def metrics_table(rows: Mapping[str, Mapping], keys: Sequence[str] | None = None, sig: int = 3) -> str:
-    """A fixed-width text table: one row per run, one column per metric, values rounded."""
+def metrics_table(
+    rows: Mapping[str, Mapping],
+    keys: Sequence[str] | None = None,
+    sig: int = 3,
+    labels: Mapping[str, str] | None = None,
+) -> str:
+    """A fixed-width text table: one row per run, one column per metric, values rounded.
+
+    ``labels`` renames columns (metric key -> header)."""
     keys = list(keys) if keys is not None else sorted({k for r in rows.values() for k in r})
-    cells = [["run", *keys]]
+    cells = [["run", *[(labels or {}).get(k, k) for k in keys]]]
     for name, r in rows.items():
         cells.append([name, *[_cell(r.get(k), sig) for k in keys]])
     widths = [max(len(row[i]) for row in cells) for i in range(len(cells[0]))]
@@ -530,6 +561,53 @@ def toggle(value: bool, description: str):
     return w.Checkbox(value=bool(value), description=description, indent=False)
 
 
+class Progress:
+    """A progress bar for long runs: an ``IntProgress`` and a label (no timings, so saved outputs are stable).
+
+    Panels own one (``panel.progress``), shown in the panel while an action runs, so a run started
+    by the Run button shows its progress in the notebook (a tqdm bar in a button callback has no
+    cell to print to and ends in JupyterLab's log). ``begin(total)`` sizes it, ``advance(text)``
+    moves it by one, ``finish(text)`` fills it. Outside IPython (scripts, tests) it only counts.
+    """
+
+    def __init__(self, description: str = "progress"):
+        import ipywidgets as w
+
+        self.bar = w.IntProgress(value=0, min=0, max=1, description=description, bar_style="info")
+        self.label = w.Label(value="")
+        self.widget = w.HBox([self.bar, self.label])
+
+    @property
+    def value(self) -> int:
+        return int(self.bar.value)
+
+    @property
+    def total(self) -> int:
+        return int(self.bar.max)
+
+    def begin(self, total: int, text: str = "") -> Progress:
+        self.bar.max = max(int(total), 1)
+        self.bar.value = 0
+        self.bar.bar_style = "info"
+        self.label.value = text or f"0 / {self.bar.max}"
+        self.widget.layout.display = None
+        return self
+
+    def advance(self, text: str = "") -> None:
+        self.bar.value = min(self.bar.value + 1, self.bar.max)
+        self.label.value = f"{self.bar.value} / {self.bar.max}" + (f" · {text}" if text else "")
+
+    def finish(self, text: str = "done") -> None:
+        self.bar.value = self.bar.max
+        self.bar.bar_style = "success"
+        self.label.value = f"{self.bar.max} / {self.bar.max} · {text}"
+
+    def _ipython_display_(self) -> None:
+        from IPython.display import display
+
+        display(self.widget)
+
+
 class Panel:
     """A headless-runnable widget panel: named controls, a Run button, a status line and an image.
 
@@ -542,9 +620,11 @@ class Panel:
         show: ``show(result) -> str | None`` after each run; a returned string is the status line.
         picture: ``picture(result) -> (H, W, 3) uint8`` for the panel's image widget (live in
             JupyterLab; headless cells display pictures explicitly).
-        auto: re-run whenever a control changes (for fast actions, e.g. a Poisson solve).
+        auto: re-run whenever a control changes (for fast actions, e.g. a Poisson solve); the
+            panel then has no Run button. Otherwise the controls take effect when Run is pressed.
 
-    ``panel.run()`` is what the button does; cells call it after setting values in code.
+    ``panel.run()`` is what the button does; cells call it after setting values in code. Long
+    actions report to ``panel.progress`` (a :class:`Progress` shown in the panel while they run).
     """
 
     def __init__(
@@ -575,14 +655,24 @@ class Panel:
         self.result: Any = None
         self.runs = 0
         self.button = w.Button(description=run_label, button_style="primary")
-        self.button.on_click(lambda _b: self.run())
+        self.button.on_click(self._on_click)
+        self.progress = Progress(title)
+        self.progress.widget.layout.display = "none"
         self.status = w.HTML(value="")
         self.image = w.Image(format="png", layout=w.Layout(max_width="720px"))
         self.image.layout.display = "none"
-        children = [w.HTML(f"<b>{title}</b>"), *self.sliders.values()]
+        hint = (
+            "updates when a control is released"
+            if auto
+            else f"set the controls, then press {run_label} (nothing runs before)"
+        )
+        children = [w.HTML(f"<b>{title}</b> <i style='color:#666'>({hint})</i>"), *self.sliders.values()]
         if self.toggles:
             children.append(w.HBox(list(self.toggles.values())))
-        children += [*self.controls.values(), self.button, self.status, self.image]
+        children += [*self.controls.values()]
+        if not auto:
+            children.append(self.button)
+        children += [self.progress.widget, self.status, self.image]
         self.widget = w.VBox(children)
         self.auto = auto
         self._hold = False
@@ -592,7 +682,31 @@ class Panel:
 
     def _on_change(self, _change) -> None:
         if not self._hold:
+            self._run_from_widget()
+
+    def _on_click(self, _button) -> None:
+        self._run_from_widget()
+
+    def _run_from_widget(self) -> None:
+        """A run started by a widget: errors go to the status line (there is no cell to raise into)."""
+        try:
             self.run()
+        except Exception:  # shown in the status line by run()
+            pass
+
+    def hold(self):
+        """A context in which control changes do not re-run an auto panel (one run after several changes)."""
+        import contextlib
+
+        @contextlib.contextmanager
+        def held():
+            previous, self._hold = self._hold, True
+            try:
+                yield self
+            finally:
+                self._hold = previous
+
+        return held()
 
     def all_controls(self) -> dict[str, Any]:
         return {**self.sliders, **self.toggles, **self.controls}
@@ -608,12 +722,9 @@ class Panel:
         if unknown:
             known = ", ".join(controls)
             raise ConfigError(f"panel {self.title!r} has no control {unknown[0]!r} (has: {known})")
-        self._hold = True  # an auto panel runs once after all values are set, not once per value
-        try:
+        with self.hold():  # an auto panel runs once after all values are set, not once per value
             for name, value in values.items():
                 controls[name].value = value
-        finally:
-            self._hold = False
         if self.auto:
             self.run()
         return self
@@ -642,16 +753,24 @@ class Panel:
         self.image.layout.display = None
 
     def snapshot(self) -> None:
-        """Display the panel's current picture as a static image (what a saved notebook shows)."""
+        """Display the panel's current picture as a separate static image."""
         if self.image.value:
             from IPython.display import Image, display
 
             display(Image(data=self.image.value, format="png"))
 
     def _ipython_display_(self) -> None:
+        """The panel's widget; the bundle also carries its current picture as ``image/png``, which
+        a viewer without live widgets (GitHub, an untrusted notebook) shows instead."""
         from IPython.display import display
 
-        display(self.widget)
+        bundle = self.widget._repr_mimebundle_() or {}
+        if self.image.value:
+            import base64
+
+            bundle["image/png"] = base64.b64encode(self.image.value).decode("ascii")
+        bundle["text/plain"] = repr(self)
+        display(bundle, raw=True)
 
     def __repr__(self) -> str:
         vals = ", ".join(
@@ -749,7 +868,7 @@ def jacobian_panel(editor: JacobianEditor, *, auto: bool = True, window_size=(36
     def picture(result):
         mask = editor.region_mask(result["region"]).astype(float)
         return show_mesh(
-            MeshItem(result["vertices"], editor.faces, scalars=mask, cmap="coolwarm"),
+            MeshItem(result["vertices"], editor.faces, scalars=mask, cmap="coolwarm", clim=(0.0, 1.0)),
             window_size=window_size,
             display=False,
         )
@@ -803,11 +922,12 @@ def symmetrize(vertices, pairs, *, steps: int = 50, lr: float = 0.01) -> tuple[n
     return v.detach().numpy(), history
 
 
-def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300)) -> Panel:
+def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300), auto: bool = True) -> Panel:
     """Detect mirror planes of a sample after an asymmetric bump; show the pairs of the best plane.
 
     ``samples``: name -> :class:`~geostyle_lab.samples.Sample`. Controls: the sample, the bump
-    amplitude, the acceptance rule (``mode``) and the pair tolerance τ1.
+    amplitude, the acceptance rule (``mode``) and the pair tolerance τ1; each change re-detects
+    (``auto``). Choosing a rule resets τ1 to the rule's value.
     """
     import ipywidgets as w
 
@@ -822,8 +942,11 @@ def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300)) -> Pan
         "pair_tol": slider(0.02, 0.001, 0.1, log=True, description="τ1 pair tolerance"),
     }
 
-    def mode_default(change):  # a new rule set starts from its own tolerance
-        sliders["pair_tol"].value = MODES[change["new"]]["pair_tol"]
+    panel: Panel
+
+    def mode_default(change):  # a new rule set starts from its own tolerance (one detection, not two)
+        with panel.hold():
+            sliders["pair_tol"].value = MODES[change["new"]]["pair_tol"]
 
     controls["mode"].observe(mode_default, names="value")
 
@@ -851,7 +974,27 @@ def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300)) -> Pan
             MeshItem(result["vertices"], result["faces"], points=pts), window_size=window_size, display=False
         )
 
-    return Panel("Symmetry detection", action, sliders=sliders, controls=controls, show=show, picture=picture)
+    panel = Panel(
+        "Symmetry detection",
+        action,
+        sliders=sliders,
+        controls=controls,
+        show=show,
+        picture=picture,
+        auto=auto,
+    )
+    return panel
+
+
+def planes_found(sample, bump: float, mode: str = "tolerant", pair_tol: float | None = None) -> int:
+    """How many mirror planes ``detect_symmetry`` accepts on ``sample`` after :func:`asymmetric_bump`.
+
+    ``pair_tol`` default: the rule's own τ1 (:data:`geostyle_lab.symmetry.MODES`).
+    """
+    from geostyle_lab.symmetry import detect_symmetry
+
+    verts = asymmetric_bump(sample.mesh.vertices, bump)
+    return len(detect_symmetry(verts, mode=mode, pair_tol=pair_tol))
 
 
 # --------------------------------------------------------------------------------------------
@@ -940,6 +1083,7 @@ class CageEditor:
             self.faces,
             scalars=(labels == k).astype(float),
             cmap="coolwarm",
+            clim=(0.0, 1.0),
             lines=[(*box, "black")],
             title="mesh + cage",
         )
@@ -955,8 +1099,11 @@ class CageEditor:
         return show_mesh(left, right, window_size=window_size, display=False)
 
 
-def cage_panel(editor: CageEditor) -> Panel:
-    """Part picker, scale, rotation about +Y and translation sliders for one part's cage."""
+def cage_panel(editor: CageEditor, *, auto: bool = True) -> Panel:
+    """Part picker, scale, rotation about +Y and translation sliders for one part's cage.
+
+    Each change moves the cage and redraws (``auto``; a move is a few milliseconds plus the picture).
+    """
     import ipywidgets as w
 
     controls = {"part": w.Dropdown(options=list(editor.sample.part_names), description="part")}
@@ -980,6 +1127,7 @@ def cage_panel(editor: CageEditor) -> Panel:
         controls=controls,
         show=lambda r: f"cage loss of the source vertices: {r['cage_loss']:.4g}",
         picture=editor.picture,
+        auto=auto,
     )
 
 
@@ -1119,18 +1267,36 @@ class RunOutput:
 def run_stylizer(
     setup: DemoSetup,
     *,
-    progress: bool = True,
+    progress: bool | Progress = True,
     preview: Callable[[Any], None] | None = None,
     preview_every: int = 0,
     metrics: bool = True,
 ) -> RunOutput:
-    """Run ``setup.cfg.iters`` iterations of :class:`~geostyle_lab.pipeline.Stylizer` (tqdm progress).
+    """Run ``setup.cfg.iters`` iterations of :class:`~geostyle_lab.pipeline.Stylizer` with a progress bar.
 
-    ``preview(stylizer)`` is called every ``preview_every`` iterations (live pictures in a panel).
+    ``progress``: ``True`` displays a new :class:`Progress` bar in the cell's output (in IPython;
+    a tqdm bar on stderr elsewhere), a :class:`Progress` reports to that bar (a panel's: a
+    full bar is restarted, a partly filled one continues, so that several runs share one bar),
+    ``False`` none. ``preview(stylizer)`` is called every ``preview_every`` iterations (live
+    pictures in a panel).
     """
-    from tqdm.auto import tqdm
-
     from geostyle_lab.pipeline import Stylizer
+
+    iters = setup.cfg.iters
+    bar: Any = None
+    if isinstance(progress, Progress):
+        bar = progress
+        if bar.value == 0 or bar.value >= bar.total:
+            bar.begin(iters)
+    elif progress and _in_ipython():
+        bar = Progress("stylize").begin(iters)
+        from IPython.display import display
+
+        display(bar)
+    elif progress:
+        from tqdm.auto import tqdm
+
+        bar = _TqdmProgress(tqdm(total=iters, desc="stylize", unit="it"))
 
     torch.manual_seed(setup.cfg.seed)
     st = Stylizer(
@@ -1140,19 +1306,41 @@ def run_stylizer(
         face_labels=setup.source.face_labels,
         references=setup.references,
     )
-    bar = tqdm(total=setup.cfg.iters, desc="stylize", unit="it", disable=not progress)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        while st.iteration < setup.cfg.iters:
+        while st.iteration < iters:
             record = st.step()
-            bar.update(1)
-            bar.set_postfix(stage=record["stage"], sds=f"{record['sds']:.3g}", refresh=False)
+            if bar is not None:
+                bar.advance(f"{record['stage']} stage")
             if preview is not None and preview_every and st.iteration % preview_every == 0:
                 preview(st)
-    bar.close()
+    if bar is not None and bar.value >= bar.total:
+        bar.finish(f"{iters} iterations")
     with torch.no_grad():
         verts = st.vertices().double().cpu().numpy()
     return RunOutput(st, st.history, verts, st.metrics() if metrics else {})
+
+
+class _TqdmProgress:
+    """The :class:`Progress` interface on a tqdm bar (runs outside IPython)."""
+
+    def __init__(self, bar):
+        self._bar = bar
+
+    @property
+    def value(self) -> int:
+        return int(self._bar.n)
+
+    @property
+    def total(self) -> int:
+        return int(self._bar.total)
+
+    def advance(self, text: str = "") -> None:
+        self._bar.set_postfix_str(text, refresh=False)
+        self._bar.update(1)
+
+    def finish(self, text: str = "") -> None:
+        self._bar.close()
 
 
 def config_from_values(base, values: Mapping[str, Any]):
@@ -1216,6 +1404,7 @@ def stylize_panel(
         every = preview_every if preview_every is not None else max(run_setup.cfg.iters // 4, 1)
         return run_stylizer(
             run_setup,
+            progress=panel.progress,
             preview=lambda st: panel.set_picture(strip(st.vertices().detach())),
             preview_every=every,
         )
@@ -1254,20 +1443,45 @@ ABLATION_KEYS = (
 )
 
 
+ABLATION_LABELS = {
+    "silhouette_iou_result": "IoU(style)↑",
+    "chamfer_to_source": "Chamfer(src)",
+    "normal_consistency_result": "normals↑",
+    "jacobian_distortion_mean": "distortion↓",
+    "inverted_faces": "inverted↓",
+}
+"""Short column names of :func:`ablation_table` (the table fits a narrow notebook column)."""
+
+
 def run_ablations(
-    setup: DemoSetup, variants: Mapping[str, Mapping] | None = None, *, progress: bool = True
+    setup: DemoSetup, variants: Mapping[str, Mapping] | None = None, *, progress: bool | Progress = True
 ) -> dict[str, RunOutput]:
-    """One run per variant (``name -> values`` for :func:`config_from_values`), same seed and views."""
+    """One run per variant (``name -> values`` for :func:`config_from_values`), same seed and views.
+
+    One progress bar covers all runs (``progress``: as :func:`run_stylizer`).
+    """
     variants = ABLATIONS if variants is None else variants
-    return {
-        name: run_stylizer(setup.with_config(config_from_values(setup.cfg, values)), progress=progress)
-        for name, values in variants.items()
-    }
+    configs = {name: config_from_values(setup.cfg, values) for name, values in variants.items()}
+    total = sum(cfg.iters for cfg in configs.values())
+    bar: Any = progress
+    if progress is True and _in_ipython():
+        from IPython.display import display
+
+        bar = Progress("ablations")
+        display(bar)
+    if isinstance(bar, Progress):
+        bar.begin(total)
+    out = {}
+    for name, cfg in configs.items():
+        if isinstance(bar, Progress):
+            bar.label.value = f"{bar.value} / {bar.total} · {name}"
+        out[name] = run_stylizer(setup.with_config(cfg), progress=bar)
+    return out
 
 
 def ablation_table(runs: Mapping[str, RunOutput], keys: Sequence[str] = ABLATION_KEYS, sig: int = 3) -> str:
-    """:func:`metrics_table` of the runs' metrics."""
-    return metrics_table({name: r.metrics for name, r in runs.items()}, keys, sig)
+    """:func:`metrics_table` of the runs' metrics, with the short column names of ``ABLATION_LABELS``."""
+    return metrics_table({name: r.metrics for name, r in runs.items()}, keys, sig, labels=ABLATION_LABELS)
 
 
 def ablation_panel(setup: DemoSetup, variants: Mapping[str, Mapping] | None = None) -> Panel:
@@ -1277,9 +1491,10 @@ def ablation_panel(setup: DemoSetup, variants: Mapping[str, Mapping] | None = No
 
     def action(values):
         chosen = {name: variants[name] for name in variants if values[name]}
-        return run_ablations(setup, chosen)
+        return run_ablations(setup, chosen, progress=panel.progress)
 
-    return Panel("Ablations", action, toggles=toggles, show=ablation_table)
+    panel = Panel("Ablations", action, toggles=toggles, show=ablation_table)
+    return panel
 
 
 def part_picker_panel(setup: DemoSetup) -> Panel:
@@ -1299,14 +1514,15 @@ def part_picker_panel(setup: DemoSetup) -> Panel:
 
     def action(values):
         run_setup = setup.with_config(config_from_values(setup.cfg, values))
-        return run_stylizer(run_setup)
+        return run_stylizer(run_setup, progress=panel.progress)
 
     def show(result: RunOutput) -> str:
         cfg = result.stylizer.cfg
         moved = moved_parts(result, names)
         return f"prompt: {cfg.full_prompt!r}; local parts {cfg.local_parts}; parts that moved: {moved}"
 
-    return Panel("Localized deformation and text", action, controls=controls, show=show)
+    panel = Panel("Localized deformation and text", action, controls=controls, show=show)
+    return panel
 
 
 def edge_change_by_part(result: RunOutput, part_names: Sequence[str] | None = None) -> dict[str, float]:
