@@ -1,0 +1,157 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,src//py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 05 · Symmetry: detection and the two losses
+#
+# Many assets are mirror-symmetric, and a stylization should keep them so. GeoStyle finds
+# mirror planes of the source and adds two losses over the mirror pairs $(i, j)$
+# ([docs/method.md §7](../docs/method.md#symmetry)):
+#
+# $$L_{mid} = \operatorname{mean}_{ij} \big|\tilde n^\top (m_{ij} - \bar v)\big|^2,\qquad
+# L_{dir} = \operatorname{mean}_{ij} \Big(1 - \big|\tilde n^\top \hat d_{ij}\big|\Big),\qquad
+# L_{sym} = L_{mid} + L_{dir},$$
+#
+# with $m_{ij} = (v_i + v_j)/2$ the pair midpoints, $\bar v$ their mean, $\tilde n$ the
+# normal of the plane fitted to all midpoints (SVD) and $\hat d_{ij}$ the unit vector of
+# $v_i - v_j$: midpoints stay
+# on one plane, and pairs stay perpendicular to it. The plane itself may move.
+#
+# **Detection.** Candidate normals are the principal axes of the vertices (and their
+# bisectors); each plane is refined by a mirrored ICP. A plane is accepted when the mirror
+# distances pass thresholds relative to the bounding-box diagonal: every distance
+# $< \tau_1$ and their mean $< \tau_2$ (`mode="paper"`), the official code's rule
+# (`"official"`: pair threshold $0.001$, ≥ 10 % of the vertices paired) or the kit's
+# noise-tolerant default. A k-d tree pairs the vertices in $O(V \log V)$ memory-light time
+# (the official code builds a $V\times V$ matrix). Nothing is miniature here.
+
+# %% [markdown]
+# ## 0. Setup
+
+# %%
+from geostyle_lab import widgets as gw
+
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+print("notebook size:", SIZE)
+
+# %% [markdown]
+# ## 1. Detection on the sample shapes
+
+# %%
+# NBVAL_CHECK_OUTPUT
+from geostyle_lab.samples import load_sample
+from geostyle_lab.symmetry import detect_symmetry
+
+samples = {name: load_sample(name) for name in ("table", "quadruped", "humanoid")}
+for name, s in samples.items():
+    planes = detect_symmetry(s.mesh.vertices)
+    print(f"{name}: {len(planes)} plane(s)")
+    for p in planes:
+        print(f"  n = {gw.rounded(p.normal, 3)}  pairs = {len(p.pairs)}  paired fraction = {p.score:.3f}")
+    truth = [gw.rounded(n, 3) for n in s.symmetry_normals]
+    print(f"  ground truth normals: {truth}")
+
+# %% [markdown]
+# ## 2. When does a plane stop being a symmetry?
+#
+# `gw.asymmetric_bump` pushes a smooth bump out of one side of the $x = 0$ plane. The
+# panel detects planes of the bumped mesh and marks a subset of the mirror pairs of the best
+# plane (red dots); its status lists the accepted planes. Once the cell has run, every change
+# of the amplitude, the rule or the tolerance $\tau_1$ re-detects at once (about a second; no
+# Run button). Choosing a rule resets $\tau_1$ to that rule's value. The cell sets a bump of
+# 0.1 under the tolerant rule.
+
+# %%
+panel = gw.symmetry_panel(samples)
+panel.set(sample="quadruped", bump=0.1, mode="tolerant")  # one detection after all values are set
+panel
+
+# %% [markdown]
+# The same detection for each rule and bump, without touching the panel. The strict `paper`
+# rule (every distance below $\tau_1 = 0.01$) rejects the bumped quadruped; the tolerant rule
+# still accepts it. Loosen the official rule's $\tau_1$ from 0.001 to 0.02 and it accepts
+# spurious planes (last line; try it in the panel).
+
+# %%
+# NBVAL_CHECK_OUTPUT
+quad = samples["quadruped"]
+for bump in (0.0, 0.05, 0.1):
+    found = {mode: gw.planes_found(quad, bump, mode) for mode in ("tolerant", "official", "paper")}
+    print(f"bump {bump}: planes found per rule {found}")
+print("official rule with tau_1 = 0.02 accepts spurious planes:",
+      gw.planes_found(quad, 0.0, "official", pair_tol=0.02) > 1)
+
+# %% [markdown]
+# ## 3. The losses
+#
+# Pairs come from the *source* (detected once, before optimization). On the source both
+# terms vanish; on the bumped mesh they do not.
+
+# %%
+# NBVAL_CHECK_OUTPUT
+import torch
+
+from geostyle_lab.symmetry import symmetry_loss
+
+pairs = detect_symmetry(quad.mesh.vertices)[0].pairs
+bumped = gw.asymmetric_bump(quad.mesh.vertices, 0.1)
+on_source = symmetry_loss(torch.as_tensor(quad.mesh.vertices), pairs)
+on_bumped = symmetry_loss(torch.as_tensor(bumped), pairs)
+print("source: all terms < 1e-12:", all(float(t) < 1e-12 for t in on_source.values()))
+print("bumped:", gw.rounded({k: float(t) for k, t in on_bumped.items()}, 3))
+
+# %% [markdown]
+# ## 4. The gradient of $L_{sym}$
+#
+# Both terms are differentiable (the plane normal is the smallest eigenvector of the
+# midpoint covariance, with its own backward). Minimizing $L_{sym}$ alone by Adam on the
+# vertices of the bumped mesh pulls each pair back into mirror position; in the pipeline
+# the same gradient flows to the Jacobians, weighted by $\lambda_5$ (and by $\lambda_2$ for
+# the sphere centres of the auxiliary mesh).
+
+# %%
+# NBVAL_CHECK_OUTPUT
+steps = gw.by_size(40, 200)
+restored, history = gw.symmetrize(bumped, pairs, steps=steps, lr=0.005)
+first, last = history[0]["sym"], history[-1]["sym"]
+print(f"L_sym: {gw.rounded(first, 3)} -> {gw.rounded(last, 2)} after {steps} steps")
+print("reduced more than 10x:", last < first / 10)
+
+# %% [markdown]
+# The curves: $L_{mid}$ falls from the first step, while $L_{dir}$ first *rises* for a few
+# steps, then falls. Adam's first steps move every coordinate by about the learning rate,
+# whatever the size of its gradient, so they tilt many pair directions before the moment
+# estimates settle; the sum then decreases steadily.
+
+# %%
+fig = gw.plot_history(history, keys=("mid", "dir", "sym"))
+
+# %% [markdown]
+# ## 5. In the pipeline
+#
+# `Stylizer` detects the planes once (`symmetry="auto"`: use them when found; `"on"`: fail
+# without one; `"off"`) and adds $\lambda_5 L_{sym}$ on the mesh and $\lambda_2 L_{sym}$ on the
+# sphere centres of the auxiliary mesh; 07_ablations switches it off to compare.
+
+# %% [markdown]
+# **Full size on a GPU.** The notebooks run the miniature above with `GEOSTYLE_NB_SIZE=ci` (the
+# default, what CI executes); `GEOSTYLE_NB_SIZE=full` switches to the full setting. The paper's
+# whole method on your own mesh, with SDXL and a style LoRA on a CUDA machine, is two commands
+# (train the style, then stylize):
+#
+# ```bash
+# geostyle train-style --images my_style/ --model stabilityai/stable-diffusion-xl-base-1.0 --out style_lora/ --device cuda
+# geostyle stylize --mesh my_mesh.obj --lora style_lora/ --model stabilityai/stable-diffusion-xl-base-1.0 \
+#     --preset paper --device cuda --out stylized/
+# ```

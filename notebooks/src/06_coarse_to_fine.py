@@ -1,0 +1,128 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,src//py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 06 · Coarse to fine: the whole pipeline with sliders
+#
+# Each iteration renders 4 random views (elevation U[10°, 30°], azimuth U[0°, 360°)) and
+# takes, in the **coarse** stage, an Adam step on the cage parameters and one on the
+# Jacobians; in the **fine** stage only the second, without the cage loss
+# ([docs/method.md §8](../docs/method.md#schedule), where every weight is listed):
+#
+# $$L_{aux} = \lambda_1\,\mathrm{SDS}(\text{aux render}) + \lambda_2 L^{aux}_{sym}, \qquad
+# L_{tgt} = \lambda_3\,\mathrm{SDS} + \lambda_4 L_{reg} + \lambda_5 L_{sym} + \lambda_6(t)\,L_{cage},$$
+#
+# $$\lambda_6(t) = \lambda_6\,(1 - 0.99\,t / N_1)\ \text{for } t < N_1, \text{ then } 0.$$
+#
+# The paper: $N_1 = 1800$, $N_2 = 3600$. The official code instead updates the Jacobians
+# from the start and runs the cage terms for the first 1000 iterations (`preset("official")`).
+# **What is miniature on CPU:** the offline reference prior instead of SDXL (01), 16
+# iterations (8 coarse) at 64², 2 views per iteration.
+
+# %% [markdown]
+# ## 0. Setup
+
+# %%
+from geostyle_lab import widgets as gw
+
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+print("notebook size:", SIZE)
+
+# %% [markdown]
+# ## 1. The stage schedule
+
+# %%
+# NBVAL_CHECK_OUTPUT
+import matplotlib.pyplot as plt
+
+from geostyle_lab.config import preset
+
+paper, official = preset("paper"), preset("official")
+for name, c in (("paper", paper), ("official", official)):
+    print(f"{name}: cage window [0, {c.cage_end}) of {c.iters}; lambda_6 at 0, N1/2, N1-1:",
+          [gw.rounded(c.cage_weight(t), 4) for t in (0, c.cage_end // 2, c.cage_end - 1)])
+
+# %%
+fig, axes = plt.subplots(1, 2, figsize=(11, 2.6))
+gw.plot_schedule(paper, axes[0])
+gw.plot_schedule(official, axes[1])
+fig.tight_layout()
+
+# %% [markdown]
+# ## 2. The panel
+#
+# Six log sliders for $\lambda_1 \ldots \lambda_6$, the number of iterations, toggles for the
+# coarse stage and symmetry, and a Run button. A run takes a while, so the sliders do nothing
+# until Run is pressed; while it runs, the panel's progress bar counts the iterations and the
+# picture (four turntable views) updates every quarter of the run. Here one cell sets a
+# slider and the next runs the panel, as the button would: watch the panel above.
+
+# %%
+setup = gw.demo_setup()
+panel = gw.stylize_panel(setup)
+panel.set(lambda_sym=5.0)
+panel
+
+# %%
+result = panel.run()  # what the Run button does
+
+# %%
+# NBVAL_CHECK_OUTPUT
+cfg = result.stylizer.cfg
+print("config from the sliders: lambda_sym =", cfg.lambda_sym, " lambda_cage =", cfg.lambda_cage, " iters =", cfg.iters)
+stages = [h["stage"] for h in result.history]
+print("stages:", {s: stages.count(s) for s in ("coarse", "fine")})
+print("lambda_6 used:", [gw.rounded(h["lambda_cage"], 3) for h in result.history[:: max(cfg.iters // 4, 1)]])
+print("cage terms only in the coarse stage:", all(("cage" in h) == (h["stage"] == "coarse") for h in result.history))
+print("inverted faces:", result.metrics["inverted_faces"])
+
+# %% [markdown]
+# ## 3. Loss curves
+#
+# The dashed line is the end of the coarse stage. These are not curves of one objective going
+# down. `sds` and `aux_sds` are $\tfrac12\lVert g\rVert^2$, the size of the current SDS
+# gradient, which depends on the random time step, noise and views drawn at each iteration:
+# they jump from one iteration to the next. `reg` $= \mathrm{mean}\lVert J - I\rVert^2$ rises
+# because the Jacobians leave the identity: that is the deformation. `cage` exists only in the
+# coarse stage and stops at the dashed line, where the Jacobian step's loss changes abruptly
+# ([docs/method.md §8](../docs/method.md#schedule)).
+
+# %%
+fig = gw.plot_history(result.history, cage_end=cfg.cage_end)
+
+# %% [markdown]
+# ## 4. Stepping by hand
+#
+# `Stylizer.step()` is one iteration; a notebook can stop, inspect and continue.
+
+# %%
+# NBVAL_CHECK_OUTPUT
+from geostyle_lab.pipeline import Stylizer
+
+st = Stylizer(setup.cfg, setup.source.mesh, setup.guidance, face_labels=setup.source.face_labels)
+record = st.step()
+print("iteration 0:", record["stage"], "terms:", sorted(k for k in record if k not in ("iteration", "stage", "seconds")))
+print("parameters: Jacobians", tuple(st.field.jacobians.shape), " cage parts", st.cages.num_parts)
+
+# %% [markdown]
+# ## 5. Full size
+#
+# `GEOSTYLE_NB_SIZE=full` runs the full offline demo (the `demo` preset), or, with
+# `GEOSTYLE_SDXL_MODEL` (and `GEOSTYLE_LORA`) set, the paper's preset on SDXL. From a shell:
+#
+# ```bash
+# geostyle stylize --mesh sample:quadruped --lora style_lora/ --model stabilityai/stable-diffusion-xl-base-1.0 \
+#     --preset paper --device cuda --out stylized/            # or --preset official
+# geostyle stylize --mesh sample:quadruped --style my_style/ --preset demo --out stylized_cpu/   # offline
+# ```

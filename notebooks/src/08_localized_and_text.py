@@ -1,0 +1,103 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: ipynb,src//py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+#       format_version: '1.3'
+#   kernelspec:
+#     display_name: Python 3 (ipykernel)
+#     language: python
+#     name: python3
+# ---
+
+# %% [markdown]
+# # 08 · Localized deformation and text conditions
+#
+# **Localized deformation** ([docs/method.md §10](../docs/method.md#localized)): the user picks parts, and only the Jacobians of
+# their faces receive gradients; the others stay at the identity, whatever their parameter
+# holds. In the Poisson solve the picked region deforms and the rest moves rigidly with it
+# (up to the blend at the boundary):
+#
+# $$J_i = \begin{cases} J_i^{\text{param}} & i \in \text{picked parts} \\ I & \text{otherwise.}\end{cases}$$
+#
+# **Text conditions**: the SDS prompt "A TOK style sculpture" can name the object,
+# "A TOK style giraffe", to steer SDXL. The offline reference prior has no text input —
+# it only knows its images — so on CPU the prompt is carried through the config but does
+# not change the result; the tiny SDXL shows that the text reaches the UNet.
+# **What is miniature on CPU:** as in 06 (reference prior, 16 iterations at 64²).
+
+# %% [markdown]
+# ## 0. Setup
+
+# %%
+from geostyle_lab import widgets as gw
+
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+print("notebook size:", SIZE)
+
+# %% [markdown]
+# ## 1. The part picker
+#
+# A multi-select of the part names, a text box and a Run button: the choice takes effect when
+# Run is pressed, and the panel's progress bar counts the iterations. Here the cell picks the
+# neck and head and the text "giraffe"; the next cell runs the panel, as the button would. The
+# check below compares the mean relative change of the edges of each part: the picked ones
+# deform, the rest moves (nearly) rigidly — the Poisson fit spreads a small residual.
+
+# %%
+setup = gw.demo_setup()
+panel = gw.part_picker_panel(setup)
+names = setup.source.part_names
+panel.set(local_parts=(names.index("neck"), names.index("head")), text="giraffe")
+panel
+
+# %%
+result = panel.run()  # what the Run button does
+
+# %%
+faces = setup.source.mesh.faces
+gw.show_mesh((setup.source.mesh.vertices, faces), (result.vertices, faces),
+             titles=("source", "neck + head may move"));
+
+# %%
+# NBVAL_CHECK_OUTPUT
+cfg = result.stylizer.cfg
+print("local parts:", [names[i] for i in cfg.local_parts])
+change = gw.edge_change_by_part(result, names)
+inside = max(change[names[i]] for i in cfg.local_parts)
+outside = max(v for k, v in change.items() if names.index(k) not in cfg.local_parts)
+print("picked parts change more than 5x the others:", inside > 5 * outside)
+print("prompt:", repr(cfg.full_prompt))
+
+# %% [markdown]
+# ## 2. The text reaches SDXL
+#
+# On the tiny SDXL the prompt embeddings of "A TOK style sculpture" and "A TOK style
+# giraffe" differ, so their noise predictions — and SDS gradients — differ.
+
+# %%
+import torch
+
+from geostyle_lab.guidance import SDXLGuidance
+
+components = gw.sdxl_components(size="ci")  # always the tiny model here (a few MB, random weights)
+
+# %%
+# NBVAL_CHECK_OUTPUT
+emb = {}
+for condition in (None, "giraffe"):
+    guidance = SDXLGuidance(components, condition=condition, encoder="vae", vae_resolution=64)
+    emb[condition or "sculpture"] = guidance.text_embeddings()[0]
+print("embedding shape:", tuple(emb["giraffe"].shape))
+print("prompts give different embeddings:", not torch.allclose(emb["giraffe"], emb["sculpture"]))
+
+# %% [markdown]
+# ## 3. Full size on a GPU
+#
+# ```bash
+# geostyle parts my_mesh.obj --num-parts 6 --out parts.npy      # or PartField's labels
+# geostyle stylize --mesh my_mesh.obj --parts parts.npy --local-parts 1,2 --text giraffe \
+#     --lora style_lora/ --model stabilityai/stable-diffusion-xl-base-1.0 --device cuda --out local/
+# ```
