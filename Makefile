@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 # A CPU build of torch; on a CUDA machine run: make setup TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu124"
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup demo test test-unit test-latest lock notebooks lint bench bench-quality clean
+.PHONY: setup demo test test-unit test-latest lock notebooks lint bench bench-quality clean lab test-browser
 
 # Everything but torch comes from the lock (requirements-lock.txt, made by `make lock`), so a fresh
 # machine gets the versions the suite was last run with; the package itself goes in without deps.
@@ -32,12 +32,13 @@ test: $(STAMP)
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest tests
 
-# rebuild the notebooks and their stored outputs after a package change
+# rebuild the notebooks from notebooks/src/*.py: re-execute them (CI size) and store their outputs
+# and widget state in notebooks/*.ipynb, after a package change (to open them: make lab)
 notebooks: $(STAMP)
 	$(BIN)/python tools/build_notebooks.py
 
 lint: $(STAMP)
-	$(BIN)/ruff check geostyle_lab tests benchmarks
+	$(BIN)/ruff check geostyle_lab tests benchmarks tools notebooks/src tests_browser
 
 bench: $(STAMP)
 	for b in benchmarks/bench_*.py; do $(BIN)/python $$b || exit 1; done
@@ -63,3 +64,16 @@ test-latest:
 
 clean:
 	rm -rf $(VENV) .pytest_cache
+
+# open the tutorial notebooks in JupyterLab (nothing is rebuilt). They are trusted first, so that
+# their stored widgets and 3D views show before they run; widget state is saved with them.
+LAB_SETTINGS := notebooks/.jupyterlab
+lab: $(STAMP)
+	$(BIN)/jupyter trust notebooks/*.ipynb
+	$(BIN)/jupyter lab --LabApp.app_settings_dir=$(CURDIR)/$(LAB_SETTINGS) notebooks/
+
+# every notebook in JupyterLab in headless Chromium (Debian's: apt-get install chromium): Run All,
+# no errors, widgets render, sliders redraw; screenshots in tests_browser/screenshots/. Skipped,
+# with the reason, without chromium. Not part of `make test`.
+test-browser: $(STAMP)
+	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 $(BIN)/python -m pytest tests_browser -p no:cacheprovider -v -rs

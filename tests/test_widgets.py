@@ -58,8 +58,8 @@ def test_notebook_config_sizes(monkeypatch):
 
 
 # --- pyvista backend and VTK window -----------------------------------------------------------
-def test_backend_default_static_and_env():
-    assert gw.select_pyvista_backend(environ={}) == "static"
+def test_backend_default_canvas_and_env():
+    assert gw.select_pyvista_backend(environ={}) == "canvas"
     assert gw.select_pyvista_backend(environ={"GEOSTYLE_PYVISTA_BACKEND": "NONE"}) == "none"
     assert gw.select_pyvista_backend("static", environ={"GEOSTYLE_PYVISTA_BACKEND": "trame"}) == "static"
 
@@ -69,7 +69,7 @@ def test_backend_trame_needs_trame():
     assert gw.select_pyvista_backend(environ=env, have_trame=True) == "trame"
     assert gw.select_pyvista_backend("html", environ={}, have_trame=True) == "html"
     with pytest.warns(UserWarning, match="needs trame"):
-        assert gw.select_pyvista_backend(environ=env, have_trame=False) == "static"
+        assert gw.select_pyvista_backend(environ=env, have_trame=False) == "canvas"
 
 
 def test_backend_unknown_is_config_error():
@@ -110,6 +110,46 @@ def test_show_mesh_static_renders_offscreen():
     assert (img < 250).any() and (img == 255).any()  # something drawn on a white background
     with pytest.raises(ConfigError, match="faces must be"):
         gw.to_polydata(box.vertices, box.faces[:, :2])
+
+
+def test_interactive_view_is_self_contained_html():
+    import trimesh
+
+    from geostyle_lab.viz import interactive_view_html
+
+    box = trimesh.creation.box()
+    labels = np.arange(len(box.faces)) % 2
+    items = [
+        gw.MeshItem(box.vertices, box.faces, scalars=labels, title="a <b>"),
+        gw.MeshItem(box.vertices, box.faces),
+    ]
+    poster = np.full((30, 80, 3), 200, np.uint8)
+    html = interactive_view_html(items, width=40, height=30, poster=poster)
+    assert html.count("<figure") == 2 and html.count("data:image/png;base64,") == 2  # fallback pictures
+    assert "a &lt;b&gt;" in html and "http" not in html  # escaped titles, nothing fetched
+    payload = json.loads(re.search(r'<script type="application/json">(.*?)</script>', html).group(1))
+    assert len(payload["items"]) == 2 and len(payload["items"][0]["palette"]) == 2
+    assert interactive_view_html(items) != html  # a new element id per view
+
+
+def test_progress_counts_and_run_panels_report_to_it():
+    bar = gw.Progress("run").begin(3)
+    bar.advance("coarse stage")
+    assert (bar.value, bar.total) == (1, 3) and "1 / 3 · coarse stage" == bar.label.value
+    bar.finish()
+    assert bar.value == 3 and bar.bar.bar_style == "success"
+    panel = gw.Panel("p", lambda v: v, sliders={"a": gw.slider(1.0, 0.0, 2.0)})
+    assert panel.button in panel.widget.children and "press Run" in panel.widget.children[0].value
+    auto = gw.Panel("q", lambda v: v, sliders={"a": gw.slider(1.0, 0.0, 2.0)}, auto=True)
+    assert auto.button not in auto.widget.children and "released" in auto.widget.children[0].value
+
+
+def test_ablation_table_is_narrow():
+    class Run:
+        metrics = dict.fromkeys(gw.ABLATION_KEYS, 0.123456)
+
+    text = gw.ablation_table({"full method": Run(), "no cage loss": Run()}, sig=2)
+    assert max(len(line) for line in text.splitlines()) < 90 and "0.12" in text
 
 
 # --- rounding and tables -----------------------------------------------------------------------
@@ -228,6 +268,9 @@ def test_stored_notebooks_follow_the_rules():
         assert all(len(src.splitlines()) <= 20 for src in code), path.name
         assert re.findall(r"^## (\d+)\.", md, flags=re.M)[:2] == ["0", "1"], path.name
         assert "geostyle " in md, path.name  # the command for the full setting
+        assert "../docs/method.md" in md and "DESIGN.md" not in md, path.name
+        assert "application/vnd.jupyter.widget-state+json" in nb["metadata"].get("widgets", {}), path.name
+        assert path.stat().st_size < 2_000_000, path.name
         for c in cells:
             if c["cell_type"] != "code":
                 continue
@@ -238,3 +281,12 @@ def test_stored_notebooks_follow_the_rules():
                 for out in c["outputs"]:
                     assert out.get("name") != "stderr", f"{path.name}: checked cell writes to stderr"
                     assert out["output_type"] != "error", path.name
+
+
+def test_notebook_sources_in_sync():
+    import subprocess
+    import sys
+
+    tool = NOTEBOOKS.parent / "tools" / "build_notebooks.py"
+    done = subprocess.run([sys.executable, str(tool), "--check"], capture_output=True, text=True)
+    assert done.returncode == 0, done.stdout + done.stderr

@@ -1,0 +1,312 @@
+"""The tutorial notebooks as a user meets them: JupyterLab in headless Chromium (``make test-browser``).
+
+For every notebook: open it (trusted, as ``make lab`` does) and check that its stored widgets
+render as widgets before anything runs; Run All; no error output, no widget shown as text, at
+least one live widget; save and check the widget state was saved with it. In 03 and 05 a slider
+is moved and the panel's output must change. Screenshots go to ``tests_browser/screenshots/``.
+
+Needs Debian's chromium (``apt-get install chromium``; another binary: ``GEOSTYLE_CHROMIUM``) and
+playwright's Python client (no browser download: ``PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1``); the
+whole file is skipped, with the reason, when either is missing. JupyterLab runs on 127.0.0.1 on a
+free port with a random token, on copies of the notebooks in a temporary folder (the committed
+ones are never written), with its own Jupyter config, data and runtime folders.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+NOTEBOOKS = ROOT / "notebooks"
+SHOTS = Path(__file__).resolve().parent / "screenshots"
+CHROMIUM = os.environ.get("GEOSTYLE_CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
+RUN_TIMEOUT_S = int(os.environ.get("GEOSTYLE_BROWSER_TIMEOUT", "420"))  # Run All of one notebook
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",  # without these, chromium hangs on a closed network
+    "--disable-component-update",
+    "--disable-sync",
+]
+LAB_SETTINGS = {
+    "@jupyter-widgets/jupyterlab-manager:plugin": {"saveState": True},
+    "@jupyterlab/apputils-extension:notification": {"fetchNews": "false", "checkForUpdates": False},
+    "@jupyterlab/notebook-extension:tracker": {"windowingMode": "none"},  # every cell in the DOM
+}
+NAMES = sorted(p.stem for p in NOTEBOOKS.glob("[0-9][0-9]_*.ipynb"))
+SLIDERS = {  # notebook -> (slider label, new value): an auto panel that must redraw
+    "03_jacobian_deformer": ("J[0,0]", "1.6"),
+    "05_symmetry": ("bump amplitude", "0.03"),
+}
+
+if not os.path.exists(CHROMIUM):
+    pytest.skip(
+        f"browser test skipped: no chromium at {CHROMIUM} "
+        "(apt-get install chromium, or set GEOSTYLE_CHROMIUM)",
+        allow_module_level=True,
+    )
+playwright_api = pytest.importorskip(
+    "playwright.sync_api", reason="browser test skipped: playwright not installed (pip install playwright)"
+)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """A JupyterLab server on copies of the notebooks; yields (base url, token, notebook folder)."""
+    work = tmp_path_factory.mktemp("lab")
+    root = work / "notebooks"
+    shutil.copytree(NOTEBOOKS, root, ignore=shutil.ignore_patterns(".ipynb_checkpoints", "__pycache__"))
+    settings = work / "app-settings"
+    settings.mkdir()
+    (settings / "overrides.json").write_text(json.dumps(LAB_SETTINGS))
+    env = dict(os.environ)
+    for var, sub in (
+        ("JUPYTER_CONFIG_DIR", "config"),
+        ("JUPYTER_DATA_DIR", "data"),
+        ("JUPYTER_RUNTIME_DIR", "runtime"),
+        ("IPYTHONDIR", "ipython"),
+    ):
+        env[var] = str(work / sub)
+    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+    env["GEOSTYLE_NB_SIZE"] = "ci"
+    subprocess.run(
+        [sys.executable, "-m", "jupyter", "trust", *map(str, sorted(root.glob("*.ipynb")))],
+        env=env,
+        check=True,
+        capture_output=True,
+    )
+    port, token = _free_port(), secrets.token_hex(16)
+    log = open(work / "lab.log", "w")  # noqa: SIM115 (closed at teardown)
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "jupyter",
+            "lab",
+            "--no-browser",
+            "--ServerApp.ip=127.0.0.1",
+            f"--ServerApp.port={port}",
+            "--ServerApp.port_retries=0",
+            f"--IdentityProvider.token={token}",
+            f"--ServerApp.root_dir={root}",
+            f"--LabApp.app_settings_dir={settings}",
+            "--LabApp.expose_app_in_browser=True",
+            "--ServerApp.disable_check_xsrf=False",
+        ],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=root,
+    )
+    base = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 90
+        while True:
+            try:
+                urllib.request.urlopen(f"{base}/api/status?token={token}", timeout=2).read()
+                break
+            except OSError:
+                if server.poll() is not None or time.monotonic() > deadline:
+                    tail = (work / "lab.log").read_text()[-3000:]
+                    raise RuntimeError("JupyterLab did not start:\n" + tail) from None
+                time.sleep(0.5)
+        yield base, token, root
+    finally:
+        server.terminate()
+        try:
+            server.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            server.kill()
+        log.close()
+
+
+@pytest.fixture(scope="module")
+def browser(lab):
+    SHOTS.mkdir(exist_ok=True)
+    with playwright_api.sync_playwright() as p:
+        profile = Path(lab[2]).parent / "chromium-profile"
+        context = p.chromium.launch_persistent_context(
+            str(profile),
+            executable_path=CHROMIUM,
+            args=CHROMIUM_ARGS,
+            headless=True,
+            viewport={"width": 1400, "height": 1000},
+        )
+        try:
+            yield context
+        finally:
+            context.close()
+
+
+_SIGNATURE_FN = """(label) => {
+  const boxes = [...document.querySelectorAll('.jp-OutputArea-output .widget-vbox')];
+  const box = boxes.find(b => [...b.querySelectorAll('.widget-label')]
+    .some(l => l.textContent.trim() === label));
+  if (!box) return null;
+  const img = box.querySelector('img');
+  const html = [...box.querySelectorAll('.widget-html')].map(h => h.innerText).join('|');
+  return html + '#' + (img ? img.src.length + ':' + img.src.slice(-80) : '');
+}"""
+
+NOTEBOOK_STATE_JS = """() => {
+  const nb = window.jupyterapp.shell.currentWidget;
+  const cells = nb.content.model.cells, errors = [];
+  for (let i = 0; i < cells.length; i++) {
+    const c = cells.get(i);
+    if (c.type !== "code") continue;
+    for (let j = 0; j < c.outputs.length; j++) {
+      const o = c.outputs.get(j);
+      if (o.type === "error") errors.push(`cell ${i}: ${o.toJSON().ename}: ${o.toJSON().evalue}`);
+    }
+  }
+  return {errors, kernel: nb.sessionContext.session && nb.sessionContext.session.kernel
+                          ? nb.sessionContext.session.kernel.status : null};
+}"""
+
+RUN_ALL_JS = """async () => {
+  const app = window.jupyterapp;
+  const ok = await app.commands.execute("notebook:run-all-cells");
+  return ok;
+}"""
+
+
+def _widget_views(page) -> int:
+    return page.locator(".jp-OutputArea-output .widget-vbox, .jp-OutputArea-output .widget-hbox").count()
+
+
+def _widgets_as_text(page) -> list[str]:
+    texts = page.locator(".jp-OutputArea-output").all_inner_texts()
+    bad = ("VBox(children", "HBox(children", "Error displaying widget", "model not found")
+    return [t[:120] for t in texts if any(b in t for b in bad)]
+
+
+def _open(page, base, token, name):
+    page.goto(f"{base}/lab/workspaces/w{name[:2]}/tree/{name}.ipynb?reset&token={token}")
+    page.wait_for_function(
+        "() => window.jupyterapp && window.jupyterapp.shell.currentWidget "
+        "&& window.jupyterapp.shell.currentWidget.content "
+        "&& window.jupyterapp.shell.currentWidget.content.model",
+        timeout=90_000,
+    )
+    page.wait_for_function(
+        "() => { const s = window.jupyterapp.shell.currentWidget.sessionContext;"
+        " return s && s.session && s.session.kernel && s.session.kernel.status === 'idle'; }",
+        timeout=120_000,
+    )
+
+
+def _panel_signature(page, label) -> str | None:
+    """The status line and picture of the panel that holds the slider ``label``."""
+    return page.evaluate(_SIGNATURE_FN, label)
+
+
+def _turn_3d_view(page) -> tuple[str, str]:
+    """Drag the first interactive 3D view; returns its azimuth before and after."""
+    view = page.locator(".gs3d-view").first
+    canvas = view.locator("canvas.gs3d-canvas").first
+    canvas.scroll_into_view_if_needed()
+    before = view.get_attribute("data-azimuth") or "30"
+    box = canvas.bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] / 2 + 80, box["y"] + box["height"] / 2 + 10, steps=8)
+    page.mouse.up()
+    return before, view.get_attribute("data-azimuth") or before
+
+
+def _move_slider(page, label, value):
+    slider = page.locator(".widget-slider", has=page.locator(".widget-label", has_text=label)).first
+    slider.scroll_into_view_if_needed()
+    readout = slider.locator(".widget-readout")
+    readout.click()
+    page.keyboard.press("Control+A")
+    page.keyboard.type(value)
+    page.keyboard.press("Enter")
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_notebook_in_jupyterlab(lab, browser, name):
+    base, token, root = lab
+    page = browser.new_page()
+    page_errors = []
+    page.on("pageerror", lambda e: page_errors.append(str(e)))
+    t0 = time.monotonic()
+    try:
+        _open(page, base, token, name)
+        stored = json.loads((root / f"{name}.ipynb").read_text())
+        has_widgets = any(
+            "application/vnd.jupyter.widget-view+json" in o.get("data", {})
+            for c in stored["cells"]
+            for o in c.get("outputs", [])
+        )
+        if has_widgets:  # saved widget state: panels show as widgets before anything runs
+            page.wait_for_selector(
+                ".jp-OutputArea-output .widget-vbox, .jp-OutputArea-output .widget-hbox", timeout=60_000
+            )
+            assert not _widgets_as_text(page), f"{name}: widgets shown as text before running"
+        page.screenshot(path=str(SHOTS / f"{name}_opened.png"), full_page=False)
+
+        ok = page.evaluate(RUN_ALL_JS) if RUN_TIMEOUT_S else True
+        page.wait_for_function(
+            "() => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel.status === 'idle'",
+            timeout=RUN_TIMEOUT_S * 1000,
+        )
+        state = page.evaluate(NOTEBOOK_STATE_JS)
+        assert ok and not state["errors"], f"{name}: {state['errors']}"
+        assert _widget_views(page) > 0, f"{name}: no widget rendered after Run All"
+        assert not _widgets_as_text(page), f"{name}: widgets shown as text: {_widgets_as_text(page)}"
+        if name in SLIDERS:
+            label, value = SLIDERS[name]
+            before = _panel_signature(page, label)
+            assert before, f"{name}: no panel with the slider {label!r}"
+            _move_slider(page, label, value)
+            page.wait_for_function(
+                "([label, before]) => { const f = " + _SIGNATURE_FN + "; const s = f(label);"
+                " return s && s !== before && !s.includes('running'); }",
+                arg=[label, before],
+                timeout=60_000,
+            )
+        if page.locator(".gs3d-view").count():  # interactive 3D: the canvas replaced the picture, turns
+            assert page.locator(".gs3d-view canvas.gs3d-canvas").count(), f"{name}: 3D view did not start"
+            before, after = _turn_3d_view(page)
+            assert before != after, f"{name}: the 3D view did not turn with the mouse"
+        page.screenshot(path=str(SHOTS / f"{name}_run.png"), full_page=True)
+        page.evaluate("() => window.jupyterapp.commands.execute('docmanager:save')")
+        page.wait_for_function(
+            "() => !window.jupyterapp.shell.currentWidget.context.model.dirty", timeout=30_000
+        )
+        saved = json.loads((root / f"{name}.ipynb").read_text())
+        widget_state = saved["metadata"].get("widgets", {}).get("application/vnd.jupyter.widget-state+json")
+        assert widget_state and widget_state["state"], f"{name}: widget state not saved with the notebook"
+        views = [
+            o["data"]["application/vnd.jupyter.widget-view+json"]["model_id"]
+            for c in saved["cells"]
+            for o in c.get("outputs", [])
+            if "application/vnd.jupyter.widget-view+json" in o.get("data", {})
+        ]
+        missing = [m for m in views if m not in widget_state["state"]]
+        assert not missing, f"{name}: saved outputs refer to widget models not saved: {missing[:3]}"
+        assert not [e for e in page_errors if "widget" in e.lower()], page_errors
+    finally:
+        print(f"{name}: {time.monotonic() - t0:.0f} s in the browser")
+        page.close()
