@@ -266,7 +266,7 @@ def show_mesh(
     titles: Sequence[str] | None = None,
     **item_kwargs,
 ):
-    """Show meshes side by side; returns the static picture ``(H, W, 3)`` uint8 (canvas, static backends).
+    """Show meshes side by side; with ``display=False``, return the static picture ``(H, W, 3)`` uint8.
 
     Items are :class:`MeshItem` or ``(vertices, faces)`` tuples (``item_kwargs`` then apply to each);
     ``titles`` labels them. The ``canvas`` backend (default) displays the kit's interactive view
@@ -292,7 +292,7 @@ def show_mesh(
             view = interactive_view_html(meshes, width=window_size[0], height=window_size[1], poster=image)
             names = ", ".join(it.title or f"mesh {k}" for k, it in enumerate(meshes))
             ipy_display({"text/html": view, "text/plain": f"<3D view: {names}>"}, raw=True)
-        return image
+        return None if display else image
     plotter = mesh_plotter(meshes, window_size=window_size, off_screen=False)
     return plotter.show(jupyter_backend=backend)
 
@@ -601,11 +601,20 @@ class Progress:
         self.bar.value = self.bar.max
         self.bar.bar_style = "success"
         self.label.value = f"{self.bar.max} / {self.bar.max} · {text}"
+        if self._handle is not None:  # the output's text form, for viewers without widgets
+            self._handle.update(self._bundle(), raw=True)
+
+    _handle: Any = None
+
+    def _bundle(self) -> dict:
+        bundle = dict(self.widget._repr_mimebundle_() or {})
+        bundle["text/plain"] = f"{self.bar.description}: {self.label.value}"
+        return bundle
 
     def _ipython_display_(self) -> None:
         from IPython.display import display
 
-        display(self.widget)
+        self._handle = display(self._bundle(), raw=True, display_id=True)
 
 
 class Panel:
@@ -1160,7 +1169,7 @@ LAMBDAS = {
     "lambda_sym": ("λ5 L_sym", 0.01, 100.0),
     "lambda_cage": ("λ6 L_cage", 1.0, 1e4),
 }
-"""The six loss weights of DESIGN.md §7: config field -> (label, slider min, slider max)."""
+"""The six loss weights (docs/method.md §8): config field -> (label, slider min, slider max)."""
 
 
 def notebook_config(size: str | None = None, **overrides):
@@ -1246,8 +1255,8 @@ def demo_setup(
 ) -> DemoSetup:
     """The offline demo: ``source`` stylized toward references rendered from the ``style`` sample.
 
-    The references carry their views, so the reference prior is view-conditioned (DESIGN.md,
-    "Guidance backends"). ``ref_views`` default: 8 (as ``geostyle demo``).
+    The references carry their views, so the reference prior is view-conditioned
+    (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``).
     """
     from geostyle_lab.guidance.references_io import render_references
     from geostyle_lab.pipeline import build_guidance
@@ -1625,6 +1634,7 @@ def quiet_hf_progress() -> None:
 
     huggingface_hub.utils.disable_progress_bars()
     transformers.utils.logging.disable_progress_bar()
+    transformers.utils.logging.set_verbosity_error()  # e.g. "requires torchvision" notices on stderr
     diffusers.utils.logging.disable_progress_bar()
 
 

@@ -48,6 +48,9 @@ LAB_SETTINGS = {
     "@jupyterlab/notebook-extension:tracker": {"windowingMode": "none"},  # every cell in the DOM
 }
 NAMES = sorted(p.stem for p in NOTEBOOKS.glob("[0-9][0-9]_*.ipynb"))
+BUTTONS = {  # notebook -> the title of a panel whose Run button is pressed: its progress bar must fill
+    "08_localized_and_text": "Localized deformation and text",
+}
 SLIDERS = {  # notebook -> (slider label, new value): an auto panel that must redraw
     "03_jacobian_deformer": ("J[0,0]", "1.6"),
     "05_symmetry": ("bump amplitude", "0.03"),
@@ -111,6 +114,7 @@ def lab(tmp_path_factory):
             f"--ServerApp.root_dir={root}",
             f"--LabApp.app_settings_dir={settings}",
             "--LabApp.expose_app_in_browser=True",
+            "--allow-root",
             "--ServerApp.disable_check_xsrf=False",
         ],
         env=env,
@@ -286,11 +290,26 @@ def test_notebook_in_jupyterlab(lab, browser, name):
                 arg=[label, before],
                 timeout=60_000,
             )
+        if name in BUTTONS:
+            box = page.locator(".jp-OutputArea-output .widget-vbox", has_text=BUTTONS[name]).first
+            box.scroll_into_view_if_needed()
+            button = box.locator("button", has_text="Run").first
+            button.click()
+            box.locator("button:disabled", has_text="Run").wait_for(timeout=30_000)  # the run started
+            box.locator("button:enabled", has_text="Run").wait_for(timeout=RUN_TIMEOUT_S * 1000)
+            label = box.locator(
+                ".widget-progress + .widget-label, .widget-hbox .widget-label"
+            ).all_inner_texts()
+            assert any(" iterations" in t for t in label), f"{name}: progress bar not filled: {label}"
         if page.locator(".gs3d-view").count():  # interactive 3D: the canvas replaced the picture, turns
             assert page.locator(".gs3d-view canvas.gs3d-canvas").count(), f"{name}: 3D view did not start"
             before, after = _turn_3d_view(page)
             assert before != after, f"{name}: the 3D view did not turn with the mouse"
-        page.screenshot(path=str(SHOTS / f"{name}_run.png"), full_page=True)
+        page.screenshot(path=str(SHOTS / f"{name}_run.png"))
+        panel = page.locator(".jp-OutputArea-output .widget-vbox").first
+        if panel.count():
+            panel.scroll_into_view_if_needed()
+            panel.screenshot(path=str(SHOTS / f"{name}_panel.png"))
         page.evaluate("() => window.jupyterapp.commands.execute('docmanager:save')")
         page.wait_for_function(
             "() => !window.jupyterapp.shell.currentWidget.context.model.dirty", timeout=30_000

@@ -61,7 +61,7 @@ print("built-in segmentation mIoU vs ground truth:", gw.rounded(part_miou(predic
 
 # %%
 gw.show_mesh(gw.MeshItem(mesh.vertices, mesh.faces, scalars=sample.face_labels, title="ground truth"),
-             gw.MeshItem(mesh.vertices, mesh.faces, scalars=predicted, title="segment_parts"));
+             gw.MeshItem(mesh.vertices, mesh.faces, scalars=predicted, title="segment_parts"))
 
 # %% [markdown]
 # ## 2. Auxiliary mesh and boxes
@@ -131,7 +131,7 @@ print("reduced more than 3x:", losses[-1] < losses[0] / 3)
 
 # %%
 gw.show_mesh((mesh.vertices, mesh.faces), (pulled, mesh.faces),
-             titles=("source", f"after {steps} steps on L_cage (neck cage moved)"));
+             titles=("source", f"after {steps} steps on L_cage (neck cage moved)"))
 
 # %% [markdown]
 # ## 6. In the pipeline

@@ -94,8 +94,11 @@ print("inverted faces:", result.metrics["inverted_faces"])
 # down. `sds` and `aux_sds` are $\tfrac12\lVert g\rVert^2$, the size of the current SDS
 # gradient, which depends on the random time step, noise and views drawn at each iteration:
 # they jump from one iteration to the next. `reg` $= \mathrm{mean}\lVert J - I\rVert^2$ rises
-# because the Jacobians leave the identity: that is the deformation. `cage` exists only in the
-# coarse stage and stops at the dashed line, where the Jacobian step's loss changes abruptly
+# because the Jacobians leave the identity: that is the deformation. `sym` rises slowly too:
+# the SDS gradients of random views are not mirror-symmetric, and $\lambda_5 L_{sym}$ only holds
+# the asymmetry small. `cage` exists only in the coarse stage and grows in this short run: the
+# cage step moves the boxes every iteration while $\lambda_6(t)$ decays, so the mesh lags
+# further behind its cage. At the dashed line the cage terms stop
 # ([docs/method.md §8](../docs/method.md#schedule)).
 
 # %%

@@ -59,7 +59,7 @@ result = panel.run()  # what the Run button does
 # %%
 faces = setup.source.mesh.faces
 gw.show_mesh((setup.source.mesh.vertices, faces), (result.vertices, faces),
-             titles=("source", "neck + head may move"));
+             titles=("source", "neck + head may move"))
 
 # %%
 # NBVAL_CHECK_OUTPUT
