@@ -100,9 +100,14 @@ def check(name: str, cells: list) -> None:
         raise SystemExit(f"{name}: " + "; ".join(problems))
 
 
+BASE64_RUN = re.compile(r"[A-Za-z0-9+/=]{40,}")
+
+
 def output_text(out) -> str:
+    """The text of an output (stream, text/plain, text/html without its embedded base64 data)."""
     data = out.get("data", {})
-    return str(out.get("text", "")) + str(data.get("text/plain", "")) + str(data.get("text/html", ""))
+    html = BASE64_RUN.sub("", str(data.get("text/html", "")))
+    return str(out.get("text", "")) + str(data.get("text/plain", "")) + html
 
 
 def check_outputs(name: str, nb: nbformat.NotebookNode) -> None:
