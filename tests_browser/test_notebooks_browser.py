@@ -187,10 +187,10 @@ NOTEBOOK_STATE_JS = """() => {
                           ? nb.sessionContext.session.kernel.status : null};
 }"""
 
-RUN_ALL_JS = """async () => {
-  const app = window.jupyterapp;
-  const ok = await app.commands.execute("notebook:run-all-cells");
-  return ok;
+RUN_ALL_JS = """() => {  // started here, awaited by wait_for_function (a bounded wait)
+  window.__runAll = null;
+  window.jupyterapp.commands.execute("notebook:run-all-cells").then(
+    ok => { window.__runAll = {ok: ok}; }, err => { window.__runAll = {ok: false, error: String(err)}; });
 }"""
 
 
@@ -270,7 +270,9 @@ def test_notebook_in_jupyterlab(lab, browser, name):
             assert not _widgets_as_text(page), f"{name}: widgets shown as text before running"
         page.screenshot(path=str(SHOTS / f"{name}_opened.png"), full_page=False)
 
-        ok = page.evaluate(RUN_ALL_JS) if RUN_TIMEOUT_S else True
+        page.evaluate(RUN_ALL_JS)
+        page.wait_for_function("() => window.__runAll !== null", timeout=RUN_TIMEOUT_S * 1000)
+        ok = page.evaluate("() => window.__runAll")["ok"]
         page.wait_for_function(
             "() => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel.status === 'idle'",
             timeout=RUN_TIMEOUT_S * 1000,
@@ -328,4 +330,8 @@ def test_notebook_in_jupyterlab(lab, browser, name):
         assert not [e for e in page_errors if "widget" in e.lower()], page_errors
     finally:
         print(f"{name}: {time.monotonic() - t0:.0f} s in the browser")
+        try:  # one kernel at a time
+            page.evaluate("() => window.jupyterapp.shell.currentWidget.sessionContext.shutdown()")
+        except Exception:  # the page may already be gone
+            pass
         page.close()
