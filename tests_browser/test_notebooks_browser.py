@@ -56,15 +56,22 @@ SLIDERS = {  # notebook -> (slider label, new value): an auto panel that must re
     "05_symmetry": ("bump amplitude", "0.03"),
 }
 
-if not os.path.exists(CHROMIUM):
-    pytest.skip(
-        f"browser test skipped: no chromium at {CHROMIUM} "
+try:
+    from playwright import sync_api as playwright_api
+except ImportError:  # the tests are collected and skipped (exit status 0), not an empty run
+    playwright_api = None
+
+pytestmark = [
+    pytest.mark.skipif(
+        not os.path.exists(CHROMIUM),
+        reason=f"browser test skipped: no chromium at {CHROMIUM} "
         "(apt-get install chromium, or set GEOSTYLE_CHROMIUM)",
-        allow_module_level=True,
-    )
-playwright_api = pytest.importorskip(
-    "playwright.sync_api", reason="browser test skipped: playwright not installed (pip install playwright)"
-)
+    ),
+    pytest.mark.skipif(
+        playwright_api is None,
+        reason="browser test skipped: playwright not installed (pip install playwright)",
+    ),
+]
 
 
 def _free_port() -> int:
