@@ -74,7 +74,7 @@ lab: $(STAMP)
 
 # every notebook in JupyterLab in headless Chromium (Debian's: apt-get install chromium): Run All,
 # no errors, widgets render, sliders redraw; screenshots in tests_browser/screenshots/. Skipped,
-# with the reason, without chromium. Not part of `make test`; about 11 minutes on 2 busy cores.
+# with the reason, without chromium. Not part of `make test`; 8-12 minutes on 2 busy cores.
 test-browser: $(STAMP)
 	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 timeout 2400 $(BIN)/python -m pytest tests_browser \
 	    -p no:cacheprovider -v -rs --durations=0
