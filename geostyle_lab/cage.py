@@ -686,6 +686,7 @@ class Cages(nn.Module):
         self.register_buffer("axes", boxes.axes.clone())
         self.register_buffer("extents", boxes.extents.clone())
         self.register_buffer("labels", labels.clone())
+        self._source_vertices = verts
         self.register_buffer("source_local", _box_coordinates(verts, boxes, labels))
         self.register_buffer("source_coefficients", _weights_from_local(self.source_local))
         counts = torch.bincount(labels, minlength=num_parts).to(verts.dtype)
@@ -699,6 +700,30 @@ class Cages(nn.Module):
         elif transform.num_parts != num_parts:
             raise PartsError(f"transform has {transform.num_parts} parts, boxes {num_parts}")
         self.transform = transform
+        self.root = None  # optional whole-shape cage (see add_root)
+
+    def add_root(self) -> Cages:
+        """Add a whole-shape cage: one more bounded transform on the box of all vertices, whose
+        linear map multiplies every part's in :meth:`linear_maps` (a kit option: a whole shape
+        stretched is one parameter, not the same stretch found separately for every part).
+        Uses the options and bounds of the part transforms. Returns ``self``."""
+        verts = self._source_vertices
+        box = fit_obb(verts, min_extent=self.min_extent)
+        self.register_buffer("root_axes", box.axes[None].clone())
+        t = self.transform
+        self.root = CageTransform(1, True, t.rotation_kind, bounds=t.bounds, device=verts.device,
+                                  dtype=verts.dtype)
+        return self
+
+    def linear_maps(self) -> torch.Tensor:
+        """(L, 3, 3) the linear map of every part's cage, times the whole-shape cage's when there
+        is one (:meth:`add_root`); differentiable in the cage parameters."""
+        maps = self.transform.linear_maps(self.boxes)
+        if self.root is None:
+            return maps
+        axes = self.root_axes
+        root_box = OrientedBox(torch.zeros_like(axes[:, 0]), axes, torch.ones_like(axes[:, 0]))
+        return self.root.linear_maps(root_box) @ maps
 
     @classmethod
     def fit(cls, vertices, vertex_labels, num_parts: int | None = None, *, min_extent: float = 0.01,

@@ -91,6 +91,9 @@ class StylizeConfig:
     """Bounded cage transforms (kit): ``(s_max, angle_max, t_max)`` limits each scale to
     [1/s_max, s_max], each axis-angle entry to ±angle_max degrees and each translation entry to
     ±t_max (normalized units) through tanh maps; None (paper) leaves s, R, T free."""
+    root_cage: bool = False
+    """A whole-shape cage on top of the part cages (kit): its bounded per-axis scale and rotation
+    multiply every part's linear map in the ``glued`` render and the ``jacobian`` cage loss."""
     lambda_attach: float = 0.0
     """λ_attach, keeps adjacent part cages attached where their parts meet (kit; the paper has no
     such term, so 0 in the ``paper`` and ``official`` presets)."""
@@ -481,6 +484,8 @@ def cpu_config() -> StylizeConfig:
         cage_bounds=(2.0, 10.0, 0.3),
         aux_render="glued",
         cage_loss_kind="jacobian",
+        root_cage=True,
+        lambda_aux_sym=10.0,
         render_normalized=True,
         view_sampling="references",
         reference_augment=False,
@@ -562,7 +567,8 @@ _FLOAT_RANGES = {
     "lambda_attach": (0.0, math.inf, True),
     "jacobian_smoothing": (0.0, math.inf, True),
 }
-_BOOLS = ("cage_refit", "per_axis_scale", "reference_augment", "distance_relative", "render_normalized")
+_BOOLS = ("cage_refit", "per_axis_scale", "reference_augment", "distance_relative", "render_normalized",
+          "root_cage")
 _OPTIONAL_STRINGS = ("model", "lora", "encoder", "text_condition", "style", "parts")
 
 

@@ -45,10 +45,9 @@ MESH_TERMS = ("sds", "reg", "sym", "cage")
 
 
 def cage_jacobians(st) -> torch.Tensor:
-    """``(F, 3, 3)`` the linear map ``A_l = R_l S_l`` of each face's part cage (differentiable in the
-    cage parameters)."""
-    maps = st.cages.transform.linear_maps(st.cages.boxes)
-    return maps.index_select(0, st.face_labels_tensor)
+    """``(F, 3, 3)`` the linear map ``A_l = R_l S_l`` of each face's part cage, times the whole-shape
+    cage's with ``root_cage`` (differentiable in the cage parameters)."""
+    return st.cages.linear_maps().index_select(0, st.face_labels_tensor)
 
 
 def cage_jacobian_loss(jacobians: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:

@@ -222,6 +222,11 @@ class Stylizer:
             device=self.device,
             dtype=torch.float32,
         )
+        if cfg.root_cage:
+            if cfg.aux_render != "glued" and cfg.cage_loss_kind != "jacobian":
+                raise ConfigError("root_cage acts through the glued render and the jacobian cage loss "
+                                  "(aux_render=glued or cage_loss_kind=jacobian)")
+            self.cages.add_root()
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
         self.junctions = part_junctions(self.source_vertices, mesh.faces, self.vertex_labels)
         self.smoother = FaceSmoother(self.field.index[self.field.faces].cpu().numpy(), cfg.jacobian_smoothing)
@@ -392,6 +397,8 @@ class Stylizer:
             verts = self.field.vertices().detach()
         self.aux.set_centres(centres)
         self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
+        if self.cfg.root_cage:
+            self.cages.add_root()
         self.opt_cage = make_optimizer(self.cfg.cage_optimizer, self.cages.parameters(), self.cfg.lr_cage)
 
     # ----------------------------------------------------------------------------------------

@@ -29,6 +29,7 @@ INVALID: dict[str, list] = {
     "cage_optimizer": ["lbfgs"],
     "jacobian_smoothing": [-1.0, NAN, INF],
     "render_normalized": ["yes please"],
+    "root_cage": ["sure"],
     "cage_loss_kind": ["l1"],
     "sds_blur": [(0.6, 0.0), (-0.1, 0.0), (NAN, 0.0)],
     "iters": [0, -1, 1.5, "many", 10**12],

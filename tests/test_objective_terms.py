@@ -273,3 +273,17 @@ def test_a_round_part_gets_a_world_axis_box():
     elongated = (torch.as_tensor(sphere.vertices) * torch.tensor([3.0, 1.0, 0.5], dtype=torch.float64)) @ rot.T
     axes = fit_obb(elongated).axes  # a clear PCA frame is kept: the long axis is the rotated X
     assert abs(float(axes[0] @ rot[:, 0])) > 0.999
+
+
+def test_eval_cli_prints_target_metrics(tmp_path, capsys):
+    import json
+
+    from geostyle_lab.cli import main
+
+    code = main(["eval", "--source", "sample:table", "--result", "sample:table", "--target", "sample:table_tall",
+                 "--json"])
+    assert code == 0
+    m = json.loads(capsys.readouterr().out)
+    assert m["chamfer_to_target"] == pytest.approx(m["chamfer_to_target_source"]) and m["chamfer_to_target"] > 0.05
+    assert m["chamfer_to_target_ratio"] == pytest.approx(1.0)
+    assert m["roughness_ratio"] == pytest.approx(m["roughness_result"] / m["roughness_target"])

@@ -1,7 +1,8 @@
 """The quality bar of the offline pipeline, as a statistic over seeds (issue: clean stylization).
 
-A short ``cpu``-preset run of the table toward references of the tall table (the demo's pair,
-geostyle_lab/quality.py ``legs_longer``), over 3 seeds, once with 1 torch thread and once with 2,
+A ``cpu``-preset run of the open tube toward references of a 1.6x longer tube
+(geostyle_lab/quality.py ``tube_longer``, the benchmark's smallest pair), over 3 seeds, once
+with 1 torch thread and once with 2,
 so that a different float rounding gives other trajectories. What is asserted holds for the
 median over seeds with a margin (Chamfer to the target), or for every run (no inverted face,
 no crumpling, same faces): not one pinned trajectory. The full bar (every pair, 5 seeds, the
@@ -19,22 +20,20 @@ from geostyle_lab.config import preset
 from geostyle_lab.quality import run_pair
 
 SEEDS = (0, 1, 2)
-#: a shorter run than the preset's (the test's time), measured in BENCHMARKS.md
-SHORT = {"iters": 120, "coarse_iters": 120}
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("threads", [1, 2])
-def test_cpu_preset_moves_the_table_toward_the_tall_table_over_seeds(threads):
+def test_cpu_preset_lengthens_the_tube_over_seeds(threads):
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        runs = [run_pair("legs_longer", preset("cpu").override({**SHORT, "seed": s}))[1] for s in SEEDS]
+        runs = [run_pair("tube_longer", preset("cpu").override({"seed": s}))[1] for s in SEEDS]
     finally:
         torch.set_num_threads(before)
     ratios = [r["chamfer_ratio"] for r in runs]
-    assert statistics.median(ratios) <= 0.8, ratios  # measured about 0.6 (BENCHMARKS.md, Quality)
-    assert max(ratios) < 1.0, ratios  # no seed ends further from the target than the source
+    assert statistics.median(ratios) <= 0.6, ratios  # measured about 0.4 (BENCHMARKS.md, Quality)
+    assert max(ratios) < 0.8, ratios
     for r in runs:
         assert r["inverted_faces"] == 0, r
         assert r["roughness_ratio"] <= 1.15, r
