@@ -484,8 +484,6 @@ def cpu_config() -> StylizeConfig:
         cage_bounds=(2.0, 10.0, 0.3),
         aux_render="glued",
         cage_loss_kind="jacobian",
-        root_cage=True,
-        lambda_aux_sym=10.0,
         render_normalized=True,
         view_sampling="references",
         reference_augment=False,
