@@ -257,7 +257,10 @@ class CoarseTrace:
         })
 
     def plot(self, path, title: str = ""):
-        """Three panels over the iterations: scales, angles and translations per part."""
+        """Four panels over the iterations: scales, angles and translations per part, distances.
+        Returns the path, or None when no coarse iteration was recorded (``coarse_iters=0``)."""
+        if not self.rows:
+            return None
         import matplotlib
 
         matplotlib.use("Agg")
