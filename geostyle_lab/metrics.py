@@ -87,6 +87,16 @@ def chamfer_distance(
     return float(0.5 * (d_ab.mean() + d_ba.mean()))
 
 
+def _sorted_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 3F face edges as sorted vertex pairs, sorted: ``edges (3F, 2)``, the face of each
+    ``(3F,)``, and ``same (3F - 1,)``, True where a row repeats the previous row's edge."""
+    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
+    face_of = np.tile(np.arange(len(faces)), 3)
+    order = np.lexsort((edges[:, 1], edges[:, 0]))
+    e = edges[order]
+    return e, face_of[order], np.all(e[1:] == e[:-1], axis=1)
+
+
 def unit_diagonal(vertices: np.ndarray) -> np.ndarray:
     """``vertices: (V, 3)`` moved to their bounding-box centre and scaled to a unit diagonal."""
     v = np.asarray(vertices, dtype=np.float64)
@@ -125,11 +135,7 @@ def roughness(vertices: np.ndarray, faces: np.ndarray) -> float:
     v, f = welded.vertices, welded.faces
     _, n = _face_frames(v, f)
     n = _unit(n)
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    face_of = np.tile(np.arange(len(f)), 3)
-    order = np.lexsort((edges[:, 1], edges[:, 0]))
-    e, fo = edges[order], face_of[order]
-    same = np.all(e[1:] == e[:-1], axis=1)
+    e, fo, same = _sorted_edges(f)
     # an edge with exactly two faces: its pair is (k, k+1) and neither k-1 nor k+2 repeats it
     prev = np.concatenate([[False], same[:-1]])
     nxt = np.concatenate([same[1:], [False]])
@@ -148,11 +154,7 @@ def normal_consistency(vertices: np.ndarray, faces: np.ndarray) -> float:
     """Mean cosine between the normals of faces sharing an edge (1 = perfectly smooth)."""
     _, n = _face_frames(vertices, faces)
     n = _unit(n)
-    edges = np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1)
-    face_of = np.tile(np.arange(len(faces)), 3)
-    order = np.lexsort((edges[:, 1], edges[:, 0]))
-    e, f = edges[order], face_of[order]
-    same = np.all(e[1:] == e[:-1], axis=1)
+    _, f, same = _sorted_edges(faces)
     if not same.any():
         return 1.0
     return float(np.mean(np.sum(n[f[1:][same]] * n[f[:-1][same]], axis=1)))
