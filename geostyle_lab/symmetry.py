@@ -463,6 +463,62 @@ def detect_symmetry(
     return planes if max_planes is None else planes[:max_planes]
 
 
+def mirrored_view_pairs(azimuth, elevation, normal, max_angle: float = 3.0) -> list[tuple[int, int]]:
+    """Pairs ``(i, j)`` of views whose cameras are each other's mirror images across the plane
+    through the origin with unit ``normal (3,)`` (within ``max_angle`` degrees), ``i <= j``.
+
+    Only vertical planes (normal within 6 degrees of horizontal) are paired: the kit's cameras keep
+    +y up, and the mirror image of such a camera is again an upright camera, whose picture of the
+    mirrored shape is the horizontal flip of the original picture. ``azimuth, elevation: (N,)``
+    degrees, as in :class:`geostyle_lab.render.Views`.
+    """
+    n = np.asarray(normal, dtype=np.float64).reshape(3)
+    n = n / np.linalg.norm(n)
+    if abs(n[1]) > math.sin(math.radians(6.0)):
+        return []
+    az, el = np.radians(np.asarray(azimuth, np.float64)), np.radians(np.asarray(elevation, np.float64))
+    d = np.stack([np.cos(el) * np.sin(az), np.sin(el), np.cos(el) * np.cos(az)], axis=-1)  # (N, 3)
+    m = d - 2.0 * (d @ n)[:, None] * n[None]
+    cos = np.clip(d @ m.T, -1.0, 1.0)  # (N, N): view i against the mirror of view j
+    pairs = set()
+    for i in range(len(d)):
+        j = int(np.argmax(cos[i]))
+        if math.degrees(math.acos(cos[i, j])) <= max_angle:
+            pairs.add((min(i, j), max(i, j)))
+    return sorted(pairs)
+
+
+def reference_mirror_agreement(planes, references) -> list[float | None]:
+    """How well view-tagged references agree with each plane: per plane, the smallest silhouette
+    IoU between a reference and the horizontal flip of the reference taken from the mirrored
+    camera (:func:`mirrored_view_pairs`); None where no mirrored pair of views exists.
+
+    The references show the target normalized (bounding-box centre at the origin), and a shape
+    that is mirror-symmetric has its box centre on its plane, so each plane is taken through the
+    origin with its own normal. A shape whose target breaks the plane (one part grows on one side)
+    gives an IoU well below 1 (about 0.7-0.85 on the benchmark's ``blobs_taller``), while a
+    symmetric target gives 0.97 or more (pixel quantization and soft edges).
+
+    ``planes``: :class:`SymmetryPlane` s or ``(3,)`` normals; ``references``: a
+    :class:`geostyle_lab.guidance.references_io.References` with views.
+    """
+    views = getattr(references, "views", None)
+    if views is None:
+        return [None for _ in planes]
+    alpha = references.images[:, 3].detach().cpu().double().numpy() > 0.5  # (N, S, S)
+    out: list[float | None] = []
+    for plane in planes:
+        normal = plane.normal if isinstance(plane, SymmetryPlane) else plane
+        pairs = mirrored_view_pairs(np.asarray(views.azimuth), np.asarray(views.elevation), normal)
+        ious = []
+        for i, j in pairs:
+            a, b = alpha[i], alpha[j][:, ::-1]
+            union = np.logical_or(a, b).sum()
+            ious.append(float(np.logical_and(a, b).sum() / union) if union else 1.0)
+        out.append(min(ious) if ious else None)
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # losses
 # ----------------------------------------------------------------------------------------------
