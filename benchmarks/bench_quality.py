@@ -10,7 +10,11 @@ references are the target rendered from 8 turntable views (with their views, as
 the offline reference prior), ``oracle`` (the same preset with the oracle guidance: the L2 to
 the target rendered from the very cameras of each step, the ceiling), and the ablations
 ``no_cages`` (Jacobians only), ``no_symmetry``, ``paper_cage`` (the paper's sphere render and
-trilinear cage loss inside the cpu preset). Per run: Chamfer result->target and source->target
+trilinear cage loss inside the cpu preset), ``paper_steps`` (Adam, no smoothing, no blur), the
+baseline ``offsets`` (per-vertex offsets with a Laplacian penalty instead of Jacobians), and the
+kit's own departures switched off one at a time: ``frame_detached`` (re-framing factors
+detached), ``full_t`` (the paper's noise range 0.02-0.98), ``no_symmetry_check`` (the source's
+planes kept whatever the references show). Per run: Chamfer result->target and source->target
 (both normalized: bbox centre, unit diagonal), silhouette IoU to the references, inverted
 faces, roughness relative to the target's, time.
 
@@ -45,13 +49,19 @@ ROWS = {
     "no_symmetry": ("reference", {"symmetry": "off"}),
     "paper_cage": ("reference", {"aux_render": "spheres", "cage_loss_kind": "trilinear", "lambda_cage": 100.0}),
     "paper_steps": ("reference", {"optimizer": "adam", "jacobian_smoothing": 0.0, "sds_blur": [0.0, 0.0]}),
+    "offsets": ("reference", {"deformer": "offsets", "lambda_reg": 1.0}),
+    "frame_detached": ("reference", {"frame_gradient": False}),
+    "full_t": ("reference", {"t_min": 0.02, "t_max": 0.98}),
+    "no_symmetry_check": ("reference", {"symmetry_reference_iou": None}),
 }
 
 
-def _images(vertices, faces, resolution=96):
+def _images(vertices, faces, resolution=112):
+    """Front, 45-degree and side views side by side (a side view shows what a front view hides:
+    a body stretched front to back, legs splayed backwards)."""
     from geostyle_lab.viz import turntable_images
 
-    return np.concatenate(list(turntable_images(vertices, faces, frames=2, resolution=resolution)), axis=1)
+    return np.concatenate(list(turntable_images(vertices, faces, frames=8, resolution=resolution)[:3]), axis=1)
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:

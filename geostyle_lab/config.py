@@ -108,6 +108,11 @@ class StylizeConfig:
     optimization then ignores a global translation or scale, which the Poisson solve (it keeps
     each component's centroid) cannot express; the result is returned at the source's size
     and position. False: the paper's fixed frame."""
+    frame_gradient: bool = False
+    """With ``render_normalized``: differentiate through the re-framing's centre and scale (kit).
+    Detached factors (False) leave the loss a gradient along the global scale that no step can
+    satisfy (the next render is re-framed), so the part cages drift toward their scale bounds
+    together and saturate there."""
     cage_loss_kind: str = "trilinear"
     """How the cage pulls the mesh: ``trilinear`` (paper: trilinear cage coordinates of every
     vertex) or ``jacobian`` (kit: mean over faces of ‖J_f − A_l(f)‖², each face's Jacobian toward
@@ -122,8 +127,17 @@ class StylizeConfig:
     residuals a few std away from a silhouette edge: large part changes need it. (0, 0) = off."""
     lambda_sds_coarse: float | None = None
     """λ3 during the coarse stage (kit; None = ``lambda_sds``, as the paper)."""
+    symmetry_reference_iou: float | None = None
+    """Keep a detected symmetry plane only when the view-tagged references agree with it (kit):
+    the smallest silhouette IoU between a reference and the mirrored picture from the mirrored
+    camera must reach this value (``symmetry.reference_mirror_agreement``). The paper takes the
+    source's symmetry as the target's, which holds an asymmetric style back. None = off (paper)."""
     aux_views_per_iter: int = 0
     """Views of the auxiliary render per cage step (kit; 0 = ``views_per_iter``)."""
+    deformer: str = "jacobians"
+    """What the mesh step optimizes: ``jacobians`` (the method: per-face Jacobians and the Poisson
+    solve) or ``offsets`` (baseline: per-vertex offsets, ``lambda_reg`` weighting a Laplacian
+    penalty ``mean ‖L d‖²`` instead of ``‖J − I‖²``; ``deform.OffsetField``)."""
     optimizer: str = "adam"
     """Optimizer of the Jacobians: ``adam`` (paper, official) or ``uniform_adam`` (one second
     moment per tensor, "Large Steps", Nicolet et al. 2021; kit)."""
@@ -485,6 +499,10 @@ def cpu_config() -> StylizeConfig:
         aux_render="glued",
         cage_loss_kind="jacobian",
         render_normalized=True,
+        frame_gradient=True,
+        symmetry_reference_iou=0.9,
+        t_min=0.4,
+        t_max=0.6,
         view_sampling="references",
         reference_augment=False,
         sds_blur=(0.1, 0.02),
@@ -517,6 +535,7 @@ _CHOICES = {
     "sds_reduction": ("mean", "sum"),
     "reference_space": ("pixel", "latent"),
     "symmetry": ("auto", "on", "off"),
+    "deformer": ("jacobians", "offsets"),
     "optimizer": ("adam", "uniform_adam"),
     "cage_optimizer": ("adam", "uniform_adam"),
     "aux_render": ("spheres", "surface", "glued"),
@@ -566,6 +585,7 @@ _FLOAT_RANGES = {
     "jacobian_smoothing": (0.0, math.inf, True),
 }
 _BOOLS = ("cage_refit", "per_axis_scale", "reference_augment", "distance_relative", "render_normalized",
+          "frame_gradient",
           "root_cage")
 _OPTIONAL_STRINGS = ("model", "lora", "encoder", "text_condition", "style", "parts")
 
@@ -668,6 +688,9 @@ def _validate(cfg: StylizeConfig) -> None:
         or not min(bounds[1:]) > 0.0
     ):
         raise _bad("cage_bounds", bounds, "expected (s_max > 1, angle_max > 0, t_max > 0), or null")
+    si = cfg.symmetry_reference_iou
+    if si is not None and (not _is_real(si) or not math.isfinite(si) or not 0.0 < si <= 1.0):
+        raise _bad("symmetry_reference_iou", si, "must be a number in (0, 1], or null")
     sc = cfg.lambda_sds_coarse
     if sc is not None and (not _is_real(sc) or not math.isfinite(sc) or sc < 0):
         raise _bad("lambda_sds_coarse", sc, "must be a finite number >= 0, or null")

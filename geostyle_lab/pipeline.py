@@ -152,12 +152,13 @@ class Stylizer:
             :func:`build_guidance`.
         face_labels: ``(F,)`` part label per face; None uses ``cfg.parts`` (a .npy file), or the
             built-in segmentation into ``cfg.num_parts`` parts (one part when 1).
-        references: the loaded references, used only for the silhouette metrics.
+        references: the loaded references: the silhouette metrics, the reference cameras of
+            ``view_sampling="references"`` and the symmetry check of ``symmetry_reference_iou``.
     """
 
     def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
         from geostyle_lab.cage import Cages, build_aux_mesh
-        from geostyle_lab.deform import JacobianField
+        from geostyle_lab.deform import JacobianField, OffsetField
         from geostyle_lab.parts import face_to_vertex_labels, load_part_labels, local_part_mask, segment_parts
         from geostyle_lab.render import Renderer
 
@@ -196,7 +197,8 @@ class Stylizer:
         if cfg.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
             face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.local_parts, part_ids))
 
-        self.field = JacobianField(self.mesh, face_mask=face_mask, device=self.device)
+        field_class = OffsetField if cfg.deformer == "offsets" else JacobianField
+        self.field = field_class(self.mesh, face_mask=face_mask, device=self.device)
         self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)
         self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
 
@@ -261,9 +263,32 @@ class Stylizer:
         from geostyle_lab.symmetry import detect_symmetry
 
         planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.max_symmetry_planes)
+        if self.cfg.symmetry == "auto" and self.cfg.symmetry_reference_iou is not None and planes:
+            planes = self._planes_the_references_keep(planes)
         if self.cfg.symmetry == "on" and not planes:
             raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
         return planes
+
+    def _planes_the_references_keep(self, planes):
+        """The source's planes that the references do not contradict (``symmetry_reference_iou``);
+        a dropped plane is reported with a warning. Planes no pair of reference views can check
+        are kept."""
+        import warnings
+
+        from geostyle_lab.symmetry import reference_mirror_agreement
+
+        if getattr(self.references, "views", None) is None:
+            return planes
+        keep = []
+        for plane, iou in zip(planes, reference_mirror_agreement(planes, self.references)):
+            if iou is not None and iou < self.cfg.symmetry_reference_iou:
+                warnings.warn(
+                    f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: the references "
+                    f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
+                    f"symmetry_reference_iou={self.cfg.symmetry_reference_iou})", stacklevel=3)
+                continue
+            keep.append(plane)
+        return keep
 
     @property
     def stage(self) -> str:
@@ -291,10 +316,12 @@ class Stylizer:
 
     def framed(self, points: torch.Tensor) -> torch.Tensor:
         """``points (N, 3)`` as rendered: unchanged, or (``cfg.render_normalized``) moved to their
-        bounding-box centre and scaled to a diagonal of 2 with detached factors."""
+        bounding-box centre and scaled to a diagonal of 2. The factors are differentiated through
+        when ``cfg.frame_gradient`` (the loss then has no gradient along a global move or scale,
+        which the re-framing undoes), detached otherwise."""
         if not self.cfg.render_normalized:
             return points
-        with torch.no_grad():
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.frame_gradient):
             lo, hi = points.min(0).values, points.max(0).values
             scale = 2.0 / (hi - lo).norm().clamp_min(1e-12)
         return (points - 0.5 * (lo + hi)) * scale
@@ -367,9 +394,9 @@ class Stylizer:
             losses.add("grad_norm", g.get("grad_norm", float("nan")))
             (loss / accum).backward()
         losses.add("total", loss)
-        grad = self.field.jacobians.grad
-        if grad is not None and self.smoother.strength > 0:
-            self.field.jacobians.grad = self.smoother(grad)
+        params = getattr(self.field, "jacobians", None)  # the offsets baseline has none
+        if params is not None and params.grad is not None and self.smoother.strength > 0:
+            params.grad = self.smoother(params.grad)
         self._finite_step(loss, list(self.field.parameters()), self.opt_jacobians, "jacobian")
         losses.add("lambda_cage", weights["cage"])
         losses.add("seconds", time.perf_counter() - t0)
@@ -430,7 +457,7 @@ class Stylizer:
             v,
             self.mesh.faces,
             self.references,
-            jacobians=self.field.jacobians.detach(),
+            jacobians=self.field.effective_jacobians().detach(),
         )
 
     # --- checkpoints ------------------------------------------------------------------------------
@@ -454,17 +481,21 @@ class Stylizer:
         """Restore a :meth:`state_dict`; refuses (ConfigError naming ``source``) a state of
         another run: another mesh, seed or trajectory setting (see :func:`run_identity`)."""
         check_identity(state, run_identity(self.cfg, self.source, self.face_labels), source=source)
-        shape = tuple(state["field"]["jacobians"].shape)
-        if shape != tuple(self.field.jacobians.shape):
-            raise ConfigError(
-                f"{source}: made for a mesh with {shape[0]} faces, this mesh has {self.mesh.num_faces}"
-            )
+        mine = self.field.state_dict()
+        if set(state["field"]) != set(mine):
+            raise ConfigError(f"{source}: made for another deformer (parameters {sorted(state['field'])}, "
+                              f"this run's {sorted(mine)}: see the config's 'deformer')")
+        for key, value in state["field"].items():
+            if tuple(value.shape) != tuple(mine[key].shape):
+                what = "faces" if key == "jacobians" else "welded vertices"
+                raise ConfigError(f"{source}: made for a mesh with {value.shape[0]} {what}, "
+                                  f"this mesh has {mine[key].shape[0]}")
         self.iteration = int(state["iteration"])
         self.field.load_state_dict(state["field"])
         self.aux.set_centres(state["aux_centres"])
         self.cages.load_state_dict(state["cages"])
         self.opt_jacobians.load_state_dict(state["opt_jacobians"])
-        self.opt_cage = torch.optim.Adam(self.cages.parameters(), lr=self.cfg.lr_cage)
+        self.opt_cage = make_optimizer(self.cfg.cage_optimizer, self.cages.parameters(), self.cfg.lr_cage)
         self.opt_cage.load_state_dict(state["opt_cage"])
         self.generator.set_state(state["generator"])
         self.view_generator.set_state(state["view_generator"])

@@ -10,6 +10,7 @@ See notebooks/03_jacobian_deformer.ipynb and DESIGN.md §4.
 """
 
 from geostyle_lab.deform.jacobian_field import JacobianField
+from geostyle_lab.deform.offset_field import OffsetField
 from geostyle_lab.deform.operators import (
     DEGENERATE_EPS,
     Operators,
@@ -33,6 +34,7 @@ from geostyle_lab.deform.poisson import (
 )
 
 __all__ = [
+    "OffsetField",
     "BACKENDS",
     "DEGENERATE_EPS",
     "JacobianField",
