@@ -133,7 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rows", default="cpu")
     parser.add_argument("--threads", default="1")
     parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--set", nargs="*", default=[], help="key=value overrides of the preset")
+    parser.add_argument("--set", nargs="*", default=[],
+                        help="key=value overrides, applied after the row's own (e.g. an ablation's lambda)")
     parser.add_argument("--out", type=Path, default=RESULTS / "quality.json")
     parser.add_argument("--gallery", type=Path, default=RESULTS / "quality_gallery.png")
     parser.add_argument("--trace", action="store_true",
@@ -146,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         parser.error(f"unknown rows {unknown}; known: {', '.join(ROWS)}")
-    base = preset(args.preset).override(args.set) if args.set else preset(args.preset)
+    base = preset(args.preset)
     runs, blocks = [], []
     t_all = time.time()
     for threads in [int(t) for t in args.threads.split(",")]:
@@ -158,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
                 tiles = [_label(_images(pair.source.vertices, pair.source.faces), f"{name}: source")]
                 for seed in seeds:
                     cfg = base.override({**overrides, "seed": seed})
+                    if args.set:  # the command line wins over the row's own overrides
+                        cfg = cfg.override(args.set)
                     trace = CoarseTrace() if args.trace and seed == seeds[0] else None
                     verts, m = run_pair(name, cfg, guidance=kind, callback=trace)
                     if trace is not None:

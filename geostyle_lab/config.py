@@ -467,10 +467,18 @@ def cpu_config() -> StylizeConfig:
       linear map of its part's cage and the Poisson solve integrates them, so parts stay attached)
       instead of the sparse sphere cloud, and pulls the mesh with the Jacobian-space cage loss
       (``cage_loss_kind="jacobian"``);
-    - bounded cage transforms (``cage_bounds``: scales in [1/2, 2], rotations ±10° per axis-angle
+    - bounded cage transforms (``cage_bounds``: scales in [1/3, 3], rotations ±10° per axis-angle
       entry, translations ±0.3) with per-axis scales;
     - renders are re-framed to the mesh's bounding box (``render_normalized``), as the references'
-      meshes were, so no stage has to express a global move or scale;
+      meshes were, so no stage has to express a global move or scale, and the re-framing is
+      differentiated through (``frame_gradient``), so the loss has no gradient along them;
+    - a narrow noise range (``t_min=0.4, t_max=0.6``): with one reference per view window the
+      noise level only rescales the step;
+    - the source's symmetry planes are kept only where the references are mirror-symmetric
+      too (``symmetry_reference_iou=0.9``);
+    - cage scales bounded to [1/3, 3] (a leg that must grow 1.9x stays clear of the bound,
+      where tanh saturates), a cage learning rate of 0.015 over 300 coarse iterations (half the
+      step, more of them: the table's seeds then agree);
     - views drawn among the references' own cameras (``view_sampling="references"``), references
       without augmentation, and a blurred SDS gradient, coarse to fine (``sds_blur``), so that
       a part whose target is far away still gets a pull;
@@ -485,8 +493,8 @@ def cpu_config() -> StylizeConfig:
     """
     return StylizeConfig(
         schedule="paper",
-        iters=180,
-        coarse_iters=180,
+        iters=300,
+        coarse_iters=300,
         views_per_iter=4,
         resolution=64,
         reference_resolution=64,
@@ -495,7 +503,7 @@ def cpu_config() -> StylizeConfig:
         sigma=0.5,
         per_axis_scale=True,
         cage_rotation="axis_angle",
-        cage_bounds=(2.0, 10.0, 0.3),
+        cage_bounds=(3.0, 10.0, 0.3),
         aux_render="glued",
         cage_loss_kind="jacobian",
         render_normalized=True,
@@ -510,7 +518,7 @@ def cpu_config() -> StylizeConfig:
         lambda_cage=10.0,
         lambda_reg=0.001,
         lambda_sym=10.0,
-        lr_cage=0.03,
+        lr_cage=0.015,
         lr_jacobians=0.005,
         optimizer="uniform_adam",
         jacobian_smoothing=10.0,

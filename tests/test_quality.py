@@ -32,8 +32,9 @@ def test_cpu_preset_lengthens_the_tube_over_seeds(threads):
     finally:
         torch.set_num_threads(before)
     ratios = [r["chamfer_ratio"] for r in runs]
-    assert statistics.median(ratios) <= 0.6, ratios  # measured about 0.4 (BENCHMARKS.md, Quality)
-    assert max(ratios) < 0.8, ratios
+    # the bar (median <= 0.4, every run <= 0.6); measured 0.09-0.10 (BENCHMARKS.md, Quality)
+    assert statistics.median(ratios) <= 0.4, ratios
+    assert max(ratios) <= 0.6, ratios
     for r in runs:
         assert r["inverted_faces"] == 0, r
         assert r["roughness_ratio"] <= 1.15, r
