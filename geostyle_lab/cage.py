@@ -20,7 +20,8 @@ The pieces, each a small function or class:
   cage-transformed source vertex in the transformed box, because trilinear coordinates are
   invariant under a similarity transform of point and box together; computed once) and W^tgt those
   of the DEFORMED vertex in the TRANSFORMED box.
-- :func:`cage_weight_schedule` is the lambda_6(t) schedule (paper, official).
+- The cage-loss weight lambda_6(t) (paper, official) is defined once, as
+  :meth:`geostyle_lab.config.StylizeConfig.cage_weight`, the one the pipeline uses.
 
 Conventions: boxes store ``axes`` as ROWS (``axes[..., k, :]`` is the k-th unit axis, descending
 variance, right-handed), ``extents`` as full side lengths along those axes, ``center`` as the box
@@ -51,7 +52,6 @@ __all__ = [
     "build_aux_mesh",
     "cage_loss",
     "attachment_loss",
-    "cage_weight_schedule",
     "part_junctions",
     "corner_bits",
     "farthest_point_sampling",
@@ -727,8 +727,8 @@ class Cages(nn.Module):
 
     @classmethod
     def fit(cls, vertices, vertex_labels, num_parts: int | None = None, *, min_extent: float = 0.01,
-            per_axis_scale: bool = False, rotation: str = "6d", bounds: tuple[float, float, float] | None = None,
-            device=None, dtype=None) -> Cages:
+            per_axis_scale: bool = False, rotation: str = "6d",
+            bounds: tuple[float, float, float] | None = None, device=None, dtype=None) -> Cages:
         """Fit one box per part (:func:`fit_part_boxes`) and build the cages of ``vertices: (V, 3)``
         with identity transforms. Tensors follow ``vertices`` unless ``device`` / ``dtype`` are given
         (numpy in: float64). ``bounds``: see :class:`CageTransform`."""
@@ -860,7 +860,9 @@ def part_junctions(vertices, faces, vertex_labels) -> tuple[torch.Tensor, torch.
     return points, torch.minimum(la, lb), torch.maximum(la, lb)
 
 
-def attachment_loss(cages: Cages, points: torch.Tensor, part_a: torch.Tensor, part_b: torch.Tensor) -> torch.Tensor:
+def attachment_loss(
+    cages: Cages, points: torch.Tensor, part_a: torch.Tensor, part_b: torch.Tensor
+) -> torch.Tensor:
     """How far adjacent part cages pull apart where their parts meet (a kit term, not the paper's).
 
     ``L_attach = mean_j ||A_a(p_j) - A_b(p_j)||^2 / d^2`` over the junction points ``p_j`` of
@@ -875,33 +877,3 @@ def attachment_loss(cages: Cages, points: torch.Tensor, part_a: torch.Tensor, pa
     b = cages.transform_points(points, part_b)
     diag2 = cages.extents.square().sum(-1).mean().clamp_min(1e-12)
     return (a - b).square().sum(-1).mean() / diag2
-
-
-def cage_weight_schedule(it: int, total: int, weight: float, kind: str = "paper", stop: int = 1000) -> float:
-    """The cage-loss weight lambda_6 at iteration ``it`` (0-based).
-
-    - ``"paper"``: ``weight * (1 - 0.99 it / total)`` for ``it < total`` (``total`` = N1, the coarse
-      iterations; paper N1 = 1800): a linear decay from ``weight`` to about ``weight / 100``, then 0
-      (the fine stage has no cage loss).
-    - ``"official"``: ``weight`` for ``it < stop``, then 0 (the cage loss of the official code runs
-      for the first 1000, or 1500, iterations; weight 1000-2000).
-    - ``"official_decay"``: ``weight * (1 - 0.99 it / stop)`` for ``it < stop``, then 0: DESIGN.md §7's
-      reading of the official code, the weight decaying to 1/100 over the first ``stop`` iterations.
-
-    ``total`` is unused by the official kinds, ``stop`` by the paper's.
-    """
-    if it < 0:
-        raise ConfigError(f"iteration must be >= 0, got {it}")
-    if kind == "paper":
-        if total <= 0:
-            raise ConfigError(f"total must be > 0, got {total}")
-        return float(weight) * (1.0 - 0.99 * it / total) if it < total else 0.0
-    if kind in ("official", "official_decay"):
-        if stop <= 0:
-            raise ConfigError(f"stop must be > 0, got {stop}")
-        if it >= stop:
-            return 0.0
-        return float(weight) if kind == "official" else float(weight) * (1.0 - 0.99 * it / stop)
-    raise ConfigError(f"schedule kind must be 'paper', 'official' or 'official_decay', got {kind!r}")
-
-

@@ -254,7 +254,13 @@ class StylizeConfig:
         return "coarse" if it < self.cage_end else "fine"
 
     def cage_weight(self, it: int) -> float:
-        """λ6(t): the paper's linear decay to 1 % over the cage window, or constant then 0."""
+        """λ6(t), the cage-loss weight at iteration ``it`` (0-based); the kit's one definition of it.
+
+        Over the cage window ``[0, cage_end)`` (the coarse stage N1 of the paper schedule, the
+        first ``cage_iters`` of the official one): ``cage_decay="linear"`` gives the paper's
+        ``lambda_cage * (1 - 0.99 it / cage_end)``, a decay to about 1/100; ``"constant"`` gives
+        ``lambda_cage``. After the window (the fine stage) it is 0.
+        """
         end = self.cage_end
         if it >= end or end == 0:
             return 0.0

@@ -18,7 +18,6 @@ from geostyle_lab.cage import (
     axis_angle_to_matrix,
     build_aux_mesh,
     cage_loss,
-    cage_weight_schedule,
     corner_bits,
     farthest_point_sampling,
     fit_obb,
@@ -435,28 +434,3 @@ def test_cages_module_refit_and_errors():
     with pytest.raises(PartsError, match="orthonormal"):
         Cages(OrientedBox(torch.zeros(1, 3), 2 * torch.eye(3)[None], torch.ones(1, 3)), verts[:5].float(),
               torch.zeros(5, dtype=torch.long))
-
-
-# ----------------------------------------------------------------------------------------------
-# lambda_6 schedules
-# ----------------------------------------------------------------------------------------------
-
-
-def test_cage_weight_schedules():
-    # paper: lambda6 (1 - 0.99 t / N1) over the coarse stage (N1 = 1800), then 0
-    assert cage_weight_schedule(0, 1800, 1000.0) == 1000.0
-    assert cage_weight_schedule(900, 1800, 1000.0) == pytest.approx(505.0)
-    assert cage_weight_schedule(1799, 1800, 1000.0) == pytest.approx(1000.0 * (1 - 0.99 * 1799 / 1800))
-    assert cage_weight_schedule(1800, 1800, 1000.0) == 0.0
-    # official: constant for the first `stop` iterations, then 0
-    assert cage_weight_schedule(0, 3600, 2000.0, "official") == 2000.0
-    assert cage_weight_schedule(999, 3600, 2000.0, "official") == 2000.0
-    assert cage_weight_schedule(1000, 3600, 2000.0, "official") == 0.0
-    assert cage_weight_schedule(1499, 3600, 2000.0, "official", stop=1500) == 2000.0
-    # official_decay: to 1/100 over the first `stop` iterations, then 0
-    assert cage_weight_schedule(500, 3600, 1000.0, "official_decay") == pytest.approx(505.0)
-    assert cage_weight_schedule(1000, 3600, 1000.0, "official_decay") == 0.0
-    with pytest.raises(ConfigError):
-        cage_weight_schedule(0, 100, 1.0, "cosine")
-    with pytest.raises(ConfigError):
-        cage_weight_schedule(-1, 100, 1.0)

@@ -26,6 +26,30 @@ def test_official_schedule_overlaps_and_constant_variant():
     assert const.cage_weight(1000) == 0.0
 
 
+def test_official_schedule_linear_decay_over_cage_iters():
+    cfg = preset("official").override({"cage_iters": 1000, "lambda_cage": 1000.0})
+    assert cfg.cage_weight(0) == 1000.0
+    assert cfg.cage_weight(500) == pytest.approx(505.0)
+    assert cfg.cage_weight(1000) == 0.0 and cfg.cage_weight(3599) == 0.0
+    assert StylizeConfig(iters=10, coarse_iters=0).cage_weight(0) == 0.0
+
+
+def test_lambda6_is_defined_once():
+    """λ6(t) has one definition, the one the pipeline calls: no other cage-weight schedule."""
+    import ast
+    from pathlib import Path
+
+    import geostyle_lab
+
+    root = Path(geostyle_lab.__file__).parent
+    defs = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.FunctionDef) and "cage_weight" in node.name:
+                defs.append(f"{path.relative_to(root)}:{node.name}")
+    assert defs == ["config.py:cage_weight"]
+
+
 def test_official_defaults_cited():
     cfg = StylizeConfig()
     assert cfg.lr_jacobians == 0.002 and cfg.lambda_reg == 0.001 and cfg.cfg_scale == 100.0
