@@ -35,6 +35,24 @@ from geostyle_lab.errors import ConfigError
 
 PRESETS = ("paper", "official", "demo", "cpu")
 
+#: Prompt of the SDS stage (official); :func:`style_prompt` puts a text condition in it.
+DEFAULT_PROMPT = "A TOK style sculpture"
+
+
+def style_prompt(condition: str | None = None, prompt: str = DEFAULT_PROMPT) -> str:
+    """The SDS prompt with the text condition ``condition`` (paper §9); the kit's one prompt rule.
+
+    The condition replaces the word "sculpture" ("A TOK style sculpture" + ``giraffe`` →
+    "A TOK style giraffe"); a prompt without that word gets the condition appended
+    ("A TOK vase" + ``tall`` → "A TOK vase tall"). No (or a blank) condition leaves the prompt as is.
+    """
+    condition = (condition or "").strip()
+    if not condition:
+        return prompt
+    if "sculpture" in prompt:
+        return prompt.replace("sculpture", condition)
+    return f"{prompt} {condition}"
+
 
 @dataclass
 class StylizeConfig:
@@ -276,12 +294,8 @@ class StylizeConfig:
 
     @property
     def full_prompt(self) -> str:
-        """The SDS prompt with the text condition substituted for "sculpture"."""
-        if not self.text_condition:
-            return self.prompt
-        if "sculpture" in self.prompt:
-            return self.prompt.replace("sculpture", self.text_condition)
-        return f"{self.prompt} {self.text_condition}"
+        """The SDS prompt with the text condition in it (:func:`style_prompt`)."""
+        return style_prompt(self.text_condition, self.prompt)
 
     # --- serialization --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, typing.Any]:

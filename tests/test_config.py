@@ -80,6 +80,21 @@ def test_text_condition_replaces_sculpture():
     assert StylizeConfig().full_prompt == "A TOK style sculpture"
 
 
+def test_one_prompt_rule_for_config_and_sdxl_guidance():
+    """The config's prompt and the SDXL guidance's prompt are one function with one behaviour."""
+    from geostyle_lab.config import style_prompt
+    from geostyle_lab.guidance import sdxl
+
+    assert sdxl.style_prompt is style_prompt
+    assert style_prompt("giraffe") == "A TOK style giraffe" and style_prompt() == "A TOK style sculpture"
+    # a prompt without "sculpture" gets the condition appended (the SDXL copy used to raise)
+    assert style_prompt("tall", "A TOK vase") == "A TOK vase tall"
+    assert style_prompt("  ", "A TOK vase") == "A TOK vase"
+    for prompt, cond in [("A TOK vase", "tall"), ("A TOK style sculpture", " giraffe "), ("x", None)]:
+        cfg = StylizeConfig(prompt=prompt, text_condition=cond)
+        assert cfg.full_prompt == style_prompt(cond, prompt)
+
+
 @pytest.mark.parametrize(
     "item, match",
     [

@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
+from geostyle_lab.config import DEFAULT_PROMPT, style_prompt
 from geostyle_lab.errors import ConfigError, GuidanceError
 from geostyle_lab.guidance.base import Guidance, check_images
 from geostyle_lab.guidance.sds import (
@@ -64,8 +65,6 @@ __all__ = [
 
 #: Sub-folders of a diffusers SDXL model folder.
 SDXL_LAYOUT = ("unet", "vae", "text_encoder", "text_encoder_2", "tokenizer", "tokenizer_2", "scheduler")
-#: Prompt of the SDS stage (paper); ``style_prompt(condition)`` replaces "sculpture".
-DEFAULT_PROMPT = "A TOK style sculpture"
 #: SDXL micro-conditioning (original h, w, crop top, left, target h, w), as in the official code.
 SDXL_TIME_IDS = (1024, 1024, 0, 0, 1024, 1024)
 #: "official": e_text + s (e_text - e_uncond) (= the standard form with s + 1);
@@ -83,17 +82,6 @@ def default_device() -> torch.device:
 def default_dtype(device: torch.device) -> torch.dtype:
     """fp16 on CUDA (official code: UNet in fp16), fp32 on CPU."""
     return torch.float16 if torch.device(device).type == "cuda" else torch.float32
-
-
-def style_prompt(condition: str | None = None, prompt: str = DEFAULT_PROMPT) -> str:
-    """The SDS prompt: "A TOK style sculpture", or with a text condition "A TOK style giraffe"."""
-    if not condition:
-        return prompt
-    if "sculpture" not in prompt:
-        raise ConfigError(
-            f"prompt {prompt!r} has no word 'sculpture' for the condition {condition!r} to replace"
-        )
-    return prompt.replace("sculpture", condition.strip())
 
 
 def cfg_combine(eps_uncond: torch.Tensor, eps_text: torch.Tensor, scale: float, form: str = "official"):
