@@ -143,7 +143,7 @@ def test_bad_image_folders(tiny_sdxl_dir, tmp_path):
     broken = tmp_path / "broken"
     broken.mkdir()
     (broken / "a.png").write_bytes(b"not a png at all")
-    with pytest.raises(GuidanceError, match=r"a\.png: unreadable image"):
+    with pytest.raises(GuidanceError, match=r"a\.png: cannot read image"):
         train_style_lora(broken, tiny_sdxl_dir, steps=1, resolution=32, device="cpu")
     with pytest.raises(GuidanceError, match="not found"):
         train_style_lora(tmp_path / "missing", tiny_sdxl_dir, steps=1, resolution=32, device="cpu")

@@ -506,3 +506,47 @@ def test_references_command(tmp_path, capsys):
     assert "unknown sample" in capsys.readouterr().err
     assert main(["references", str(tmp_path / "missing.obj"), "--out", str(tmp_path / "y")]) == 2
     assert main(["references", "sample:table", "--views", "0", "--out", str(tmp_path / "z")]) == 2
+
+
+# -- one image reader for the reference prior and LoRA training --------------------------------
+
+
+def _sideways_photo(tmp_path):
+    """A phone-style JPEG-free PNG stored sideways with EXIF orientation 6 (rotate 90° to view),
+    and the upright image a viewer shows for it."""
+    from PIL import Image
+
+    rng = np.random.default_rng(0)
+    stored = Image.fromarray(rng.integers(0, 256, size=(6, 10, 3), dtype=np.uint8))  # H=6, W=10
+    exif = Image.Exif()
+    exif[0x0112] = 6  # Orientation: the stored image is rotated 90° clockwise to be viewed
+    path = tmp_path / "photo.png"
+    stored.save(path, exif=exif)
+    upright = stored.transpose(Image.Transpose.ROTATE_270)  # H=10, W=6
+    up_path = tmp_path / "upright.png"
+    upright.save(up_path)
+    return path, up_path, np.asarray(upright)
+
+
+def test_reference_and_lora_readers_apply_exif_orientation(tmp_path):
+    from geostyle_lab.guidance.lora import load_style_images
+    from geostyle_lab.guidance.references_io import read_image
+
+    path, up_path, upright = _sideways_photo(tmp_path)
+    expected = torch.from_numpy(upright.astype(np.float32) / 255.0).permute(2, 0, 1)
+    assert torch.equal(read_image(path), expected)
+    # LoRA training and the reference prior see the same upright photo
+    assert torch.equal(load_style_images([path])[0], expected)
+    assert torch.equal(load_references([path]).images, load_references([up_path]).images)
+
+
+def test_read_image_error_is_one_line_naming_the_file(tmp_path):
+    from geostyle_lab.guidance.lora import load_style_images
+
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nnot really a png")
+    for read in (lambda p: load_references([p]), lambda p: load_style_images([p])):
+        with pytest.raises(GuidanceError) as info:
+            read(bad)
+        msg = str(info.value)
+        assert msg.startswith(f"{bad}: cannot read image") and "\n" not in msg

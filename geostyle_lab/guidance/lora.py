@@ -33,6 +33,7 @@ import torch
 import torch.nn.functional as F
 
 from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.guidance.references_io import read_image
 
 __all__ = [
     "DREAMBOOTH_PROMPT",
@@ -73,26 +74,6 @@ class StyleLoRA:
 # ----------------------------------------------------------------------------------------------
 
 
-def _read_image(path: Path) -> torch.Tensor:
-    """(3, H, W) float in [0, 1]; transparency composited on white."""
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            im = ImageOps.exif_transpose(im)
-            if im.mode in ("RGBA", "LA") or (im.mode == "P" and "transparency" in im.info):
-                rgba = im.convert("RGBA")
-                white = Image.new("RGBA", rgba.size, (255, 255, 255, 255))
-                im = Image.alpha_composite(white, rgba)
-            im = im.convert("RGB")
-            data = torch.frombuffer(bytearray(im.tobytes()), dtype=torch.uint8).reshape(
-                im.height, im.width, 3
-            )
-    except (UnidentifiedImageError, OSError, ValueError) as exc:
-        raise GuidanceError(f"{path}: unreadable image ({exc})") from None
-    return data.permute(2, 0, 1).float() / 255.0
-
-
 def load_style_images(images) -> list[torch.Tensor]:
     """The training images as a list of ``(3, H, W)`` tensors in [0, 1].
 
@@ -111,7 +92,7 @@ def load_style_images(images) -> list[torch.Tensor]:
         files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
         if not files:
             raise GuidanceError(f"{folder}: no images ({', '.join(IMAGE_EXTENSIONS)}) in the folder")
-        out = [_read_image(p) for p in files]
+        out = [read_image(p, alpha=False) for p in files]
     else:
         out = []
         for item in images:
@@ -123,7 +104,7 @@ def load_style_images(images) -> list[torch.Tensor]:
                 path = Path(item)
                 if not path.is_file():
                     raise GuidanceError(f"{path}: image file not found")
-                out.append(_read_image(path))
+                out.append(read_image(path, alpha=False))
     if not out:
         raise GuidanceError("no training images")
     return out

@@ -133,16 +133,34 @@ def square_resize(rgba: torch.Tensor, size: int) -> torch.Tensor:
 # loading
 
 
-def _read_image(path: Path) -> tuple[torch.Tensor, bool]:
-    """(C, H, W) float32 in [0, 1] with C = 3 or 4 (when the file has transparency)."""
-    from PIL import Image, UnidentifiedImageError
+def read_image(path, *, alpha: bool = True) -> torch.Tensor:
+    """The image file ``path`` as (C, H, W) float32 in [0, 1], upright: the kit's one image reader.
 
+    The EXIF orientation tag is applied (a phone photo taken sideways comes out as it was seen).
+    With ``alpha`` an image with transparency keeps it (C = 4), others give C = 3; without it the
+    transparency is composited on white (C = 3, as DreamBooth training wants). An unreadable file
+    raises :class:`GuidanceError` with one line naming it. Used by the reference prior
+    (:func:`load_references`) and by LoRA training (:func:`geostyle_lab.guidance.lora.load_style_images`).
+    """
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    path = Path(path)
     try:
         with Image.open(path) as im:
             im.load()
-            return _pil_to_chw(im)
-    except (OSError, UnidentifiedImageError, ValueError) as exc:
-        raise GuidanceError(f"{path}: cannot read image ({exc})") from exc
+            im = ImageOps.exif_transpose(im)
+            if not alpha and _has_alpha(im):
+                rgba = im.convert("RGBA")
+                im = Image.alpha_composite(Image.new("RGBA", rgba.size, (255, 255, 255, 255)), rgba)
+                im = im.convert("RGB")
+            return _pil_to_chw(im)[0]
+    except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:
+        reason = (str(exc).splitlines() or [type(exc).__name__])[0]
+        raise GuidanceError(f"{path}: cannot read image ({reason})") from None
+
+
+def _has_alpha(im) -> bool:
+    return im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
 
 
 def _is_pil(item) -> bool:
@@ -155,7 +173,7 @@ def _is_pil(item) -> bool:
 
 def _pil_to_chw(im) -> tuple[torch.Tensor, bool]:
     """A PIL image as (C, H, W) float32 in [0, 1], C = 4 when it has transparency, else 3."""
-    has_alpha = im.mode in ("RGBA", "LA", "PA") or (im.mode == "P" and "transparency" in im.info)
+    has_alpha = _has_alpha(im)
     arr = np.asarray(im.convert("RGBA" if has_alpha else "RGB"), dtype=np.float32) / 255.0
     return torch.from_numpy(arr.copy()).permute(2, 0, 1), has_alpha
 
@@ -281,7 +299,7 @@ def load_references(source, size: int | None = None, tol: float = 0.08) -> Refer
             p = Path(item)
             if not p.is_file():
                 raise GuidanceError(f"{p}: no such image file")
-            chw, _ = _read_image(p)
+            chw = read_image(p)
         else:
             chw = _to_chw(item, name)
         im, est = _to_rgba(chw, tol)
