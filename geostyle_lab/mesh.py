@@ -52,8 +52,11 @@ __all__ = [
     "READ_FORMATS",
     "WRITE_FORMATS",
     "Welding",
+    "DEGENERATE_EPS",
+    "degenerate_faces",
     "face_normals",
     "from_trimesh",
+    "is_degenerate",
     "load_mesh",
     "mesh_hash",
     "mesh_stats",
@@ -70,8 +73,8 @@ READ_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
 #: File extensions :func:`save_mesh` writes.
 WRITE_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb")
 
-#: Twice a face's area below this fraction of the squared bounding-box diagonal counts as zero.
-DEGENERATE_AREA = 1e-12
+#: The kit's one tolerance for a degenerate face: see :func:`is_degenerate`.
+DEGENERATE_EPS = 1e-12
 
 
 class GeoStyleWarning(UserWarning):
@@ -412,6 +415,38 @@ def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
+def is_degenerate(twice_area, longest_edge_sq, eps: float = DEGENERATE_EPS, floor: float = 0.0):
+    """The kit's one definition of a degenerate triangle: ``2 area <= floor + eps * longest_edge²``.
+
+    A scale-free shape test (the ratio ``2 area / longest_edge²`` is about the sine of the smallest
+    angle): a triangle whose corners coincide or are collinear is degenerate at any size, a small
+    well-shaped one is not. Elementwise on numpy arrays or torch tensors of the same shape.
+    ``eps`` is :data:`DEGENERATE_EPS` (1e-12) for float64 geometry, where rounding of exactly
+    collinear corners gives about 1e-16 and a sliver this thin has cotangent weights of about 1e12.
+    The rasterizer applies the same test to the float32 screen-space triangle with the tolerance
+    float32 needs (``floor`` in px², see ``render/rasterizer.py``).
+    Used by :func:`degenerate_faces` (mesh statistics, the load-time warning, the differential
+    operators of ``deform/``) and by the rasterizer.
+    """
+    return twice_area <= floor + eps * longest_edge_sq
+
+
+def degenerate_faces(vertices: Any, faces: Any, eps: float = DEGENERATE_EPS) -> np.ndarray:
+    """Mask ``(F,)`` bool of the degenerate faces (:func:`is_degenerate`), e.g. with coincident
+    or collinear corners. A face with a repeated vertex index is degenerate too."""
+    v = _check_points(vertices, "vertices", 3, "V")
+    f = _check_index(faces, "faces", len(v), "vertices")
+    return _degenerate_mask(v, f, eps)
+
+
+def _degenerate_mask(v: np.ndarray, f: np.ndarray, eps: float = DEGENERATE_EPS) -> np.ndarray:
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    twice_area = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+    longest_sq = np.stack([((p1 - p0) ** 2).sum(1), ((p2 - p1) ** 2).sum(1), ((p0 - p2) ** 2).sum(1)]).max(0)
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    return repeated | is_degenerate(twice_area, longest_sq, eps)
+
+
 def face_normals(vertices: Any, faces: Any) -> np.ndarray:
     """Unit normals (F, 3) of the triangles (counter-clockwise = front); zero for degenerate faces."""
     v = _check_points(vertices, "vertices", 3, "V")
@@ -461,8 +496,7 @@ def _topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
     f = w.faces
     nw = w.num_vertices
     distinct = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
-    twice_area = np.linalg.norm(_face_cross(w.vertices, f), axis=1) if len(f) else np.zeros(0)
-    degenerate = ~distinct | (twice_area <= DEGENERATE_AREA * _diagonal(w.vertices) ** 2)
+    degenerate = _degenerate_mask(w.vertices, f) if len(f) else np.zeros(0, dtype=bool)
     unique_faces = np.unique(np.sort(f, axis=1), axis=0) if len(f) else f
     edges = f[distinct][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     edges = np.sort(edges, axis=1)
@@ -497,9 +531,9 @@ def mesh_stats(mesh: Mesh) -> dict:
     UV seams do not count as boundaries. ``euler_characteristic`` is V - E + F over the welded
     vertices that faces use (2 for a closed sphere-like surface). ``watertight`` means no boundary
     and no non-manifold edge. A face is degenerate when two of its corners weld together or its
-    area is zero (twice the area <= 1e-12 * diagonal^2); a face is a duplicate when an earlier
-    face uses the same three welded vertices. ``unreferenced_vertices`` (a key beyond the list in
-    the contract) counts welded vertices that no face uses.
+    shape is (:func:`is_degenerate`: twice the area <= 1e-12 * longest edge²); a face is a
+    duplicate when an earlier face uses the same three welded vertices. ``unreferenced_vertices``
+    (a key beyond the list in the contract) counts welded vertices that no face uses.
     """
     topo = _topology(mesh.vertices, mesh.faces)
     v = mesh.vertices

@@ -906,3 +906,29 @@ def test_trimesh_conversion_round_trip():
     tm2 = to_trimesh(seamed_cube())  # seamed UVs cannot be per-vertex: layout kept, UVs left out
     assert len(tm2.vertices) == 8 and from_trimesh(tm2).uvs is None
     assert from_trimesh(tm2, normals=True).normals.shape == (8, 3)
+
+
+# -- one rule for a degenerate face -------------------------------------------------------------
+
+
+def test_one_degenerate_face_rule_for_stats_operators_and_rasterizer():
+    import geostyle_lab.deform.operators as operators
+    import geostyle_lab.render.rasterizer as rasterizer
+    from geostyle_lab.mesh import DEGENERATE_EPS, Mesh, degenerate_faces, is_degenerate, mesh_stats
+
+    # a unit triangle, a tiny but well-shaped one far away, a sliver, and collinear corners
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0],
+                  [5, 5, 5], [5 + 1e-7, 5, 5], [5, 5 + 1e-7, 5],
+                  [0, 0, 1], [1, 0, 1], [0.5, 1e-14, 1],
+                  [0, 2, 0], [1, 2, 0], [2, 2, 0]], dtype=float)  # fmt: skip
+    f = np.arange(12).reshape(4, 3)
+    expected = np.array([False, False, True, True])
+    assert np.array_equal(degenerate_faces(v, f), expected)
+    # the same faces count as degenerate in `geostyle info` and get zero weight in the operators
+    assert mesh_stats(Mesh(v, f))["degenerate_faces"] == int(expected.sum())
+    assert np.array_equal(operators.discrete_operators(v, f).degenerate, expected)
+    assert operators.degenerate_faces is degenerate_faces and operators.DEGENERATE_EPS == DEGENERATE_EPS
+    assert rasterizer.is_degenerate is is_degenerate
+    # elementwise on numpy and torch alike
+    assert is_degenerate(torch.tensor([0.0, 1.0]), torch.tensor([1.0, 1.0])).tolist() == [True, False]
+    assert is_degenerate(np.array([1e-13]), np.array([1.0]))[0]

@@ -11,8 +11,9 @@ All operators are built in float64 with numpy/scipy (DESIGN.md §4):
 
 Degenerate faces (zero area, e.g. collinear corners or a repeated vertex) have no well-defined
 gradient. They get zero gradient rows and zero weight, so they add nothing to ``L`` and never
-produce NaN or infinity; a face counts as degenerate when ``2 area <= eps * longest_edge²`` (a
-scale-free shape test; :data:`DEGENERATE_EPS` by default). A vertex used only by degenerate faces
+produce NaN or infinity; a face counts as degenerate by the kit's one rule,
+:func:`geostyle_lab.mesh.is_degenerate`: ``2 area <= eps * longest_edge²`` (a scale-free shape
+test; :data:`~geostyle_lab.mesh.DEGENERATE_EPS` by default). A vertex used only by degenerate faces
 becomes its own connected component of ``L``, which the Poisson solver pins (see ``poisson.py``).
 
 See notebooks/03_jacobian_deformer.ipynb.
@@ -26,11 +27,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from geostyle_lab.errors import MeshError
-
-DEGENERATE_EPS = 1e-12
-"""A face with ``2 area <= DEGENERATE_EPS * longest_edge²`` is treated as degenerate (zero weight).
-Floating-point rounding of exactly collinear corners gives about 1e-16, far below; a sliver this
-thin would have cotangent weights of about 1e12."""
+from geostyle_lab.mesh import DEGENERATE_EPS, degenerate_faces  # noqa: F401 - re-exported by deform
+from geostyle_lab.mesh import _degenerate_mask as _degenerate
 
 
 def as_mesh_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
@@ -62,15 +60,6 @@ def face_areas(vertices, faces) -> np.ndarray:
     """Triangle areas ``(F,)`` float64 (exact zero for a face with a repeated vertex)."""
     v, f = as_mesh_arrays(vertices, faces)
     return _areas(v, f)
-
-
-def degenerate_faces(vertices, faces, eps: float = DEGENERATE_EPS) -> np.ndarray:
-    """Mask ``(F,)`` bool of faces treated as degenerate: ``2 area <= eps * longest_edge²``.
-
-    Faces whose corners coincide (all edges zero) are degenerate too.
-    """
-    v, f = as_mesh_arrays(vertices, faces)
-    return _degenerate(v, f, eps)
 
 
 def hat_gradients(vertices, faces, eps: float = DEGENERATE_EPS) -> np.ndarray:
@@ -175,14 +164,6 @@ def _assemble_grad(grads: np.ndarray, f: np.ndarray, num_vertices: int) -> sp.cs
 
 def _mass(area: np.ndarray) -> sp.dia_matrix:
     return sp.diags(np.repeat(area, 3), format="dia")
-
-
-def _degenerate(v: np.ndarray, f: np.ndarray, eps: float) -> np.ndarray:
-    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    double_area = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
-    edges2 = np.stack([((p1 - p0) ** 2).sum(1), ((p2 - p1) ** 2).sum(1), ((p0 - p2) ** 2).sum(1)])  # (3, F)
-    longest2 = edges2.max(0)
-    return double_area <= eps * longest2
 
 
 def _to_numpy(x) -> np.ndarray:

@@ -52,11 +52,14 @@ import numpy as np
 import torch
 
 from geostyle_lab.errors import MeshError
+from geostyle_lab.mesh import is_degenerate
 
 __all__ = ["Fragments", "check_faces", "rasterize"]
 
-# Faces with twice their screen area below _MIN_AREA + _MIN_ASPECT * (longest edge)^2 (px^2) are
-# degenerate and dropped: below that, float32 rounding can flip the area's sign.
+# A face whose float32 screen-space triangle is degenerate by the kit's rule (mesh.is_degenerate:
+# twice its area <= _MIN_AREA + _MIN_ASPECT * (longest edge)^2, in px^2) is dropped. The tolerance
+# is float32's, not float64's DEGENERATE_EPS: below it, rounding can flip the area's sign. A face
+# degenerate in 3D (mesh.degenerate_faces) projects to a degenerate screen triangle and is dropped.
 _MIN_AREA = 1e-6
 _MIN_ASPECT = 1e-5
 _DEPTH_BITS_MAX = 0x7FFFFFFF
@@ -303,7 +306,8 @@ class _Search:
         e1 = (x1 - x0) ** 2 + (y1 - y0) ** 2
         e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
         edge2 = torch.maximum(torch.maximum(e0, e1), e2)
-        self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
+        degenerate = is_degenerate(area.abs(), edge2, _MIN_ASPECT, floor=_MIN_AREA)
+        self.valid = finite & (zmin > near) & ~degenerate
         self.num_valid = int(self.valid.sum())
         self.inv_z = self.z.reciprocal()  # (3, B*F) inverse corner depths (affine in screen space)
         ladder = _window_ladder(max(height, width))
