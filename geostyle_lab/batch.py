@@ -52,6 +52,7 @@ import yaml
 from geostyle_lab.config import PRESETS, StylizeConfig, parse_overrides, preset
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.metrics import SUMMARY_KEYS
+from geostyle_lab.samples import load_source_mesh, sample_name
 
 __all__ = [
     "BatchResult",
@@ -279,14 +280,11 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
     if over.get("style") is not None and over.get("lora") is not None:
         raise ConfigError(f"{source}: {where}: give a style folder or a LoRA, not both")
     mesh = spec["mesh"]
-    if mesh.startswith("sample:"):
-        from geostyle_lab.samples import list_samples
-
-        name = mesh.split(":", 1)[1]
-        if name not in list_samples():
-            raise ConfigError(
-                f"{source}: {where}.mesh: unknown sample {name!r} (known: {', '.join(list_samples())})"
-            )
+    try:
+        is_sample = sample_name(mesh) is not None
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {where}.mesh: {exc}") from None
+    if is_sample:
         mesh_path = mesh
     else:
         mesh_path = str(_resolve(root, mesh))
@@ -335,7 +333,7 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
 
 
 def _slug_of(mesh: str, style: str | None, overrides: dict) -> str:
-    parts = [mesh.split(":", 1)[1] if mesh.startswith("sample:") else Path(mesh).stem]
+    parts = [sample_name(mesh) or Path(mesh).stem]
     if style:
         parts.append(Path(style.rstrip("/")).stem or "style")
     parts.extend(f"{k}={_short(v)}" for k, v in overrides.items())
@@ -442,7 +440,6 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
     try:
         import torch
 
-        from geostyle_lab.commands.stylize import load_source_mesh
         from geostyle_lab.pipeline import stylize
 
         if threads:

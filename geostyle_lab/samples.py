@@ -559,6 +559,35 @@ def _lookup(name: str):
     return _VARIANTS[name]
 
 
+#: The prefix that names a bundled sample where a mesh file is expected (``sample:table``).
+SAMPLE_PREFIX = "sample:"
+
+
+def sample_name(spec) -> str | None:
+    """The NAME of a mesh argument ``"sample:NAME"``, or None for anything else (a file path).
+
+    The kit's one parser of ``sample:NAME`` (the CLI commands, batch manifests, style meshes of
+    the reference renderer). An unknown NAME raises :class:`ConfigError` listing the samples.
+    """
+    if not isinstance(spec, str) or not spec.startswith(SAMPLE_PREFIX):
+        return None
+    name = spec[len(SAMPLE_PREFIX):]
+    _lookup(name)
+    return name
+
+
+def load_source_mesh(spec) -> tuple[Mesh, np.ndarray | None]:
+    """The mesh named by ``spec``: a mesh file (:func:`geostyle_lab.mesh.load_mesh`; labels None) or
+    ``sample:NAME`` (:func:`load_sample`; with its ground-truth per-face part labels)."""
+    from geostyle_lab.mesh import load_mesh
+
+    name = sample_name(spec)
+    if name is not None:
+        sample = load_sample(name)
+        return sample.mesh, sample.face_labels
+    return load_mesh(spec), None
+
+
 #: Folder of the shipped sample files (``<name>.npz``), written by ``tools/make_samples.py``.
 SAMPLES_DIR = Path(__file__).parent / "data" / "samples"
 

@@ -268,3 +268,37 @@ def test_regenerating_a_sample_gives_the_shipped_file(name, tmp_path):
         assert set(new.files) == set(old.files)
         for key in old.files:
             np.testing.assert_array_equal(new[key], old[key], err_msg=key)
+
+
+# -- sample:NAME, parsed in one place ------------------------------------------------------------
+
+
+def test_sample_name_parses_the_spec_and_names_unknown_samples():
+    from geostyle_lab.samples import load_source_mesh, sample_name
+
+    assert sample_name("sample:table") == "table"
+    assert sample_name("meshes/table.obj") is None and sample_name(None) is None
+    with pytest.raises(ConfigError, match=r"unknown sample 'teapot'; available: table, "):
+        sample_name("sample:teapot")
+    mesh, labels = load_source_mesh("sample:table")
+    assert labels is not None and len(labels) == mesh.num_faces
+
+
+def test_sample_spec_is_parsed_only_by_samples_module():
+    """Every front end (CLI commands, batch, style meshes) goes through samples.sample_name."""
+    import ast
+    from pathlib import Path
+
+    import geostyle_lab
+    from geostyle_lab.commands import stylize
+
+    root = Path(geostyle_lab.__file__).parent
+    parsers = []
+    for path in sorted(root.rglob("*.py")):
+        if path.name == "samples.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Constant) and node.value == "sample:":
+                parsers.append(f"{path.relative_to(root)}:{node.lineno}")
+    assert parsers == []
+    assert stylize.load_source_mesh is samples.load_source_mesh  # the old name still imports

@@ -19,10 +19,10 @@ def register(subparsers) -> None:
 def run(args) -> int:
     import json
 
-    from geostyle_lab.commands.stylize import load_source_mesh
     from geostyle_lab.mesh import normalize
     from geostyle_lab.metrics import chamfer_to_target, evaluate, roughness
     from geostyle_lab.pipeline import _json_safe
+    from geostyle_lab.samples import load_source_mesh
 
     src = load_source_mesh(args.source)[0]
     res = load_source_mesh(args.result)[0]
@@ -39,7 +39,8 @@ def run(args) -> int:
     metrics["roughness_result"] = roughness(res.vertices, res.faces)
     if args.target:
         tgt = load_source_mesh(args.target)[0]
-        metrics["chamfer_to_target_source"] = chamfer_to_target(src.vertices, src.faces, tgt.vertices, tgt.faces)
+        metrics["chamfer_to_target_source"] = chamfer_to_target(
+            src.vertices, src.faces, tgt.vertices, tgt.faces)
         metrics["chamfer_to_target"] = chamfer_to_target(res.vertices, res.faces, tgt.vertices, tgt.faces)
         metrics["chamfer_to_target_ratio"] = metrics["chamfer_to_target"] / max(
             metrics["chamfer_to_target_source"], 1e-12)

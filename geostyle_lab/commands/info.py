@@ -42,13 +42,12 @@ def run(args: argparse.Namespace) -> int:
     import warnings
 
     from geostyle_lab.mesh import load_mesh, mesh_stats
+    from geostyle_lab.samples import load_source_mesh, sample_name
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        if args.mesh.startswith("sample:"):
-            from geostyle_lab.samples import load_sample
-
-            mesh = load_sample(args.mesh[len("sample:") :]).mesh
+        if sample_name(args.mesh) is not None:
+            mesh = load_source_mesh(args.mesh)[0]
         else:
             mesh = load_mesh(args.mesh, warn=False)  # the table reports the topology itself
     for w in caught:

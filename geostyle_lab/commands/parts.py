@@ -50,14 +50,9 @@ def run(args) -> int:
     if not out.parent.is_dir():
         raise ConfigError(f"{out.parent}: output folder does not exist")
 
-    if args.mesh.startswith("sample:"):
-        from geostyle_lab.samples import load_sample
+    from geostyle_lab.samples import load_source_mesh
 
-        mesh = load_sample(args.mesh[len("sample:"):]).mesh
-    else:
-        from geostyle_lab.mesh import load_mesh
-
-        mesh = load_mesh(args.mesh)
+    mesh = load_source_mesh(args.mesh)[0]
     if args.num_parts > mesh.num_faces:
         raise ConfigError(f"--num-parts ({args.num_parts}) exceeds the mesh's {mesh.num_faces} faces")
     labels = segment_parts(mesh, args.num_parts, seed=args.seed)

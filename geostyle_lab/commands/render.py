@@ -88,14 +88,9 @@ def run(args) -> int:
     except (RuntimeError, AssertionError) as exc:
         raise ConfigError(f"--device {args.device!r} is not available: {exc}") from None
 
-    if args.mesh.startswith("sample:"):
-        from geostyle_lab.samples import load_sample
+    from geostyle_lab.samples import load_source_mesh
 
-        mesh = load_sample(args.mesh[len("sample:") :]).mesh
-    else:
-        from geostyle_lab.mesh import load_mesh
-
-        mesh = load_mesh(args.mesh)
+    mesh = load_source_mesh(args.mesh)[0]
     vertices, _ = normalize(mesh.vertices)
     vertices = torch.as_tensor(vertices, dtype=torch.float32, device=device)
     faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=device)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from geostyle_lab.samples import load_source_mesh  # noqa: F401 - used by run(); importable from here
+
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
     """Options shared by ``stylize`` and ``demo``."""
@@ -102,18 +104,6 @@ def fit_schedule(cfg, coarse_fraction: float = 0.5):
     if cfg.iters < cfg.cage_end or (cfg.iters == cfg.cage_end and coarse_fraction < 1.0):
         cfg = cfg.override({key: int(cfg.iters * min(coarse_fraction, 1.0))}, source="option")
     return cfg
-
-
-def load_source_mesh(spec: str):
-    """A mesh file, or ``sample:NAME`` for a bundled sample (with its part labels)."""
-    from geostyle_lab.mesh import load_mesh
-
-    if spec.startswith("sample:"):
-        from geostyle_lab.samples import load_sample
-
-        sample = load_sample(spec.split(":", 1)[1])
-        return sample.mesh, sample.face_labels
-    return load_mesh(spec), None
 
 
 def run(args) -> int:

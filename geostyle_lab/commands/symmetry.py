@@ -41,16 +41,10 @@ def run(args) -> int:
     import numpy as np
 
     from geostyle_lab.mesh import normalize
+    from geostyle_lab.samples import load_source_mesh
     from geostyle_lab.symmetry import detect_symmetry
 
-    if args.mesh.startswith("sample:"):
-        from geostyle_lab.samples import load_sample
-
-        mesh = load_sample(args.mesh[len("sample:"):]).mesh
-    else:
-        from geostyle_lab.mesh import load_mesh
-
-        mesh = load_mesh(args.mesh)
+    mesh = load_source_mesh(args.mesh)[0]
     vertices, normalization = normalize(mesh.vertices)
     planes = detect_symmetry(vertices, mode=args.mode, pair_tol=args.pair_tol,
                              min_pair_fraction=args.min_pair_fraction, max_mean_tol=args.max_mean_tol)

@@ -367,14 +367,9 @@ def _style_geometry(style) -> tuple[torch.Tensor, torch.Tensor]:
     """``style`` (mesh file, "sample:NAME", Mesh, or (vertices, faces)) -> float32 / int64 tensors."""
     if isinstance(style, (str, Path)):
         text = str(style)
-        if text.startswith("sample:"):
-            from geostyle_lab.samples import load_sample
+        from geostyle_lab.samples import load_source_mesh
 
-            style = load_sample(text[len("sample:") :]).mesh
-        else:
-            from geostyle_lab.mesh import load_mesh
-
-            style = load_mesh(style)
+        style = load_source_mesh(text)[0]
     if hasattr(style, "vertices") and hasattr(style, "faces"):
         vertices, faces = style.vertices, style.faces
     elif isinstance(style, (tuple, list)) and len(style) == 2:
