@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from geostyle_lab.errors import ConfigError, MeshError, PartsError
+from geostyle_lab.errors import ConfigError, MeshError, PartsError, ShapeError
 
 __all__ = [
     "AuxMesh",
@@ -71,7 +71,7 @@ def _as_points(points, name: str = "vertices") -> torch.Tensor:
     else:
         t = torch.as_tensor(np.asarray(points, dtype=np.float64))
     if t.ndim != 2 or t.shape[1] != 3:
-        raise MeshError(f"{name} must be (N, 3), got {tuple(t.shape)}")
+        raise ShapeError(f"{name} must be (N, 3), got {tuple(t.shape)}")
     if not t.dtype.is_floating_point:
         t = t.double()
     return t
@@ -82,7 +82,7 @@ def _as_labels(labels, num: int, device, name: str = "vertex_labels") -> torch.T
         return torch.zeros(num, dtype=torch.long, device=device)
     t = labels if isinstance(labels, torch.Tensor) else torch.as_tensor(np.asarray(labels))
     if t.ndim != 1 or t.shape[0] != num:
-        raise PartsError(f"{name} must be ({num},) integers, got {tuple(t.shape)}")
+        raise ShapeError(f"{name} must be ({num},) integers, got {tuple(t.shape)}")
     if t.dtype.is_floating_point or t.dtype == torch.bool:
         raise PartsError(f"{name} must be integers, got {t.dtype}")
     t = t.to(device=device, dtype=torch.long)
@@ -201,7 +201,7 @@ class AuxMesh:
         centres), sample-major; differentiable in ``centres``."""
         c = self.centres if centres is None else centres
         if c.ndim != 2 or c.shape != self.centres.shape:
-            raise ConfigError(f"centres must be {tuple(self.centres.shape)}, got {tuple(c.shape)}")
+            raise ShapeError(f"centres must be {tuple(self.centres.shape)}, got {tuple(c.shape)}")
         return (c[:, None, :] + self.template_vertices.to(c)[None]).reshape(-1, 3)
 
     @property
@@ -230,7 +230,7 @@ class AuxMesh:
     def set_centres(self, centres: torch.Tensor) -> None:
         """Replace the source centres (e.g. commit the cage motion before refitting the cages)."""
         if centres.shape != self.centres.shape:
-            raise ConfigError(f"centres must be {tuple(self.centres.shape)}, got {tuple(centres.shape)}")
+            raise ShapeError(f"centres must be {tuple(self.centres.shape)}, got {tuple(centres.shape)}")
         self.centres = centres.detach().to(self.centres).clone()
 
     def to(self, device=None, dtype=None) -> AuxMesh:
@@ -493,7 +493,7 @@ def trilinear_coordinates(points: torch.Tensor, box: OrientedBox,
     the points and the box tensors.
     """
     if points.ndim != 2 or points.shape[-1] != 3:
-        raise ConfigError(f"points must be (N, 3), got {tuple(points.shape)}")
+        raise ShapeError(f"points must be (N, 3), got {tuple(points.shape)}")
     return _weights_from_local(_box_coordinates(points, box, labels))
 
 
@@ -630,7 +630,7 @@ class CageTransform(nn.Module):
                          boxes: OrientedBox) -> torch.Tensor:
         """Move ``points: (N, 3)`` of parts ``labels: (N,)``: ``p' = A_l (p - c_l) + c_l + T_l``."""
         if points.ndim != 2 or points.shape[1] != 3:
-            raise ConfigError(f"points must be (N, 3), got {tuple(points.shape)}")
+            raise ShapeError(f"points must be (N, 3), got {tuple(points.shape)}")
         labels = _as_labels(labels, points.shape[0], points.device, "labels")
         maps = self.linear_maps(boxes)
         center = boxes.center[labels]
@@ -828,9 +828,9 @@ def cage_loss(vertices: torch.Tensor, parts, cages: Cages, *, detach_cage: bool 
     use ``cages.labels``). See notebooks/04_parts_and_cages.ipynb.
     """
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ConfigError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
+        raise ShapeError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
     if vertices.shape[0] != cages.labels.shape[0]:
-        raise PartsError(f"vertices have {vertices.shape[0]} rows but the cages {cages.labels.shape[0]}")
+        raise ShapeError(f"vertices have {vertices.shape[0]} rows but the cages {cages.labels.shape[0]}")
     if parts is not None and parts is not cages.labels:
         labels = _as_labels(parts, vertices.shape[0], cages.labels.device, "parts")
         if not torch.equal(labels, cages.labels):

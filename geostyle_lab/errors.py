@@ -28,6 +28,12 @@ class GuidanceError(GeoStyleError):
     """A guidance backend cannot be built (missing model folder, bad images, bad LoRA...)."""
 
 
+class ShapeError(GeoStyleError, ValueError):
+    """An array or tensor argument has the wrong shape (or dtype); the message names the expected
+    dimensions, e.g. ``faces must be (F, 3) int64, got (F, 4)``. The kit's one type for shape
+    checks; a :class:`ValueError` too, so ``except ValueError`` keeps catching it."""
+
+
 class OutputError(GeoStyleError):
     """An output file or folder cannot be written (read-only, full disk, a file in the way...)."""
 

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
 
 __all__ = [
     "GeoStyleWarning",
@@ -100,7 +100,7 @@ def _to_numpy(x: Any) -> np.ndarray:
 def _check_points(x: Any, name: str, dim: int, letter: str) -> np.ndarray:
     arr = np.asarray(_to_numpy(x), dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != dim:
-        raise ValueError(f"{name} must be ({letter}, {dim}), got shape {tuple(arr.shape)}")
+        raise ShapeError(f"{name} must be ({letter}, {dim}), got shape {tuple(arr.shape)}")
     return arr
 
 
@@ -109,7 +109,7 @@ def _check_index(x: Any, name: str, num_targets: int, target: str) -> np.ndarray
     if arr.size == 0 and arr.ndim <= 2:
         arr = arr.reshape(0, 3)
     if arr.ndim != 2 or arr.shape[1] != 3 or arr.dtype.kind not in "iu":
-        raise ValueError(f"{name} must be (F, 3) int64, got shape {tuple(arr.shape)} {arr.dtype}")
+        raise ShapeError(f"{name} must be (F, 3) int64, got shape {tuple(arr.shape)} {arr.dtype}")
     arr = arr.astype(np.int64, copy=False)
     if arr.size and (arr.min() < 0 or arr.max() >= num_targets):
         raise ValueError(
@@ -169,13 +169,13 @@ class Mesh:
             vals = _check_points(vals, name, dim, letter)
             idx = _check_index(idx, index, len(vals), name)
             if len(idx) != len(self.faces):
-                raise ValueError(f"{index} must be (F, 3) with F = {len(self.faces)}, got {idx.shape}")
+                raise ShapeError(f"{index} must be (F, 3) with F = {len(self.faces)}, got {idx.shape}")
             setattr(self, values, vals)
             setattr(self, index, idx)
         if self.vertex_colors is not None:
             c = np.asarray(_to_numpy(self.vertex_colors), dtype=np.float64)
             if c.ndim != 2 or c.shape[0] != n or c.shape[1] not in (3, 4):
-                raise ValueError(f"vertex_colors must be (V, 3) or (V, 4) with V = {n}, got {c.shape}")
+                raise ShapeError(f"vertex_colors must be (V, 3) or (V, 4) with V = {n}, got {c.shape}")
             self.vertex_colors = c
         if self.usemtl is not None:
             self.usemtl = [(int(f), str(name)) for f, name in self.usemtl]
@@ -200,7 +200,7 @@ class Mesh:
         """
         v = _check_points(vertices, "vertices", 3, "V")
         if len(v) != self.num_vertices:
-            raise ValueError(f"vertices must be (V, 3) with V = {self.num_vertices}, got {v.shape}")
+            raise ShapeError(f"vertices must be (V, 3) with V = {self.num_vertices}, got {v.shape}")
 
         def copy(a):
             return None if a is None else a.copy()
@@ -344,7 +344,7 @@ class Normalization:
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=np.float64).reshape(-1)
         if c.shape != (3,):
-            raise ValueError(f"center must be (3,), got {c.shape}")
+            raise ShapeError(f"center must be (3,), got {c.shape}")
         if not (math.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"scale must be a positive finite number, got {self.scale}")
         object.__setattr__(self, "center", c)

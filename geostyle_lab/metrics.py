@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from geostyle_lab.errors import GeoStyleError
+from geostyle_lab.errors import ShapeError
 
 #: The headline metrics of a run, in the order summaries print them (CLI, batch tables).
 SUMMARY_KEYS = (
@@ -265,7 +265,7 @@ def silhouette_iou(
     f = torch.as_tensor(np.asarray(faces) if not torch.is_tensor(faces) else faces).long()
     images = torch.as_tensor(references.images).float()
     if images.ndim != 4 or images.shape[1] != 4:
-        raise GeoStyleError(f"references must be (N, 4, H, W) RGBA, got {tuple(images.shape)}")
+        raise ShapeError(f"references must be (N, 4, H, W) RGBA, got {tuple(images.shape)}")
     ref_alpha = F.interpolate(images[:, 3:4], size=(resolution, resolution), mode="area") > 0.5
     renderer = Renderer(resolution=resolution, sigma=0.0)
     if references.views is not None:

@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from geostyle_lab.errors import ConfigError, PartsError
+from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 
 __all__ = [
     "face_adjacency",
@@ -81,7 +81,7 @@ def _as_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     vertices = _to_numpy(vertices)
     faces = _to_numpy(faces)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
+        raise ShapeError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
     _check_faces(faces, len(vertices))
     return np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
 
@@ -94,7 +94,7 @@ def _to_numpy(x) -> np.ndarray:
 
 def _check_faces(faces: np.ndarray, num_vertices: int) -> None:
     if faces.ndim != 2 or faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
-        raise ValueError(f"faces must be (F, 3) int64, got {tuple(faces.shape)} {faces.dtype}")
+        raise ShapeError(f"faces must be (F, 3) int64, got {tuple(faces.shape)} {faces.dtype}")
     if faces.size and (faces.min() < 0 or faces.max() >= num_vertices):
         raise ValueError(f"faces index vertices outside 0..{num_vertices - 1}")
 
@@ -102,7 +102,7 @@ def _check_faces(faces: np.ndarray, num_vertices: int) -> None:
 def _check_labels(labels, num_faces: int, what: str = "face_labels") -> np.ndarray:
     labels = _to_numpy(labels)
     if labels.shape != (num_faces,) or not np.issubdtype(labels.dtype, np.integer):
-        raise ValueError(f"{what} must be ({num_faces},) int64, got {tuple(labels.shape)} {labels.dtype}")
+        raise ShapeError(f"{what} must be ({num_faces},) int64, got {tuple(labels.shape)} {labels.dtype}")
     return labels.astype(np.int64)
 
 
@@ -516,10 +516,10 @@ def part_miou(pred: np.ndarray, gt: np.ndarray, face_areas: np.ndarray | None = 
     pred = _to_numpy(pred).astype(np.int64)
     gt = _to_numpy(gt).astype(np.int64)
     if pred.shape != gt.shape or pred.ndim != 1:
-        raise ValueError(f"pred and gt must be (F,) with equal F, got {pred.shape} and {gt.shape}")
+        raise ShapeError(f"pred and gt must be (F,) with equal F, got {pred.shape} and {gt.shape}")
     w = np.ones(len(gt)) if face_areas is None else np.asarray(face_areas, np.float64)
     if w.shape != gt.shape:
-        raise ValueError(f"face_areas must be ({len(gt)},), got {w.shape}")
+        raise ShapeError(f"face_areas must be ({len(gt)},), got {w.shape}")
     kp, kg = int(pred.max()) + 1, int(gt.max()) + 1
     inter = np.bincount(pred * kg + gt, weights=w, minlength=kp * kg).reshape(kp, kg)
     size_p = inter.sum(axis=1)

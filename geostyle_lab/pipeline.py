@@ -32,7 +32,7 @@ from geostyle_lab import objective
 from geostyle_lab.cage import part_junctions
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.deform.smoothing import FaceSmoother
-from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError, write_guard
+from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
 from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
 from geostyle_lab.optim import make_optimizer
 
@@ -182,7 +182,7 @@ class Stylizer:
                 face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
         face_labels = np.asarray(face_labels, dtype=np.int64)
         if face_labels.shape != (mesh.num_faces,):
-            raise PartsError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
+            raise ShapeError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
         self.face_labels = face_labels
         self.vertex_labels = face_to_vertex_labels(mesh.faces, face_labels, mesh.num_vertices)
 

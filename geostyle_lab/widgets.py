@@ -48,7 +48,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 ENV_SIZE = "GEOSTYLE_NB_SIZE"
 ENV_BACKEND = "GEOSTYLE_PYVISTA_BACKEND"
@@ -173,9 +173,9 @@ def to_polydata(vertices, faces, scalars=None, name: str = "values"):
     v = _numpy(vertices, np.float64)
     f = _numpy(faces, np.int64)
     if v.ndim != 2 or v.shape[1] != 3:
-        raise ConfigError(f"vertices must be (V, 3), got {v.shape}")
+        raise ShapeError(f"vertices must be (V, 3), got {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3:
-        raise ConfigError(f"faces must be (F, 3) int64, got {f.shape}")
+        raise ShapeError(f"faces must be (F, 3) int64, got {f.shape}")
     cells = np.hstack([np.full((len(f), 1), 3, dtype=np.int64), f]).ravel()
     poly = pv.PolyData(v, cells)
     if scalars is not None:

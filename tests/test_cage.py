@@ -26,7 +26,7 @@ from geostyle_lab.cage import (
     transform_points,
     trilinear_coordinates,
 )
-from geostyle_lab.errors import ConfigError, PartsError
+from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 
 F64 = torch.float64
 
@@ -427,7 +427,7 @@ def test_cages_module_refit_and_errors():
     assert torch.allclose(fresh.center, cages.transformed_boxes().center, atol=1e-5)
     with pytest.raises(PartsError, match="differ"):
         cage_loss(verts.float(), torch.zeros(200, dtype=torch.long), cages)
-    with pytest.raises(PartsError, match="rows"):
+    with pytest.raises(ShapeError, match="rows"):
         cage_loss(verts.float()[:10], None, cages)
     with pytest.raises(ConfigError):
         CageTransform(2, rotation="quaternion")

@@ -17,7 +17,7 @@ from geostyle_lab.deform.operators import (
     laplacian,
     mass_matrix,
 )
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
 
 
 def bumpy_sphere(subdivisions: int = 1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -170,9 +170,11 @@ def test_degenerate_threshold_is_scale_free():
     ],
 )
 def test_bad_input_raises_mesh_error(vertices, faces, message):
-    with pytest.raises(MeshError, match=message):
+    # a wrong shape or dtype is a ShapeError, a bad value (index, NaN) a MeshError
+    kind = ShapeError if "must be" in message else MeshError
+    with pytest.raises(kind, match=message):
         as_mesh_arrays(vertices, faces)
-    with pytest.raises(MeshError, match=message):
+    with pytest.raises(kind, match=message):
         laplacian(vertices, faces)
 
 

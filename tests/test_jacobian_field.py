@@ -8,7 +8,7 @@ import torch
 import trimesh
 
 from geostyle_lab.deform import JacobianField
-from geostyle_lab.errors import ConfigError, MeshError
+from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.mesh import Mesh, weld
 
 
@@ -261,9 +261,9 @@ def test_deepcopy_and_state_dict_round_trip():
 def test_bad_arguments():
     m = trimesh.creation.icosphere(0)
     mesh = (m.vertices, m.faces)
-    with pytest.raises(ConfigError, match=r"face_mask must be \(F,\) bool with F = 20"):
+    with pytest.raises(ShapeError, match=r"face_mask must be \(F,\) bool with F = 20"):
         JacobianField(mesh, face_mask=np.ones(3, dtype=bool))
-    with pytest.raises(ConfigError, match="face_mask must be"):
+    with pytest.raises(ShapeError, match="face_mask must be"):
         JacobianField(mesh, face_mask=np.ones(20))
     with pytest.raises(ConfigError, match="dtype must be"):
         JacobianField(mesh, dtype=torch.float16)
@@ -273,5 +273,5 @@ def test_bad_arguments():
         JacobianField(mesh, center="bbox")
     with pytest.raises(ConfigError, match="mesh must be a Mesh or a"):
         JacobianField(m.vertices)
-    with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64, got \(F, 4\)"):
+    with pytest.raises(ShapeError, match=r"faces must be \(F, 3\) int64, got \(F, 4\)"):
         JacobianField((m.vertices, np.zeros((2, 4), dtype=np.int64)))

@@ -8,7 +8,7 @@ import pytest
 import torch
 import trimesh
 
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
 from geostyle_lab.render import Fragments, Renderer, Views, rasterize
 from geostyle_lab.render.shading import blend_weights, coverage, silhouette_alpha
 
@@ -425,9 +425,9 @@ def test_no_views_and_no_faces_give_empty_fragments():
 
 def test_bad_faces_raise():
     screen = torch.zeros(1, 3, 3)
-    with pytest.raises(MeshError, match=r"faces must be \(F, 3\) int64"):
+    with pytest.raises(ShapeError, match=r"faces must be \(F, 3\) int64"):
         rasterize(screen, torch.zeros(2, 4, dtype=torch.long), 8, 8)
     with pytest.raises(MeshError, match="outside"):
         rasterize(screen, torch.tensor([[0, 1, 3]]), 8, 8)
-    with pytest.raises(MeshError, match="dtype"):
+    with pytest.raises(ShapeError, match="dtype"):
         rasterize(screen, torch.zeros(1, 3), 8, 8)

@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.render import Views, look_at, sample_views, turntable_views
 
 
@@ -102,7 +102,7 @@ def test_views_validation():
         Views.from_angles([0.0], [0.0], distance=-1.0)
     with pytest.raises(ConfigError, match="fov"):
         Views.from_angles([0.0], [0.0], fov=180.0)
-    with pytest.raises(ConfigError, match="elevation"):
+    with pytest.raises(ShapeError, match="elevation"):
         Views(torch.zeros(3), torch.zeros(2), torch.ones(3), torch.ones(3))
     with pytest.raises(ConfigError, match="range"):
         sample_views(2, elevation=(30.0, 10.0))

@@ -11,7 +11,7 @@ import pytest
 import torch
 import trimesh
 
-from geostyle_lab.errors import ConfigError, MeshError
+from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.render import Renderer, Views, sample_views, turntable_views
 
 GOLDEN = Path(__file__).parent / "data" / "golden" / "render_clay_normal_64.png"
@@ -244,11 +244,11 @@ def test_random_background_uses_the_generator_and_is_deterministic():
 def test_bad_inputs_raise():
     v, f = _sphere(1, torch.float32)
     views = turntable_views(2)
-    with pytest.raises(MeshError, match=r"vertices must be \(V, 3\)"):
+    with pytest.raises(ShapeError, match=r"vertices must be \(V, 3\)"):
         Renderer(16)(v[:, :2], f, views)
-    with pytest.raises(MeshError, match=r"faces must be \(F, 3\)"):
+    with pytest.raises(ShapeError, match=r"faces must be \(F, 3\)"):
         Renderer(16)(v, f[:, :2], views)
-    with pytest.raises(MeshError, match="for 2 views"):
+    with pytest.raises(ShapeError, match="for 2 views"):
         Renderer(16)(torch.stack([v, v, v]), f, views)
     with pytest.raises(ConfigError, match="shading"):
         Renderer(16, shading="phong")

@@ -16,7 +16,7 @@ from torch import nn
 
 from geostyle_lab.deform.operators import DEGENERATE_EPS, as_mesh_arrays
 from geostyle_lab.deform.poisson import BACKENDS, CENTERS, PoissonSolver
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 
 class JacobianField(nn.Module):
@@ -176,7 +176,7 @@ def _face_mask(face_mask, num_faces: int) -> np.ndarray | None:
         return None
     m = face_mask.detach().cpu().numpy() if isinstance(face_mask, torch.Tensor) else np.asarray(face_mask)
     if m.shape != (num_faces,) or m.dtype != np.bool_:
-        raise ConfigError(f"face_mask must be (F,) bool with F = {num_faces}, got {m.shape} {m.dtype}")
+        raise ShapeError(f"face_mask must be (F,) bool with F = {num_faces}, got {m.shape} {m.dtype}")
     return m
 
 

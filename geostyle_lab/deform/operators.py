@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
 from geostyle_lab.mesh import DEGENERATE_EPS, degenerate_faces  # noqa: F401 - re-exported by deform
 from geostyle_lab.mesh import _degenerate_mask as _degenerate
 
@@ -34,19 +34,19 @@ from geostyle_lab.mesh import _degenerate_mask as _degenerate
 def as_mesh_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     """Check and convert a mesh to numpy: ``vertices: (V, 3) float64``, ``faces: (F, 3) int64``.
 
-    Accepts numpy arrays, torch tensors or nested lists. Raises :class:`MeshError` naming the bad
+    Accepts numpy arrays, torch tensors or nested lists. Raises :class:`ShapeError` naming the bad
     dimension, e.g. ``faces must be (F, 3) int64, got (F, 4)``.
     """
     v = _to_numpy(vertices)
     f = _to_numpy(faces)
     if v.ndim != 2 or v.shape[1] != 3:
-        raise MeshError(f"vertices must be (V, 3) float, got {_shape_str(v.shape, 'V')}")
+        raise ShapeError(f"vertices must be (V, 3) float, got {_shape_str(v.shape, 'V')}")
     if not np.issubdtype(v.dtype, np.floating) and not np.issubdtype(v.dtype, np.integer):
-        raise MeshError(f"vertices must be (V, 3) float, got dtype {v.dtype}")
+        raise ShapeError(f"vertices must be (V, 3) float, got dtype {v.dtype}")
     if f.ndim != 2 or f.shape[1] != 3:
-        raise MeshError(f"faces must be (F, 3) int64, got {_shape_str(f.shape, 'F')}")
+        raise ShapeError(f"faces must be (F, 3) int64, got {_shape_str(f.shape, 'F')}")
     if f.size and not np.issubdtype(f.dtype, np.integer):
-        raise MeshError(f"faces must be (F, 3) int64, got dtype {f.dtype}")
+        raise ShapeError(f"faces must be (F, 3) int64, got dtype {f.dtype}")
     v = np.ascontiguousarray(v, dtype=np.float64)
     f = np.ascontiguousarray(f, dtype=np.int64)
     if not np.all(np.isfinite(v)):

@@ -44,7 +44,7 @@ import scipy.sparse.linalg as spla
 import torch
 
 from geostyle_lab.deform.operators import DEGENERATE_EPS, as_mesh_arrays, discrete_operators
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 BACKENDS = ("auto", "cholespy", "scipy", "spsolve")
 """Solver backends: ``cholespy`` (sparse Cholesky, CPU and CUDA), ``scipy`` (sparse LU factor,
@@ -265,7 +265,7 @@ class PoissonSolver:
         """Solve the pinned system for ``b: (W,)`` or ``(W, k)``; pinned rows of ``b`` are ignored and
         the result is 0 there. Differentiable (backward: the same solve). Float32 or float64."""
         if b.shape[0] != self.num_vertices or b.ndim not in (1, 2):
-            raise ValueError(f"b must be (W,) or (W, k) with W = {self.num_vertices}, got {tuple(b.shape)}")
+            raise ShapeError(f"b must be (W,) or (W, k) with W = {self.num_vertices}, got {tuple(b.shape)}")
         if b.dtype not in (torch.float32, torch.float64):
             raise ValueError(f"b must be float32 or float64, got {b.dtype}")
         return _PinnedSolve.apply(b, self)
@@ -366,7 +366,7 @@ def _fixed_mask(fixed, num_vertices: int) -> np.ndarray:
     m = fixed.detach().cpu().numpy() if isinstance(fixed, torch.Tensor) else np.asarray(fixed)
     if m.dtype == np.bool_:
         if m.shape != (num_vertices,):
-            raise ConfigError(f"fixed must be a ({num_vertices},) bool mask, got shape {m.shape}")
+            raise ShapeError(f"fixed must be a ({num_vertices},) bool mask, got shape {m.shape}")
         return m.copy()
     if m.size and (not np.issubdtype(m.dtype, np.integer) or m.min() < 0 or m.max() >= num_vertices):
         raise ConfigError(f"fixed indices must be integers in [0, {num_vertices})")
@@ -449,4 +449,4 @@ def _torch_csr(matrix: sp.csr_matrix, dtype: torch.dtype, device: torch.device) 
 
 def _check_jacobians(jacobians: torch.Tensor, num_faces: int) -> None:
     if jacobians.shape != (num_faces, 3, 3):
-        raise ValueError(f"jacobians must be (F, 3, 3) with F = {num_faces}, got {tuple(jacobians.shape)}")
+        raise ShapeError(f"jacobians must be (F, 3, 3) with F = {num_faces}, got {tuple(jacobians.shape)}")

@@ -20,7 +20,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 __all__ = ["FaceSmoother", "face_graph_laplacian"]
 
@@ -33,7 +33,7 @@ def face_graph_laplacian(faces: np.ndarray) -> sp.csr_matrix:
     """
     f = np.asarray(faces, dtype=np.int64)
     if f.ndim != 2 or f.shape[1] != 3:
-        raise ConfigError(f"faces must be (F, 3), got {f.shape}")
+        raise ShapeError(f"faces must be (F, 3), got {f.shape}")
     num = len(f)
     edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
     owner = np.tile(np.arange(num), 3)
@@ -71,7 +71,7 @@ class FaceSmoother:
     def __call__(self, values: torch.Tensor) -> torch.Tensor:
         """``(I + λ L)⁻¹ values`` for ``values: (F, ...)``; same shape, dtype and device."""
         if values.shape[0] != self.num_faces:
-            raise ConfigError(f"values must have {self.num_faces} rows (one per face), got {values.shape[0]}")
+            raise ShapeError(f"values must have {self.num_faces} rows (one per face), got {values.shape[0]}")
         if self._solve is None:
             return values
         flat = values.detach().reshape(self.num_faces, -1).double().cpu().numpy()

@@ -24,13 +24,15 @@ import abc
 import torch
 from torch import nn
 
+from geostyle_lab.errors import ShapeError
+
 
 def check_images(images: torch.Tensor) -> None:
-    """Raise ``ValueError`` unless ``images`` is a floating ``(B, 3, H, W)`` tensor."""
+    """Raise :class:`ShapeError` unless ``images`` is a ``(B, 3, H, W)`` tensor (``ValueError`` unless floating)."""
     if not isinstance(images, torch.Tensor):
         raise TypeError(f"images must be a torch.Tensor (B, 3, H, W), got {type(images).__name__}")
     if images.dim() != 4 or images.shape[1] != 3:
-        raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
+        raise ShapeError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
     if not images.is_floating_point():
         raise ValueError(f"images must be floating point in [0, 1], got {images.dtype}")
 

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 
 __all__ = [
     "LinearEncoder",
@@ -95,9 +95,9 @@ class NormalEquations:
 
     def update(self, pixels: torch.Tensor, latents: torch.Tensor) -> None:
         if pixels.dim() != 2 or pixels.shape[1] != 3:
-            raise ValueError(f"pixels must be (N, 3), got {tuple(pixels.shape)}")
+            raise ShapeError(f"pixels must be (N, 3), got {tuple(pixels.shape)}")
         if latents.dim() != 2 or latents.shape[0] != pixels.shape[0]:
-            raise ValueError(f"latents must be (N, C) with N={pixels.shape[0]}, got {tuple(latents.shape)}")
+            raise ShapeError(f"latents must be (N, C) with N={pixels.shape[0]}, got {tuple(latents.shape)}")
         x = torch.cat([pixels, torch.ones_like(pixels[:, :1])], dim=1).double()
         y = latents.double()
         xtx, xty = x.T @ x, x.T @ y
@@ -156,9 +156,9 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     vertices = np.asarray(vertices, dtype=np.float64)
     faces = np.asarray(faces, dtype=np.int64)
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ValueError(f"vertices must be (V, 3), got {vertices.shape}")
+        raise ShapeError(f"vertices must be (V, 3), got {vertices.shape}")
     if faces.ndim != 2 or faces.shape[1] != 3:
-        raise ValueError(f"faces must be (F, 3) int64, got {faces.shape}")
+        raise ShapeError(f"faces must be (F, 3) int64, got {faces.shape}")
     return vertices, faces
 
 
@@ -255,12 +255,12 @@ class LinearEncoder(nn.Module):
         super().__init__()
         matrix = torch.as_tensor(matrix)
         if matrix.dim() != 2 or matrix.shape[1] not in (3, 4):
-            raise ValueError(f"matrix must be (C, 4) or (C, 3), got {tuple(matrix.shape)}")
+            raise ShapeError(f"matrix must be (C, 4) or (C, 3), got {tuple(matrix.shape)}")
         if matrix_no_constant is not None:
             matrix_no_constant = torch.as_tensor(matrix_no_constant).float().clone()
             if matrix_no_constant.shape != (matrix.shape[0], 3):
                 shape = tuple(matrix_no_constant.shape)
-                raise ValueError(f"matrix_no_constant must be ({matrix.shape[0]}, 3), got {shape}")
+                raise ShapeError(f"matrix_no_constant must be ({matrix.shape[0]}, 3), got {shape}")
         self.register_buffer("matrix", matrix.float().clone())
         #: the companion fit without the constant column (C, 3), saved alongside; None if unknown
         self.register_buffer("matrix_no_constant", matrix_no_constant)
@@ -277,7 +277,7 @@ class LinearEncoder(nn.Module):
     def forward(self, images: torch.Tensor, latent_size: int | tuple[int, int] | None = None) -> torch.Tensor:
         """Latents ``(B, C, h, w)`` of ``images (B, 3, H, W)`` (first resized to ``latent_size``)."""
         if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
+            raise ShapeError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
         if latent_size is not None:
             images = downsample(images, latent_size)
         a = self.matrix.to(images.dtype)

@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance.references_io import read_image
 
 __all__ = [
@@ -83,7 +83,7 @@ def load_style_images(images) -> list[torch.Tensor]:
     """
     if isinstance(images, torch.Tensor):
         if images.dim() != 4 or images.shape[1] != 3:
-            raise ValueError(f"images must be (N, 3, H, W), got {tuple(images.shape)}")
+            raise ShapeError(f"images must be (N, 3, H, W), got {tuple(images.shape)}")
         out = list(images.float().clamp(0, 1))
     elif isinstance(images, (str, Path)):
         folder = Path(images).expanduser()
@@ -98,7 +98,7 @@ def load_style_images(images) -> list[torch.Tensor]:
         for item in images:
             if isinstance(item, torch.Tensor):
                 if item.dim() != 3 or item.shape[0] != 3:
-                    raise ValueError(f"each image must be (3, H, W), got {tuple(item.shape)}")
+                    raise ShapeError(f"each image must be (3, H, W), got {tuple(item.shape)}")
                 out.append(item.float().clamp(0, 1))
             else:
                 path = Path(item)

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.errors import GuidanceError
+from geostyle_lab.errors import GuidanceError, ShapeError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 VIEWS_FILE = "views.json"
@@ -64,7 +64,7 @@ class References:
 
     def __post_init__(self) -> None:
         if self.images.dim() != 4 or self.images.shape[1] != 4:
-            raise ValueError(f"images must be (N, 4, S, S) RGBA, got {tuple(self.images.shape)}")
+            raise ShapeError(f"images must be (N, 4, S, S) RGBA, got {tuple(self.images.shape)}")
         n = self.images.shape[0]
         if not self.files:
             self.files = [f"<image {i}>" for i in range(n)]
@@ -97,7 +97,7 @@ def estimate_alpha(rgb: torch.Tensor, tol: float = 0.08, border: int | None = No
     from scipy import ndimage
 
     if rgb.dim() != 3 or rgb.shape[0] != 3:
-        raise ValueError(f"rgb must be (3, H, W), got {tuple(rgb.shape)}")
+        raise ShapeError(f"rgb must be (3, H, W), got {tuple(rgb.shape)}")
     img = rgb.detach().cpu().double().numpy()
     h, w = img.shape[1:]
     b = border if border is not None else max(1, round(0.01 * min(h, w)))
@@ -186,12 +186,12 @@ def _to_chw(item, name: str) -> torch.Tensor:
         return _pil_to_chw(item)[0]
     if isinstance(item, np.ndarray):
         if item.ndim != 3 or item.shape[2] not in (3, 4):
-            raise GuidanceError(f"{name}: arrays must be (H, W, 3|4), got {item.shape}")
+            raise ShapeError(f"{name}: arrays must be (H, W, 3|4), got {item.shape}")
         scale = 255.0 if item.dtype == np.uint8 else 1.0
         t = torch.from_numpy(np.ascontiguousarray(item, dtype=np.float32) / scale).permute(2, 0, 1)
     elif isinstance(item, torch.Tensor):
         if item.dim() != 3 or item.shape[0] not in (3, 4):
-            raise GuidanceError(f"{name}: tensors must be (3|4, H, W), got {tuple(item.shape)}")
+            raise ShapeError(f"{name}: tensors must be (3|4, H, W), got {tuple(item.shape)}")
         t = item.detach().cpu().float() / (255.0 if item.dtype == torch.uint8 else 1.0)
     else:
         raise GuidanceError(f"{name}: expected a path, a PIL image, an array (H, W, C) or a tensor (C, H, W)")
@@ -279,7 +279,7 @@ def load_references(source, size: int | None = None, tol: float = 0.08) -> Refer
             items, names = [folder / f for f in found], [str(folder / f) for f in found]
     elif isinstance(source, torch.Tensor):
         if source.dim() != 4:
-            raise GuidanceError(f"reference tensor must be (N, 3|4, H, W), got {tuple(source.shape)}")
+            raise ShapeError(f"reference tensor must be (N, 3|4, H, W), got {tuple(source.shape)}")
         items, names = list(source), [f"<image {i}>" for i in range(source.shape[0])]
     elif _is_pil(source):
         items, names = [source], ["<image 0>"]
@@ -381,9 +381,9 @@ def _style_geometry(style) -> tuple[torch.Tensor, torch.Tensor]:
     v = torch.as_tensor(np.asarray(vertices) if not isinstance(vertices, torch.Tensor) else vertices)
     f = torch.as_tensor(np.asarray(faces) if not isinstance(faces, torch.Tensor) else faces)
     if v.dim() != 2 or v.shape[1] != 3:
-        raise GuidanceError(f"style vertices must be (V, 3), got {tuple(v.shape)}")
+        raise ShapeError(f"style vertices must be (V, 3), got {tuple(v.shape)}")
     if f.dim() != 2 or f.shape[1] != 3:
-        raise GuidanceError(f"style faces must be (F, 3), got {tuple(f.shape)}")
+        raise ShapeError(f"style faces must be (F, 3), got {tuple(f.shape)}")
     return v.detach().float(), f.long()
 
 

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 WEIGHTINGS = ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m")
 REDUCTIONS = ("mean", "sum")
@@ -163,9 +163,9 @@ def add_noise(
 ) -> torch.Tensor:
     """Forward diffusion ``z_t = sqrt(ᾱ_t) z + sqrt(1 - ᾱ_t) eps``; ``z, eps: (B, ...)``, ``t: (B,)``."""
     if z.shape != eps.shape:
-        raise ValueError(f"z and eps must have the same shape, got {tuple(z.shape)} and {tuple(eps.shape)}")
+        raise ShapeError(f"z and eps must have the same shape, got {tuple(z.shape)} and {tuple(eps.shape)}")
     if t.shape != (z.shape[0],):
-        raise ValueError(f"t must be (B,) with B={z.shape[0]}, got {tuple(t.shape)}")
+        raise ShapeError(f"t must be (B,) with B={z.shape[0]}, got {tuple(t.shape)}")
     abar = alphas_cumprod.to(t.device)[t]
     return _per_sample(abar.sqrt(), z) * z + _per_sample((1.0 - abar).sqrt(), z) * eps
 

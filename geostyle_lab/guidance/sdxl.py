@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 
 from geostyle_lab.config import DEFAULT_PROMPT, style_prompt
-from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance.base import Guidance, check_images
 from geostyle_lab.guidance.sds import (
     SDSConfig,
@@ -673,7 +673,7 @@ class SDXLGuidance(Guidance):
     def sds_latents(self, z: torch.Tensor, generator: torch.Generator | None = None) -> dict:
         """SDS on latents ``z (B, 4, h, w)``; draws t, then eps, from ``generator`` (module docstring)."""
         if z.dim() != 4 or z.shape[1] != self.components.unet.config.in_channels:
-            raise ValueError(
+            raise ShapeError(
                 f"latents must be (B, {self.components.unet.config.in_channels}, h, w), got {tuple(z.shape)}"
             )
         num_t = self.alphas_cumprod.shape[0]

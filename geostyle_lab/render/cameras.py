@@ -28,7 +28,7 @@ from kornia.geometry.camera import PinholeCamera
 from kornia.geometry.camera.perspective import project_points
 from kornia.geometry.linalg import transform_points
 
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 __all__ = ["Views", "look_at", "sample_views", "turntable_views"]
 
@@ -39,7 +39,7 @@ def _as_vector(value, n: int | None, name: str, device, dtype) -> torch.Tensor:
         t = t.expand(1 if n is None else n)
     if t.dim() != 1 or (n is not None and t.shape[0] != n):
         want = "B" if n is None else str(n)
-        raise ConfigError(f"{name} must be a scalar or ({want},) tensor, got {tuple(t.shape)}")
+        raise ShapeError(f"{name} must be a scalar or ({want},) tensor, got {tuple(t.shape)}")
     return t.clone()
 
 
@@ -66,7 +66,7 @@ class Views:
     def __post_init__(self) -> None:
         ref = self.azimuth
         if not isinstance(ref, torch.Tensor) or ref.dim() != 1:
-            raise ConfigError(f"Views.azimuth must be a (B,) tensor, got {getattr(ref, 'shape', type(ref))}")
+            raise ShapeError(f"Views.azimuth must be a (B,) tensor, got {getattr(ref, 'shape', type(ref))}")
         dtype = ref.dtype if ref.is_floating_point() else torch.get_default_dtype()
         n = ref.shape[0]
         for name in ("azimuth", "elevation", "distance", "fov"):
@@ -192,7 +192,7 @@ class Views:
         if points.dim() == 2:
             points = points.unsqueeze(0).expand(len(self), -1, -1)
         if points.dim() != 3 or points.shape[-1] != 3 or points.shape[0] != len(self):
-            raise ConfigError(f"points must be (N, 3) or ({len(self)}, N, 3), got {tuple(points.shape)}")
+            raise ShapeError(f"points must be (N, 3) or ({len(self)}, N, 3), got {tuple(points.shape)}")
         cam = transform_points(self.extrinsics().to(points.dtype), points)
         k = self.intrinsics(height, width)[:, None, :3, :3].to(points.dtype)
         uv = project_points(cam, k)
@@ -216,7 +216,7 @@ def look_at(
     if eye.dim() == 1:
         eye = eye[None]
     if eye.dim() != 2 or eye.shape[-1] != 3:
-        raise ConfigError(f"eye must be (B, 3) or (3,), got {tuple(eye.shape)}")
+        raise ShapeError(f"eye must be (B, 3) or (3,), got {tuple(eye.shape)}")
     target = torch.as_tensor(target, device=eye.device, dtype=eye.dtype).expand_as(eye)
     up = torch.as_tensor(up, device=eye.device, dtype=eye.dtype).expand_as(eye)
     forward = torch.nn.functional.normalize(target - eye, dim=-1)

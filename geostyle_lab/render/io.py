@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 __all__ = ["image_grid", "save_gif", "save_png", "to_uint8"]
 
@@ -34,7 +34,7 @@ def to_uint8(image) -> np.ndarray:
     if out.ndim == 3 and out.shape[-1] == 1:
         out = out[..., 0]
     if out.ndim not in (2, 3) or (out.ndim == 3 and out.shape[-1] not in (3, 4)):
-        raise ConfigError(f"image must be (C, H, W) or (H, W, C) with C in 1, 3, 4, got {arr.shape}")
+        raise ShapeError(f"image must be (C, H, W) or (H, W, C) with C in 1, 3, 4, got {arr.shape}")
     return out
 
 

@@ -51,7 +51,7 @@ from functools import cached_property, lru_cache
 import numpy as np
 import torch
 
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
 from geostyle_lab.mesh import is_degenerate
 
 __all__ = ["Fragments", "check_faces", "rasterize"]
@@ -159,9 +159,9 @@ def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     """Validate ``faces (F, 3)`` integer indices into ``num_vertices`` vertices; return them as int64."""
     if not isinstance(faces, torch.Tensor) or faces.dim() != 2 or faces.shape[-1] != 3:
         shape = tuple(faces.shape) if isinstance(faces, torch.Tensor) else type(faces).__name__
-        raise MeshError(f"faces must be (F, 3) int64, got {shape}")
+        raise ShapeError(f"faces must be (F, 3) int64, got {shape}")
     if faces.is_floating_point() or faces.is_complex() or faces.dtype == torch.bool:
-        raise MeshError(f"faces must be (F, 3) int64, got dtype {faces.dtype}")
+        raise ShapeError(f"faces must be (F, 3) int64, got dtype {faces.dtype}")
     faces = faces.long()
     if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= num_vertices):
         raise MeshError(f"faces index vertices outside [0, {num_vertices})")
@@ -720,7 +720,7 @@ def rasterize(
     it). See notebooks/00_quickstart.ipynb.
     """
     if screen.dim() != 3 or screen.shape[-1] != 3:
-        raise MeshError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
+        raise ShapeError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
     faces = check_faces(faces, screen.shape[1])
     return _rasterize(
         screen,

@@ -44,7 +44,7 @@ from collections.abc import Sequence
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.errors import ConfigError, MeshError
+from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 from geostyle_lab.render.cameras import Views
 from geostyle_lab.render.rasterizer import Fragments, _rasterize, check_faces
 from geostyle_lab.render.shading import (
@@ -156,7 +156,7 @@ class Renderer:
             raise ConfigError(f"views must be a Views, got {type(views).__name__}")
         if not isinstance(vertices, torch.Tensor) or vertices.dim() not in (2, 3) or vertices.shape[-1] != 3:
             shape = tuple(vertices.shape) if isinstance(vertices, torch.Tensor) else type(vertices).__name__
-            raise MeshError(f"vertices must be (V, 3) or (B, V, 3), got {shape}")
+            raise ShapeError(f"vertices must be (V, 3) or (B, V, 3), got {shape}")
         if not vertices.is_floating_point():
             raise MeshError(f"vertices must be floating point, got {vertices.dtype}")
         nb = len(views)
@@ -164,7 +164,7 @@ class Renderer:
             if vertices.shape[0] == 1:
                 vertices = vertices[0]
             elif vertices.shape[0] != nb:
-                raise MeshError(
+                raise ShapeError(
                     f"vertices must be (V, 3) or ({nb}, V, 3) for {nb} views, got {tuple(vertices.shape)}"
                 )
         faces = check_faces(faces, vertices.shape[-2]).to(vertices.device)
@@ -220,7 +220,7 @@ class Renderer:
         if vertex_colors is not None and (
             vertex_colors.dim() not in (2, 3) or vertex_colors.shape[-2:] != (vertices.shape[-2], 3)
         ):
-            raise MeshError(f"vertex_colors must be (V, 3) or (B, V, 3), got {tuple(vertex_colors.shape)}")
+            raise ShapeError(f"vertex_colors must be (V, 3) or (B, V, 3), got {tuple(vertex_colors.shape)}")
         frags = self._rasterize(vertices, faces, views)
         return self._shade(frags, vertices, faces, views, generator, vertex_colors)
 
