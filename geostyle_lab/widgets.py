@@ -370,10 +370,11 @@ def reference_tiles(references, count: int, resolution: int) -> np.ndarray:
     return tiles
 
 
-def image_grid(
+def image_grid_figure(
     images: Mapping[str, Any], *, cols: int | None = None, size: float = 1.8, cmap: str | None = None
 ):
-    """A matplotlib figure of named images (``(H, W)``, ``(H, W, 3)`` or ``(3, H, W)`` arrays/tensors)."""
+    """A matplotlib figure of named images (``(H, W)``, ``(H, W, 3)`` or ``(3, H, W)`` arrays/tensors),
+    one titled panel each (for one tiled array of images see :func:`geostyle_lab.render.io.image_grid`)."""
     plt = _pyplot()
     n = len(images)
     cols = cols or n

@@ -300,11 +300,11 @@ def test_cpu_and_cuda_agree():
 def test_vertex_normals_gradcheck_and_reference():
     import torch.nn.functional as F
 
-    from geostyle_lab.render.shading import face_normals, vertex_normals
+    from geostyle_lab.render.shading import face_area_normals, vertex_normals
 
     v, f = _sphere(1)
     v = v * torch.tensor([1.0, 0.7, 1.2], dtype=torch.float64)
-    fn = face_normals(v, f)
+    fn = face_area_normals(v, f)
     ref = torch.zeros_like(v)
     for i in range(3):
         ref.index_add_(0, f[:, i], fn)
@@ -382,3 +382,16 @@ def test_mesh_larger_than_frame_keeps_pixel_ids_in_range(sigma):
     out = Renderer(resolution=64, sigma=sigma)(v, f, views)
     assert torch.isfinite(out["rgb"]).all()
     assert out["alpha"].min() > 0.99  # the sphere covers the whole frame
+
+
+def test_face_normal_names_have_one_meaning_each():
+    """``face_normals`` is unit length everywhere; the area-weighted ones are ``face_area_normals``."""
+    import geostyle_lab.render.shading as shading
+    from geostyle_lab.mesh import face_normals
+
+    v = torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 3.0, 0.0]], dtype=torch.float64)
+    f = torch.tensor([[0, 1, 2]])
+    assert not hasattr(shading, "face_normals")
+    expected = torch.tensor([[0.0, 0.0, 6.0]], dtype=torch.float64)  # length = twice the area
+    assert torch.allclose(shading.face_area_normals(v, f), expected)
+    assert np.allclose(face_normals(v.numpy(), f.numpy()), [[0.0, 0.0, 1.0]])

@@ -290,3 +290,15 @@ def test_notebook_sources_in_sync():
     tool = NOTEBOOKS.parent / "tools" / "build_notebooks.py"
     done = subprocess.run([sys.executable, str(tool), "--check"], capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_image_grid_names_have_one_meaning_each():
+    """``image_grid`` tiles images into an array (render.io); the notebook Figure is ``image_grid_figure``."""
+    from matplotlib.figure import Figure
+
+    from geostyle_lab.render.io import image_grid
+
+    assert not hasattr(gw, "image_grid")
+    fig = gw.image_grid_figure({"a": np.zeros((4, 4)), "b": np.ones((3, 4, 4))})
+    assert isinstance(fig, Figure) and len([ax for ax in fig.axes if ax.get_title()]) == 2
+    assert image_grid(torch.zeros(2, 3, 4, 4)).shape == (4, 8, 3)

@@ -43,7 +43,7 @@ __all__ = [
     "blend_weights",
     "clay_shading",
     "coverage",
-    "face_normals",
+    "face_area_normals",
     "interpolate",
     "normal_shading",
     "segment_sum",
@@ -52,8 +52,9 @@ __all__ = [
 ]
 
 
-def face_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
-    """Unnormalized face normals ``(..., F, 3)`` (length = twice the area) of ``vertices (..., V, 3)``."""
+def face_area_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
+    """Area-weighted face normals ``(..., F, 3)`` of ``vertices (..., V, 3)``: not unit length, their
+    length is twice the face's area (for unit ones see :func:`geostyle_lab.mesh.face_normals`)."""
     v0, v1, v2 = (vertices.index_select(-2, faces[:, i]) for i in range(3))
     return torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
 
@@ -66,7 +67,7 @@ def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-
     (``index_add`` uses atomics on CUDA). Vertices in no face (or only in degenerate faces) get a
     zero normal.
     """
-    fn = face_normals(vertices, faces)  # (..., F, 3)
+    fn = face_area_normals(vertices, faces)  # (..., F, 3)
     corners = faces.T.reshape(-1)  # (3F,) corner-major: corner c of face f at c * F + f
     per_corner = fn.repeat(*([1] * (fn.dim() - 2)), 3, 1)  # (..., 3F, 3) in corner-major order
     if _fast_cpu(vertices):

@@ -77,7 +77,7 @@ from geostyle_lab.samples import load_sample
 
 refs = render_references(load_sample("quadruped_giraffe").mesh, n_views=4, resolution=64)
 images = refs.composite()  # (4, 3, 64, 64) on white
-fig = gw.image_grid({f"view {i}": im for i, im in enumerate(images)})
+fig = gw.image_grid_figure({f"view {i}": im for i, im in enumerate(images)})
 
 # %% [markdown]
 # ## 3. Train the LoRA
