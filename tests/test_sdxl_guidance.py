@@ -190,6 +190,35 @@ def test_sds_gradient_is_clamped_and_finite(components):
     assert g.abs().max() <= 2.0 + 1e-6
 
 
+def test_sds_noise_is_drawn_on_the_generators_device(components, monkeypatch):
+    """A CPU generator with latents on another device (here 'meta', standing in for CUDA): the
+    noise is drawn on the generator's device and moved, as sds.sample_noise does; drawing it
+    directly on the latents' device with that generator is what CUDA refuses."""
+    guidance = SDXLGuidance(components, encoder="vae")
+    real_randn = torch.randn
+
+    def strict_randn(*args, generator=None, device=None, **kwargs):  # CUDA's generator check, anywhere
+        if generator is not None and torch.device(device or "cpu").type != generator.device.type:
+            raise RuntimeError(f"Expected a '{torch.device(device).type}' device type for generator "
+                               f"but found '{generator.device.type}'")
+        return real_randn(*args, generator=generator, device=device, **kwargs)
+
+    class Reached(Exception):
+        pass
+
+    seen = {}
+
+    def stop(z_t, t):
+        seen.update(z_t=z_t, t=t)
+        raise Reached
+
+    monkeypatch.setattr(torch, "randn", strict_randn)
+    monkeypatch.setattr(guidance, "predict_noise", stop)
+    with pytest.raises(Reached):
+        guidance.sds_latents(torch.zeros(2, 4, 8, 8, device="meta"), generator=gen(3))
+    assert seen["z_t"].device.type == "meta" and seen["z_t"].shape == (2, 4, 8, 8)
+
+
 def test_cfg_forms(components):
     e_u, e_c = torch.randn(2, 4, 3, 3, generator=gen(0)).unbind(0)
     torch.testing.assert_close(cfg_combine(e_u, e_c, 100.0, "official"), e_c + 100 * (e_c - e_u))

@@ -42,6 +42,7 @@ from geostyle_lab.guidance.sds import (
     SDSConfig,
     add_noise,
     ddpm_alphas_cumprod,
+    sample_noise,
     sample_timesteps,
     sds_from_noise_pred,
 )
@@ -678,10 +679,13 @@ class SDXLGuidance(Guidance):
             )
         num_t = self.alphas_cumprod.shape[0]
         t = sample_timesteps(z.shape[0], self.sds, generator, device=z.device, num_train_timesteps=num_t)
-        eps = torch.randn(z.shape, generator=generator, device=z.device, dtype=torch.float32)
-        z_t = add_noise(z.detach().float(), eps, t, self.alphas_cumprod)
+        z0 = z.detach().float()
+        eps = sample_noise(z0, generator)  # drawn on the generator's device, then moved to z's
+        z_t = add_noise(z0, eps, t, self.alphas_cumprod)
         eps_hat = self.predict_noise(z_t, t)
-        loss, grad = sds_from_noise_pred(z.float(), eps, eps_hat, t, self.alphas_cumprod, self.sds, blur=self.blur)
+        loss, grad = sds_from_noise_pred(
+            z.float(), eps, eps_hat, t, self.alphas_cumprod, self.sds, blur=self.blur
+        )
         return {"sds": loss, "t": t, "grad_norm": float(grad.norm()), "latents": z.detach()}
 
     def forward(self, images: torch.Tensor, views=None, generator: torch.Generator | None = None) -> dict:
