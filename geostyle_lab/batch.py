@@ -49,7 +49,7 @@ from pathlib import Path
 
 import yaml
 
-from geostyle_lab.config import PRESETS, StylizeConfig, parse_overrides, preset
+from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_overrides, preset
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.metrics import SUMMARY_KEYS
 from geostyle_lab.samples import load_source_mesh, sample_name
@@ -297,8 +297,6 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
     cfg = base_cfg.override(resolved, source=f"{source}: {where}.overrides")
     if not (cfg.style or cfg.model):
         raise ConfigError(f"{source}: {where}: no style (give 'style' to the job or to base, or a model)")
-    from geostyle_lab.commands.stylize import fit_schedule
-
     cfg = fit_schedule(cfg)
     # the content: the overrides as written, coerced to the config's types (1 and 1.0 agree)
     coerced = {k: _plain(getattr(base_cfg.override({k: v}, source=source), k)) for k, v in over.items()}

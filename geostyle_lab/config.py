@@ -428,6 +428,16 @@ def preset(name: str) -> StylizeConfig:
     raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
 
 
+def fit_schedule(cfg: StylizeConfig, coarse_fraction: float = 0.5) -> StylizeConfig:
+    """``cfg`` with its cage window fitted to a run shorter than the window: ``coarse_fraction`` of
+    the run is coarse (the paper's preset: half; the coarse-only ``cpu`` preset: all of it).
+    Used by ``geostyle stylize`` (with the preset's own fraction) and by batch jobs."""
+    key = "coarse_iters" if cfg.schedule == "paper" else "cage_iters"
+    if cfg.iters < cfg.cage_end or (cfg.iters == cfg.cage_end and coarse_fraction < 1.0):
+        cfg = cfg.override({key: int(cfg.iters * min(coarse_fraction, 1.0))}, source="option")
+    return cfg
+
+
 def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from geostyle_lab.samples import load_source_mesh  # noqa: F401 - used by run(); importable from here
+from geostyle_lab.config import fit_schedule
+from geostyle_lab.samples import load_source_mesh
+
+__all__ = ["add_run_arguments", "build_config", "fit_schedule", "load_source_mesh", "run"]
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -95,15 +98,6 @@ def build_config(args, base=None):
     if args.overrides:
         cfg = cfg.override(args.overrides)
     return fit_schedule(cfg, coarse_fraction)
-
-
-def fit_schedule(cfg, coarse_fraction: float = 0.5):
-    """A run shorter than its cage window keeps the preset's proportions: ``coarse_fraction`` of
-    it coarse (the paper's preset: half; the coarse-only ``cpu`` preset: all of it)."""
-    key = "coarse_iters" if cfg.schedule == "paper" else "cage_iters"
-    if cfg.iters < cfg.cage_end or (cfg.iters == cfg.cage_end and coarse_fraction < 1.0):
-        cfg = cfg.override({key: int(cfg.iters * min(coarse_fraction, 1.0))}, source="option")
-    return cfg
 
 
 def run(args) -> int:

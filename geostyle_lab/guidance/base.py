@@ -28,7 +28,8 @@ from geostyle_lab.errors import ShapeError
 
 
 def check_images(images: torch.Tensor) -> None:
-    """Raise :class:`ShapeError` unless ``images`` is a ``(B, 3, H, W)`` tensor (``ValueError`` unless floating)."""
+    """Raise :class:`ShapeError` unless ``images`` is a ``(B, 3, H, W)`` tensor, ``ValueError``
+    unless it is floating point."""
     if not isinstance(images, torch.Tensor):
         raise TypeError(f"images must be a torch.Tensor (B, 3, H, W), got {type(images).__name__}")
     if images.dim() != 4 or images.shape[1] != 3:

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
+from geostyle_lab.guidance.sdxl_models import SDXLComponents, model_config_hash, resolve_model_folder
 
 __all__ = [
     "LinearEncoder",
@@ -200,8 +201,6 @@ def vae_fingerprint(vae: nn.Module) -> str:
 
 def _model_identity(model, vae: nn.Module | None = None) -> dict[str, str]:
     """``{"model", "model_config_hash", "vae_fingerprint"}`` of a model path / id, SDXLComponents or a VAE."""
-    from geostyle_lab.guidance.sdxl import SDXLComponents, model_config_hash, resolve_model_folder
-
     info = {"model": "", "model_config_hash": ""}
     if isinstance(model, SDXLComponents):
         info.update(model=str(model.folder), model_config_hash=model.config_hash)
@@ -367,13 +366,9 @@ class LinearEncoder(nn.Module):
 
 
 def _as_vae(vae) -> tuple[nn.Module, object]:
-    from geostyle_lab.guidance.sdxl import SDXLComponents
-
     if isinstance(vae, SDXLComponents):
         return vae.vae, vae
     if isinstance(vae, (str, Path)):
-        from geostyle_lab.guidance.sdxl import resolve_model_folder
-
         return _load_vae(resolve_model_folder(vae)), vae
     if isinstance(vae, nn.Module) and hasattr(vae, "encode"):
         return vae, None
