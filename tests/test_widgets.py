@@ -12,7 +12,7 @@ import torch
 
 from geostyle_lab import widgets as gw
 from geostyle_lab.config import demo_config
-from geostyle_lab.errors import ConfigError
+from geostyle_lab.errors import ConfigError, ShapeError
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 
@@ -108,7 +108,7 @@ def test_show_mesh_static_renders_offscreen():
     )
     assert img.shape == (60, 160, 3) and img.dtype == np.uint8
     assert (img < 250).any() and (img == 255).any()  # something drawn on a white background
-    with pytest.raises(ConfigError, match="faces must be"):
+    with pytest.raises(ShapeError, match="faces must be"):
         gw.to_polydata(box.vertices, box.faces[:, :2])
 
 
@@ -301,4 +301,4 @@ def test_image_grid_names_have_one_meaning_each():
     assert not hasattr(gw, "image_grid")
     fig = gw.image_grid_figure({"a": np.zeros((4, 4)), "b": np.ones((3, 4, 4))})
     assert isinstance(fig, Figure) and len([ax for ax in fig.axes if ax.get_title()]) == 2
-    assert image_grid(torch.zeros(2, 3, 4, 4)).shape == (4, 8, 3)
+    assert image_grid(torch.zeros(2, 3, 5, 6)).shape == (5, 12, 3)
