@@ -44,6 +44,17 @@ __all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "build_guidance", "styl
 # --------------------------------------------------------------------------------------------
 # guidance
 # --------------------------------------------------------------------------------------------
+#: The config fields :func:`build_guidance` reads: a guidance built for one config serves another
+#: only when these agree (``widgets.DemoSetup.with_config`` rebuilds it otherwise).
+GUIDANCE_FIELDS = (
+    "guidance", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
+    "prompt", "text_condition", "cfg_scale", "cfg_form",
+    "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
+    "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
+    "background", "seed", "device",
+)  # fmt: skip
+
+
 def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None):
     """The guidance the config asks for: SDXL (model set) or the offline reference prior.
 

@@ -1222,28 +1222,19 @@ class DemoSetup:
     guidance: Any
 
     def with_config(self, cfg) -> DemoSetup:
-        """The same setup with another config (the guidance is rebuilt only when its settings change)."""
-        from geostyle_lab.pipeline import build_guidance
+        """The same setup with another config. The guidance is kept when every field it is built
+        from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
+        encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
+        from geostyle_lab.guidance.references_io import load_references
+        from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
 
-        keys = (
-            "guidance",
-            "model",
-            "lora",
-            "encoder_mode",
-            "prompt",
-            "text_condition",
-            "reference_resolution",
-            "reference_space",
-            "view_window",
-            "reference_augment",
-            "t_min",
-            "t_max",
-            "weighting",
-            "grad_clamp",
-        )
-        same = all(getattr(cfg, k) == getattr(self.cfg, k) for k in keys)
-        guidance = self.guidance if same else build_guidance(cfg, self.source.mesh, self.references)
-        return DemoSetup(self.source, self.style, self.references, cfg, guidance)
+        if all(getattr(cfg, k) == getattr(self.cfg, k) for k in GUIDANCE_FIELDS):
+            return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
+        references = self.references
+        if cfg.style != self.cfg.style and cfg.style:
+            references = load_references(cfg.style)
+        guidance = build_guidance(cfg, self.source.mesh, references)
+        return DemoSetup(self.source, self.style, references, cfg, guidance)
 
 
 def demo_setup(
@@ -1300,15 +1291,18 @@ def run_stylizer(
     preview_every: int = 0,
     metrics: bool = True,
 ) -> RunOutput:
-    """Run ``setup.cfg.iters`` iterations of :class:`~geostyle_lab.pipeline.Stylizer` with a progress bar.
+    """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.pipeline.stylize`,
+    no output folder) with a progress bar; its callback drives the bar and the previews.
 
+    Every random draw is seeded by ``setup.cfg.seed``, as in ``geostyle stylize`` (torch's global
+    generator is left alone), and the kit's warnings (e.g. a skipped non-finite step) are shown.
     ``progress``: ``True`` displays a new :class:`Progress` bar in the cell's output (in IPython;
     a tqdm bar on stderr elsewhere), a :class:`Progress` reports to that bar (a panel's: a
     full bar is restarted, a partly filled one continues, so that several runs share one bar),
     ``False`` none. ``preview(stylizer)`` is called every ``preview_every`` iterations (live
-    pictures in a panel).
+    pictures in a panel). ``metrics``: keep the run's metrics (``False``: an empty dict).
     """
-    from geostyle_lab.pipeline import Stylizer
+    from geostyle_lab.pipeline import stylize
 
     iters = setup.cfg.iters
     bar: Any = None
@@ -1326,27 +1320,31 @@ def run_stylizer(
 
         bar = _TqdmProgress(tqdm(total=iters, desc="stylize", unit="it"))
 
-    torch.manual_seed(setup.cfg.seed)
-    st = Stylizer(
+    stylizers: list = []
+
+    def on_step(st, record: dict) -> None:
+        if not stylizers:
+            stylizers.append(st)
+        if bar is not None:
+            bar.advance(f"{record['stage']} stage")
+        if preview is not None and preview_every and st.iteration % preview_every == 0:
+            preview(st)
+
+    result = stylize(
         setup.cfg,
         setup.source.mesh,
-        setup.guidance,
-        face_labels=setup.source.face_labels,
+        guidance=setup.guidance,
         references=setup.references,
+        face_labels=setup.source.face_labels,
+        callbacks=[on_step],
+        progress=False,
     )
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        while st.iteration < iters:
-            record = st.step()
-            if bar is not None:
-                bar.advance(f"{record['stage']} stage")
-            if preview is not None and preview_every and st.iteration % preview_every == 0:
-                preview(st)
+    st = stylizers[0]
     if bar is not None and bar.value >= bar.total:
-        bar.finish(f"{iters} iterations")
+        bar.finish(f"{st.iteration} iterations")
     with torch.no_grad():
         verts = st.vertices().double().cpu().numpy()
-    return RunOutput(st, st.history, verts, st.metrics() if metrics else {})
+    return RunOutput(st, result.history, verts, result.metrics if metrics else {})
 
 
 class _TqdmProgress:

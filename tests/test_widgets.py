@@ -302,3 +302,99 @@ def test_image_grid_names_have_one_meaning_each():
     fig = gw.image_grid_figure({"a": np.zeros((4, 4)), "b": np.ones((3, 4, 4))})
     assert isinstance(fig, Figure) and len([ax for ax in fig.axes if ax.get_title()]) == 2
     assert image_grid(torch.zeros(2, 3, 5, 6)).shape == (5, 12, 3)
+
+
+# --- the notebook runs go through the pipeline's own loop ---------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def tiny_setup():
+    cfg = gw.notebook_config("ci").override(
+        {"iters": 2, "coarse_iters": 1, "resolution": 32, "reference_resolution": 16, "aux_samples": 16}
+    )
+    return gw.demo_setup(cfg, source="table", style="table_tall", ref_views=2, ref_resolution=32)
+
+
+def test_run_stylizer_drives_pipeline_stylize_without_global_seed(tiny_setup, monkeypatch):
+    import geostyle_lab.pipeline as pipeline
+
+    calls, previews = [], []
+    real = pipeline.stylize
+
+    def counting(*args, **kwargs):
+        calls.append(kwargs)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "stylize", counting)
+    torch.manual_seed(1234)
+    state = torch.get_rng_state()
+    out = gw.run_stylizer(tiny_setup, progress=False, preview=lambda st: previews.append(st.iteration),
+                          preview_every=1)  # fmt: skip
+    assert len(calls) == 1 and calls[0]["callbacks"]  # the pipeline's loop, with a callback
+    assert torch.equal(torch.get_rng_state(), state)  # torch's global generator untouched
+    assert previews == [1, 2] and len(out.history) == 2 and out.stylizer.iteration == 2
+    # the same run as the pipeline's (seeded by the config alone)
+    again = real(tiny_setup.cfg, tiny_setup.source.mesh, guidance=gw.demo_setup(
+        tiny_setup.cfg, source="table", style="table_tall", ref_views=2, ref_resolution=32).guidance,
+        references=tiny_setup.references, face_labels=tiny_setup.source.face_labels, progress=False)
+    assert [h["sds"] for h in again.history] == [h["sds"] for h in out.history]
+
+
+def test_run_stylizer_lets_the_kits_warnings_through(tiny_setup, monkeypatch):
+    from geostyle_lab.errors import GeoStyleError
+    from geostyle_lab.pipeline import build_guidance
+
+    s = tiny_setup
+    guidance = build_guidance(s.cfg, s.source.mesh, s.references)
+    forward = guidance.forward
+
+    def nan_forward(*args, **kwargs):  # every SDS loss non-finite: every step is skipped, with a warning
+        out = forward(*args, **kwargs)
+        return {**out, "sds": out["sds"] * float("nan")}
+
+    monkeypatch.setattr(guidance, "forward", nan_forward)
+    bad = gw.DemoSetup(s.source, s.style, s.references, s.cfg, guidance)
+    with pytest.warns(UserWarning, match="step skipped"), pytest.raises(GeoStyleError, match="non-finite"):
+        gw.run_stylizer(bad, progress=False)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"seed": 5}, {"background": (0.5, 0.4, 0.3)}, {"cfg_scale": 7.5}, {"cfg_form": "standard"},
+     {"lora_scale": 0.5}, {"encoder_mode": "vae"}, {"t_max": 0.5}, {"style": "STYLE"}],
+    ids=lambda c: next(iter(c)),
+)  # fmt: skip
+def test_with_config_rebuilds_the_guidance_when_a_guidance_field_changes(tiny_setup, change, tmp_path):
+    from geostyle_lab.guidance.references_io import save_references
+
+    if "style" in change:
+        save_references(tiny_setup.references, tmp_path / "refs")
+        change = {"style": str(tmp_path / "refs")}
+    new = tiny_setup.with_config(tiny_setup.cfg.override(change))
+    assert new.guidance is not tiny_setup.guidance
+    same = tiny_setup.with_config(tiny_setup.cfg.override({"lambda_sym": 3.0}))  # not a guidance field
+    assert same.guidance is tiny_setup.guidance
+
+
+def test_with_config_background_and_seed_reach_the_rebuilt_guidance(tiny_setup):
+    from geostyle_lab.pipeline import build_guidance
+
+    cfg = tiny_setup.cfg.override({"background": (0.5, 0.4, 0.3), "seed": 3})
+    rebuilt = tiny_setup.with_config(cfg).guidance
+    fresh = build_guidance(cfg, tiny_setup.source.mesh, tiny_setup.references)
+    for name, value in fresh.state_dict().items():
+        assert torch.equal(rebuilt.state_dict()[name], value), name
+
+
+def test_guidance_fields_cover_what_build_guidance_reads():
+    import ast
+    import inspect
+    import textwrap
+
+    from geostyle_lab import pipeline
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(pipeline.build_guidance)))
+    read = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)
+            and isinstance(n.value, ast.Name) and n.value.id == "cfg"}  # fmt: skip
+    read = (read - {"full_prompt"}) | {"prompt", "text_condition"}
+    assert read <= set(pipeline.GUIDANCE_FIELDS), read - set(pipeline.GUIDANCE_FIELDS)
