@@ -49,6 +49,7 @@ from pathlib import Path
 
 import yaml
 
+from geostyle_lab import ray_reaper
 from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_overrides, preset
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.metrics import SUMMARY_KEYS
@@ -583,7 +584,9 @@ def run_batch(
 
     Ray: an already initialized session is used as is; else ``address`` (``auto``,
     ``ray://host:10001``, ``host:6379``) connects to a cluster; else a local instance with
-    ``local_cpus`` CPUs (all by default) is started and shut down at the end. Each task declares
+    ``local_cpus`` CPUs (all by default) is started and shut down at the end; a watchdog
+    (:mod:`geostyle_lab.ray_reaper`) ends that instance's processes when this process ends, also
+    by kill -9, and the agents ``ray.shutdown()`` leaves running. Each task declares
     ``num_cpus=cpus_per_job``, ``num_gpus=gpus_per_job`` (with GPUs, jobs run on ``cuda`` unless
     they set ``device``). Finished jobs are skipped; with ``overwrite`` their folders are removed
     and every job runs again.
@@ -655,6 +658,7 @@ def _run_on_ray(
 ) -> list[str]:
     ray = import_ray()
     started_here = False
+    reaper = None
     bar = None
     refs: dict = {}
     try:
@@ -674,6 +678,8 @@ def _run_on_ray(
                     raise ConfigError(
                         f"--cpus-per-job {cpus_per_job:g}: the local Ray instance has {n_cpus} CPUs"
                     )
+                # the local instance ends with this process, even when it is killed (kill -9)
+                reaper = ray_reaper.start(os.path.dirname(ray.__file__))
                 ray.init(
                     num_cpus=n_cpus,
                     include_dashboard=False,
@@ -724,7 +730,11 @@ def _run_on_ray(
         if bar is not None:
             bar.close()
         if started_here:
-            ray.shutdown()
+            try:
+                ray.shutdown()
+            finally:
+                if reaper is not None:
+                    reaper.close()  # also ends the agents that ray.shutdown() leaves running
 
 
 def _job_task(job: Job, job_dir: str, device: str | None, threads: int) -> dict:

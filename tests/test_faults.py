@@ -17,6 +17,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -412,3 +413,88 @@ def test_cli_mismatched_resume_names_the_file(style_dir, tmp_path, capsys):
     assert main([*base, "--resume", "--seed", "1"]) == 2
     line = one_error_line(capsys.readouterr().err, "stylize")
     assert str(out / "checkpoints" / "latest.pt") in line and "seed 0 vs 1" in line and "--overwrite" in line
+
+
+# --------------------------------------------------------------------------------------------
+# kill -9 of the batch driver leaves no Ray process behind (issue 17, item 11)
+# --------------------------------------------------------------------------------------------
+def _ray_descendants(root: int) -> dict[int, int]:
+    """Live descendants of ``root`` whose command line mentions ray: pid -> start time."""
+    from geostyle_lab.ray_reaper import _cmdline, _descendants
+
+    return {pid: t for pid, t in _descendants(root).items() if "ray" in _cmdline(pid).lower()}
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_kill_9_of_the_batch_driver_leaves_no_ray_process(tmp_path):
+    pytest.importorskip("ray")
+    from geostyle_lab.ray_reaper import _alive, _cmdline
+
+    refs = tmp_path / "refs"
+    render_references(load_sample("table_tall").mesh, n_views=2, out_dir=refs, resolution=32)
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(
+        f"base: {{preset: cpu, style: {refs}, overrides: {{iters: 100000, coarse_iters: 100000}}}}\n"
+        "jobs:\n  - {mesh: 'sample:table', name: long}\n"
+    )
+    out = tmp_path / "out"
+    env = {**os.environ, "PYTHONPATH": str(REPO), "RAY_USAGE_STATS_ENABLED": "0"}
+    log = (tmp_path / "driver.log").open("wb")
+    driver = subprocess.Popen(
+        [sys.executable, "-m", "geostyle_lab.cli", "batch", str(manifest), "--out", str(out),
+         "--local-cpus", "1", "--no-progress"],
+        env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True,
+    )  # fmt: skip
+    session: dict[int, int] = {}
+    try:
+        deadline = time.monotonic() + 240
+        started = None
+        while time.monotonic() < deadline and driver.poll() is None:
+            if started is None and list(out.glob("jobs/*/job.json")):
+                started = time.monotonic()  # the job runs in a Ray worker: the instance is up
+            if started is not None and time.monotonic() > started + 2:
+                break
+            time.sleep(0.2)
+        assert driver.poll() is None, (tmp_path / "driver.log").read_text()[-2000:]
+        assert started is not None, "the batch job never started"
+        session = _ray_descendants(driver.pid)
+        names = [_cmdline(p)[:40] for p in session]
+        assert any(n.startswith("ray::") for n in names) and len(session) >= 3, names
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait(timeout=30)
+        deadline = time.monotonic() + 60
+        while _alive(session) and time.monotonic() < deadline:
+            time.sleep(0.5)
+        left = {pid: _cmdline(pid)[:60] for pid in _alive(session)}
+        assert left == {}, f"Ray processes left after kill -9 of the driver: {left}"
+    finally:
+        log.close()
+        if driver.poll() is None:
+            driver.kill()
+            driver.wait()
+        for pid in _alive(session):  # never leak processes into the rest of the run
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_ray_reaper_ends_only_the_ray_processes_at_a_normal_close(tmp_path):
+    from geostyle_lab import ray_reaper
+
+    fake_ray = str(tmp_path / "site-packages" / "ray")
+    reaper = ray_reaper.start(fake_ray)
+    sleeper = [sys.executable, "-c", "import time; time.sleep(120)"]
+    ray_like = subprocess.Popen([*sleeper, fake_ray])  # its command line names the ray folder
+    other = subprocess.Popen(sleeper)  # any other child of the driver is left alone
+    try:
+        deadline = time.monotonic() + 10  # the watchdog records it at its next poll
+        while time.monotonic() < deadline and not _ray_descendants(os.getpid()).get(ray_like.pid):
+            time.sleep(0.1)
+        time.sleep(2 * ray_reaper.POLL_S)
+        reaper.close()
+        assert ray_like.wait(timeout=10) == -signal.SIGTERM
+        assert other.poll() is None and reaper.process.poll() == 0
+    finally:
+        for proc in (ray_like, other):
+            proc.kill()
+            proc.wait()
