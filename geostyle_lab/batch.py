@@ -49,9 +49,11 @@ from pathlib import Path
 
 import yaml
 
-from geostyle_lab.config import PRESETS, StylizeConfig, parse_overrides, preset
+from geostyle_lab import ray_reaper
+from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_overrides, preset
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.metrics import SUMMARY_KEYS
+from geostyle_lab.samples import load_source_mesh, sample_name
 
 __all__ = [
     "BatchResult",
@@ -279,14 +281,11 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
     if over.get("style") is not None and over.get("lora") is not None:
         raise ConfigError(f"{source}: {where}: give a style folder or a LoRA, not both")
     mesh = spec["mesh"]
-    if mesh.startswith("sample:"):
-        from geostyle_lab.samples import list_samples
-
-        name = mesh.split(":", 1)[1]
-        if name not in list_samples():
-            raise ConfigError(
-                f"{source}: {where}.mesh: unknown sample {name!r} (known: {', '.join(list_samples())})"
-            )
+    try:
+        is_sample = sample_name(mesh) is not None
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {where}.mesh: {exc}") from None
+    if is_sample:
         mesh_path = mesh
     else:
         mesh_path = str(_resolve(root, mesh))
@@ -299,8 +298,6 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
     cfg = base_cfg.override(resolved, source=f"{source}: {where}.overrides")
     if not (cfg.style or cfg.model):
         raise ConfigError(f"{source}: {where}: no style (give 'style' to the job or to base, or a model)")
-    from geostyle_lab.commands.stylize import fit_schedule
-
     cfg = fit_schedule(cfg)
     # the content: the overrides as written, coerced to the config's types (1 and 1.0 agree)
     coerced = {k: _plain(getattr(base_cfg.override({k: v}, source=source), k)) for k, v in over.items()}
@@ -335,7 +332,7 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
 
 
 def _slug_of(mesh: str, style: str | None, overrides: dict) -> str:
-    parts = [mesh.split(":", 1)[1] if mesh.startswith("sample:") else Path(mesh).stem]
+    parts = [sample_name(mesh) or Path(mesh).stem]
     if style:
         parts.append(Path(style.rstrip("/")).stem or "style")
     parts.extend(f"{k}={_short(v)}" for k, v in overrides.items())
@@ -442,7 +439,6 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
     try:
         import torch
 
-        from geostyle_lab.commands.stylize import load_source_mesh
         from geostyle_lab.pipeline import stylize
 
         if threads:
@@ -588,7 +584,9 @@ def run_batch(
 
     Ray: an already initialized session is used as is; else ``address`` (``auto``,
     ``ray://host:10001``, ``host:6379``) connects to a cluster; else a local instance with
-    ``local_cpus`` CPUs (all by default) is started and shut down at the end. Each task declares
+    ``local_cpus`` CPUs (all by default) is started and shut down at the end; a watchdog
+    (:mod:`geostyle_lab.ray_reaper`) ends that instance's processes when this process ends, also
+    by kill -9, and the agents ``ray.shutdown()`` leaves running. Each task declares
     ``num_cpus=cpus_per_job``, ``num_gpus=gpus_per_job`` (with GPUs, jobs run on ``cuda`` unless
     they set ``device``). Finished jobs are skipped; with ``overwrite`` their folders are removed
     and every job runs again.
@@ -660,6 +658,7 @@ def _run_on_ray(
 ) -> list[str]:
     ray = import_ray()
     started_here = False
+    reaper = None
     bar = None
     refs: dict = {}
     try:
@@ -679,6 +678,8 @@ def _run_on_ray(
                     raise ConfigError(
                         f"--cpus-per-job {cpus_per_job:g}: the local Ray instance has {n_cpus} CPUs"
                     )
+                # the local instance ends with this process, even when it is killed (kill -9)
+                reaper = ray_reaper.start(os.path.dirname(ray.__file__))
                 ray.init(
                     num_cpus=n_cpus,
                     include_dashboard=False,
@@ -729,7 +730,11 @@ def _run_on_ray(
         if bar is not None:
             bar.close()
         if started_here:
-            ray.shutdown()
+            try:
+                ray.shutdown()
+            finally:
+                if reaper is not None:
+                    reaper.close()  # also ends the agents that ray.shutdown() leaves running
 
 
 def _job_task(job: Job, job_dir: str, device: str | None, threads: int) -> dict:

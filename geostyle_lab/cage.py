@@ -20,7 +20,8 @@ The pieces, each a small function or class:
   cage-transformed source vertex in the transformed box, because trilinear coordinates are
   invariant under a similarity transform of point and box together; computed once) and W^tgt those
   of the DEFORMED vertex in the TRANSFORMED box.
-- :func:`cage_weight_schedule` is the lambda_6(t) schedule (paper, official).
+- The cage-loss weight lambda_6(t) (paper, official) is defined once, as
+  :meth:`geostyle_lab.config.StylizeConfig.cage_weight`, the one the pipeline uses.
 
 Conventions: boxes store ``axes`` as ROWS (``axes[..., k, :]`` is the k-th unit axis, descending
 variance, right-handed), ``extents`` as full side lengths along those axes, ``center`` as the box
@@ -41,7 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from geostyle_lab.errors import ConfigError, MeshError, PartsError
+from geostyle_lab.errors import ConfigError, MeshError, PartsError, ShapeError
 
 __all__ = [
     "AuxMesh",
@@ -51,7 +52,6 @@ __all__ = [
     "build_aux_mesh",
     "cage_loss",
     "attachment_loss",
-    "cage_weight_schedule",
     "part_junctions",
     "corner_bits",
     "farthest_point_sampling",
@@ -71,7 +71,7 @@ def _as_points(points, name: str = "vertices") -> torch.Tensor:
     else:
         t = torch.as_tensor(np.asarray(points, dtype=np.float64))
     if t.ndim != 2 or t.shape[1] != 3:
-        raise MeshError(f"{name} must be (N, 3), got {tuple(t.shape)}")
+        raise ShapeError(f"{name} must be (N, 3), got {tuple(t.shape)}")
     if not t.dtype.is_floating_point:
         t = t.double()
     return t
@@ -82,7 +82,7 @@ def _as_labels(labels, num: int, device, name: str = "vertex_labels") -> torch.T
         return torch.zeros(num, dtype=torch.long, device=device)
     t = labels if isinstance(labels, torch.Tensor) else torch.as_tensor(np.asarray(labels))
     if t.ndim != 1 or t.shape[0] != num:
-        raise PartsError(f"{name} must be ({num},) integers, got {tuple(t.shape)}")
+        raise ShapeError(f"{name} must be ({num},) integers, got {tuple(t.shape)}")
     if t.dtype.is_floating_point or t.dtype == torch.bool:
         raise PartsError(f"{name} must be integers, got {t.dtype}")
     t = t.to(device=device, dtype=torch.long)
@@ -201,7 +201,7 @@ class AuxMesh:
         centres), sample-major; differentiable in ``centres``."""
         c = self.centres if centres is None else centres
         if c.ndim != 2 or c.shape != self.centres.shape:
-            raise ConfigError(f"centres must be {tuple(self.centres.shape)}, got {tuple(c.shape)}")
+            raise ShapeError(f"centres must be {tuple(self.centres.shape)}, got {tuple(c.shape)}")
         return (c[:, None, :] + self.template_vertices.to(c)[None]).reshape(-1, 3)
 
     @property
@@ -230,7 +230,7 @@ class AuxMesh:
     def set_centres(self, centres: torch.Tensor) -> None:
         """Replace the source centres (e.g. commit the cage motion before refitting the cages)."""
         if centres.shape != self.centres.shape:
-            raise ConfigError(f"centres must be {tuple(self.centres.shape)}, got {tuple(centres.shape)}")
+            raise ShapeError(f"centres must be {tuple(self.centres.shape)}, got {tuple(centres.shape)}")
         self.centres = centres.detach().to(self.centres).clone()
 
     def to(self, device=None, dtype=None) -> AuxMesh:
@@ -493,7 +493,7 @@ def trilinear_coordinates(points: torch.Tensor, box: OrientedBox,
     the points and the box tensors.
     """
     if points.ndim != 2 or points.shape[-1] != 3:
-        raise ConfigError(f"points must be (N, 3), got {tuple(points.shape)}")
+        raise ShapeError(f"points must be (N, 3), got {tuple(points.shape)}")
     return _weights_from_local(_box_coordinates(points, box, labels))
 
 
@@ -630,7 +630,7 @@ class CageTransform(nn.Module):
                          boxes: OrientedBox) -> torch.Tensor:
         """Move ``points: (N, 3)`` of parts ``labels: (N,)``: ``p' = A_l (p - c_l) + c_l + T_l``."""
         if points.ndim != 2 or points.shape[1] != 3:
-            raise ConfigError(f"points must be (N, 3), got {tuple(points.shape)}")
+            raise ShapeError(f"points must be (N, 3), got {tuple(points.shape)}")
         labels = _as_labels(labels, points.shape[0], points.device, "labels")
         maps = self.linear_maps(boxes)
         center = boxes.center[labels]
@@ -727,8 +727,8 @@ class Cages(nn.Module):
 
     @classmethod
     def fit(cls, vertices, vertex_labels, num_parts: int | None = None, *, min_extent: float = 0.01,
-            per_axis_scale: bool = False, rotation: str = "6d", bounds: tuple[float, float, float] | None = None,
-            device=None, dtype=None) -> Cages:
+            per_axis_scale: bool = False, rotation: str = "6d",
+            bounds: tuple[float, float, float] | None = None, device=None, dtype=None) -> Cages:
         """Fit one box per part (:func:`fit_part_boxes`) and build the cages of ``vertices: (V, 3)``
         with identity transforms. Tensors follow ``vertices`` unless ``device`` / ``dtype`` are given
         (numpy in: float64). ``bounds``: see :class:`CageTransform`."""
@@ -828,9 +828,9 @@ def cage_loss(vertices: torch.Tensor, parts, cages: Cages, *, detach_cage: bool 
     use ``cages.labels``). See notebooks/04_parts_and_cages.ipynb.
     """
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ConfigError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
+        raise ShapeError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
     if vertices.shape[0] != cages.labels.shape[0]:
-        raise PartsError(f"vertices have {vertices.shape[0]} rows but the cages {cages.labels.shape[0]}")
+        raise ShapeError(f"vertices have {vertices.shape[0]} rows but the cages {cages.labels.shape[0]}")
     if parts is not None and parts is not cages.labels:
         labels = _as_labels(parts, vertices.shape[0], cages.labels.device, "parts")
         if not torch.equal(labels, cages.labels):
@@ -860,7 +860,9 @@ def part_junctions(vertices, faces, vertex_labels) -> tuple[torch.Tensor, torch.
     return points, torch.minimum(la, lb), torch.maximum(la, lb)
 
 
-def attachment_loss(cages: Cages, points: torch.Tensor, part_a: torch.Tensor, part_b: torch.Tensor) -> torch.Tensor:
+def attachment_loss(
+    cages: Cages, points: torch.Tensor, part_a: torch.Tensor, part_b: torch.Tensor
+) -> torch.Tensor:
     """How far adjacent part cages pull apart where their parts meet (a kit term, not the paper's).
 
     ``L_attach = mean_j ||A_a(p_j) - A_b(p_j)||^2 / d^2`` over the junction points ``p_j`` of
@@ -875,33 +877,3 @@ def attachment_loss(cages: Cages, points: torch.Tensor, part_a: torch.Tensor, pa
     b = cages.transform_points(points, part_b)
     diag2 = cages.extents.square().sum(-1).mean().clamp_min(1e-12)
     return (a - b).square().sum(-1).mean() / diag2
-
-
-def cage_weight_schedule(it: int, total: int, weight: float, kind: str = "paper", stop: int = 1000) -> float:
-    """The cage-loss weight lambda_6 at iteration ``it`` (0-based).
-
-    - ``"paper"``: ``weight * (1 - 0.99 it / total)`` for ``it < total`` (``total`` = N1, the coarse
-      iterations; paper N1 = 1800): a linear decay from ``weight`` to about ``weight / 100``, then 0
-      (the fine stage has no cage loss).
-    - ``"official"``: ``weight`` for ``it < stop``, then 0 (the cage loss of the official code runs
-      for the first 1000, or 1500, iterations; weight 1000-2000).
-    - ``"official_decay"``: ``weight * (1 - 0.99 it / stop)`` for ``it < stop``, then 0: DESIGN.md §7's
-      reading of the official code, the weight decaying to 1/100 over the first ``stop`` iterations.
-
-    ``total`` is unused by the official kinds, ``stop`` by the paper's.
-    """
-    if it < 0:
-        raise ConfigError(f"iteration must be >= 0, got {it}")
-    if kind == "paper":
-        if total <= 0:
-            raise ConfigError(f"total must be > 0, got {total}")
-        return float(weight) * (1.0 - 0.99 * it / total) if it < total else 0.0
-    if kind in ("official", "official_decay"):
-        if stop <= 0:
-            raise ConfigError(f"stop must be > 0, got {stop}")
-        if it >= stop:
-            return 0.0
-        return float(weight) if kind == "official" else float(weight) * (1.0 - 0.99 * it / stop)
-    raise ConfigError(f"schedule kind must be 'paper', 'official' or 'official_decay', got {kind!r}")
-
-

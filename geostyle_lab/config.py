@@ -35,6 +35,24 @@ from geostyle_lab.errors import ConfigError
 
 PRESETS = ("paper", "official", "demo", "cpu")
 
+#: Prompt of the SDS stage (official); :func:`style_prompt` puts a text condition in it.
+DEFAULT_PROMPT = "A TOK style sculpture"
+
+
+def style_prompt(condition: str | None = None, prompt: str = DEFAULT_PROMPT) -> str:
+    """The SDS prompt with the text condition ``condition`` (paper §9); the kit's one prompt rule.
+
+    The condition replaces the word "sculpture" ("A TOK style sculpture" + ``giraffe`` →
+    "A TOK style giraffe"); a prompt without that word gets the condition appended
+    ("A TOK vase" + ``tall`` → "A TOK vase tall"). No (or a blank) condition leaves the prompt as is.
+    """
+    condition = (condition or "").strip()
+    if not condition:
+        return prompt
+    if "sculpture" in prompt:
+        return prompt.replace("sculpture", condition)
+    return f"{prompt} {condition}"
+
 
 @dataclass
 class StylizeConfig:
@@ -268,7 +286,13 @@ class StylizeConfig:
         return "coarse" if it < self.cage_end else "fine"
 
     def cage_weight(self, it: int) -> float:
-        """λ6(t): the paper's linear decay to 1 % over the cage window, or constant then 0."""
+        """λ6(t), the cage-loss weight at iteration ``it`` (0-based); the kit's one definition of it.
+
+        Over the cage window ``[0, cage_end)`` (the coarse stage N1 of the paper schedule, the
+        first ``cage_iters`` of the official one): ``cage_decay="linear"`` gives the paper's
+        ``lambda_cage * (1 - 0.99 it / cage_end)``, a decay to about 1/100; ``"constant"`` gives
+        ``lambda_cage``. After the window (the fine stage) it is 0.
+        """
         end = self.cage_end
         if it >= end or end == 0:
             return 0.0
@@ -284,12 +308,8 @@ class StylizeConfig:
 
     @property
     def full_prompt(self) -> str:
-        """The SDS prompt with the text condition substituted for "sculpture"."""
-        if not self.text_condition:
-            return self.prompt
-        if "sculpture" in self.prompt:
-            return self.prompt.replace("sculpture", self.text_condition)
-        return f"{self.prompt} {self.text_condition}"
+        """The SDS prompt with the text condition in it (:func:`style_prompt`)."""
+        return style_prompt(self.text_condition, self.prompt)
 
     # --- serialization --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, typing.Any]:
@@ -420,6 +440,16 @@ def preset(name: str) -> StylizeConfig:
     if name == "cpu":
         return cpu_config()
     raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+
+
+def fit_schedule(cfg: StylizeConfig, coarse_fraction: float = 0.5) -> StylizeConfig:
+    """``cfg`` with its cage window fitted to a run shorter than the window: ``coarse_fraction`` of
+    the run is coarse (the paper's preset: half; the coarse-only ``cpu`` preset: all of it).
+    Used by ``geostyle stylize`` (with the preset's own fraction) and by batch jobs."""
+    key = "coarse_iters" if cfg.schedule == "paper" else "cage_iters"
+    if cfg.iters < cfg.cage_end or (cfg.iters == cfg.cage_end and coarse_fraction < 1.0):
+        cfg = cfg.override({key: int(cfg.iters * min(coarse_fraction, 1.0))}, source="option")
+    return cfg
 
 
 def demo_config() -> StylizeConfig:

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
 
 __all__ = [
     "GeoStyleWarning",
@@ -52,8 +52,11 @@ __all__ = [
     "READ_FORMATS",
     "WRITE_FORMATS",
     "Welding",
+    "DEGENERATE_EPS",
+    "degenerate_faces",
     "face_normals",
     "from_trimesh",
+    "is_degenerate",
     "load_mesh",
     "mesh_hash",
     "mesh_stats",
@@ -70,8 +73,8 @@ READ_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
 #: File extensions :func:`save_mesh` writes.
 WRITE_FORMATS = (".obj", ".ply", ".off", ".stl", ".glb")
 
-#: Twice a face's area below this fraction of the squared bounding-box diagonal counts as zero.
-DEGENERATE_AREA = 1e-12
+#: The kit's one tolerance for a degenerate face: see :func:`is_degenerate`.
+DEGENERATE_EPS = 1e-12
 
 
 class GeoStyleWarning(UserWarning):
@@ -97,7 +100,7 @@ def _to_numpy(x: Any) -> np.ndarray:
 def _check_points(x: Any, name: str, dim: int, letter: str) -> np.ndarray:
     arr = np.asarray(_to_numpy(x), dtype=np.float64)
     if arr.ndim != 2 or arr.shape[1] != dim:
-        raise ValueError(f"{name} must be ({letter}, {dim}), got shape {tuple(arr.shape)}")
+        raise ShapeError(f"{name} must be ({letter}, {dim}), got shape {tuple(arr.shape)}")
     return arr
 
 
@@ -106,7 +109,7 @@ def _check_index(x: Any, name: str, num_targets: int, target: str) -> np.ndarray
     if arr.size == 0 and arr.ndim <= 2:
         arr = arr.reshape(0, 3)
     if arr.ndim != 2 or arr.shape[1] != 3 or arr.dtype.kind not in "iu":
-        raise ValueError(f"{name} must be (F, 3) int64, got shape {tuple(arr.shape)} {arr.dtype}")
+        raise ShapeError(f"{name} must be (F, 3) int64, got shape {tuple(arr.shape)} {arr.dtype}")
     arr = arr.astype(np.int64, copy=False)
     if arr.size and (arr.min() < 0 or arr.max() >= num_targets):
         raise ValueError(
@@ -166,13 +169,13 @@ class Mesh:
             vals = _check_points(vals, name, dim, letter)
             idx = _check_index(idx, index, len(vals), name)
             if len(idx) != len(self.faces):
-                raise ValueError(f"{index} must be (F, 3) with F = {len(self.faces)}, got {idx.shape}")
+                raise ShapeError(f"{index} must be (F, 3) with F = {len(self.faces)}, got {idx.shape}")
             setattr(self, values, vals)
             setattr(self, index, idx)
         if self.vertex_colors is not None:
             c = np.asarray(_to_numpy(self.vertex_colors), dtype=np.float64)
             if c.ndim != 2 or c.shape[0] != n or c.shape[1] not in (3, 4):
-                raise ValueError(f"vertex_colors must be (V, 3) or (V, 4) with V = {n}, got {c.shape}")
+                raise ShapeError(f"vertex_colors must be (V, 3) or (V, 4) with V = {n}, got {c.shape}")
             self.vertex_colors = c
         if self.usemtl is not None:
             self.usemtl = [(int(f), str(name)) for f, name in self.usemtl]
@@ -197,7 +200,7 @@ class Mesh:
         """
         v = _check_points(vertices, "vertices", 3, "V")
         if len(v) != self.num_vertices:
-            raise ValueError(f"vertices must be (V, 3) with V = {self.num_vertices}, got {v.shape}")
+            raise ShapeError(f"vertices must be (V, 3) with V = {self.num_vertices}, got {v.shape}")
 
         def copy(a):
             return None if a is None else a.copy()
@@ -341,7 +344,7 @@ class Normalization:
     def __post_init__(self) -> None:
         c = np.asarray(self.center, dtype=np.float64).reshape(-1)
         if c.shape != (3,):
-            raise ValueError(f"center must be (3,), got {c.shape}")
+            raise ShapeError(f"center must be (3,), got {c.shape}")
         if not (math.isfinite(self.scale) and self.scale > 0):
             raise ValueError(f"scale must be a positive finite number, got {self.scale}")
         object.__setattr__(self, "center", c)
@@ -412,6 +415,38 @@ def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
 
 
+def is_degenerate(twice_area, longest_edge_sq, eps: float = DEGENERATE_EPS, floor: float = 0.0):
+    """The kit's one definition of a degenerate triangle: ``2 area <= floor + eps * longest_edge²``.
+
+    A scale-free shape test (the ratio ``2 area / longest_edge²`` is about the sine of the smallest
+    angle): a triangle whose corners coincide or are collinear is degenerate at any size, a small
+    well-shaped one is not. Elementwise on numpy arrays or torch tensors of the same shape.
+    ``eps`` is :data:`DEGENERATE_EPS` (1e-12) for float64 geometry, where rounding of exactly
+    collinear corners gives about 1e-16 and a sliver this thin has cotangent weights of about 1e12.
+    The rasterizer applies the same test to the float32 screen-space triangle with the tolerance
+    float32 needs (``floor`` in px², see ``render/rasterizer.py``).
+    Used by :func:`degenerate_faces` (mesh statistics, the load-time warning, the differential
+    operators of ``deform/``) and by the rasterizer.
+    """
+    return twice_area <= floor + eps * longest_edge_sq
+
+
+def degenerate_faces(vertices: Any, faces: Any, eps: float = DEGENERATE_EPS) -> np.ndarray:
+    """Mask ``(F,)`` bool of the degenerate faces (:func:`is_degenerate`), e.g. with coincident
+    or collinear corners. A face with a repeated vertex index is degenerate too."""
+    v = _check_points(vertices, "vertices", 3, "V")
+    f = _check_index(faces, "faces", len(v), "vertices")
+    return _degenerate_mask(v, f, eps)
+
+
+def _degenerate_mask(v: np.ndarray, f: np.ndarray, eps: float = DEGENERATE_EPS) -> np.ndarray:
+    p0, p1, p2 = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    twice_area = np.linalg.norm(np.cross(p1 - p0, p2 - p0), axis=1)
+    longest_sq = np.stack([((p1 - p0) ** 2).sum(1), ((p2 - p1) ** 2).sum(1), ((p0 - p2) ** 2).sum(1)]).max(0)
+    repeated = (f[:, 0] == f[:, 1]) | (f[:, 1] == f[:, 2]) | (f[:, 2] == f[:, 0])
+    return repeated | is_degenerate(twice_area, longest_sq, eps)
+
+
 def face_normals(vertices: Any, faces: Any) -> np.ndarray:
     """Unit normals (F, 3) of the triangles (counter-clockwise = front); zero for degenerate faces."""
     v = _check_points(vertices, "vertices", 3, "V")
@@ -461,8 +496,7 @@ def _topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
     f = w.faces
     nw = w.num_vertices
     distinct = (f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 2] != f[:, 0])
-    twice_area = np.linalg.norm(_face_cross(w.vertices, f), axis=1) if len(f) else np.zeros(0)
-    degenerate = ~distinct | (twice_area <= DEGENERATE_AREA * _diagonal(w.vertices) ** 2)
+    degenerate = _degenerate_mask(w.vertices, f) if len(f) else np.zeros(0, dtype=bool)
     unique_faces = np.unique(np.sort(f, axis=1), axis=0) if len(f) else f
     edges = f[distinct][:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     edges = np.sort(edges, axis=1)
@@ -497,9 +531,9 @@ def mesh_stats(mesh: Mesh) -> dict:
     UV seams do not count as boundaries. ``euler_characteristic`` is V - E + F over the welded
     vertices that faces use (2 for a closed sphere-like surface). ``watertight`` means no boundary
     and no non-manifold edge. A face is degenerate when two of its corners weld together or its
-    area is zero (twice the area <= 1e-12 * diagonal^2); a face is a duplicate when an earlier
-    face uses the same three welded vertices. ``unreferenced_vertices`` (a key beyond the list in
-    the contract) counts welded vertices that no face uses.
+    shape is (:func:`is_degenerate`: twice the area <= 1e-12 * longest edge²); a face is a
+    duplicate when an earlier face uses the same three welded vertices. ``unreferenced_vertices``
+    (a key beyond the list in the contract) counts welded vertices that no face uses.
     """
     topo = _topology(mesh.vertices, mesh.faces)
     v = mesh.vertices

@@ -32,7 +32,7 @@ from geostyle_lab import objective
 from geostyle_lab.cage import part_junctions
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.deform.smoothing import FaceSmoother
-from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError, write_guard
+from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
 from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
 from geostyle_lab.optim import make_optimizer
 
@@ -44,6 +44,17 @@ __all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "build_guidance", "styl
 # --------------------------------------------------------------------------------------------
 # guidance
 # --------------------------------------------------------------------------------------------
+#: The config fields :func:`build_guidance` reads: a guidance built for one config serves another
+#: only when these agree (``widgets.DemoSetup.with_config`` rebuilds it otherwise).
+GUIDANCE_FIELDS = (
+    "guidance", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
+    "prompt", "text_condition", "cfg_scale", "cfg_form",
+    "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
+    "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
+    "background", "seed", "device",
+)  # fmt: skip
+
+
 def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None):
     """The guidance the config asks for: SDXL (model set) or the offline reference prior.
 
@@ -183,7 +194,7 @@ class Stylizer:
                 face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
         face_labels = np.asarray(face_labels, dtype=np.int64)
         if face_labels.shape != (mesh.num_faces,):
-            raise PartsError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
+            raise ShapeError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
         self.face_labels = face_labels
         self.vertex_labels = face_to_vertex_labels(mesh.faces, face_labels, mesh.num_vertices)
 

@@ -26,6 +26,30 @@ def test_official_schedule_overlaps_and_constant_variant():
     assert const.cage_weight(1000) == 0.0
 
 
+def test_official_schedule_linear_decay_over_cage_iters():
+    cfg = preset("official").override({"cage_iters": 1000, "lambda_cage": 1000.0})
+    assert cfg.cage_weight(0) == 1000.0
+    assert cfg.cage_weight(500) == pytest.approx(505.0)
+    assert cfg.cage_weight(1000) == 0.0 and cfg.cage_weight(3599) == 0.0
+    assert StylizeConfig(iters=10, coarse_iters=0).cage_weight(0) == 0.0
+
+
+def test_lambda6_is_defined_once():
+    """λ6(t) has one definition, the one the pipeline calls: no other cage-weight schedule."""
+    import ast
+    from pathlib import Path
+
+    import geostyle_lab
+
+    root = Path(geostyle_lab.__file__).parent
+    defs = []
+    for path in sorted(root.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.FunctionDef) and "cage_weight" in node.name:
+                defs.append(f"{path.relative_to(root)}:{node.name}")
+    assert defs == ["config.py:cage_weight"]
+
+
 def test_official_defaults_cited():
     cfg = StylizeConfig()
     assert cfg.lr_jacobians == 0.002 and cfg.lambda_reg == 0.001 and cfg.cfg_scale == 100.0
@@ -54,6 +78,21 @@ def test_yaml_with_preset_key(tmp_path):
 def test_text_condition_replaces_sculpture():
     assert StylizeConfig(text_condition="giraffe").full_prompt == "A TOK style giraffe"
     assert StylizeConfig().full_prompt == "A TOK style sculpture"
+
+
+def test_one_prompt_rule_for_config_and_sdxl_guidance():
+    """The config's prompt and the SDXL guidance's prompt are one function with one behaviour."""
+    from geostyle_lab.config import style_prompt
+    from geostyle_lab.guidance import sdxl
+
+    assert sdxl.style_prompt is style_prompt
+    assert style_prompt("giraffe") == "A TOK style giraffe" and style_prompt() == "A TOK style sculpture"
+    # a prompt without "sculpture" gets the condition appended (the SDXL copy used to raise)
+    assert style_prompt("tall", "A TOK vase") == "A TOK vase tall"
+    assert style_prompt("  ", "A TOK vase") == "A TOK vase"
+    for prompt, cond in [("A TOK vase", "tall"), ("A TOK style sculpture", " giraffe "), ("x", None)]:
+        cfg = StylizeConfig(prompt=prompt, text_condition=cond)
+        assert cfg.full_prompt == style_prompt(cond, prompt)
 
 
 @pytest.mark.parametrize(

@@ -11,7 +11,7 @@ import pytest
 import torch
 import trimesh
 
-from geostyle_lab.errors import ConfigError, MeshError
+from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.render import Renderer, Views, sample_views, turntable_views
 
 GOLDEN = Path(__file__).parent / "data" / "golden" / "render_clay_normal_64.png"
@@ -244,11 +244,11 @@ def test_random_background_uses_the_generator_and_is_deterministic():
 def test_bad_inputs_raise():
     v, f = _sphere(1, torch.float32)
     views = turntable_views(2)
-    with pytest.raises(MeshError, match=r"vertices must be \(V, 3\)"):
+    with pytest.raises(ShapeError, match=r"vertices must be \(V, 3\)"):
         Renderer(16)(v[:, :2], f, views)
-    with pytest.raises(MeshError, match=r"faces must be \(F, 3\)"):
+    with pytest.raises(ShapeError, match=r"faces must be \(F, 3\)"):
         Renderer(16)(v, f[:, :2], views)
-    with pytest.raises(MeshError, match="for 2 views"):
+    with pytest.raises(ShapeError, match="for 2 views"):
         Renderer(16)(torch.stack([v, v, v]), f, views)
     with pytest.raises(ConfigError, match="shading"):
         Renderer(16, shading="phong")
@@ -300,11 +300,11 @@ def test_cpu_and_cuda_agree():
 def test_vertex_normals_gradcheck_and_reference():
     import torch.nn.functional as F
 
-    from geostyle_lab.render.shading import face_normals, vertex_normals
+    from geostyle_lab.render.shading import face_area_normals, vertex_normals
 
     v, f = _sphere(1)
     v = v * torch.tensor([1.0, 0.7, 1.2], dtype=torch.float64)
-    fn = face_normals(v, f)
+    fn = face_area_normals(v, f)
     ref = torch.zeros_like(v)
     for i in range(3):
         ref.index_add_(0, f[:, i], fn)
@@ -382,3 +382,16 @@ def test_mesh_larger_than_frame_keeps_pixel_ids_in_range(sigma):
     out = Renderer(resolution=64, sigma=sigma)(v, f, views)
     assert torch.isfinite(out["rgb"]).all()
     assert out["alpha"].min() > 0.99  # the sphere covers the whole frame
+
+
+def test_face_normal_names_have_one_meaning_each():
+    """``face_normals`` is unit length everywhere; the area-weighted ones are ``face_area_normals``."""
+    import geostyle_lab.render.shading as shading
+    from geostyle_lab.mesh import face_normals
+
+    v = torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 3.0, 0.0]], dtype=torch.float64)
+    f = torch.tensor([[0, 1, 2]])
+    assert not hasattr(shading, "face_normals")
+    expected = torch.tensor([[0.0, 0.0, 6.0]], dtype=torch.float64)  # length = twice the area
+    assert torch.allclose(shading.face_area_normals(v, f), expected)
+    assert np.allclose(face_normals(v.numpy(), f.numpy()), [[0.0, 0.0, 1.0]])

@@ -51,12 +51,15 @@ from functools import cached_property, lru_cache
 import numpy as np
 import torch
 
-from geostyle_lab.errors import MeshError
+from geostyle_lab.errors import MeshError, ShapeError
+from geostyle_lab.mesh import is_degenerate
 
 __all__ = ["Fragments", "check_faces", "rasterize"]
 
-# Faces with twice their screen area below _MIN_AREA + _MIN_ASPECT * (longest edge)^2 (px^2) are
-# degenerate and dropped: below that, float32 rounding can flip the area's sign.
+# A face whose float32 screen-space triangle is degenerate by the kit's rule (mesh.is_degenerate:
+# twice its area <= _MIN_AREA + _MIN_ASPECT * (longest edge)^2, in px^2) is dropped. The tolerance
+# is float32's, not float64's DEGENERATE_EPS: below it, rounding can flip the area's sign. A face
+# degenerate in 3D (mesh.degenerate_faces) projects to a degenerate screen triangle and is dropped.
 _MIN_AREA = 1e-6
 _MIN_ASPECT = 1e-5
 _DEPTH_BITS_MAX = 0x7FFFFFFF
@@ -156,9 +159,9 @@ def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     """Validate ``faces (F, 3)`` integer indices into ``num_vertices`` vertices; return them as int64."""
     if not isinstance(faces, torch.Tensor) or faces.dim() != 2 or faces.shape[-1] != 3:
         shape = tuple(faces.shape) if isinstance(faces, torch.Tensor) else type(faces).__name__
-        raise MeshError(f"faces must be (F, 3) int64, got {shape}")
+        raise ShapeError(f"faces must be (F, 3) int64, got {shape}")
     if faces.is_floating_point() or faces.is_complex() or faces.dtype == torch.bool:
-        raise MeshError(f"faces must be (F, 3) int64, got dtype {faces.dtype}")
+        raise ShapeError(f"faces must be (F, 3) int64, got dtype {faces.dtype}")
     faces = faces.long()
     if faces.numel() and (int(faces.min()) < 0 or int(faces.max()) >= num_vertices):
         raise MeshError(f"faces index vertices outside [0, {num_vertices})")
@@ -303,7 +306,8 @@ class _Search:
         e1 = (x1 - x0) ** 2 + (y1 - y0) ** 2
         e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
         edge2 = torch.maximum(torch.maximum(e0, e1), e2)
-        self.valid = finite & (zmin > near) & (area.abs() > _MIN_AREA + _MIN_ASPECT * edge2)
+        degenerate = is_degenerate(area.abs(), edge2, _MIN_ASPECT, floor=_MIN_AREA)
+        self.valid = finite & (zmin > near) & ~degenerate
         self.num_valid = int(self.valid.sum())
         self.inv_z = self.z.reciprocal()  # (3, B*F) inverse corner depths (affine in screen space)
         ladder = _window_ladder(max(height, width))
@@ -716,7 +720,7 @@ def rasterize(
     it). See notebooks/00_quickstart.ipynb.
     """
     if screen.dim() != 3 or screen.shape[-1] != 3:
-        raise MeshError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
+        raise ShapeError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
     faces = check_faces(faces, screen.shape[1])
     return _rasterize(
         screen,
