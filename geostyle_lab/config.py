@@ -543,7 +543,7 @@ def cpu_config() -> StylizeConfig:
         t_max=0.6,
         view_sampling="references",
         reference_augment=False,
-        sds_blur=(0.05, 0.02),
+        sds_blur=(0.1, 0.02),
         lambda_sds_coarse=0.0,
         lambda_cage=10.0,
         lambda_reg=0.001,
