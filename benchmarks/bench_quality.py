@@ -47,7 +47,8 @@ ROWS = {
     "oracle": ("oracle", {}),
     "no_cages": ("reference", {"coarse_iters": 0}),
     "no_symmetry": ("reference", {"symmetry": "off"}),
-    "paper_cage": ("reference", {"aux_render": "spheres", "cage_loss_kind": "trilinear", "lambda_cage": 100.0}),
+    "paper_cage": ("reference", {"aux_render": "spheres", "cage_loss_kind": "trilinear",
+                                 "lambda_cage": 100.0}),
     "paper_steps": ("reference", {"optimizer": "adam", "jacobian_smoothing": 0.0, "sds_blur": [0.0, 0.0]}),
     "offsets": ("reference", {"deformer": "offsets", "lambda_reg": 1.0}),
     "frame_detached": ("reference", {"frame_gradient": False}),
@@ -61,7 +62,8 @@ def _images(vertices, faces, resolution=112):
     a body stretched front to back, legs splayed backwards)."""
     from geostyle_lab.viz import turntable_images
 
-    return np.concatenate(list(turntable_images(vertices, faces, frames=8, resolution=resolution)[:3]), axis=1)
+    views = turntable_images(vertices, faces, frames=8, resolution=resolution)[:3]
+    return np.concatenate(list(views), axis=1)
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
@@ -89,7 +91,8 @@ def gallery(blocks: list[tuple[str, list[np.ndarray]]], path: Path) -> Path:
 
 def summarize(runs: list[dict]) -> list[dict]:
     table = []
-    keys = sorted({(r["row"], r["pair"], r["threads"]) for r in runs}, key=lambda k: (list(ROWS).index(k[0]), k[1], k[2]))
+    keys = sorted({(r["row"], r["pair"], r["threads"]) for r in runs},
+                  key=lambda k: (list(ROWS).index(k[0]), k[1], k[2]))
     for row, pair, threads in keys:
         rs = [r for r in runs if (r["row"], r["pair"], r["threads"]) == (row, pair, threads)]
         ratios = [r["chamfer_ratio"] for r in rs]
@@ -119,7 +122,8 @@ def print_table(table: list[dict]) -> str:
             f"| {t['row']} | {t['pair']} | {t['threads']} | {t['seeds']} | {t['chamfer_source']:.4f} | "
             f"{t['chamfer_ratio_median']:.2f} | {t['chamfer_ratio_max']:.2f} | "
             f"{t['iou_source']:.2f} -> {t['iou_result_median']:.2f} | {t['inverted_max']} | "
-            f"{t['roughness_ratio_max']:.2f} | {t['seconds_median']:.0f} | {'yes' if t['meets_bar'] else 'no'} |"
+            f"{t['roughness_ratio_max']:.2f} | {t['seconds_median']:.0f} | "
+            f"{'yes' if t['meets_bar'] else 'no'} |"
         )
     text = "\n".join(lines)
     print(text)
@@ -167,7 +171,8 @@ def main(argv: list[str] | None = None) -> int:
                         stem = args.gallery.with_suffix("")
                         trace.plot(f"{stem}_trace_{row}_{name}.png", f"{row} / {name} / seed {seed}")
                     runs.append({"row": row, "pair": name, "seed": seed, "threads": threads, **m})
-                    print(f"{row:12s} {name:15s} seed {seed} thr {threads}: chamfer x{m['chamfer_ratio']:.2f} "
+                    print(f"{row:12s} {name:15s} seed {seed} thr {threads}: "
+                          f"chamfer x{m['chamfer_ratio']:.2f} "
                           f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} "
                           f"iou {m['iou_source']:.2f}->{m['iou_result']:.2f} {m['seconds']:.0f}s", flush=True)
                     tiles.append(_label(_images(verts, pair.source.faces),
@@ -178,8 +183,10 @@ def main(argv: list[str] | None = None) -> int:
     print_table(table)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({
-        "date": date.today().isoformat(), "machine": f"{platform.machine()}, {torch.get_num_threads()} threads max",
-        "torch": torch.__version__, "preset": args.preset, "overrides": args.set, "seconds": time.time() - t_all,
+        "date": date.today().isoformat(),
+        "machine": f"{platform.machine()}, {torch.get_num_threads()} threads max",
+        "torch": torch.__version__, "preset": args.preset, "overrides": args.set,
+        "seconds": time.time() - t_all,
         "table": table, "runs": runs,
     }, indent=1))
     gallery(blocks, args.gallery)

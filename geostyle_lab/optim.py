@@ -23,7 +23,8 @@ class UniformAdam(torch.optim.Optimizer):
     second moment ``v̂`` (per tensor). Same arguments as :class:`torch.optim.Adam` (no weight decay).
     """
 
-    def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8):
+    def __init__(self, params, lr: float = 1e-3, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8):
         if not lr > 0:
             raise ValueError(f"lr must be > 0, got {lr}")
         if not (0.0 <= betas[0] < 1.0 and 0.0 <= betas[1] < 1.0):

@@ -294,7 +294,8 @@ class Stylizer:
         for plane, iou in zip(planes, reference_mirror_agreement(planes, self.references)):
             if iou is not None and iou < self.cfg.symmetry_reference_iou:
                 warnings.warn(
-                    f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: the references "
+                    f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: "
+                    f"the references "
                     f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
                     f"symmetry_reference_iou={self.cfg.symmetry_reference_iou})", stacklevel=3)
                 continue

@@ -92,7 +92,8 @@ def _two_blobs() -> Pair:
     labels = np.repeat([0, 1], [len(fa), len(fb)])
     src, _ = normalize(np.concatenate([va, vb]))
     tgt, _ = normalize(np.concatenate([va, tb]))
-    return Pair("blobs_taller", Mesh(vertices=src, faces=faces), labels, Mesh(vertices=tgt, faces=faces.copy()),
+    return Pair("blobs_taller", Mesh(vertices=src, faces=faces), labels,
+                Mesh(vertices=tgt, faces=faces.copy()),
                 "two components; the right sphere 1.67x taller")
 
 
@@ -104,7 +105,8 @@ def _open_tube() -> Pair:
     def tube(height: float) -> np.ndarray:
         y = np.linspace(-height / 2, height / 2, n_h + 1)
         return np.stack(
-            [np.tile(0.4 * np.cos(theta), n_h + 1), np.repeat(y, n_theta), np.tile(0.4 * np.sin(theta), n_h + 1)], 1
+            [np.tile(0.4 * np.cos(theta), n_h + 1), np.repeat(y, n_theta),
+             np.tile(0.4 * np.sin(theta), n_h + 1)], 1
         )
 
     faces = []
@@ -122,9 +124,12 @@ def _open_tube() -> Pair:
 #: name -> builder of each benchmark pair.
 PAIRS: dict[str, Callable[[], Pair]] = {
     "legs_longer": lambda: _sample_pair("legs_longer", "table", "table_tall", "table legs lengthened"),
-    "neck_longer": lambda: _sample_pair("neck_longer", "quadruped", "quadruped_giraffe", "quadruped neck lengthened"),
-    "arms_longer": lambda: _sample_pair("arms_longer", "humanoid", "humanoid_long_arms", "humanoid arms lengthened"),
-    "top_wider": lambda: _sample_pair("top_wider", "table", "table", "table top widened 1.4 -> 2.0", top_width=2.0),
+    "neck_longer": lambda: _sample_pair("neck_longer", "quadruped", "quadruped_giraffe",
+                                        "quadruped neck lengthened"),
+    "arms_longer": lambda: _sample_pair("arms_longer", "humanoid", "humanoid_long_arms",
+                                        "humanoid arms lengthened"),
+    "top_wider": lambda: _sample_pair("top_wider", "table", "table", "table top widened 1.4 -> 2.0",
+                                      top_width=2.0),
     "body_stretched": lambda: _stretched("body_stretched", "quadruped", (1.0, 1.0, 1.5),
                                          "whole quadruped stretched 1.5x front to back"),
     "blobs_taller": _two_blobs,

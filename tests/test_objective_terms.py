@@ -12,7 +12,7 @@ import torch
 import trimesh
 
 from geostyle_lab import metrics as M
-from geostyle_lab.cage import CageTransform, Cages, attachment_loss, part_junctions
+from geostyle_lab.cage import Cages, CageTransform, attachment_loss, part_junctions
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.deform.smoothing import FaceSmoother, face_graph_laplacian
 from geostyle_lab.errors import ConfigError
@@ -21,7 +21,6 @@ from geostyle_lab.objective import MESH_TERMS, mesh_weights, weighted_sum
 from geostyle_lab.optim import UniformAdam
 from geostyle_lab.render import Renderer, sample_views
 from geostyle_lab.samples import load_sample
-
 
 # --- metrics ---------------------------------------------------------------------------------
 
@@ -250,7 +249,8 @@ def test_blur_gradient_is_a_normalized_self_adjoint_gaussian():
     pad = (slice(None), slice(None), slice(6, 14), slice(6, 14))  # away from the border: <Ba, b> = <a, Bb>
     am, bm = torch.zeros_like(a), torch.zeros_like(b)
     am[pad], bm[pad] = a[pad], b[pad]
-    assert float((blur_gradient(am, 0.05) * bm).sum()) == pytest.approx(float((am * blur_gradient(bm, 0.05)).sum()))
+    left = float((blur_gradient(am, 0.05) * bm).sum())
+    assert left == pytest.approx(float((am * blur_gradient(bm, 0.05)).sum()))
     assert blur_gradient(a, 0.0) is a
 
 
@@ -265,12 +265,14 @@ def test_a_round_part_gets_a_world_axis_box():
     from geostyle_lab.cage import fit_obb
 
     sphere = trimesh.creation.icosphere(3)
-    rot = torch.as_tensor(trimesh.transformations.random_rotation_matrix(np.random.default_rng(0).random(3))[:3, :3])
+    angles = np.random.default_rng(0).random(3)
+    rot = torch.as_tensor(trimesh.transformations.random_rotation_matrix(angles)[:3, :3])
     for pts in (torch.as_tensor(sphere.vertices), torch.as_tensor(sphere.vertices) * 1.001):
         axes = fit_obb(pts).axes
         torch.testing.assert_close(axes.abs() @ axes.abs().T, torch.eye(3, dtype=axes.dtype))
         assert bool(((axes.abs() - 1).abs() < 1e-12).sum() == 3)  # each row a world axis
-    elongated = (torch.as_tensor(sphere.vertices) * torch.tensor([3.0, 1.0, 0.5], dtype=torch.float64)) @ rot.T
+    stretch = torch.tensor([3.0, 1.0, 0.5], dtype=torch.float64)
+    elongated = (torch.as_tensor(sphere.vertices) * stretch) @ rot.T
     axes = fit_obb(elongated).axes  # a clear PCA frame is kept: the long axis is the rotated X
     assert abs(float(axes[0] @ rot[:, 0])) > 0.999
 
@@ -280,10 +282,11 @@ def test_eval_cli_prints_target_metrics(tmp_path, capsys):
 
     from geostyle_lab.cli import main
 
-    code = main(["eval", "--source", "sample:table", "--result", "sample:table", "--target", "sample:table_tall",
-                 "--json"])
+    code = main(["eval", "--source", "sample:table", "--result", "sample:table",
+                 "--target", "sample:table_tall", "--json"])
     assert code == 0
     m = json.loads(capsys.readouterr().out)
-    assert m["chamfer_to_target"] == pytest.approx(m["chamfer_to_target_source"]) and m["chamfer_to_target"] > 0.05
+    assert m["chamfer_to_target"] == pytest.approx(m["chamfer_to_target_source"])
+    assert m["chamfer_to_target"] > 0.05
     assert m["chamfer_to_target_ratio"] == pytest.approx(1.0)
     assert m["roughness_ratio"] == pytest.approx(m["roughness_result"] / m["roughness_target"])

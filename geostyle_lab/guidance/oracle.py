@@ -52,7 +52,8 @@ class OracleGuidance(Guidance):
         with torch.no_grad():
             target = self.renderer(self.vertices.to(images), self.faces.to(images.device), views)["rgb"]
         if target.shape != images.shape:
-            raise GuidanceError(f"oracle target renders {tuple(target.shape)}, images are {tuple(images.shape)}")
+            raise GuidanceError(f"oracle target renders {tuple(target.shape)}, "
+                                f"images are {tuple(images.shape)}")
         g = blur_gradient((images - target).detach(), self.blur)
         loss = 0.5 * (images - (images - g).detach()).square().mean()  # d loss / d images = g / N
         return {

@@ -436,7 +436,8 @@ class ReferenceGuidance(Guidance):
             mask = self.view_mask(views, b)
             z_t = add_noise(z.detach(), eps, t, self.alphas_cumprod)
             eps_hat, w = self.predict_noise(z_t, t, mask=mask)
-        loss, g = sds_from_noise_pred(z, eps, eps_hat, t, self.alphas_cumprod, self.sds_config, blur=self.blur)
+        loss, g = sds_from_noise_pred(z, eps, eps_hat, t, self.alphas_cumprod, self.sds_config,
+                                      blur=self.blur)
         with torch.no_grad():
             x0 = (w @ self.bank_rgb.flatten(1).to(w)).reshape(b, 3, self.resolution, self.resolution)
         return {
