@@ -131,6 +131,13 @@ class StylizeConfig:
     Detached factors (False) leave the loss a gradient along the global scale that no step can
     satisfy (the next render is re-framed), so the part cages drift toward their scale bounds
     together and saturate there."""
+    frame_softness: float = 0.0
+    """With ``frame_gradient``: how the re-framing's gradient reaches the points (kit). 0: through
+    the hard bounding box, i.e. to the one extreme vertex of each side, chosen by float rounding
+    among tied ones (four table legs of one length: one leg gets the whole frame gradient, the
+    others none). > 0: shared by the vertices within about ``frame_softness`` × the extent of
+    each extreme (softmax weights); the box keeps its exact values and still moves and scales
+    with the points, so a global move or scale has no gradient (:func:`pipeline.bounding_box`)."""
     cage_loss_kind: str = "trilinear"
     """How the cage pulls the mesh: ``trilinear`` (paper: trilinear cage coordinates of every
     vertex) or ``jacobian`` (kit: mean over faces of ‖J_f − A_l(f)‖², each face's Jacobian toward
@@ -139,6 +146,17 @@ class StylizeConfig:
     """``random`` (paper: elevation and azimuth ranges) or ``references`` (kit, for the reference
     prior: each view is one of the references' own cameras, so every render has a reference of
     exactly its view; falls back to ``random`` with a warning when the references carry no views)."""
+    spike_clip: float = 0.0
+    """Clip a step's gradient (cage step and Jacobian step, each on its own) to ``spike_clip`` ×
+    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam). A soft
+    rasterizer's gradient spikes (a thousandfold) when a pixel centre falls in a face seen
+    almost edge-on; Adam's slow second moment then shrinks every later step as much, and the
+    cages stop moving (:class:`optim.SpikeClip`)."""
+    reference_view_draw: str = "replacement"
+    """With ``view_sampling="references"``: how the views of one step are drawn among the
+    references' cameras: ``replacement`` (independently; a step may repeat a view and miss
+    others) or ``permutation`` (without replacement: ``n`` views of ``n`` references are each
+    of them once)."""
     sds_blur: tuple[float, float] = (0.0, 0.0)
     """Std of the Gaussian blur of the SDS gradient, as a fraction of the image side, at the first
     and at the last iteration (linear in between; kit, coarse to fine). A blurred gradient reaches
@@ -501,7 +519,13 @@ def cpu_config() -> StylizeConfig:
       entry, translations ±0.3) with per-axis scales;
     - renders are re-framed to the mesh's bounding box (``render_normalized``), as the references'
       meshes were, so no stage has to express a global move or scale, and the re-framing is
-      differentiated through (``frame_gradient``), so the loss has no gradient along them;
+      differentiated through (``frame_gradient``), so the loss has no gradient along them, with
+      the frame's gradient shared by the vertices near each extreme (``frame_softness=0.05``),
+      not given to whichever of four tied table legs float rounding puts first;
+    - gradient spikes clipped (``spike_clip=3``: a step's gradient norm at most 3x the median of
+      the last 50): a face seen edge-on made the cage gradient spike a thousandfold, Adam's
+      second moment then shrank every later step as much and the cages froze where they were,
+      a different place for every seed and thread count (BENCHMARKS.md, Quality);
     - a narrow noise range (``t_min=0.4, t_max=0.6``): with one reference per view window the
       noise level only rescales the step;
     - the source's symmetry planes are kept only where the references are mirror-symmetric
@@ -538,6 +562,8 @@ def cpu_config() -> StylizeConfig:
         cage_loss_kind="jacobian",
         render_normalized=True,
         frame_gradient=True,
+        frame_softness=0.05,
+        spike_clip=3.0,
         symmetry_reference_iou=0.9,
         t_min=0.4,
         t_max=0.6,
@@ -576,6 +602,7 @@ _CHOICES = {
     "deformer": ("jacobians", "offsets"),
     "optimizer": ("adam", "uniform_adam"),
     "cage_optimizer": ("adam", "uniform_adam"),
+    "reference_view_draw": ("replacement", "permutation"),
     "aux_render": ("spheres", "surface", "glued"),
     "cage_loss_kind": ("trilinear", "jacobian"),
     "view_sampling": ("random", "references"),
@@ -621,6 +648,8 @@ _FLOAT_RANGES = {
     "aux_radius": (0.0, math.inf, False),
     "lambda_attach": (0.0, math.inf, True),
     "jacobian_smoothing": (0.0, math.inf, True),
+    "frame_softness": (0.0, 0.5, True),
+    "spike_clip": (0.0, math.inf, True),
 }
 _BOOLS = ("cage_refit", "per_axis_scale", "reference_augment", "distance_relative", "render_normalized",
           "frame_gradient",

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["UniformAdam", "make_optimizer"]
+__all__ = ["SpikeClip", "UniformAdam", "make_optimizer"]
 
 
 class UniformAdam(torch.optim.Optimizer):
@@ -56,6 +56,51 @@ class UniformAdam(torch.optim.Optimizer):
                 v_hat = state["exp_avg_sq"] / (1 - b2**t)
                 p.sub_(group["lr"] * m_hat / (v_hat.sqrt() + group["eps"]))
         return loss
+
+
+class SpikeClip:
+    """Clip a step's gradient when its norm is a spike: above ``factor`` × the median norm of the
+    last ``window`` steps (the clipped norm, not the raw one, is what the history keeps).
+
+    Adam divides each step by the root of a slow running mean of squared gradients (β2 = 0.999:
+    a memory of about a thousand steps). One gradient a thousand times the usual size, which a
+    soft rasterizer gives when a pixel centre falls in a face seen almost edge-on (its
+    barycentrics' derivatives grow as one over its screen area), then shrinks every later step
+    of that parameter a thousandfold: the optimization stops where it is. Clipping relative to
+    the run's own history needs no scale set by hand and leaves typical steps unchanged.
+    ``factor <= 0`` disables it.
+    """
+
+    def __init__(self, factor: float, window: int = 50):
+        self.factor = float(factor)
+        self.window = int(window)
+        self.norms: list[float] = []
+        self.clipped = 0
+
+    @torch.no_grad()
+    def __call__(self, params) -> float:
+        """Clip the gradients of ``params`` in place; returns the factor applied (1: none)."""
+        grads = [p.grad for p in params if p.grad is not None]
+        if self.factor <= 0 or not grads:
+            return 1.0
+        norm = float(torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads])))
+        scale = 1.0
+        if self.norms:
+            limit = self.factor * float(torch.tensor(self.norms[-self.window:]).median())
+            if norm > limit > 0:
+                scale = limit / norm
+                for g in grads:
+                    g.mul_(scale)
+                self.clipped += 1
+        self.norms.append(norm * scale)
+        return scale
+
+    def state_dict(self) -> dict:
+        return {"norms": list(self.norms[-self.window:]), "clipped": self.clipped}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.norms = [float(x) for x in state.get("norms", [])]
+        self.clipped = int(state.get("clipped", 0))
 
 
 def make_optimizer(kind: str, params, lr: float, betas: tuple[float, float] = (0.9, 0.999)):

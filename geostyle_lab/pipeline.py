@@ -34,11 +34,11 @@ from geostyle_lab.config import StylizeConfig
 from geostyle_lab.deform.smoothing import FaceSmoother
 from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
 from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
-from geostyle_lab.optim import make_optimizer
+from geostyle_lab.optim import SpikeClip, make_optimizer
 
 Callback = Callable[["Stylizer", dict], None]
 
-__all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "build_guidance", "stylize", "prepare_output_dir"]
+__all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_guidance", "stylize", "prepare_output_dir"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -134,6 +134,37 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
 # --------------------------------------------------------------------------------------------
 # the run state
 # --------------------------------------------------------------------------------------------
+def bounding_box(points: torch.Tensor, softness: float = 0.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(lo, hi)``, each ``(3,)``: the bounding box of ``points (N, 3)``, with a hard or a shared
+    gradient.
+
+    The values are ``points.min(0)`` and ``points.max(0)`` either way. ``softness = 0``: their
+    gradient reaches one extreme vertex per side (among tied extremes, whichever float rounding
+    puts first: of four table legs of one length, one gets it all). ``softness > 0``: with the
+    detached weights ``w = softmax(∓(p − extreme) / τ)``, ``τ = softness × extent`` per axis,
+    ``L = Σ_i w_lo,i p_i`` and ``H = Σ_i w_hi,i p_i`` (weighted means of the vertices within a
+    few τ of each extreme), the box is ``lo = L + a (H − L)``, ``hi = H − b (H − L)``, with the
+    detached ``a, b`` that make the values exact. Each side is then an affine combination of the
+    points (weights summing to 1), so the box moves and scales with them exactly
+    (``bounding_box(c p + d) = c box + d`` for ``c > 0``, gradient included: a loss of the
+    re-framed points has no gradient along a global move or scale), and tied extremes share the
+    gradient equally.
+    """
+    lo, hi = points.min(0).values, points.max(0).values
+    if softness <= 0:
+        return lo, hi
+    with torch.no_grad():
+        extent = (hi - lo).clamp_min(1e-12)
+        tau = softness * extent
+        w_lo = torch.softmax(-(points - lo) / tau, dim=0)
+        w_hi = torch.softmax((points - hi) / tau, dim=0)
+        soft_lo, soft_hi = (w_lo * points).sum(0), (w_hi * points).sum(0)
+        span = (soft_hi - soft_lo).clamp_min(1e-12)
+        a, b = (lo - soft_lo) / span, (soft_hi - hi) / span
+    low, high = (w_lo * points).sum(0), (w_hi * points).sum(0)
+    return low + a * (high - low), high - b * (high - low)
+
+
 @dataclass
 class StylizeResult:
     """What a run returns: the stylized mesh at the user's scale, its metrics and history."""
@@ -247,6 +278,7 @@ class Stylizer:
         self.renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
         self.opt_jacobians = make_optimizer(cfg.optimizer, self.field.parameters(), cfg.lr_jacobians)
         self.opt_cage = make_optimizer(cfg.cage_optimizer, self.cages.parameters(), cfg.lr_cage)
+        self._clips = {"cage": SpikeClip(cfg.spike_clip), "jacobian": SpikeClip(cfg.spike_clip)}
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
         self.view_generator = torch.Generator().manual_seed(cfg.seed + 1)
         self.iteration = 0
@@ -315,7 +347,12 @@ class Stylizer:
         count = cfg.views_per_iter if count is None else count
         if self._reference_views is not None:
             views = self._reference_views
-            pick = torch.randint(len(views), (count,), generator=self.view_generator)
+            if cfg.reference_view_draw == "permutation":  # each view at most once per draw
+                n = len(views)
+                perms = [torch.randperm(n, generator=self.view_generator) for _ in range(-(-count // n))]
+                pick = torch.cat(perms)[:count]
+            else:
+                pick = torch.randint(len(views), (count,), generator=self.view_generator)
             return views[pick].to(self.device)
         return sample_views(
             count,
@@ -334,7 +371,7 @@ class Stylizer:
         if not self.cfg.render_normalized:
             return points
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.frame_gradient):
-            lo, hi = points.min(0).values, points.max(0).values
+            lo, hi = bounding_box(points, self.cfg.frame_softness)
             scale = 2.0 / (hi - lo).norm().clamp_min(1e-12)
         return (points - 0.5 * (lo + hi)) * scale
 
@@ -361,6 +398,7 @@ class Stylizer:
                 self.skipped += 1
                 self._log_skip(name, "gradient")
                 return False
+        self._clips[name](params)
         opt.step()
         opt.zero_grad(set_to_none=True)
         return True
@@ -485,6 +523,7 @@ class Stylizer:
             "view_generator": self.view_generator.get_state(),
             "history": self.history,
             "skipped": self.skipped,
+            "spike_clip": {k: c.state_dict() for k, c in self._clips.items()},
             "config": self.cfg.to_dict(),
             "identity": run_identity(self.cfg, self.source, self.face_labels),
         }
@@ -513,6 +552,9 @@ class Stylizer:
         self.view_generator.set_state(state["view_generator"])
         self.history = list(state["history"])
         self.skipped = int(state.get("skipped", 0))
+        for key, clip_state in state.get("spike_clip", {}).items():
+            if key in self._clips:
+                self._clips[key].load_state_dict(clip_state)
 
     def save_checkpoint(self, folder: Path) -> Path:
         """Write ``ckpt_NNNNNN.pt`` and ``latest.pt`` atomically (temp file, fsync, ``os.replace``):

@@ -16,13 +16,14 @@ import trimesh
 from geostyle_lab.config import preset
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.mesh import Mesh
-from geostyle_lab.pipeline import Stylizer
+from geostyle_lab.pipeline import Stylizer, bounding_box
 
 
-def _stylizer(frame_gradient: bool, render_normalized: bool = True) -> Stylizer:
+def _stylizer(frame_gradient: bool, render_normalized: bool = True, softness: float = 0.0) -> Stylizer:
     s = trimesh.creation.icosphere(subdivisions=2)
     v, f = np.asarray(s.vertices) * [1.0, 0.6, 0.8], np.asarray(s.faces, np.int64)
     cfg = preset("cpu").override({"frame_gradient": frame_gradient, "render_normalized": render_normalized,
+                                  "frame_softness": softness,
                                   "symmetry": "off", "aux_samples": 16, "resolution": 32,
                                   "view_sampling": "random"})
     return Stylizer(cfg, Mesh(vertices=v, faces=f), OracleGuidance(v, f))
@@ -44,8 +45,9 @@ def _directional_derivatives(st: Stylizer) -> tuple[float, float, float]:
     return float(ds), float(dt), float(gq.norm())
 
 
-def test_differentiated_frame_has_no_gradient_along_a_global_scale_or_move():
-    ds, dt, size = _directional_derivatives(_stylizer(frame_gradient=True))
+@pytest.mark.parametrize("softness", [0.0, 0.01, 0.2])
+def test_differentiated_frame_has_no_gradient_along_a_global_scale_or_move(softness):
+    ds, dt, size = _directional_derivatives(_stylizer(frame_gradient=True, softness=softness))
     assert abs(ds) < 1e-9 * size and abs(dt) < 1e-9 * size
 
 
@@ -63,3 +65,60 @@ def test_framed_points_are_centred_with_diagonal_two_and_fixed_frame_is_identity
     assert float((hi - lo).norm()) == pytest.approx(2.0, rel=1e-6)
     fixed = _stylizer(frame_gradient=True, render_normalized=False)
     assert fixed.framed(p) is p
+
+
+# --- the soft bounding box (frame_softness) ---------------------------------------------------
+
+
+def _points(n: int = 200, seed: int = 0) -> torch.Tensor:
+    return torch.randn(n, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(seed))
+
+
+def test_hard_box_is_min_and_max():
+    p = _points()
+    lo, hi = bounding_box(p, 0.0)
+    assert torch.equal(lo, p.min(0).values) and torch.equal(hi, p.max(0).values)
+
+
+@pytest.mark.parametrize("softness", [0.001, 0.01, 0.1])
+def test_soft_box_moves_and_scales_with_the_points(softness):
+    p = _points()
+    a, b = 2.7, torch.tensor([0.3, -1.0, 5.0], dtype=torch.float64)
+    lo, hi = bounding_box(p, softness)
+    lo2, hi2 = bounding_box(a * p + b, softness)
+    assert torch.allclose(lo2, a * lo + b, atol=1e-12) and torch.allclose(hi2, a * hi + b, atol=1e-12)
+
+
+@pytest.mark.parametrize("softness", [0.001, 0.01, 0.1])
+def test_soft_box_has_the_hard_box_values(softness):
+    p = _points(2000)
+    lo, hi = bounding_box(p, softness)
+    assert torch.allclose(lo, p.min(0).values, atol=1e-12) and torch.allclose(hi, p.max(0).values, atol=1e-12)
+
+
+@pytest.mark.parametrize("softness", [0.001, 0.01, 0.1])
+def test_soft_box_gradient_is_an_affine_combination(softness):
+    """Each side's gradient sums to 1 over the points (so a move moves it exactly)."""
+    q = _points().requires_grad_(True)
+    lo, hi = bounding_box(q, softness)
+    for side in (lo, hi):
+        (g,) = torch.autograd.grad(side[0], q, retain_graph=True)
+        assert float(g[:, 0].sum()) == pytest.approx(1.0, abs=1e-12)
+        assert float(g[:, 1:].abs().max()) == 0.0
+
+
+def test_tied_extremes_share_the_gradient_equally():
+    """Four 'leg tips' at the same height: the hard box gives the whole gradient of the bottom
+    to one of them (rounding decides which); the soft box gives each a quarter."""
+    p = _points(100).abs() + 1.0  # the other points are far from the bottom (many tau)
+    tips = torch.tensor([3, 17, 42, 77])
+    p[tips, 1] = 0.0  # the lowest, tied
+    for softness, expected in ((0.0, None), (0.01, 0.25)):
+        q = p.clone().requires_grad_(True)
+        (g,) = torch.autograd.grad(bounding_box(q, softness)[0][1], q)
+        at_tips = g[tips, 1]
+        if expected is None:
+            assert sorted(at_tips.tolist()) == [0.0, 0.0, 0.0, 1.0]
+        else:
+            assert torch.allclose(at_tips, torch.full((4,), expected, dtype=torch.float64), atol=1e-9)
+            assert float(g[:, 1].sum()) == pytest.approx(1.0, abs=1e-12)
