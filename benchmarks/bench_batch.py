@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
 
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
     from geostyle_lab import batch
+    from geostyle_lab.geometry.samples import load_sample
     from geostyle_lab.guidance.references_io import render_references
-    from geostyle_lab.samples import load_sample
 
     overrides = {"iters": 4 if args.quick else args.iters, "turntable_frames": 4}
     if args.quick:

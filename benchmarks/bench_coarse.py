@@ -2,13 +2,13 @@
 
 Targets (DESIGN.md's coarse level on a CPU):
 
-- symmetry detection (:func:`geostyle_lab.symmetry.detect_symmetry`) of a 100k-vertex shape in
+- symmetry detection (:func:`geostyle_lab.geometry.symmetry.detect_symmetry`) of a 100k-vertex shape in
   <= 2 s and <= 1 GB peak memory (the official code's V x V distance matrix needs ~10 GB at 50k);
 - one cage step at 20k vertices in <= 5 ms: forward + backward of
-  :func:`geostyle_lab.cage.cage_loss` (not detached, so the gradient reaches the cage parameters),
+  :func:`geostyle_lab.geometry.cage.cage_loss` (not detached, so the gradient reaches the cage parameters),
   the transform of the auxiliary sphere centres, one Adam step on the cage parameters;
-- segmentation (:func:`geostyle_lab.parts.segment_parts`) of a 20k-face mesh in <= 10 s ("n/a"
-  when geostyle_lab.parts is missing).
+- segmentation (:func:`geostyle_lab.geometry.parts.segment_parts`) of a 20k-face mesh in <= 10 s ("n/a"
+  when geostyle_lab.geometry.parts is missing).
 
 Shapes: the "quadruped" sample subdivided three times and thinned to a mirror-closed subset of
 100k vertices (random rotation and translation); a 20k-vertex point set with 8 spatial parts for
@@ -53,7 +53,7 @@ def symmetric_points(target: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray
     from scipy.spatial.transform import Rotation
 
     try:
-        from geostyle_lab.samples import load_sample
+        from geostyle_lab.geometry.samples import load_sample
 
         sample = load_sample("quadruped")
         v, f = sample.mesh.vertices, sample.mesh.faces
@@ -78,7 +78,7 @@ def symmetric_points(target: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray
 
 
 def bench_symmetry(target: int, repeats: int) -> dict:
-    from geostyle_lab.symmetry import detect_symmetry
+    from geostyle_lab.geometry.symmetry import detect_symmetry
 
     v, truth = symmetric_points(target)
     detect_symmetry(v[:5000])  # warm-up (imports, allocator)
@@ -103,7 +103,7 @@ def bench_symmetry(target: int, repeats: int) -> dict:
 
 
 def bench_cage_step(num_vertices: int, num_parts: int, aux_samples: int, repeats: int) -> dict:
-    from geostyle_lab.cage import Cages, build_aux_mesh, cage_loss
+    from geostyle_lab.geometry.cage import Cages, build_aux_mesh, cage_loss
 
     g = torch.Generator().manual_seed(0)
     source = torch.randn(num_vertices, 3, generator=g) * torch.tensor([0.8, 0.5, 0.3])
@@ -144,7 +144,7 @@ def bench_segmentation(subdivisions: int, num_parts: int) -> dict:
     import trimesh
 
     try:
-        from geostyle_lab.parts import segment_parts
+        from geostyle_lab.geometry.parts import segment_parts
     except ImportError:
         return {"faces": None, "seconds": None, "status": "n/a"}
     s = trimesh.creation.icosphere(subdivisions=subdivisions)

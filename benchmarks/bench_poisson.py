@@ -3,7 +3,7 @@
 Setting: tori from trimesh of about 2k, 20k and 100k vertices (genus 1, no poles, one
 component). For each mesh, in a fresh process (so that the peak memory is the mesh's own):
 
-- ``setup_s``: building :class:`~geostyle_lab.deform.JacobianField` (welding, G, M, L, pins and
+- ``setup_s``: building :class:`~geostyle_lab.geometry.deform.JacobianField` (welding, G, M, L, pins and
   the Cholesky factor); ``factor_s``: the factorization alone (rebuilt once more, timed).
 - ``step_ms``: one step of the optimization loop: ``JacobianField.vertices()`` (right-hand side
   ``Gᵀ M vec(J)``, one solve with 3 right-hand sides, centring) and the backward of a scalar of
@@ -74,7 +74,7 @@ def run_worker(name: str, steps: int, spsolve_steps: int, dtype_name: str, threa
 
     if threads:
         torch.set_num_threads(threads)
-    from geostyle_lab.deform import JacobianField
+    from geostyle_lab.geometry.deform import JacobianField
 
     dtype = getattr(torch, dtype_name)
     major, minor = MESHES[name]

@@ -110,8 +110,8 @@ def _timed_backward(clock: _Clock, loss, images, points, jacobians=None) -> None
 
 def instrumented_step(st) -> dict[str, float]:
     """The body of ``Stylizer.step`` (grad_accum = 1) with each part timed; returns seconds per part."""
-    from geostyle_lab.cage import cage_loss
-    from geostyle_lab.symmetry import symmetry_loss
+    from geostyle_lab.geometry.cage import cage_loss
+    from geostyle_lab.geometry.symmetry import symmetry_loss
 
     cfg = st.cfg
     clock = _Clock(st.device)
@@ -162,7 +162,7 @@ def quadruped(faces: int | None = None):
     """The ``quadruped`` sample (its part labels and one mirror plane, as the demo) with about ``faces``
     triangles: the sample builder tessellates for ``samples.TARGET_FACES`` before the boolean union,
     so the constant is set (and restored) for the build; None = the sample as shipped (8.6k)."""
-    from geostyle_lab import samples
+    from geostyle_lab.geometry import samples
 
     if faces is None:
         sample = samples.load_sample("quadruped")
@@ -235,9 +235,9 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     from geostyle_lab.config import preset
+    from geostyle_lab.geometry.samples import load_sample
     from geostyle_lab.guidance.references_io import render_references
     from geostyle_lab.pipeline import build_guidance
-    from geostyle_lab.samples import load_sample
 
     warmup, repeats = (1, 2) if args.quick else (2, 10)
     repeats = args.repeats or repeats

@@ -52,8 +52,8 @@ import yaml
 from geostyle_lab import ray_reaper
 from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_overrides, preset
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
+from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 from geostyle_lab.metrics import SUMMARY_KEYS
-from geostyle_lab.samples import load_source_mesh, sample_name
 
 __all__ = [
     "BatchResult",

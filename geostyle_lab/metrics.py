@@ -129,7 +129,7 @@ def roughness(vertices: np.ndarray, faces: np.ndarray) -> float:
     coplanar), so the measure is scale-invariant; seam duplicates are welded first, so a UV seam
     counts as the smooth edge it is. Edges with more than two faces are skipped.
     """
-    from geostyle_lab.mesh import weld
+    from geostyle_lab.geometry.mesh import weld
 
     welded = weld(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     v, f = welded.vertices, welded.faces
@@ -231,9 +231,9 @@ def euler_characteristic(num_vertices: int, faces: np.ndarray) -> int:
 
 def welded_euler_characteristic(vertices: np.ndarray, faces: np.ndarray) -> int:
     """V − E + F of the welded mesh (coincident vertices merged, so UV seams are no boundaries),
-    as ``geostyle info`` reports it (:func:`geostyle_lab.mesh.mesh_stats`); ``vertices: (V, 3)``,
+    as ``geostyle info`` reports it (:func:`geostyle_lab.geometry.mesh.mesh_stats`); ``vertices: (V, 3)``,
     ``faces: (F, 3)``."""
-    from geostyle_lab.mesh import _topology
+    from geostyle_lab.geometry.mesh import _topology
 
     return int(_topology(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64))[
         "euler_characteristic"

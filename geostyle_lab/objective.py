@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import torch
 
-from geostyle_lab.cage import attachment_loss, cage_loss
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.symmetry import symmetry_loss
+from geostyle_lab.geometry.cage import attachment_loss, cage_loss
+from geostyle_lab.geometry.symmetry import symmetry_loss
 
 __all__ = [
     "AUX_TERMS",

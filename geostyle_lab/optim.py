@@ -6,7 +6,7 @@ the largest squared gradient entry) instead of one per entry. Adam's per-entry n
 gives every entry a step of about the learning rate, whatever the size of its gradient: a
 smooth gradient field then becomes a non-smooth step, and an entry with nothing but noise walks
 as fast as one with signal. With one normalizer the step keeps the gradient's shape (smoothed by
-:class:`geostyle_lab.deform.smoothing.FaceSmoother`, it stays smooth) and its relative sizes.
+:class:`geostyle_lab.geometry.deform.smoothing.FaceSmoother`, it stays smooth) and its relative sizes.
 """
 
 from __future__ import annotations

@@ -29,11 +29,11 @@ import numpy as np
 import torch
 
 from geostyle_lab import objective
-from geostyle_lab.cage import part_junctions
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.deform.smoothing import FaceSmoother
 from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
-from geostyle_lab.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
+from geostyle_lab.geometry.cage import part_junctions
+from geostyle_lab.geometry.deform.smoothing import FaceSmoother
+from geostyle_lab.geometry.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
 from geostyle_lab.optim import make_optimizer
 
 Callback = Callable[["Stylizer", dict], None]
@@ -168,9 +168,14 @@ class Stylizer:
     """
 
     def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
-        from geostyle_lab.cage import Cages, build_aux_mesh
-        from geostyle_lab.deform import JacobianField, OffsetField
-        from geostyle_lab.parts import face_to_vertex_labels, load_part_labels, local_part_mask, segment_parts
+        from geostyle_lab.geometry.cage import Cages, build_aux_mesh
+        from geostyle_lab.geometry.deform import JacobianField, OffsetField
+        from geostyle_lab.geometry.parts import (
+            face_to_vertex_labels,
+            load_part_labels,
+            local_part_mask,
+            segment_parts,
+        )
         from geostyle_lab.render import Renderer
 
         self.cfg = cfg
@@ -271,7 +276,7 @@ class Stylizer:
     def _detect_symmetry(self):
         if self.cfg.symmetry == "off":
             return []
-        from geostyle_lab.symmetry import detect_symmetry
+        from geostyle_lab.geometry.symmetry import detect_symmetry
 
         planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.max_symmetry_planes)
         if self.cfg.symmetry == "auto" and self.cfg.symmetry_reference_iou is not None and planes:
@@ -286,7 +291,7 @@ class Stylizer:
         are kept."""
         import warnings
 
-        from geostyle_lab.symmetry import reference_mirror_agreement
+        from geostyle_lab.geometry.symmetry import reference_mirror_agreement
 
         if getattr(self.references, "views", None) is None:
             return planes

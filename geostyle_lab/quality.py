@@ -24,7 +24,7 @@ import torch
 
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
-from geostyle_lab.mesh import Mesh, normalize
+from geostyle_lab.geometry.mesh import Mesh, normalize
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
 
 __all__ = ["PAIRS", "Pair", "list_pairs", "load_pair", "measure", "run_pair"]
@@ -45,7 +45,7 @@ class Pair:
 
 
 def _sample_pair(name: str, source: str, target: str, change: str, **target_params) -> Pair:
-    from geostyle_lab.samples import load_sample
+    from geostyle_lab.geometry.samples import load_sample
 
     src = load_sample(source)
     tgt = load_sample(target, **target_params)
@@ -53,7 +53,7 @@ def _sample_pair(name: str, source: str, target: str, change: str, **target_para
 
 
 def _stretched(name: str, source: str, factors: tuple[float, float, float], change: str) -> Pair:
-    from geostyle_lab.samples import load_sample
+    from geostyle_lab.geometry.samples import load_sample
 
     src = load_sample(source)
     v, _ = normalize(src.mesh.vertices * np.asarray(factors))

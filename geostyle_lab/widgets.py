@@ -827,7 +827,7 @@ def matrix_sliders(prefix: str = "J", lo: float = -1.5, hi: float = 2.5) -> dict
 
 
 class JacobianEditor:
-    """A :class:`~geostyle_lab.deform.JacobianField` on a mesh with one matrix set on a region.
+    """A :class:`~geostyle_lab.geometry.deform.JacobianField` on a mesh with one matrix set on a region.
 
     ``deform(matrix, region)`` sets ``J_f = matrix`` on the region's faces (all faces, or one
     part of ``face_labels``), the identity elsewhere, and returns the Poisson-solved vertices
@@ -835,7 +835,7 @@ class JacobianEditor:
     """
 
     def __init__(self, vertices, faces, face_labels=None, part_names: Sequence[str] | None = None):
-        from geostyle_lab.deform import JacobianField
+        from geostyle_lab.geometry.deform import JacobianField
 
         self.vertices0 = _numpy(vertices, np.float64)
         self.faces = _numpy(faces, np.int64)
@@ -918,7 +918,7 @@ def asymmetric_bump(vertices, amplitude: float, normal=(1.0, 0.0, 0.0), width: f
 
 def symmetrize(vertices, pairs, *, steps: int = 50, lr: float = 0.01) -> tuple[np.ndarray, list[dict]]:
     """Adam on the vertices minimizing L_sym alone (a demo of its gradient); returns (vertices, history)."""
-    from geostyle_lab.symmetry import symmetry_loss
+    from geostyle_lab.geometry.symmetry import symmetry_loss
 
     v = torch.tensor(_numpy(vertices, np.float64), requires_grad=True)
     opt = torch.optim.Adam([v], lr=lr)
@@ -935,13 +935,13 @@ def symmetrize(vertices, pairs, *, steps: int = 50, lr: float = 0.01) -> tuple[n
 def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300), auto: bool = True) -> Panel:
     """Detect mirror planes of a sample after an asymmetric bump; show the pairs of the best plane.
 
-    ``samples``: name -> :class:`~geostyle_lab.samples.Sample`. Controls: the sample, the bump
+    ``samples``: name -> :class:`~geostyle_lab.geometry.samples.Sample`. Controls: the sample, the bump
     amplitude, the acceptance rule (``mode``) and the pair tolerance τ1; each change re-detects
     (``auto``). Choosing a rule resets τ1 to the rule's value.
     """
     import ipywidgets as w
 
-    from geostyle_lab.symmetry import MODES, detect_symmetry
+    from geostyle_lab.geometry.symmetry import MODES, detect_symmetry
 
     controls = {
         "sample": w.Dropdown(options=list(samples), description="sample"),
@@ -999,9 +999,9 @@ def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300), auto: 
 def planes_found(sample, bump: float, mode: str = "tolerant", pair_tol: float | None = None) -> int:
     """How many mirror planes ``detect_symmetry`` accepts on ``sample`` after :func:`asymmetric_bump`.
 
-    ``pair_tol`` default: the rule's own τ1 (:data:`geostyle_lab.symmetry.MODES`).
+    ``pair_tol`` default: the rule's own τ1 (:data:`geostyle_lab.geometry.symmetry.MODES`).
     """
-    from geostyle_lab.symmetry import detect_symmetry
+    from geostyle_lab.geometry.symmetry import detect_symmetry
 
     verts = asymmetric_bump(sample.mesh.vertices, bump)
     return len(detect_symmetry(verts, mode=mode, pair_tol=pair_tol))
@@ -1011,7 +1011,8 @@ def planes_found(sample, bump: float, mode: str = "tolerant", pair_tol: float | 
 # 04: parts and cages (notebooks/04_parts_and_cages.ipynb)
 # --------------------------------------------------------------------------------------------
 def box_lines(box) -> tuple[np.ndarray, np.ndarray]:
-    """The 8 corners ``(8, 3)`` and 12 edges ``(12, 2)`` of one :class:`~geostyle_lab.cage.OrientedBox`."""
+    """The 8 corners ``(8, 3)`` and 12 edges ``(12, 2)`` of one
+    :class:`~geostyle_lab.geometry.cage.OrientedBox`."""
     corners = box.corners().detach().double().cpu().numpy().reshape(8, 3)
     # corner k has bits (k & 1, k >> 1 & 1, k >> 2 & 1) along the box axes: edges flip one bit
     edges = np.array([(k, k | 1 << a) for k in range(8) for a in range(3) if not k >> a & 1], dtype=np.int64)
@@ -1027,7 +1028,7 @@ def rotation_y(degrees: float) -> torch.Tensor:
 
 def matrix_to_6d(rot: torch.Tensor) -> torch.Tensor:
     """The 6D parameters of ``rot: (3, 3)`` in the layout the kit's :class:`CageTransform` uses."""
-    from geostyle_lab.cage import rotation_6d_to_matrix
+    from geostyle_lab.geometry.cage import rotation_6d_to_matrix
 
     for candidate in (rot[:, :2].T.reshape(6), rot[:2, :].reshape(6)):
         if torch.allclose(rotation_6d_to_matrix(candidate[None].double())[0], rot.double(), atol=1e-9):
@@ -1038,15 +1039,16 @@ def matrix_to_6d(rot: torch.Tensor) -> torch.Tensor:
 class CageEditor:
     """Auxiliary mesh and part cages of a sample, moved by hand (one part at a time).
 
-    ``move(part, scale, angle, translation)`` sets that part's :class:`~geostyle_lab.cage.CageTransform`
+    ``move(part, scale, angle, translation)`` sets that part's
+    :class:`~geostyle_lab.geometry.cage.CageTransform`
     (uniform scale, rotation about +Y in degrees, translation) and returns the moved sphere
     centres ``(S, 3)``, the transformed boxes and the cage loss of the *source* vertices against
     the moved cages: what the Jacobian step has to pay before it follows the cage.
     """
 
     def __init__(self, sample, *, num_samples: int = 256, radius: float = 0.03, seed: int = 0):
-        from geostyle_lab.cage import Cages, build_aux_mesh
-        from geostyle_lab.parts import face_to_vertex_labels
+        from geostyle_lab.geometry.cage import Cages, build_aux_mesh
+        from geostyle_lab.geometry.parts import face_to_vertex_labels
 
         self.sample = sample
         self.vertices = torch.as_tensor(sample.mesh.vertices, dtype=torch.float64)
@@ -1061,7 +1063,7 @@ class CageEditor:
 
     @torch.no_grad()
     def move(self, part: str, scale: float = 1.0, angle: float = 0.0, translation=(0.0, 0.0, 0.0)) -> dict:
-        from geostyle_lab.cage import cage_loss
+        from geostyle_lab.geometry.cage import cage_loss
 
         if part not in self.sample.part_names:
             raise ConfigError(f"unknown part {part!r}; expected one of {', '.join(self.sample.part_names)}")
@@ -1084,10 +1086,10 @@ class CageEditor:
         }
 
     def follow_cage(self, *, steps: int = 30, lr: float = 0.02) -> tuple[np.ndarray, list[float]]:
-        """Adam on the Jacobians of a fresh :class:`~geostyle_lab.deform.JacobianField` minimizing
+        """Adam on the Jacobians of a fresh :class:`~geostyle_lab.geometry.deform.JacobianField` minimizing
         L_cage alone against the cages as last moved; returns ``(vertices (V, 3), losses)``."""
-        from geostyle_lab.cage import cage_loss
-        from geostyle_lab.deform import JacobianField
+        from geostyle_lab.geometry.cage import cage_loss
+        from geostyle_lab.geometry.deform import JacobianField
 
         field = JacobianField((self.vertices.numpy(), self.faces), dtype=torch.float64)
         opt = torch.optim.Adam(field.parameters(), lr=lr)
@@ -1250,9 +1252,9 @@ def demo_setup(
     The references carry their views, so the reference prior is view-conditioned
     (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``).
     """
+    from geostyle_lab.geometry.samples import load_sample
     from geostyle_lab.guidance.references_io import render_references
     from geostyle_lab.pipeline import build_guidance
-    from geostyle_lab.samples import load_sample
 
     cfg = notebook_config() if cfg is None else cfg
     src, sty = load_sample(source), load_sample(style)

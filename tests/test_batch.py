@@ -222,8 +222,8 @@ def ray_session():
 
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
+    from geostyle_lab.geometry.samples import load_sample
     from geostyle_lab.guidance.references_io import render_references
-    from geostyle_lab.samples import load_sample
 
     root = tmp_path_factory.mktemp("batch")
     render_references(load_sample("table_tall").mesh, n_views=4, out_dir=root / "refs", resolution=64)

@@ -10,7 +10,8 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from geostyle_lab.cage import (
+from geostyle_lab.errors import ConfigError, PartsError, ShapeError
+from geostyle_lab.geometry.cage import (
     AuxMesh,
     Cages,
     CageTransform,
@@ -26,7 +27,6 @@ from geostyle_lab.cage import (
     transform_points,
     trilinear_coordinates,
 )
-from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 
 F64 = torch.float64
 
@@ -125,8 +125,8 @@ def test_aux_mesh_structure_and_gradients():
 
 
 def test_aux_mesh_symmetric_partners():
-    from geostyle_lab.parts import face_to_vertex_labels
-    from geostyle_lab.samples import load_sample
+    from geostyle_lab.geometry.parts import face_to_vertex_labels
+    from geostyle_lab.geometry.samples import load_sample
 
     sample = load_sample("quadruped")
     v = sample.mesh.vertices

@@ -15,9 +15,9 @@ import pytest
 from geostyle_lab.cli import build_parser, main
 from geostyle_lab.commands.stylize import build_config
 from geostyle_lab.config import StylizeConfig
+from geostyle_lab.geometry.mesh import load_mesh, save_mesh
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.mesh import load_mesh, save_mesh
-from geostyle_lab.samples import load_sample
 
 SMALL = ["--set", "resolution=48", "--set", "reference_resolution=32", "--set", "views_per_iter=2",
          "--set", "aux_samples=64", "--set", "turntable_frames=4", "--no-progress"]

@@ -1,4 +1,4 @@
-"""Tests of geostyle_lab.deform.operators: G, face areas, M, L = GᵀMG against naive references."""
+"""Tests of geostyle_lab.geometry.deform.operators: G, face areas, M, L = GᵀMG against naive references."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import pytest
 import scipy.sparse as sp
 import trimesh
 
-from geostyle_lab.deform.operators import (
+from geostyle_lab.errors import MeshError, ShapeError
+from geostyle_lab.geometry.deform.operators import (
     as_mesh_arrays,
     degenerate_faces,
     discrete_operators,
@@ -17,7 +18,6 @@ from geostyle_lab.deform.operators import (
     laplacian,
     mass_matrix,
 )
-from geostyle_lab.errors import MeshError, ShapeError
 
 
 def bumpy_sphere(subdivisions: int = 1, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -1,4 +1,4 @@
-"""Tests of geostyle_lab.deform.poisson: pinning per component, the solve and its gradient."""
+"""Tests of geostyle_lab.geometry.deform.poisson: pinning per component, the solve and its gradient."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ import scipy.sparse as sp
 import torch
 import trimesh
 
-from geostyle_lab.deform.operators import grad_operator, laplacian, mass_matrix
-from geostyle_lab.deform.poisson import (
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.deform.operators import grad_operator, laplacian, mass_matrix
+from geostyle_lab.geometry.deform.poisson import (
     PoissonSolver,
     component_pins,
     component_shift,
@@ -18,7 +19,6 @@ from geostyle_lab.deform.poisson import (
     poisson_solve,
     rhs_operator,
 )
-from geostyle_lab.errors import ConfigError
 
 BACKENDS = ["cholespy", "scipy"]
 
@@ -275,7 +275,7 @@ def test_solve_many_right_hand_sides():
 def test_sparse_product_torch_csr_path_matches_scipy_path():
     """The CUDA code path (torch CSR) of the right-hand side, run on CPU tensors: the product and
     its backward (the transpose) against scipy."""
-    from geostyle_lab.deform.poisson import _SparseLinear, _torch_csr
+    from geostyle_lab.geometry.deform.poisson import _SparseLinear, _torch_csr
 
     v, f = bumpy_sphere(0)
     op = rhs_operator(v, f)

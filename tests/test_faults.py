@@ -28,11 +28,11 @@ import trimesh
 from geostyle_lab.cli import main
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.mesh import Mesh
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.mesh import Mesh
 from geostyle_lab.pipeline import build_guidance, stylize
-from geostyle_lab.samples import load_sample
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 REPO = Path(__import__("geostyle_lab").__file__).resolve().parents[1]  # the package under test

@@ -14,8 +14,8 @@ import torch
 import trimesh
 
 from geostyle_lab.config import preset
+from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.guidance.oracle import OracleGuidance
-from geostyle_lab.mesh import Mesh
 from geostyle_lab.pipeline import Stylizer
 
 

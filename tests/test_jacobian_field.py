@@ -1,4 +1,5 @@
-"""Tests of geostyle_lab.deform.JacobianField: layout, seams, components, masks, gradients, devices."""
+"""Tests of geostyle_lab.geometry.deform.JacobianField: layout, seams, components, masks, gradients,
+devices."""
 
 from __future__ import annotations
 
@@ -7,9 +8,9 @@ import pytest
 import torch
 import trimesh
 
-from geostyle_lab.deform import JacobianField
 from geostyle_lab.errors import ConfigError, ShapeError
-from geostyle_lab.mesh import Mesh, weld
+from geostyle_lab.geometry.deform import JacobianField
+from geostyle_lab.geometry.mesh import Mesh, weld
 
 
 def seamed_cube() -> tuple[np.ndarray, np.ndarray]:

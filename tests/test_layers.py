@@ -115,8 +115,9 @@ def test_cycle_finder_finds_a_cycle():
 
 
 def test_moved_helpers_keep_their_old_names():
-    from geostyle_lab import config, samples
+    from geostyle_lab import config
     from geostyle_lab.commands import stylize
+    from geostyle_lab.geometry import samples
     from geostyle_lab.guidance import sdxl, sdxl_models
 
     assert stylize.fit_schedule is config.fit_schedule

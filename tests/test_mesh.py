@@ -1,4 +1,4 @@
-"""Tests of geostyle_lab.mesh: order-preserving I/O, welding, normalization, topology stats."""
+"""Tests of geostyle_lab.geometry.mesh: order-preserving I/O, welding, normalization, topology stats."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import geostyle_lab
-from geostyle_lab.mesh import (
+from geostyle_lab.geometry.mesh import (
     GeoStyleWarning,
     Mesh,
     MeshError,
@@ -912,9 +912,9 @@ def test_trimesh_conversion_round_trip():
 
 
 def test_one_degenerate_face_rule_for_stats_operators_and_rasterizer():
-    import geostyle_lab.deform.operators as operators
+    import geostyle_lab.geometry.deform.operators as operators
     import geostyle_lab.render.rasterizer as rasterizer
-    from geostyle_lab.mesh import DEGENERATE_EPS, Mesh, degenerate_faces, is_degenerate, mesh_stats
+    from geostyle_lab.geometry.mesh import DEGENERATE_EPS, Mesh, degenerate_faces, is_degenerate, mesh_stats
 
     # a unit triangle, a tiny but well-shaped one far away, a sliver, and collinear corners
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0],

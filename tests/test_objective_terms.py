@@ -12,15 +12,15 @@ import torch
 import trimesh
 
 from geostyle_lab import metrics as M
-from geostyle_lab.cage import Cages, CageTransform, attachment_loss, part_junctions
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.deform.smoothing import FaceSmoother, face_graph_laplacian
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.cage import Cages, CageTransform, attachment_loss, part_junctions
+from geostyle_lab.geometry.deform.smoothing import FaceSmoother, face_graph_laplacian
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.objective import MESH_TERMS, mesh_weights, weighted_sum
 from geostyle_lab.optim import UniformAdam
 from geostyle_lab.render import Renderer, sample_views
-from geostyle_lab.samples import load_sample
 
 # --- metrics ---------------------------------------------------------------------------------
 
@@ -89,7 +89,7 @@ def test_oracle_gradient_is_the_image_difference():
 def test_bounded_cage_transform_is_identity_at_start_and_stays_in_bounds():
     sample = load_sample("table")
     labels = np.asarray(sample.face_labels)
-    from geostyle_lab.parts import face_to_vertex_labels
+    from geostyle_lab.geometry.parts import face_to_vertex_labels
 
     vlabels = face_to_vertex_labels(sample.mesh.faces, labels, sample.mesh.num_vertices)
     cages = Cages.fit(sample.mesh.vertices, vlabels, per_axis_scale=True, bounds=(2.0, 15.0, 0.3),
@@ -114,7 +114,7 @@ def test_bounded_cage_transform_gradcheck():
     with torch.no_grad():
         for p in t.parameters():
             p.uniform_(-0.5, 0.5, generator=torch.Generator().manual_seed(3))
-    from geostyle_lab.cage import fit_part_boxes
+    from geostyle_lab.geometry.cage import fit_part_boxes
 
     pts = torch.randn(12, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
     lab = torch.tensor([0] * 6 + [1] * 6)
@@ -140,7 +140,7 @@ def test_bounds_are_validated():
 
 
 def _table_cages(per_axis_scale: bool = True, **kw):
-    from geostyle_lab.parts import face_to_vertex_labels
+    from geostyle_lab.geometry.parts import face_to_vertex_labels
 
     s = load_sample("table")
     vl = face_to_vertex_labels(s.mesh.faces, s.face_labels, s.mesh.num_vertices)
@@ -262,7 +262,7 @@ def test_blur_schedule_runs_from_start_to_end():
 
 
 def test_a_round_part_gets_a_world_axis_box():
-    from geostyle_lab.cage import fit_obb
+    from geostyle_lab.geometry.cage import fit_obb
 
     sphere = trimesh.creation.icosphere(3)
     angles = np.random.default_rng(0).random(3)

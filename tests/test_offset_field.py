@@ -11,8 +11,8 @@ import pytest
 import torch
 import trimesh
 
-from geostyle_lab.deform import JacobianField, OffsetField
-from geostyle_lab.deform.operators import laplacian
+from geostyle_lab.geometry.deform import JacobianField, OffsetField
+from geostyle_lab.geometry.deform.operators import laplacian
 
 
 def _sphere():
@@ -106,8 +106,8 @@ def test_integrate_is_the_jacobian_fields_solve():
 def test_stylizer_runs_the_offsets_baseline_and_refuses_a_jacobian_checkpoint():
     from geostyle_lab.config import preset
     from geostyle_lab.errors import ConfigError
+    from geostyle_lab.geometry.mesh import Mesh
     from geostyle_lab.guidance.oracle import OracleGuidance
-    from geostyle_lab.mesh import Mesh
     from geostyle_lab.pipeline import Stylizer
 
     v, f = _sphere()

@@ -12,11 +12,11 @@ from PIL import Image
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from geostyle_lab import parts
 from geostyle_lab.cli import main
 from geostyle_lab.errors import ConfigError, PartsError
-from geostyle_lab.mesh import Mesh, save_mesh
-from geostyle_lab.parts import (
+from geostyle_lab.geometry import parts
+from geostyle_lab.geometry.mesh import Mesh, save_mesh
+from geostyle_lab.geometry.parts import (
     face_adjacency,
     face_to_vertex_labels,
     load_part_labels,
@@ -26,7 +26,7 @@ from geostyle_lab.parts import (
     segment_parts,
     vertex_to_face_labels,
 )
-from geostyle_lab.samples import list_samples, load_sample
+from geostyle_lab.geometry.samples import list_samples, load_sample
 
 # --------------------------------------------------------------------------------------------
 # helpers (naive references)

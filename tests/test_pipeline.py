@@ -21,11 +21,11 @@ from PIL import Image
 
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
+from geostyle_lab.geometry.mesh import Mesh, load_mesh, save_mesh
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.mesh import Mesh, load_mesh, save_mesh
 from geostyle_lab.pipeline import Stylizer, StylizeResult, build_guidance, prepare_output_dir, stylize
-from geostyle_lab.samples import load_sample
 
 UV_CUBE = "geostyle_lab/data/meshes/uv_cube.obj"
 METRIC_KEYS = ("silhouette_iou_source", "silhouette_iou_result", "chamfer_to_source", "inverted_faces",

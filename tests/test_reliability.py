@@ -17,13 +17,13 @@ from PIL import Image
 
 from geostyle_lab.cli import main
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.deform import JacobianField
 from geostyle_lab.errors import GeoStyleError, PartsError
+from geostyle_lab.geometry.deform import JacobianField
+from geostyle_lab.geometry.mesh import Mesh, load_mesh, mesh_stats, save_mesh
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.mesh import Mesh, load_mesh, mesh_stats, save_mesh
 from geostyle_lab.pipeline import Stylizer, build_guidance, stylize
-from geostyle_lab.samples import load_sample
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 SMALL = ["--set", "resolution=32", "--set", "reference_resolution=16", "--set", "views_per_iter=1",
@@ -240,7 +240,7 @@ def test_info_and_eval_take_samples(capsys):
 
 def test_warnings_print_as_one_line():
     from geostyle_lab.cli import _one_line_warnings
-    from geostyle_lab.mesh import GeoStyleWarning
+    from geostyle_lab.geometry.mesh import GeoStyleWarning
 
     saved = warnings.formatwarning
     try:

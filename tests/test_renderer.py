@@ -387,7 +387,7 @@ def test_mesh_larger_than_frame_keeps_pixel_ids_in_range(sigma):
 def test_face_normal_names_have_one_meaning_each():
     """``face_normals`` is unit length everywhere; the area-weighted ones are ``face_area_normals``."""
     import geostyle_lab.render.shading as shading
-    from geostyle_lab.mesh import face_normals
+    from geostyle_lab.geometry.mesh import face_normals
 
     v = torch.tensor([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 3.0, 0.0]], dtype=torch.float64)
     f = torch.tensor([[0, 1, 2]])

@@ -13,9 +13,9 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from geostyle_lab import samples
 from geostyle_lab.errors import ConfigError
-from geostyle_lab.samples import list_samples, load_sample, sample_parameters
+from geostyle_lab.geometry import samples
+from geostyle_lab.geometry.samples import list_samples, load_sample, sample_parameters
 
 NAMES = list_samples()
 
@@ -80,7 +80,7 @@ def test_ground_truth_parts_are_nonempty_and_connected(name):
     assert s.face_labels.shape == (len(f),) and s.face_labels.dtype == np.int64
     assert len(set(s.part_names)) == len(s.part_names)
     assert np.array_equal(np.unique(s.face_labels), np.arange(len(s.part_names)))
-    adj = _tm(s).face_adjacency  # trimesh's own adjacency, independent of geostyle_lab.parts
+    adj = _tm(s).face_adjacency  # trimesh's own adjacency, independent of geostyle_lab.geometry.parts
     for k, part in enumerate(s.part_names):
         keep = (s.face_labels[adj[:, 0]] == k) & (s.face_labels[adj[:, 1]] == k)
         sel = np.flatnonzero(s.face_labels == k)
@@ -274,7 +274,7 @@ def test_regenerating_a_sample_gives_the_shipped_file(name, tmp_path):
 
 
 def test_sample_name_parses_the_spec_and_names_unknown_samples():
-    from geostyle_lab.samples import load_source_mesh, sample_name
+    from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 
     assert sample_name("sample:table") == "table"
     assert sample_name("meshes/table.obj") is None and sample_name(None) is None

@@ -47,8 +47,12 @@ def test_shape_error_is_a_value_error_and_a_kit_error():
 @pytest.mark.parametrize(
     "call",
     [
-        lambda: __import__("geostyle_lab.mesh", fromlist=["x"]).face_normals(np.zeros((4, 2)), [[0, 1, 2]]),
-        lambda: __import__("geostyle_lab.deform", fromlist=["x"]).laplacian(np.zeros((3, 3)), [[0, 1, 2, 0]]),
+        lambda: __import__("geostyle_lab.geometry.mesh", fromlist=["x"]).face_normals(
+            np.zeros((4, 2)), [[0, 1, 2]]
+        ),
+        lambda: __import__("geostyle_lab.geometry.deform", fromlist=["x"]).laplacian(
+            np.zeros((3, 3)), [[0, 1, 2, 0]]
+        ),
         lambda: __import__("geostyle_lab.guidance.base", fromlist=["x"]).check_images(
             torch.zeros(1, 4, 8, 8)),
         lambda: __import__("geostyle_lab.render", fromlist=["x"]).rasterize(

@@ -11,7 +11,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from geostyle_lab.errors import ConfigError, MeshError
-from geostyle_lab.symmetry import MODES, detect_symmetry, mirror_pairs, reflect_points, symmetry_loss
+from geostyle_lab.geometry.symmetry import MODES, detect_symmetry, mirror_pairs, reflect_points, symmetry_loss
 
 # ----------------------------------------------------------------------------------------------
 # test shapes: unions of box surfaces sampled on a lattice (exactly symmetric vertex sets)
@@ -160,7 +160,7 @@ def test_pairs_convention():
 
 
 def test_samples_planes_found():
-    from geostyle_lab.samples import load_sample
+    from geostyle_lab.geometry.samples import load_sample
 
     for name in ("table", "quadruped", "humanoid"):
         sample = load_sample(name)
@@ -308,8 +308,8 @@ def test_loss_edge_cases():
 
 def test_cli_json_reports_points_in_original_coordinates(tmp_path, capsys):
     from geostyle_lab.cli import main
-    from geostyle_lab.mesh import save_mesh
-    from geostyle_lab.samples import load_sample
+    from geostyle_lab.geometry.mesh import save_mesh
+    from geostyle_lab.geometry.samples import load_sample
 
     # the quadruped (mirror plane x = 0 in normalized coordinates), scaled by 3 and moved: x = 2
     mesh = load_sample("quadruped").mesh

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
+from geostyle_lab.geometry.symmetry import detect_symmetry, mirrored_view_pairs, reference_mirror_agreement
 from geostyle_lab.guidance.references_io import References, render_references
 from geostyle_lab.render import turntable_views
-from geostyle_lab.symmetry import detect_symmetry, mirrored_view_pairs, reference_mirror_agreement
 
 
 def _box(center, half):
@@ -85,8 +85,8 @@ def test_without_views_nothing_is_checked():
 
 def test_stylizer_drops_the_plane_the_references_break():
     from geostyle_lab.config import preset
+    from geostyle_lab.geometry.mesh import Mesh
     from geostyle_lab.guidance.oracle import OracleGuidance
-    from geostyle_lab.mesh import Mesh
     from geostyle_lab.pipeline import Stylizer
 
     v, f = _two_boxes(1.0)

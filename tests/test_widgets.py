@@ -225,7 +225,7 @@ def test_config_from_values_maps_widgets():
 def test_jacobian_panel_updates_vertices():
     import trimesh
 
-    from geostyle_lab.samples import Sample
+    from geostyle_lab.geometry.samples import Sample
 
     box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     box = box.subdivide()

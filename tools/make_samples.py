@@ -17,7 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-from geostyle_lab.samples import SAMPLES_DIR, build_shape, list_samples, sample_parameters, save_shape_file
+from geostyle_lab.geometry.samples import (
+    SAMPLES_DIR,
+    build_shape,
+    list_samples,
+    sample_parameters,
+    save_shape_file,
+)
 
 
 def _same(a: Path, b: Path) -> bool:

@@ -19,10 +19,10 @@ def register(subparsers) -> None:
 def run(args) -> int:
     import json
 
-    from geostyle_lab.mesh import normalize
+    from geostyle_lab.geometry.mesh import normalize
+    from geostyle_lab.geometry.samples import load_source_mesh
     from geostyle_lab.metrics import chamfer_to_target, evaluate, roughness
     from geostyle_lab.pipeline import _json_safe
-    from geostyle_lab.samples import load_source_mesh
 
     src = load_source_mesh(args.source)[0]
     res = load_source_mesh(args.result)[0]

@@ -51,9 +51,9 @@ def run(args) -> int:
 
     import torch
 
+    from geostyle_lab.geometry.mesh import load_mesh
     from geostyle_lab.guidance.encoder import fit_linear_encoder
     from geostyle_lab.guidance.sdxl import load_sdxl_components, resolve_model_folder
-    from geostyle_lab.mesh import load_mesh
 
     model = resolve_model_folder(args.model)  # fail fast on a bad model folder
     mesh = load_mesh(args.mesh)

@@ -1,7 +1,7 @@
 """``geostyle info MESH [--json]``: counts, topology and bounding box of a mesh file.
 
 Topology is computed on the welded mesh (UV seams are not boundaries); see
-:func:`geostyle_lab.mesh.mesh_stats` for the definitions. See notebooks/00_quickstart.ipynb.
+:func:`geostyle_lab.geometry.mesh.mesh_stats` for the definitions. See notebooks/00_quickstart.ipynb.
 """
 
 from __future__ import annotations
@@ -41,8 +41,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import warnings
 
-    from geostyle_lab.mesh import load_mesh, mesh_stats
-    from geostyle_lab.samples import load_source_mesh, sample_name
+    from geostyle_lab.geometry.mesh import load_mesh, mesh_stats
+    from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

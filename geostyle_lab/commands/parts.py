@@ -2,7 +2,7 @@
 
     geostyle parts MESH --num-parts K --out labels.npy [--seed 0] [--overwrite]
 
-MESH is a mesh file or ``sample:NAME`` (a procedural sample, see geostyle_lab.samples). The
+MESH is a mesh file or ``sample:NAME`` (a procedural sample, see geostyle_lab.geometry.samples). The
 labels (F,) int64 follow the face order of the mesh file; a PNG of the coloured parts is written
 beside them (labels.npy -> labels.png). Existing files are refused unless --overwrite. Labels
 from PartField can be used instead of this segmentation: pass its .npy to ``--parts``.
@@ -32,7 +32,7 @@ def run(args) -> int:
     import numpy as np
 
     from geostyle_lab.errors import ConfigError, write_guard
-    from geostyle_lab.parts import save_parts_png, segment_parts
+    from geostyle_lab.geometry.parts import save_parts_png, segment_parts
 
     out = Path(args.out)
     if out.suffix != ".npy":
@@ -50,7 +50,7 @@ def run(args) -> int:
     if not out.parent.is_dir():
         raise ConfigError(f"{out.parent}: output folder does not exist")
 
-    from geostyle_lab.samples import load_source_mesh
+    from geostyle_lab.geometry.samples import load_source_mesh
 
     mesh = load_source_mesh(args.mesh)[0]
     if args.num_parts > mesh.num_faces:

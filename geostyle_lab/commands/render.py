@@ -5,7 +5,7 @@
                          [--background R,G,B] [--device cpu|cuda] [--overwrite]
 
 MESH is a mesh file or ``sample:NAME``. The mesh is normalized first
-(:func:`geostyle_lab.mesh.normalize`: bounding-box centre at the origin, diagonal 2), then
+(:func:`geostyle_lab.geometry.mesh.normalize`: bounding-box centre at the origin, diagonal 2), then
 rendered from ``--views`` cameras evenly spaced in azimuth (azimuth 0 = camera on +Z) at a fixed
 elevation. Writes ``view_000.png`` ... and an animated ``turntable.gif`` into DIR; an existing
 non-empty DIR is refused unless ``--overwrite``. See notebooks/00_quickstart.ipynb.
@@ -60,7 +60,7 @@ def run(args) -> int:
     from tqdm.auto import tqdm
 
     from geostyle_lab.errors import ConfigError, write_guard
-    from geostyle_lab.mesh import normalize
+    from geostyle_lab.geometry.mesh import normalize
     from geostyle_lab.render import Renderer, turntable_views
     from geostyle_lab.render.io import save_gif, save_png
 
@@ -88,7 +88,7 @@ def run(args) -> int:
     except (RuntimeError, AssertionError) as exc:
         raise ConfigError(f"--device {args.device!r} is not available: {exc}") from None
 
-    from geostyle_lab.samples import load_source_mesh
+    from geostyle_lab.geometry.samples import load_source_mesh
 
     mesh = load_source_mesh(args.mesh)[0]
     vertices, _ = normalize(mesh.vertices)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from geostyle_lab.config import fit_schedule
-from geostyle_lab.samples import load_source_mesh
+from geostyle_lab.geometry.samples import load_source_mesh
 
 __all__ = ["add_run_arguments", "build_config", "fit_schedule", "load_source_mesh", "run"]
 

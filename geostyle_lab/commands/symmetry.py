@@ -4,8 +4,8 @@
                            [--min-pair-fraction F] [--max-mean-tol M]
 
 MESH is a mesh file or ``sample:NAME``. The vertices are normalized first
-(:func:`geostyle_lab.mesh.normalize`: bounding-box centre at the origin, diagonal 2) and the planes
-detected there (:func:`geostyle_lab.symmetry.detect_symmetry`); every reported ``point`` is mapped
+(:func:`geostyle_lab.geometry.mesh.normalize`: bounding-box centre at the origin, diagonal 2) and the planes
+detected there (:func:`geostyle_lab.geometry.symmetry.detect_symmetry`); every reported ``point`` is mapped
 back to the mesh's ORIGINAL coordinates (a point on the plane, the mean of the pair midpoints), the
 unit ``normal`` is the same in both frames (normalization is a uniform scale and a translation).
 ``--json`` prints ``{"planes": [{"normal": [...], "point": [...], "pairs": N, "score": s}, ...]}``
@@ -40,9 +40,9 @@ def run(args) -> int:
 
     import numpy as np
 
-    from geostyle_lab.mesh import normalize
-    from geostyle_lab.samples import load_source_mesh
-    from geostyle_lab.symmetry import detect_symmetry
+    from geostyle_lab.geometry.mesh import normalize
+    from geostyle_lab.geometry.samples import load_source_mesh
+    from geostyle_lab.geometry.symmetry import detect_symmetry
 
     mesh = load_source_mesh(args.mesh)[0]
     vertices, normalization = normalize(mesh.vertices)

@@ -143,7 +143,7 @@ def fit_linear_map(pixels: torch.Tensor, latents: torch.Tensor, constant: bool =
 def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a Mesh, a mesh file or a (vertices, faces) pair."""
     if isinstance(mesh, (str, Path)):
-        from geostyle_lab.mesh import load_mesh
+        from geostyle_lab.geometry.mesh import load_mesh
 
         mesh = load_mesh(mesh)
     if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
@@ -407,7 +407,7 @@ def fit_linear_encoder(
     """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
 
     Args:
-        mesh: :class:`geostyle_lab.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
+        mesh: :class:`geostyle_lab.geometry.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
             rendered in normalized coordinates (normalized here).
         vae: an ``AutoencoderKL``, :class:`SDXLComponents`, or a model folder.
         n_views: random views (``sample_views``: elevation U[10°, 30°], azimuth U[0°, 360°)).

@@ -25,7 +25,8 @@ class OracleGuidance(Guidance):
 
     Args:
         vertices: ``(V, 3)`` target vertices, in the frame the optimized mesh is rendered in (for
-            the kit: normalized, bounding-box diagonal 2, centred; see ``geostyle_lab.mesh.normalize``).
+            the kit: normalized, bounding-box diagonal 2, centred;
+            see ``geostyle_lab.geometry.mesh.normalize``).
         faces: ``(F, 3)`` target faces.
         renderer: the :class:`~geostyle_lab.render.Renderer` of the run (same resolution, edge
             softness and background), or None for a default one.

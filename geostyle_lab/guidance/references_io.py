@@ -367,7 +367,7 @@ def _style_geometry(style) -> tuple[torch.Tensor, torch.Tensor]:
     """``style`` (mesh file, "sample:NAME", Mesh, or (vertices, faces)) -> float32 / int64 tensors."""
     if isinstance(style, (str, Path)):
         text = str(style)
-        from geostyle_lab.samples import load_source_mesh
+        from geostyle_lab.geometry.samples import load_source_mesh
 
         style = load_source_mesh(text)[0]
     if hasattr(style, "vertices") and hasattr(style, "faces"):
@@ -406,8 +406,8 @@ def render_references(
 ) -> References:
     """Render a style mesh from ``n_views`` turntable views into view-tagged references.
 
-    ``style``: a mesh file, ``"sample:NAME"`` (:func:`geostyle_lab.samples.load_sample`), a
-    :class:`geostyle_lab.mesh.Mesh` or ``(vertices (V, 3), faces (F, 3))``. With ``normalize``
+    ``style``: a mesh file, ``"sample:NAME"`` (:func:`geostyle_lab.geometry.samples.load_sample`), a
+    :class:`geostyle_lab.geometry.mesh.Mesh` or ``(vertices (V, 3), faces (F, 3))``. With ``normalize``
     the mesh is first normalized (bounding-box diagonal 2, centred), like every mesh the kit
     optimizes. Views: azimuth ``start_azimuth + 360 i / n``, fixed ``elevation``, ``distance``,
     ``fov``. Images are straight RGBA with the renderer's alpha (``shading`` "clay" or
@@ -428,7 +428,7 @@ def render_references(
         raise GuidanceError(f"{out}: folder exists and is not empty (use --overwrite)")
     vertices, faces = _style_geometry(style)
     if normalize:
-        from geostyle_lab.mesh import normalize as normalize_vertices
+        from geostyle_lab.geometry.mesh import normalize as normalize_vertices
 
         vertices, _ = normalize_vertices(vertices)
     vertices, faces = vertices.to(device), faces.to(device)

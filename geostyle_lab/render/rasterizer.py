@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from geostyle_lab.errors import MeshError, ShapeError
-from geostyle_lab.mesh import is_degenerate
+from geostyle_lab.geometry.mesh import is_degenerate
 
 __all__ = ["Fragments", "check_faces", "rasterize"]
 

@@ -54,7 +54,7 @@ __all__ = [
 
 def face_area_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:
     """Area-weighted face normals ``(..., F, 3)`` of ``vertices (..., V, 3)``: not unit length, their
-    length is twice the face's area (for unit ones see :func:`geostyle_lab.mesh.face_normals`)."""
+    length is twice the face's area (for unit ones see :func:`geostyle_lab.geometry.mesh.face_normals`)."""
     v0, v1, v2 = (vertices.index_select(-2, faces[:, i]) for i in range(3))
     return torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
 

@@ -72,8 +72,8 @@ print("latent channels:", components.vae.config.latent_channels, " scaling facto
 # Rendered from the kit's giraffe-like sample (in practice: 4–12 photos).
 
 # %%
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.samples import load_sample
 
 refs = render_references(load_sample("quadruped_giraffe").mesh, n_views=4, resolution=64)
 images = refs.composite()  # (4, 3, 64, 64) on white

@@ -53,8 +53,8 @@ components = gw.sdxl_components(seed=0)
 # NBVAL_CHECK_OUTPUT
 import torch
 
+from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance import fit_linear_encoder
-from geostyle_lab.samples import load_sample
 
 source = load_sample("quadruped").mesh
 encoder = fit_linear_encoder(source, components, n_views=gw.by_size(8, 500), resolution=gw.by_size(64, 1024),

@@ -42,7 +42,7 @@ SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
 print("notebook size:", SIZE)
 
 # %%
-from geostyle_lab.samples import load_sample
+from geostyle_lab.geometry.samples import load_sample
 
 sample = load_sample("quadruped")  # normalized: bbox centre at 0, bbox diagonal 2
 V, F = sample.mesh.vertices, sample.mesh.faces
@@ -59,7 +59,7 @@ print(f"{len(V)} vertices, {len(F)} faces, parts: {', '.join(sample.part_names)}
 # NBVAL_CHECK_OUTPUT
 import numpy as np
 
-from geostyle_lab.deform import grad_operator, laplacian, mass_matrix
+from geostyle_lab.geometry.deform import grad_operator, laplacian, mass_matrix
 
 G, M, L = grad_operator(V, F), mass_matrix(V, F), laplacian(V, F)
 ones = np.ones(len(V))
@@ -80,7 +80,7 @@ print("total area:", gw.rounded(M.diagonal().sum() / 3, 4))
 # NBVAL_CHECK_OUTPUT
 import torch
 
-from geostyle_lab.deform import JacobianField
+from geostyle_lab.geometry.deform import JacobianField
 
 field = JacobianField(sample.mesh, dtype=torch.float64)
 print(field)

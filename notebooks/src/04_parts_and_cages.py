@@ -50,8 +50,8 @@ print("notebook size:", SIZE)
 
 # %%
 # NBVAL_CHECK_OUTPUT
-from geostyle_lab.parts import part_miou, segment_parts
-from geostyle_lab.samples import load_sample
+from geostyle_lab.geometry.parts import part_miou, segment_parts
+from geostyle_lab.geometry.samples import load_sample
 
 sample = load_sample("quadruped")
 mesh = sample.mesh
@@ -88,7 +88,7 @@ print("W rows sum to 1:", bool((cages.source_coefficients.sum(1) - 1).abs().max(
 # NBVAL_CHECK_OUTPUT
 import torch
 
-from geostyle_lab.cage import trilinear_coordinates
+from geostyle_lab.geometry.cage import trilinear_coordinates
 
 box = cages.boxes[0]
 p = torch.as_tensor(mesh.vertices[:200])

@@ -50,8 +50,8 @@ print("notebook size:", SIZE)
 
 # %%
 # NBVAL_CHECK_OUTPUT
-from geostyle_lab.samples import load_sample
-from geostyle_lab.symmetry import detect_symmetry
+from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.geometry.symmetry import detect_symmetry
 
 samples = {name: load_sample(name) for name in ("table", "quadruped", "humanoid")}
 for name, s in samples.items():
@@ -102,7 +102,7 @@ print("official rule with tau_1 = 0.02 accepts spurious planes:",
 # NBVAL_CHECK_OUTPUT
 import torch
 
-from geostyle_lab.symmetry import symmetry_loss
+from geostyle_lab.geometry.symmetry import symmetry_loss
 
 pairs = detect_symmetry(quad.mesh.vertices)[0].pairs
 bumped = gw.asymmetric_bump(quad.mesh.vertices, 0.1)

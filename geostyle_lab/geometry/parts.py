@@ -16,7 +16,7 @@ cannot be downloaded here, so the kit reads its labels from a file and has an of
   chosen by the user, every part connected. Spectral clustering of the face-adjacency graph
   (Shi & Malik's normalized cut relaxation, Ng-Jordan-Weiss embedding): an edge between two
   faces has weight ``length * exp(-concave_angle / sigma)``, so concave creases — where a limb
-  joins a body, as in the boolean unions of :mod:`geostyle_lab.samples` — are nearly cut,
+  joins a body, as in the boolean unions of :mod:`geostyle_lab.geometry.samples` — are nearly cut,
   while convex and flat edges keep their full weight (the minima rule of part perception).
 
   1. The ``2 * num_parts`` smallest eigenvectors of the normalized Laplacian
@@ -463,8 +463,8 @@ def _first_appearance(labels: np.ndarray) -> np.ndarray:
 def segment_parts(mesh, num_parts: int, *, seed: int = 0, sigma: float = CONCAVE_SIGMA) -> np.ndarray:
     """Segment a mesh into ``num_parts`` connected parts: (F,) int64 labels 0..num_parts-1.
 
-    ``mesh``: a :class:`geostyle_lab.mesh.Mesh` or a (vertices (V, 3), faces (F, 3)) pair; UV-seam
-    duplicates are welded first (:func:`geostyle_lab.mesh.weld`), labels follow the input face
+    ``mesh``: a :class:`geostyle_lab.geometry.mesh.Mesh` or a (vertices (V, 3), faces (F, 3)) pair; UV-seam
+    duplicates are welded first (:func:`geostyle_lab.geometry.mesh.weld`), labels follow the input face
     order. Spectral clustering of the crease-weighted face graph into ``2 * num_parts``
     connected pieces, then greedy normalized-cut merging down to ``num_parts`` (see the module
     docstring); ``sigma`` is the concave-angle scale in radians; ``seed`` fixes the eigen-solver
@@ -480,7 +480,7 @@ def segment_parts(mesh, num_parts: int, *, seed: int = 0, sigma: float = CONCAVE
         raise ConfigError(f"num_parts ({num_parts}) exceeds the number of faces ({num_faces})")
     if num_parts == 1:
         return np.zeros(num_faces, np.int64)
-    from geostyle_lab.mesh import weld
+    from geostyle_lab.geometry.mesh import weld
 
     welded = weld(vertices, faces)
     wv = np.asarray(welded.vertices, np.float64)

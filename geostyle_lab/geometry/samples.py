@@ -17,7 +17,7 @@ is the figure's own left, i.e. +X for a figure that faces +Z; "front" is +Z. Sam
 in normalized coordinates (bounding-box centre at the origin, bounding-box diagonal 2), so the
 symmetry planes pass through the origin and ``symmetry_normals`` fully describes them.
 
->>> from geostyle_lab.samples import list_samples, load_sample
+>>> from geostyle_lab.geometry.samples import list_samples, load_sample
 >>> sample = load_sample("quadruped_giraffe")      # or load_sample("quadruped", neck_length=1.0)
 >>> sample.mesh.faces.shape, sample.part_names[:3]  # doctest: +SKIP
 ((9020, 3), ['body', 'neck', 'head'])
@@ -30,7 +30,7 @@ copies, so callers may modify what they get. The named variants with their prese
 read from files shipped in the package (``geostyle_lab/data/samples/<name>.npz``, written by
 ``tools/make_samples.py``), so they are the same whatever manifold3d release is installed; other
 parameters run the generator. Write a sample to disk with
-``geostyle_lab.mesh.save_mesh``.
+``geostyle_lab.geometry.mesh.save_mesh``.
 
 See notebooks/00_quickstart.ipynb and notebooks/04_parts_and_cages.ipynb.
 """
@@ -51,7 +51,7 @@ import numpy as np
 from geostyle_lab.errors import ConfigError
 
 if TYPE_CHECKING:
-    from geostyle_lab.mesh import Mesh
+    from geostyle_lab.geometry.mesh import Mesh
 
 __all__ = [
     "Sample",
@@ -76,7 +76,7 @@ class Sample:
 
     Attributes:
         name: sample name (one of :func:`list_samples`).
-        mesh: :class:`geostyle_lab.mesh.Mesh` (vertices (V, 3) float64, faces (F, 3) int64).
+        mesh: :class:`geostyle_lab.geometry.mesh.Mesh` (vertices (V, 3) float64, faces (F, 3) int64).
         face_labels: (F,) int64 ground-truth part of every face, values 0..K-1.
         part_names: K names, ``part_names[face_labels[i]]`` is the part of face i.
         symmetry_normals: unit normals (3,) of the reflection planes through the origin under
@@ -577,9 +577,9 @@ def sample_name(spec) -> str | None:
 
 
 def load_source_mesh(spec) -> tuple[Mesh, np.ndarray | None]:
-    """The mesh named by ``spec``: a mesh file (:func:`geostyle_lab.mesh.load_mesh`; labels None) or
+    """The mesh named by ``spec``: a mesh file (:func:`geostyle_lab.geometry.mesh.load_mesh`; labels None) or
     ``sample:NAME`` (:func:`load_sample`; with its ground-truth per-face part labels)."""
-    from geostyle_lab.mesh import load_mesh
+    from geostyle_lab.geometry.mesh import load_mesh
 
     name = sample_name(spec)
     if name is not None:
@@ -589,7 +589,7 @@ def load_source_mesh(spec) -> tuple[Mesh, np.ndarray | None]:
 
 
 #: Folder of the shipped sample files (``<name>.npz``), written by ``tools/make_samples.py``.
-SAMPLES_DIR = Path(__file__).parent / "data" / "samples"
+SAMPLES_DIR = Path(__file__).parents[1] / "data" / "samples"
 
 
 def sample_path(name: str) -> Path:
@@ -654,7 +654,7 @@ def load_sample(name: str, **params: float) -> Sample:
     parameters raise :class:`~geostyle_lab.errors.ConfigError` listing the valid ones.
     Returns a :class:`Sample` whose arrays are fresh copies.
     """
-    from geostyle_lab.mesh import Mesh, normalize
+    from geostyle_lab.geometry.mesh import Mesh, normalize
 
     full = sample_parameters(name)
     unknown = sorted(set(params) - set(full))

@@ -180,7 +180,7 @@ class AuxMesh:
         template_faces: (Fs, 3) int64 template faces.
         radius: absolute sphere radius.
         pairs: one (P, 2) int64 tensor of sample-index mirror pairs per plane (``i <= j``, self-pairs
-            for samples on the plane), for :func:`geostyle_lab.symmetry.symmetry_loss` on the
+            for samples on the plane), for :func:`geostyle_lab.geometry.symmetry.symmetry_loss` on the
             centres (it sums over a list of planes).
     """
 

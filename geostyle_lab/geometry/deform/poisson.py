@@ -43,8 +43,8 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 import torch
 
-from geostyle_lab.deform.operators import DEGENERATE_EPS, as_mesh_arrays, discrete_operators
 from geostyle_lab.errors import ConfigError, ShapeError
+from geostyle_lab.geometry.deform.operators import DEGENERATE_EPS, as_mesh_arrays, discrete_operators
 
 BACKENDS = ("auto", "cholespy", "scipy", "spsolve")
 """Solver backends: ``cholespy`` (sparse Cholesky, CPU and CUDA), ``scipy`` (sparse LU factor,

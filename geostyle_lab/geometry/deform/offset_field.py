@@ -3,7 +3,7 @@
 The classic way to optimize a mesh's shape from images (e.g. the mesh-deformation baselines of
 Text2Mesh, TextDeformer and "Large Steps"): one free offset per vertex, ``x = x0 + d``, with a
 smoothness penalty on the offsets, ``mean_i ‖(L d)_i‖²`` (cotangent Laplacian ``L`` of the source).
-:class:`OffsetField` has the interface of :class:`~geostyle_lab.deform.JacobianField`, so the
+:class:`OffsetField` has the interface of :class:`~geostyle_lab.geometry.deform.JacobianField`, so the
 pipeline runs it unchanged (``StylizeConfig.deformer = "offsets"``); the quality benchmark's
 ``offsets`` row measures it against the Jacobians.
 
@@ -19,8 +19,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from geostyle_lab.deform.jacobian_field import JacobianField
-from geostyle_lab.deform.operators import hat_gradients
+from geostyle_lab.geometry.deform.jacobian_field import JacobianField
+from geostyle_lab.geometry.deform.operators import hat_gradients
 
 
 class OffsetField(JacobianField):

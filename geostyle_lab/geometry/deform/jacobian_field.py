@@ -14,16 +14,16 @@ import numpy as np
 import torch
 from torch import nn
 
-from geostyle_lab.deform.operators import DEGENERATE_EPS, as_mesh_arrays
-from geostyle_lab.deform.poisson import BACKENDS, CENTERS, PoissonSolver
 from geostyle_lab.errors import ConfigError, ShapeError
+from geostyle_lab.geometry.deform.operators import DEGENERATE_EPS, as_mesh_arrays
+from geostyle_lab.geometry.deform.poisson import BACKENDS, CENTERS, PoissonSolver
 
 
 class JacobianField(nn.Module):
     """Per-face Jacobians ``J: (F, 3, 3)`` and the vertices they integrate to.
 
     Args:
-        mesh: a ``geostyle_lab.mesh.Mesh`` (anything with ``.vertices (V, 3)`` and ``.faces
+        mesh: a ``geostyle_lab.geometry.mesh.Mesh`` (anything with ``.vertices (V, 3)`` and ``.faces
             (F, 3)``) or a ``(vertices, faces)`` tuple of numpy arrays or torch tensors.
         face_mask: optional ``(F,)`` bool; only these faces deform (localized deformation,
             DESIGN.md §9). The others use the identity whatever their parameter holds, so their
@@ -34,10 +34,10 @@ class JacobianField(nn.Module):
         device: where the parameters live; default: the mesh's device when it is given as torch
             tensors, else CPU. The module follows ``.to()``; the solver's factor for a new device
             or dtype is built on first use.
-        solver: a backend name from :data:`~geostyle_lab.deform.poisson.BACKENDS`.
+        solver: a backend name from :data:`~geostyle_lab.geometry.deform.poisson.BACKENDS`.
         center: ``"component"`` (each connected component keeps its source centroid) or
             ``"mean"`` (one global translation, as the official code; see ``poisson.py``).
-        weld: merge coincident vertices (``geostyle_lab.mesh.weld``) before building the
+        weld: merge coincident vertices (``geostyle_lab.geometry.mesh.weld``) before building the
             operators: ``True`` merges bit-identical positions, a float merges vertices closer than
             that fraction of the bounding-box diagonal (each group then takes its first vertex's
             position, so identity Jacobians return the welded positions), ``False`` keeps every
@@ -181,8 +181,8 @@ def _face_mask(face_mask, num_faces: int) -> np.ndarray | None:
 
 
 def _weld(vertices: np.ndarray, faces: np.ndarray, tol: float | None) -> tuple[np.ndarray, np.ndarray]:
-    """Welded vertices (W, 3) and the map (V,) original -> welded (``geostyle_lab.mesh.weld``)."""
-    from geostyle_lab.mesh import weld
+    """Welded vertices (W, 3) and the map (V,) original -> welded (``geostyle_lab.geometry.mesh.weld``)."""
+    from geostyle_lab.geometry.mesh import weld
 
     w = weld(vertices, faces, tol=tol)
     return np.asarray(w.vertices, dtype=np.float64), np.asarray(w.index, dtype=np.int64)

@@ -9,9 +9,9 @@
 See notebooks/03_jacobian_deformer.ipynb and DESIGN.md §4.
 """
 
-from geostyle_lab.deform.jacobian_field import JacobianField
-from geostyle_lab.deform.offset_field import OffsetField
-from geostyle_lab.deform.operators import (
+from geostyle_lab.geometry.deform.jacobian_field import JacobianField
+from geostyle_lab.geometry.deform.offset_field import OffsetField
+from geostyle_lab.geometry.deform.operators import (
     DEGENERATE_EPS,
     Operators,
     degenerate_faces,
@@ -22,7 +22,7 @@ from geostyle_lab.deform.operators import (
     laplacian,
     mass_matrix,
 )
-from geostyle_lab.deform.poisson import (
+from geostyle_lab.geometry.deform.poisson import (
     BACKENDS,
     PoissonSolver,
     component_pins,

@@ -12,8 +12,8 @@ All operators are built in float64 with numpy/scipy (DESIGN.md §4):
 Degenerate faces (zero area, e.g. collinear corners or a repeated vertex) have no well-defined
 gradient. They get zero gradient rows and zero weight, so they add nothing to ``L`` and never
 produce NaN or infinity; a face counts as degenerate by the kit's one rule,
-:func:`geostyle_lab.mesh.is_degenerate`: ``2 area <= eps * longest_edge²`` (a scale-free shape
-test; :data:`~geostyle_lab.mesh.DEGENERATE_EPS` by default). A vertex used only by degenerate faces
+:func:`geostyle_lab.geometry.mesh.is_degenerate`: ``2 area <= eps * longest_edge²`` (a scale-free shape
+test; :data:`~geostyle_lab.geometry.mesh.DEGENERATE_EPS` by default). A vertex used only by degenerate faces
 becomes its own connected component of ``L``, which the Poisson solver pins (see ``poisson.py``).
 
 See notebooks/03_jacobian_deformer.ipynb.
@@ -27,8 +27,8 @@ import numpy as np
 import scipy.sparse as sp
 
 from geostyle_lab.errors import MeshError, ShapeError
-from geostyle_lab.mesh import DEGENERATE_EPS, degenerate_faces  # noqa: F401 - re-exported by deform
-from geostyle_lab.mesh import _degenerate_mask as _degenerate
+from geostyle_lab.geometry.mesh import DEGENERATE_EPS, degenerate_faces  # noqa: F401 - re-exported by deform
+from geostyle_lab.geometry.mesh import _degenerate_mask as _degenerate
 
 
 def as_mesh_arrays(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
