@@ -4,7 +4,7 @@ Sub-packages, following the data flow::
 
     mesh -> parts / cage / symmetry -> deform (Jacobians + Poisson) -> render -> guidance -> pipeline
 
-Import the pieces you need, e.g. ``from geostyle_lab.geometry.mesh import load_mesh``.
+Import the pieces you need, e.g. ``from geostyle_lab.geometry.io import load_mesh``.
 """
 
 from geostyle_lab.errors import ConfigError, GeoStyleError, GuidanceError, MeshError, PartsError

@@ -33,7 +33,8 @@ from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
 from geostyle_lab.geometry.cage import part_junctions
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
-from geostyle_lab.geometry.mesh import Mesh, Normalization, load_mesh, normalize, save_mesh
+from geostyle_lab.geometry.io import load_mesh, save_mesh
+from geostyle_lab.geometry.mesh import Mesh, Normalization, normalize
 from geostyle_lab.optim import make_optimizer
 
 Callback = Callable[["Stylizer", dict], None]

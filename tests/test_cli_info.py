@@ -12,7 +12,8 @@ import pytest
 
 import geostyle_lab
 from geostyle_lab.cli import main
-from geostyle_lab.geometry.mesh import Mesh, save_mesh
+from geostyle_lab.geometry.io import save_mesh
+from geostyle_lab.geometry.mesh import Mesh
 
 UV_CUBE = Path(geostyle_lab.__file__).parent / "data" / "meshes" / "uv_cube.obj"
 

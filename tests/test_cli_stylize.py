@@ -15,7 +15,7 @@ import pytest
 from geostyle_lab.cli import build_parser, main
 from geostyle_lab.commands.stylize import build_config
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.geometry.mesh import load_mesh, save_mesh
+from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import render_references
 

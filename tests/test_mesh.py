@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import geostyle_lab
+from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import (
     GeoStyleWarning,
     Mesh,
@@ -20,11 +21,9 @@ from geostyle_lab.geometry.mesh import (
     Normalization,
     face_normals,
     from_trimesh,
-    load_mesh,
     mesh_hash,
     mesh_stats,
     normalize,
-    save_mesh,
     split_seams,
     to_trimesh,
     vertex_normals,

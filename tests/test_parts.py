@@ -15,7 +15,8 @@ from scipy.sparse.csgraph import connected_components
 from geostyle_lab.cli import main
 from geostyle_lab.errors import ConfigError, PartsError
 from geostyle_lab.geometry import parts
-from geostyle_lab.geometry.mesh import Mesh, save_mesh
+from geostyle_lab.geometry.io import save_mesh
+from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.parts import (
     face_adjacency,
     face_to_vertex_labels,

@@ -21,7 +21,8 @@ from PIL import Image
 
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
-from geostyle_lab.geometry.mesh import Mesh, load_mesh, save_mesh
+from geostyle_lab.geometry.io import load_mesh, save_mesh
+from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.references_io import render_references

@@ -19,7 +19,8 @@ from geostyle_lab.cli import main
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import GeoStyleError, PartsError
 from geostyle_lab.geometry.deform import JacobianField
-from geostyle_lab.geometry.mesh import Mesh, load_mesh, mesh_stats, save_mesh
+from geostyle_lab.geometry.io import load_mesh, save_mesh
+from geostyle_lab.geometry.mesh import Mesh, mesh_stats
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.references_io import render_references

@@ -308,7 +308,7 @@ def test_loss_edge_cases():
 
 def test_cli_json_reports_points_in_original_coordinates(tmp_path, capsys):
     from geostyle_lab.cli import main
-    from geostyle_lab.geometry.mesh import save_mesh
+    from geostyle_lab.geometry.io import save_mesh
     from geostyle_lab.geometry.samples import load_sample
 
     # the quadruped (mirror plane x = 0 in normalized coordinates), scaled by 3 and moved: x = 2

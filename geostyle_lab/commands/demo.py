@@ -35,7 +35,7 @@ def run(args) -> int:
 
     from geostyle_lab.commands.stylize import build_config, print_summary
     from geostyle_lab.config import cpu_config
-    from geostyle_lab.geometry.mesh import save_mesh
+    from geostyle_lab.geometry.io import save_mesh
     from geostyle_lab.geometry.samples import load_sample
     from geostyle_lab.guidance.references_io import render_references
     from geostyle_lab.pipeline import prepare_output_dir, stylize

@@ -51,7 +51,7 @@ def run(args) -> int:
 
     import torch
 
-    from geostyle_lab.geometry.mesh import load_mesh
+    from geostyle_lab.geometry.io import load_mesh
     from geostyle_lab.guidance.encoder import fit_linear_encoder
     from geostyle_lab.guidance.sdxl import load_sdxl_components, resolve_model_folder
 

@@ -41,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import warnings
 
-    from geostyle_lab.geometry.mesh import load_mesh, mesh_stats
+    from geostyle_lab.geometry.io import load_mesh
+    from geostyle_lab.geometry.mesh import mesh_stats
     from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 
     with warnings.catch_warnings(record=True) as caught:

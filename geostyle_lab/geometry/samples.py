@@ -30,7 +30,7 @@ copies, so callers may modify what they get. The named variants with their prese
 read from files shipped in the package (``geostyle_lab/data/samples/<name>.npz``, written by
 ``tools/make_samples.py``), so they are the same whatever manifold3d release is installed; other
 parameters run the generator. Write a sample to disk with
-``geostyle_lab.geometry.mesh.save_mesh``.
+``geostyle_lab.geometry.io.save_mesh``.
 
 See notebooks/00_quickstart.ipynb and notebooks/04_parts_and_cages.ipynb.
 """
@@ -577,9 +577,9 @@ def sample_name(spec) -> str | None:
 
 
 def load_source_mesh(spec) -> tuple[Mesh, np.ndarray | None]:
-    """The mesh named by ``spec``: a mesh file (:func:`geostyle_lab.geometry.mesh.load_mesh`; labels None) or
+    """The mesh named by ``spec``: a mesh file (:func:`geostyle_lab.geometry.io.load_mesh`; labels None) or
     ``sample:NAME`` (:func:`load_sample`; with its ground-truth per-face part labels)."""
-    from geostyle_lab.geometry.mesh import load_mesh
+    from geostyle_lab.geometry.io import load_mesh
 
     name = sample_name(spec)
     if name is not None:

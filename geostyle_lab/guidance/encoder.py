@@ -143,7 +143,7 @@ def fit_linear_map(pixels: torch.Tensor, latents: torch.Tensor, constant: bool =
 def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a Mesh, a mesh file or a (vertices, faces) pair."""
     if isinstance(mesh, (str, Path)):
-        from geostyle_lab.geometry.mesh import load_mesh
+        from geostyle_lab.geometry.io import load_mesh
 
         mesh = load_mesh(mesh)
     if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
