@@ -114,7 +114,7 @@ def build_components(
     from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
     from transformers import CLIPTextConfig, CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer
 
-    from geostyle_lab.guidance.sdxl import SDXLComponents
+    from geostyle_lab.guidance.sdxl_models import SDXLComponents
     from geostyle_lab.guidance.tiny import tiny_sdxl_configs, write_clip_vocabulary
 
     vocab = write_clip_vocabulary(folder / "tokenizer")

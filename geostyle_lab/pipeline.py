@@ -82,7 +82,8 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
         if not cfg.model:
             raise ConfigError("guidance=sdxl needs a model folder (--model PATH)")
         from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
-        from geostyle_lab.guidance.sdxl import SDXLGuidance, load_sdxl_components
+        from geostyle_lab.guidance.sdxl import SDXLGuidance
+        from geostyle_lab.guidance.sdxl_models import load_sdxl_components
 
         components = load_sdxl_components(cfg.model, device=cfg.device)
         encoder: object = cfg.encoder_mode

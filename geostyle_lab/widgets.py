@@ -1649,7 +1649,7 @@ def sdxl_components(seed: int = 0, size: str | None = None):
     import tempfile
 
     from geostyle_lab.guidance import build_tiny_sdxl
-    from geostyle_lab.guidance.sdxl import load_sdxl_components
+    from geostyle_lab.guidance.sdxl_models import load_sdxl_components
 
     quiet_hf_progress()
     size = notebook_size() if size is None else size

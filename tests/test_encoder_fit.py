@@ -17,7 +17,8 @@ from geostyle_lab.guidance.encoder import (
     fit_linear_map,
     mesh_fingerprint,
 )
-from geostyle_lab.guidance.sdxl import SDXLGuidance, load_sdxl_components
+from geostyle_lab.guidance.sdxl import SDXLGuidance
+from geostyle_lab.guidance.sdxl_models import load_sdxl_components
 from geostyle_lab.render import Renderer, sample_views
 
 RES = 32  # render size fed to the tiny VAE (latents 4x4)

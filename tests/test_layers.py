@@ -112,17 +112,3 @@ def test_guidance_package_has_no_import_cycle():
 def test_cycle_finder_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _cycles({"a": {"b"}, "b": set()}) == []
-
-
-def test_moved_helpers_keep_their_old_names():
-    from geostyle_lab import config
-    from geostyle_lab.commands import stylize
-    from geostyle_lab.geometry import samples
-    from geostyle_lab.guidance import sdxl, sdxl_models
-
-    assert stylize.fit_schedule is config.fit_schedule
-    assert stylize.load_source_mesh is samples.load_source_mesh
-    assert sdxl.SDXLComponents is sdxl_models.SDXLComponents
-    assert sdxl.resolve_model_folder is sdxl_models.resolve_model_folder
-    short = config.fit_schedule(config.preset("paper").override({"iters": 100}))
-    assert (short.coarse_iters, short.iters) == (50, 100)

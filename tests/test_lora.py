@@ -9,7 +9,8 @@ from safetensors.torch import load_file, save_file
 from geostyle_lab.cli import main
 from geostyle_lab.errors import ConfigError, GuidanceError
 from geostyle_lab.guidance.lora import LORA_WEIGHT_NAME, train_style_lora
-from geostyle_lab.guidance.sdxl import SDXLGuidance, load_sdxl_components
+from geostyle_lab.guidance.sdxl import SDXLGuidance
+from geostyle_lab.guidance.sdxl_models import load_sdxl_components
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

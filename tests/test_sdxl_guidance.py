@@ -14,17 +14,12 @@ import torch
 import torch.nn.functional as F
 
 from geostyle_lab.cli import main
+from geostyle_lab.config import style_prompt
 from geostyle_lab.errors import GuidanceError
 from geostyle_lab.guidance.encoder import LinearEncoder
 from geostyle_lab.guidance.sds import SDSConfig
-from geostyle_lab.guidance.sdxl import (
-    SDXL_LAYOUT,
-    SDXLGuidance,
-    cfg_combine,
-    encode_prompt,
-    load_sdxl_components,
-    style_prompt,
-)
+from geostyle_lab.guidance.sdxl import SDXLGuidance, cfg_combine
+from geostyle_lab.guidance.sdxl_models import SDXL_LAYOUT, encode_prompt, load_sdxl_components
 
 
 @pytest.fixture

@@ -13,7 +13,9 @@ import geostyle_lab
 from geostyle_lab.errors import GeoStyleError, ShapeError
 
 #: modules other sessions own (their checks are theirs to convert)
-_NOT_HERE = {"quality.py", "objective.py", "geometry/symmetry.py", "guidance/reference.py", "guidance/oracle.py"}
+_NOT_HERE = {
+    "quality.py", "objective.py", "geometry/symmetry.py", "guidance/reference.py", "guidance/oracle.py"
+}
 
 
 def _raises(tree):

@@ -53,7 +53,7 @@ def run(args) -> int:
 
     from geostyle_lab.geometry.io import load_mesh
     from geostyle_lab.guidance.encoder import fit_linear_encoder
-    from geostyle_lab.guidance.sdxl import load_sdxl_components, resolve_model_folder
+    from geostyle_lab.guidance.sdxl_models import load_sdxl_components, resolve_model_folder
 
     model = resolve_model_folder(args.model)  # fail fast on a bad model folder
     mesh = load_mesh(args.mesh)

@@ -7,7 +7,7 @@ import argparse
 from geostyle_lab.config import fit_schedule
 from geostyle_lab.geometry.samples import load_source_mesh
 
-__all__ = ["add_run_arguments", "build_config", "fit_schedule", "load_source_mesh", "run"]
+__all__ = ["add_run_arguments", "build_config", "run"]
 
 
 def add_run_arguments(p: argparse.ArgumentParser) -> None:

@@ -242,9 +242,9 @@ def train_style_lora(
     from peft import LoraConfig
     from tqdm.auto import tqdm
 
-    from geostyle_lab.guidance.sdxl import (
+    from geostyle_lab.guidance.sdxl_lora import _loaded_adapters
+    from geostyle_lab.guidance.sdxl_models import (
         SDXLComponents,
-        _loaded_adapters,
         alphas_cumprod_of,
         default_device,
         encode_prompt,

@@ -1,7 +1,8 @@
 """A tiny SDXL-shaped model with random weights, written in diffusers layout.
 
 :func:`build_tiny_sdxl` writes a folder that the real loading code
-(:func:`geostyle_lab.guidance.sdxl.load_sdxl_components`, ``StableDiffusionXLPipeline.from_pretrained``)
+(:func:`geostyle_lab.guidance.sdxl_models.load_sdxl_components`,
+``StableDiffusionXLPipeline.from_pretrained``)
 reads exactly like a downloaded ``stabilityai/stable-diffusion-xl-base-1.0``::
 
     folder/
