@@ -1,0 +1,181 @@
+"""Notebook helpers: ipywidgets panels, pyvista views, and the CI / full size switch.
+
+The notebooks import this package as ``gw``; its modules, by concern:
+
+- :mod:`~geostyle_lab.widgets.size`: ``GEOSTYLE_NB_SIZE`` and the first cell of every notebook;
+- :mod:`~geostyle_lab.widgets.views`: 3D views (VTK window, pyvista backend, :func:`show_mesh`);
+- :mod:`~geostyle_lab.widgets.figures`: matplotlib figures and rounded numbers for checked cells;
+- :mod:`~geostyle_lab.widgets.panels`: sliders, toggles, progress, :class:`Panel`;
+- :mod:`~geostyle_lab.widgets.jacobians` (03), :mod:`~geostyle_lab.widgets.cages` (04),
+  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08),
+  :mod:`~geostyle_lab.widgets.diffusion` (01, 02): the panels and helpers of those notebooks.
+
+The tutorial notebooks (``notebooks/``) keep their logic here, so that every cell is short and
+every widget callback is a package function that a cell can also call in code. A panel runs
+headless: set its widgets and call :meth:`Panel.run`::
+
+    panel = stylize_panel(source, guidance, cfg)
+    panel.sliders["lambda_sym"].value = 5.0
+    result = panel.run()
+
+Environment variables
+---------------------
+``GEOSTYLE_NB_SIZE`` = ``ci`` (default) | ``full``
+    Problem sizes of the notebooks (:func:`notebook_size`, :func:`by_size`): ``ci`` is the
+    miniature that runs on a 2-core CPU in CI; ``full`` is the paper's setting for a GPU.
+``GEOSTYLE_PYVISTA_BACKEND`` = ``canvas`` (default) | ``static`` | ``trame`` | ``server`` | ``client``
+    | ``html`` | ``none``
+    How :func:`show_mesh` displays 3D views (:func:`select_pyvista_backend`). ``canvas`` is the
+    kit's own interactive view (:func:`geostyle_lab.viz.interactive_view_html`): self-contained
+    HTML that turns with the mouse in JupyterLab, offline and in a saved notebook, with the static
+    picture as its fallback where scripts do not run. ``static`` renders off screen to a PNG only.
+    The trame backends need ``pip install "pyvista[jupyter]"`` (a live kernel, or for ``html``
+    several MB of vtk.js per view); without trame the canvas view is used, with a warning.
+    ``none`` opens native VTK windows (a desktop with a display).
+``GEOSTYLE_VTK_WINDOW``
+    The VTK render window class (:func:`configure_vtk_window`). By default the kit sets
+    ``VTK_DEFAULT_OPENGL_WINDOW=vtkEGLRenderWindow`` before pyvista is imported: EGL (e.g. Mesa's
+    ``libegl``) renders off screen without an X server. Where EGL is missing but OSMesa is
+    installed (``apt-get install libosmesa6``), set ``GEOSTYLE_VTK_WINDOW=vtkOSOpenGLRenderWindow``.
+    An explicit ``VTK_DEFAULT_OPENGL_WINDOW`` is never overridden.
+
+Turntables and before/after pictures use the kit's own differentiable renderer
+(:mod:`geostyle_lab.viz`), not OpenGL, so they look the same on every machine.
+
+See notebooks/00_quickstart.ipynb (and every notebook after it).
+"""
+
+from geostyle_lab.widgets.cages import CageEditor, box_lines, cage_panel, matrix_to_6d, rotation_y
+from geostyle_lab.widgets.diffusion import (
+    encoder_sds_steps,
+    latent_panel,
+    latent_tiles,
+    noise_panel,
+    quiet_hf_progress,
+    sdxl_components,
+)
+from geostyle_lab.widgets.figures import (
+    image_grid_figure,
+    metrics_table,
+    plot_history,
+    plot_schedule,
+    reference_tiles,
+    rounded,
+    turntable_figure,
+)
+from geostyle_lab.widgets.jacobians import (
+    MATRIX_KEYS,
+    JacobianEditor,
+    jacobian_panel,
+    matrix_from_values,
+    matrix_sliders,
+)
+from geostyle_lab.widgets.panels import Panel, Progress, png_bytes, slider, toggle
+from geostyle_lab.widgets.size import ENV_SIZE, SIZES, by_size, notebook_size, setup_notebook
+from geostyle_lab.widgets.stylize import (
+    ABLATION_KEYS,
+    ABLATION_LABELS,
+    ABLATIONS,
+    LAMBDAS,
+    DemoSetup,
+    RunOutput,
+    ablation_panel,
+    ablation_table,
+    config_from_values,
+    demo_setup,
+    edge_change_by_part,
+    moved_parts,
+    notebook_config,
+    part_picker_panel,
+    run_ablations,
+    run_stylizer,
+    stylize_panel,
+)
+from geostyle_lab.widgets.symmetry import asymmetric_bump, planes_found, symmetrize, symmetry_panel
+from geostyle_lab.widgets.views import (
+    DEFAULT_VTK_WINDOW,
+    ENV_BACKEND,
+    ENV_VTK_WINDOW,
+    PYVISTA_BACKENDS,
+    TRAME_BACKENDS,
+    VTK_WINDOWS,
+    MeshItem,
+    configure_vtk_window,
+    import_pyvista,
+    mesh_plotter,
+    select_pyvista_backend,
+    show_mesh,
+    to_polydata,
+    trame_available,
+)
+
+__all__ = [
+    "ABLATION_KEYS",
+    "ABLATION_LABELS",
+    "ablation_panel",
+    "ablation_table",
+    "ABLATIONS",
+    "asymmetric_bump",
+    "box_lines",
+    "by_size",
+    "cage_panel",
+    "CageEditor",
+    "config_from_values",
+    "configure_vtk_window",
+    "DEFAULT_VTK_WINDOW",
+    "demo_setup",
+    "DemoSetup",
+    "edge_change_by_part",
+    "encoder_sds_steps",
+    "ENV_BACKEND",
+    "ENV_SIZE",
+    "ENV_VTK_WINDOW",
+    "image_grid_figure",
+    "import_pyvista",
+    "jacobian_panel",
+    "JacobianEditor",
+    "LAMBDAS",
+    "latent_panel",
+    "latent_tiles",
+    "matrix_from_values",
+    "MATRIX_KEYS",
+    "matrix_sliders",
+    "matrix_to_6d",
+    "mesh_plotter",
+    "MeshItem",
+    "metrics_table",
+    "moved_parts",
+    "noise_panel",
+    "notebook_config",
+    "notebook_size",
+    "Panel",
+    "part_picker_panel",
+    "planes_found",
+    "plot_history",
+    "plot_schedule",
+    "png_bytes",
+    "Progress",
+    "PYVISTA_BACKENDS",
+    "quiet_hf_progress",
+    "reference_tiles",
+    "rotation_y",
+    "rounded",
+    "run_ablations",
+    "run_stylizer",
+    "RunOutput",
+    "sdxl_components",
+    "select_pyvista_backend",
+    "setup_notebook",
+    "show_mesh",
+    "SIZES",
+    "slider",
+    "stylize_panel",
+    "symmetrize",
+    "symmetry_panel",
+    "to_polydata",
+    "toggle",
+    "trame_available",
+    "TRAME_BACKENDS",
+    "turntable_figure",
+    "VTK_WINDOWS",
+]

@@ -1,0 +1,428 @@
+"""The pipeline in a notebook: configs by size, the demo setup, runs with progress and previews,
+ablations and the part picker (notebooks 00, 06, 07, 08)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from geostyle_lab.widgets.figures import _in_ipython, metrics_table, rounded
+from geostyle_lab.widgets.panels import Panel, Progress, slider, toggle
+from geostyle_lab.widgets.size import notebook_size
+
+LAMBDAS = {
+    "lambda_aux_sds": ("λ1 SDS (aux)", 0.1, 100.0),
+    "lambda_aux_sym": ("λ2 L_sym (aux)", 0.01, 100.0),
+    "lambda_sds": ("λ3 SDS", 0.1, 100.0),
+    "lambda_reg": ("λ4 L_reg", 1e-5, 1.0),
+    "lambda_sym": ("λ5 L_sym", 0.01, 100.0),
+    "lambda_cage": ("λ6 L_cage", 1.0, 1e4),
+}
+"""The six loss weights (docs/method.md §8): config field -> (label, slider min, slider max)."""
+
+
+def notebook_config(size: str | None = None, **overrides):
+    """The stylization config of the notebooks: a miniature of the demo in CI, the demo or SDXL in full.
+
+    - ``ci``: :func:`geostyle_lab.config.demo_config` cut to 16 iterations (8 coarse), 2 views,
+      64² renders, the reference posterior at 32², 48 spheres — a few seconds per iteration on a
+      2-core CPU, enough to see the stages work, not to see a converged result.
+    - ``full``: the paper's preset with SDXL when ``GEOSTYLE_SDXL_MODEL`` names a model (and
+      ``GEOSTYLE_LORA`` a style LoRA; CUDA when available); else the full demo (160 iterations).
+    """
+    from geostyle_lab.config import demo_config, preset
+
+    size = notebook_size() if size is None else size
+    if size == "ci":
+        cfg = demo_config().override(
+            {
+                "iters": 16,
+                "coarse_iters": 8,
+                "views_per_iter": 2,
+                "resolution": 64,
+                "reference_resolution": 32,
+                "aux_samples": 48,
+                "turntable_frames": 4,
+            }
+        )
+    elif os.environ.get("GEOSTYLE_SDXL_MODEL"):
+        cfg = preset("paper").override(
+            {
+                "guidance": "sdxl",
+                "model": os.environ["GEOSTYLE_SDXL_MODEL"],
+                "lora": os.environ.get("GEOSTYLE_LORA"),
+                "device": "cuda" if torch.cuda.is_available() else "cpu",
+            }
+        )
+    else:
+        cfg = demo_config()
+    return cfg.override(overrides) if overrides else cfg
+
+
+@dataclass
+class DemoSetup:
+    """What the pipeline notebooks share: source and style samples, references, config, guidance."""
+
+    source: Any
+    style: Any
+    references: Any
+    cfg: Any
+    guidance: Any
+
+    def with_config(self, cfg) -> DemoSetup:
+        """The same setup with another config. The guidance is kept when every field it is built
+        from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
+        encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
+        from geostyle_lab.guidance.references_io import load_references
+        from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
+
+        if all(getattr(cfg, k) == getattr(self.cfg, k) for k in GUIDANCE_FIELDS):
+            return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
+        references = self.references
+        if cfg.style != self.cfg.style and cfg.style:
+            references = load_references(cfg.style)
+        guidance = build_guidance(cfg, self.source.mesh, references)
+        return DemoSetup(self.source, self.style, references, cfg, guidance)
+
+
+def demo_setup(
+    cfg=None,
+    *,
+    source: str = "quadruped",
+    style: str = "quadruped_giraffe",
+    ref_views: int | None = None,
+    ref_resolution: int = 128,
+) -> DemoSetup:
+    """The offline demo: ``source`` stylized toward references rendered from the ``style`` sample.
+
+    The references carry their views, so the reference prior is view-conditioned
+    (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``).
+    """
+    from geostyle_lab.geometry.samples import load_sample
+    from geostyle_lab.guidance.references_io import render_references
+    from geostyle_lab.pipeline import build_guidance
+
+    cfg = notebook_config() if cfg is None else cfg
+    src, sty = load_sample(source), load_sample(style)
+    refs = render_references(sty.mesh, n_views=ref_views or 8, resolution=ref_resolution)
+    return DemoSetup(src, sty, refs, cfg, build_guidance(cfg, src.mesh, refs))
+
+
+@dataclass
+class RunOutput:
+    """A finished (or stopped) run: the stylizer, its history, final vertices (normalized) and metrics."""
+
+    stylizer: Any
+    history: list[dict]
+    vertices: np.ndarray
+    metrics: dict
+
+    @property
+    def faces(self) -> np.ndarray:
+        return np.asarray(self.stylizer.mesh.faces)
+
+    def final(self, keys: Sequence[str] = ("sds", "reg", "sym", "cage"), last: int = 4) -> dict[str, float]:
+        """The mean of each loss term over the last ``last`` iterations where it was computed."""
+        out = {}
+        for k in keys:
+            vals = [h[k] for h in self.history if k in h][-last:]
+            if vals:
+                out[k] = float(np.mean(vals))
+        return out
+
+
+def run_stylizer(
+    setup: DemoSetup,
+    *,
+    progress: bool | Progress = True,
+    preview: Callable[[Any], None] | None = None,
+    preview_every: int = 0,
+    metrics: bool = True,
+) -> RunOutput:
+    """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.pipeline.stylize`,
+    no output folder) with a progress bar; its callback drives the bar and the previews.
+
+    Every random draw is seeded by ``setup.cfg.seed``, as in ``geostyle stylize`` (torch's global
+    generator is left alone), and the kit's warnings (e.g. a skipped non-finite step) are shown.
+    ``progress``: ``True`` displays a new :class:`Progress` bar in the cell's output (in IPython;
+    a tqdm bar on stderr elsewhere), a :class:`Progress` reports to that bar (a panel's: a
+    full bar is restarted, a partly filled one continues, so that several runs share one bar),
+    ``False`` none. ``preview(stylizer)`` is called every ``preview_every`` iterations (live
+    pictures in a panel). ``metrics``: keep the run's metrics (``False``: an empty dict).
+    """
+    from geostyle_lab.pipeline import stylize
+
+    iters = setup.cfg.iters
+    bar: Any = None
+    if isinstance(progress, Progress):
+        bar = progress
+        if bar.value == 0 or bar.value >= bar.total:
+            bar.begin(iters)
+    elif progress and _in_ipython():
+        bar = Progress("stylize").begin(iters)
+        from IPython.display import display
+
+        display(bar)
+    elif progress:
+        from tqdm.auto import tqdm
+
+        bar = _TqdmProgress(tqdm(total=iters, desc="stylize", unit="it"))
+
+    stylizers: list = []
+
+    def on_step(st, record: dict) -> None:
+        if not stylizers:
+            stylizers.append(st)
+        if bar is not None:
+            bar.advance(f"{record['stage']} stage")
+        if preview is not None and preview_every and st.iteration % preview_every == 0:
+            preview(st)
+
+    result = stylize(
+        setup.cfg,
+        setup.source.mesh,
+        guidance=setup.guidance,
+        references=setup.references,
+        face_labels=setup.source.face_labels,
+        callbacks=[on_step],
+        progress=False,
+    )
+    st = stylizers[0]
+    if bar is not None and bar.value >= bar.total:
+        bar.finish(f"{st.iteration} iterations")
+    with torch.no_grad():
+        verts = st.vertices().double().cpu().numpy()
+    return RunOutput(st, result.history, verts, result.metrics if metrics else {})
+
+
+class _TqdmProgress:
+    """The :class:`Progress` interface on a tqdm bar (runs outside IPython)."""
+
+    def __init__(self, bar):
+        self._bar = bar
+
+    @property
+    def value(self) -> int:
+        return int(self._bar.n)
+
+    @property
+    def total(self) -> int:
+        return int(self._bar.total)
+
+    def advance(self, text: str = "") -> None:
+        self._bar.set_postfix_str(text, refresh=False)
+        self._bar.update(1)
+
+    def finish(self, text: str = "") -> None:
+        self._bar.close()
+
+
+def config_from_values(base, values: Mapping[str, Any]):
+    """A config from panel values: λ sliders, ``iters``, toggles ``cage`` / ``symmetry``, ``encoder``,
+    ``local_parts``, ``text``.
+
+    ``cage=False`` removes the coarse stage (no cage loss, no auxiliary steps): every iteration is
+    a fine one. ``symmetry=False`` sets ``symmetry="off"``. A new ``iters`` keeps the coarse /
+    cage fractions of ``base``.
+    """
+    changes: dict[str, Any] = {k: float(values[k]) for k in LAMBDAS if k in values}
+    if "iters" in values:
+        iters = int(values["iters"])
+        changes["iters"] = iters
+        changes["coarse_iters"] = round(base.coarse_iters * iters / base.iters)
+        changes["cage_iters"] = round(base.cage_iters * iters / base.iters)
+    if "cage" in values and not values["cage"]:
+        changes.update(coarse_iters=0, cage_iters=0, lambda_cage=0.0)
+    if "symmetry" in values:
+        changes["symmetry"] = base.symmetry if values["symmetry"] else "off"
+    if "encoder" in values:
+        changes["encoder_mode"] = values["encoder"]
+    if "local_parts" in values:
+        parts = [int(p) for p in values["local_parts"]]
+        changes["local_parts"] = parts or None
+    if "text" in values:
+        changes["text_condition"] = str(values["text"]).strip() or None
+    return base.override(changes, source="panel")
+
+
+def stylize_panel(
+    setup: DemoSetup, *, preview_every: int | None = None, frames: int = 4, resolution: int = 96
+) -> Panel:
+    """Sliders for λ1…λ6 and the iterations, cage / symmetry toggles, Run: the whole pipeline.
+
+    Each run builds a fresh :class:`~geostyle_lab.pipeline.Stylizer` from
+    :func:`config_from_values` and shows a turntable preview every ``preview_every`` iterations.
+    """
+    cfg = setup.cfg
+    sliders = {
+        k: slider(getattr(cfg, k), lo, hi, log=True, description=label)
+        for k, (label, lo, hi) in LAMBDAS.items()
+    }
+    sliders["iters"] = slider(cfg.iters, 1, max(4 * cfg.iters, 8), integer=True, description="iterations N2")
+    toggles = {
+        "cage": toggle(True, "coarse stage (cages)"),
+        "symmetry": toggle(cfg.symmetry != "off", "symmetry"),
+    }
+    panel: Panel
+
+    def strip(vertices) -> np.ndarray:
+        from geostyle_lab.viz import turntable_images
+
+        return np.concatenate(
+            list(turntable_images(vertices, setup.source.mesh.faces, frames=frames, resolution=resolution)),
+            axis=1,
+        )
+
+    def action(values):
+        run_setup = setup.with_config(config_from_values(cfg, values))
+        every = preview_every if preview_every is not None else max(run_setup.cfg.iters // 4, 1)
+        return run_stylizer(
+            run_setup,
+            progress=panel.progress,
+            preview=lambda st: panel.set_picture(strip(st.vertices().detach())),
+            preview_every=every,
+        )
+
+    def show(result: RunOutput) -> str:
+        m = result.metrics
+        return (
+            f"{len(result.history)} iterations; final losses {rounded(result.final(), 3)}; silhouette IoU "
+            f"{m.get('silhouette_iou_source', 0):.3f} -> {m.get('silhouette_iou_result', 0):.3f}"
+        )
+
+    panel = Panel(
+        "GeoStyle coarse-to-fine",
+        action,
+        sliders=sliders,
+        toggles=toggles,
+        show=show,
+        picture=lambda r: strip(r.vertices),
+    )
+    return panel
+
+
+ABLATIONS = {
+    "full method": {},
+    "no cage loss": {"cage": False},
+    "no symmetry": {"symmetry": False},
+}
+"""The ablations of 07_ablations: name -> panel values changed from the full method."""
+
+ABLATION_KEYS = (
+    "silhouette_iou_result",
+    "chamfer_to_source",
+    "normal_consistency_result",
+    "jacobian_distortion_mean",
+    "inverted_faces",
+)
+
+
+ABLATION_LABELS = {
+    "silhouette_iou_result": "IoU(style)↑",
+    "chamfer_to_source": "Chamfer(src)",
+    "normal_consistency_result": "normals↑",
+    "jacobian_distortion_mean": "distortion↓",
+    "inverted_faces": "inverted↓",
+}
+"""Short column names of :func:`ablation_table` (the table fits a narrow notebook column)."""
+
+
+def run_ablations(
+    setup: DemoSetup, variants: Mapping[str, Mapping] | None = None, *, progress: bool | Progress = True
+) -> dict[str, RunOutput]:
+    """One run per variant (``name -> values`` for :func:`config_from_values`), same seed and views.
+
+    One progress bar covers all runs (``progress``: as :func:`run_stylizer`).
+    """
+    variants = ABLATIONS if variants is None else variants
+    configs = {name: config_from_values(setup.cfg, values) for name, values in variants.items()}
+    total = sum(cfg.iters for cfg in configs.values())
+    bar: Any = progress
+    if progress is True and _in_ipython():
+        from IPython.display import display
+
+        bar = Progress("ablations")
+        display(bar)
+    if isinstance(bar, Progress):
+        bar.begin(total)
+    out = {}
+    for name, cfg in configs.items():
+        if isinstance(bar, Progress):
+            bar.label.value = f"{bar.value} / {bar.total} · {name}"
+        out[name] = run_stylizer(setup.with_config(cfg), progress=bar)
+    return out
+
+
+def ablation_table(runs: Mapping[str, RunOutput], keys: Sequence[str] = ABLATION_KEYS, sig: int = 3) -> str:
+    """:func:`metrics_table` of the runs' metrics, with the short column names of ``ABLATION_LABELS``."""
+    return metrics_table({name: r.metrics for name, r in runs.items()}, keys, sig, labels=ABLATION_LABELS)
+
+
+def ablation_panel(setup: DemoSetup, variants: Mapping[str, Mapping] | None = None) -> Panel:
+    """One toggle per ablation; Run runs the checked ones and shows the metrics table."""
+    variants = dict(ABLATIONS if variants is None else variants)
+    toggles = {name: toggle(True, name) for name in variants}
+
+    def action(values):
+        chosen = {name: variants[name] for name in variants if values[name]}
+        return run_ablations(setup, chosen, progress=panel.progress)
+
+    panel = Panel("Ablations", action, toggles=toggles, show=ablation_table)
+    return panel
+
+
+def part_picker_panel(setup: DemoSetup) -> Panel:
+    """Pick the parts that may move (localized deformation) and a text condition; Run stylizes."""
+    import ipywidgets as w
+
+    names = setup.source.part_names
+    controls = {
+        "local_parts": w.SelectMultiple(
+            options=[(n, i) for i, n in enumerate(names)],
+            value=(),
+            rows=min(len(names), 8),
+            description="parts",
+        ),
+        "text": w.Text(value="", placeholder="e.g. giraffe", description="text"),
+    }
+
+    def action(values):
+        run_setup = setup.with_config(config_from_values(setup.cfg, values))
+        return run_stylizer(run_setup, progress=panel.progress)
+
+    def show(result: RunOutput) -> str:
+        cfg = result.stylizer.cfg
+        moved = moved_parts(result, names)
+        return f"prompt: {cfg.full_prompt!r}; local parts {cfg.local_parts}; parts that moved: {moved}"
+
+    panel = Panel("Localized deformation and text", action, controls=controls, show=show)
+    return panel
+
+
+def edge_change_by_part(result: RunOutput, part_names: Sequence[str] | None = None) -> dict[str, float]:
+    """Mean relative change of the edge vectors of each part's faces, ``|e' - e| / |e|`` (0 = rigidly kept).
+
+    Faces outside the picked parts of a localized run keep ``J = I``; the Poisson solve still
+    spreads a little of the picked parts' change over them (a least-squares fit), so their value
+    is small but not exactly 0.
+    """
+    st = result.stylizer
+    v0, v1, f = np.asarray(st.mesh.vertices), result.vertices, np.asarray(st.mesh.faces)
+    e0 = v0[f[:, [1, 2, 0]]] - v0[f]
+    e1 = v1[f[:, [1, 2, 0]]] - v1[f]
+    rel = np.linalg.norm(e1 - e0, axis=2).sum(1) / np.maximum(np.linalg.norm(e0, axis=2).sum(1), 1e-12)
+    labels = np.asarray(st.face_labels)
+    out = {}
+    for p in sorted(set(labels.tolist())):
+        out[part_names[p] if part_names is not None else str(p)] = float(rel[labels == p].mean())
+    return out
+
+
+def moved_parts(result: RunOutput, part_names: Sequence[str] | None = None, tol: float = 0.02) -> list[str]:
+    """The parts whose edges changed by more than ``tol`` on average (see :func:`edge_change_by_part`)."""
+    return [name for name, change in edge_change_by_part(result, part_names).items() if change > tol]
