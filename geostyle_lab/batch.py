@@ -54,6 +54,7 @@ from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_over
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 from geostyle_lab.metrics import SUMMARY_KEYS
+from geostyle_lab.pipeline import _json_safe, stylize
 
 __all__ = [
     "BatchResult",
@@ -439,8 +440,6 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
     try:
         import torch
 
-        from geostyle_lab.pipeline import stylize
-
         if threads:
             torch.set_num_threads(max(1, int(threads)))
         cfg = job.config
@@ -514,8 +513,6 @@ def _read_json(path: Path) -> dict | None:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    from geostyle_lab.pipeline import _json_safe
-
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(_json_safe(data), indent=2, default=str))
     tmp.replace(path)

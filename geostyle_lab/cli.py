@@ -10,46 +10,39 @@ import argparse
 import importlib
 import sys
 
-from geostyle_lab.errors import GeoStyleError
-
-#: Sub-command modules, in the order they appear in ``geostyle --help``.
-COMMAND_MODULES = (
-    "info",
-    "render",
-    "parts",
-    "symmetry",
-    "references",
-    "fit_encoder",
-    "train_style",
-    "stylize",
-    "demo",
-    "eval",
-    "batch",
-)
+from geostyle_lab import __version__
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.errors import GeoStyleError, describe_write_error
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _named_command(argv: list[str]) -> str | None:
+    """The command that ``argv`` names: its first word that is not an option (None: none)."""
+    word = next((a for a in argv if not a.startswith("-")), None)
+    return word if word in COMMANDS else None
+
+
+def build_parser(argv: list[str] | None = None) -> argparse.ArgumentParser:
+    """The parser; with ``argv``, only the command it names is imported (the others: their line)."""
     parser = argparse.ArgumentParser(
         prog="geostyle",
         description="Image-guided geometric stylization of 3D meshes (GeoStyle).",
     )
-    from geostyle_lab import __version__
 
     parser.add_argument("--version", action="version", version=f"geostyle_lab {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(f"geostyle_lab.commands.{name}")
-        except ModuleNotFoundError as exc:  # a command whose module has not landed yet
-            if exc.name == f"geostyle_lab.commands.{name}":
-                continue
-            raise
+    named = _named_command(argv) if argv is not None else None
+    for name, line in COMMANDS.items():
+        if argv is not None and name != named:
+            sub.add_parser(name, help=line)
+            continue
+        module = importlib.import_module(f"geostyle_lab.commands.{name.replace('-', '_')}")
         module.register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
@@ -72,8 +65,6 @@ def _run(args) -> int:
         return 2
     except OSError as exc:  # a failed read or write the command did not name itself
         import errno
-
-        from geostyle_lab.errors import describe_write_error
 
         if getattr(exc, "filename", None) is None:
             raise

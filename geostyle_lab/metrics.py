@@ -32,6 +32,8 @@ import torch
 from scipy.spatial import cKDTree
 
 from geostyle_lab.errors import ShapeError
+from geostyle_lab.geometry.mesh import _topology, weld
+from geostyle_lab.render import Renderer, Views
 
 #: The headline metrics of a run, in the order summaries print them (CLI, batch tables).
 SUMMARY_KEYS = (
@@ -129,7 +131,6 @@ def roughness(vertices: np.ndarray, faces: np.ndarray) -> float:
     coplanar), so the measure is scale-invariant; seam duplicates are welded first, so a UV seam
     counts as the smooth edge it is. Edges with more than two faces are skipped.
     """
-    from geostyle_lab.geometry.mesh import weld
 
     welded = weld(np.asarray(vertices, np.float64), np.asarray(faces, np.int64))
     v, f = welded.vertices, welded.faces
@@ -233,7 +234,6 @@ def welded_euler_characteristic(vertices: np.ndarray, faces: np.ndarray) -> int:
     """V − E + F of the welded mesh (coincident vertices merged, so UV seams are no boundaries),
     as ``geostyle info`` reports it (:func:`geostyle_lab.geometry.mesh.mesh_stats`); ``vertices: (V, 3)``,
     ``faces: (F, 3)``."""
-    from geostyle_lab.geometry.mesh import _topology
 
     return int(_topology(np.asarray(vertices, dtype=np.float64), np.asarray(faces, dtype=np.int64))[
         "euler_characteristic"
@@ -258,8 +258,6 @@ def silhouette_iou(
     ``candidates`` azimuths × ``elevations`` is taken.
     """
     import torch.nn.functional as F
-
-    from geostyle_lab.render import Renderer, Views
 
     v = torch.as_tensor(np.asarray(vertices) if not torch.is_tensor(vertices) else vertices).float()
     f = torch.as_tensor(np.asarray(faces) if not torch.is_tensor(faces) else faces).long()

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from geostyle_lab.render import Renderer, turntable_views
+
 
 def _as_tensors(vertices, faces) -> tuple[torch.Tensor, torch.Tensor]:
     v = (
@@ -30,7 +32,6 @@ def turntable_images(
     vertices, faces, *, frames: int = 8, resolution: int = 192, elevation: float = 20.0, shading: str = "clay"
 ) -> np.ndarray:
     """``(frames, H, W, 3)`` uint8 renders around the vertical axis (normalized frame)."""
-    from geostyle_lab.render import Renderer, turntable_views
 
     v, f = _as_tensors(vertices, faces)
     renderer = Renderer(resolution=resolution, sigma=0.0, shading=shading)

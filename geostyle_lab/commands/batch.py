@@ -9,9 +9,12 @@ See docs/batch.md.
 
 from __future__ import annotations
 
+from geostyle_lab.batch import _check_sort, dry_run_table, load_manifest, run_batch
+from geostyle_lab.commands import COMMANDS
+
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("batch", help="run a manifest of stylization jobs on Ray", description=__doc__)
+    p = subparsers.add_parser("batch", help=COMMANDS["batch"], description=__doc__)
     p.add_argument("manifest", help="YAML manifest (jobs, grid, base)")
     p.add_argument("--out", required=True, help="output folder (OUT/jobs/<id>/, OUT/summary.*)")
     p.add_argument(
@@ -32,8 +35,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from geostyle_lab.batch import _check_sort, dry_run_table, load_manifest, run_batch
-
     manifest = load_manifest(args.manifest)
     if args.sort:
         _check_sort(args.sort)

@@ -6,11 +6,18 @@ views, and the view-conditioned reference prior guides the paper's coarse-to-fin
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.commands.stylize import add_run_arguments, build_config, print_summary
+from geostyle_lab.config import cpu_config
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.io import save_mesh
+from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.guidance.references_io import render_references
+from geostyle_lab.pipeline import prepare_output_dir, stylize
+
 
 def register(subparsers) -> None:
-    from geostyle_lab.commands.stylize import add_run_arguments
-
-    p = subparsers.add_parser("demo", help="offline demo on CPU (a few minutes)", description=__doc__)
+    p = subparsers.add_parser("demo", help=COMMANDS["demo"], description=__doc__)
     p.add_argument("--out", default="demo_output", help="output folder (default: demo_output)")
     p.add_argument("--source", default="table", help="sample name of the source mesh")
     p.add_argument(
@@ -33,15 +40,7 @@ def run(args) -> int:
 
     import torch
 
-    from geostyle_lab.commands.stylize import build_config, print_summary
-    from geostyle_lab.config import cpu_config
-    from geostyle_lab.geometry.io import save_mesh
-    from geostyle_lab.geometry.samples import load_sample
-    from geostyle_lab.guidance.references_io import render_references
-    from geostyle_lab.pipeline import prepare_output_dir, stylize
-
     if args.threads < 1:
-        from geostyle_lab.errors import ConfigError
 
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)

@@ -5,9 +5,16 @@ unit diagonal) and roughness against the target's."""
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.geometry.mesh import normalize
+from geostyle_lab.geometry.samples import load_source_mesh
+from geostyle_lab.guidance.references_io import load_references
+from geostyle_lab.metrics import chamfer_to_target, evaluate, roughness
+from geostyle_lab.pipeline import _json_safe
+
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("eval", help="evaluate a stylized mesh", description=__doc__)
+    p = subparsers.add_parser("eval", help=COMMANDS["eval"], description=__doc__)
     p.add_argument("--source", required=True, help="source mesh, or sample:NAME")
     p.add_argument("--result", required=True, help="stylized mesh (same faces), or sample:NAME")
     p.add_argument("--style", help="reference folder (views.json for view-matched silhouettes)")
@@ -19,11 +26,6 @@ def register(subparsers) -> None:
 def run(args) -> int:
     import json
 
-    from geostyle_lab.geometry.mesh import normalize
-    from geostyle_lab.geometry.samples import load_source_mesh
-    from geostyle_lab.metrics import chamfer_to_target, evaluate, roughness
-    from geostyle_lab.pipeline import _json_safe
-
     src = load_source_mesh(args.source)[0]
     res = load_source_mesh(args.result)[0]
 
@@ -31,7 +33,6 @@ def run(args) -> int:
     vr = norm.apply(res.vertices)
     refs = None
     if args.style:
-        from geostyle_lab.guidance.references_io import load_references
 
         refs = load_references(args.style)
     metrics = evaluate(vs, src.faces, vr, res.faces, refs)

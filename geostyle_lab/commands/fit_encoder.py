@@ -9,11 +9,17 @@ pipeline refuses it for another mesh or model. See notebooks/02_approximate_enco
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.guidance.encoder import fit_linear_encoder
+from geostyle_lab.guidance.sdxl_models import load_sdxl_components, resolve_model_folder
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "fit-encoder",
-        help="fit the approximate SDXL VAE encoder for a mesh",
+        help=COMMANDS["fit-encoder"],
         description=__doc__.splitlines()[0],
     )
     p.add_argument(
@@ -35,8 +41,6 @@ def register(subparsers) -> None:
 def run(args) -> int:
     from pathlib import Path
 
-    from geostyle_lab.errors import ConfigError
-
     out = Path(args.out)
     if args.views < 1:
         raise ConfigError(f"--views must be >= 1, got {args.views}")
@@ -50,10 +54,6 @@ def run(args) -> int:
         raise ConfigError(f"{out}: the output file must end in .safetensors")
 
     import torch
-
-    from geostyle_lab.geometry.io import load_mesh
-    from geostyle_lab.guidance.encoder import fit_linear_encoder
-    from geostyle_lab.guidance.sdxl_models import load_sdxl_components, resolve_model_folder
 
     model = resolve_model_folder(args.model)  # fail fast on a bad model folder
     mesh = load_mesh(args.mesh)

@@ -8,11 +8,16 @@ from __future__ import annotations
 
 import argparse
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.geometry.mesh import mesh_stats
+from geostyle_lab.geometry.samples import load_source_mesh, sample_name
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "info",
-        help="print vertex/face counts, topology and bounding box of a mesh",
+        help=COMMANDS["info"],
         description="Print vertex/face counts, topology (on the welded mesh) and bounding box of a mesh "
         "file (OBJ, PLY, OFF, STL, GLB, GLTF).",
     )
@@ -40,10 +45,6 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
     import warnings
-
-    from geostyle_lab.geometry.io import load_mesh
-    from geostyle_lab.geometry.mesh import mesh_stats
-    from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

@@ -11,11 +11,16 @@ See notebooks/04_parts_and_cages.ipynb (parts feed the cages).
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.errors import ConfigError, write_guard
+from geostyle_lab.geometry.parts import save_parts_png, segment_parts
+from geostyle_lab.geometry.samples import load_source_mesh
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "parts",
-        help="segment a mesh into K connected parts (labels .npy + PNG)",
+        help=COMMANDS["parts"],
         description=__doc__.splitlines()[0],
     )
     p.add_argument("mesh", metavar="MESH", help="mesh file (OBJ, PLY, OFF, STL, GLB) or sample:NAME")
@@ -30,9 +35,6 @@ def run(args) -> int:
     from pathlib import Path
 
     import numpy as np
-
-    from geostyle_lab.errors import ConfigError, write_guard
-    from geostyle_lab.geometry.parts import save_parts_png, segment_parts
 
     out = Path(args.out)
     if out.suffix != ".npy":
@@ -49,8 +51,6 @@ def run(args) -> int:
         raise ConfigError(f"--num-parts must be >= 1, got {args.num_parts}")
     if not out.parent.is_dir():
         raise ConfigError(f"{out.parent}: output folder does not exist")
-
-    from geostyle_lab.geometry.samples import load_source_mesh
 
     mesh = load_source_mesh(args.mesh)[0]
     if args.num_parts > mesh.num_faces:

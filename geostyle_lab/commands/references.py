@@ -9,6 +9,10 @@ on the rendered views. See notebooks/01_style_extraction.ipynb.
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.guidance.references_io import render_references
+
 #: Most views one command renders (each is a PNG; more is almost surely a typo).
 MAX_VIEWS = 1000
 
@@ -16,7 +20,7 @@ MAX_VIEWS = 1000
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "references",
-        help="render a style mesh into reference images + views.json",
+        help=COMMANDS["references"],
         description=__doc__.splitlines()[0],
     )
     p.add_argument("style_mesh", metavar="STYLE_MESH", help="mesh file, or sample:NAME")
@@ -35,9 +39,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from geostyle_lab.errors import ConfigError
-    from geostyle_lab.guidance.references_io import render_references
-
     if not 1 <= args.views <= MAX_VIEWS:
         raise ConfigError(f"--views must lie in [1, {MAX_VIEWS}], got {args.views}")
     if not 8 <= args.res <= 4096:

@@ -13,6 +13,13 @@ non-empty DIR is refused unless ``--overwrite``. See notebooks/00_quickstart.ipy
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.errors import ConfigError, write_guard
+from geostyle_lab.geometry.mesh import normalize
+from geostyle_lab.geometry.samples import load_source_mesh
+from geostyle_lab.render import Renderer, turntable_views
+from geostyle_lab.render.io import save_gif, save_png
+
 #: Most views one command renders (each is a PNG; more is almost surely a typo).
 MAX_VIEWS = 1000
 
@@ -20,7 +27,7 @@ MAX_VIEWS = 1000
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "render",
-        help="render turntable PNGs and a GIF of a mesh",
+        help=COMMANDS["render"],
         description=__doc__.splitlines()[0],
     )
     p.add_argument("mesh", metavar="MESH", help="mesh file (OBJ, PLY, OFF, STL, GLB) or sample:NAME")
@@ -41,8 +48,6 @@ def register(subparsers) -> None:
 
 
 def _background(text: str) -> tuple[float, float, float]:
-    from geostyle_lab.errors import ConfigError
-
     try:
         rgb = tuple(float(c) for c in text.split(","))
     except ValueError:
@@ -58,11 +63,6 @@ def run(args) -> int:
 
     import torch
     from tqdm.auto import tqdm
-
-    from geostyle_lab.errors import ConfigError, write_guard
-    from geostyle_lab.geometry.mesh import normalize
-    from geostyle_lab.render import Renderer, turntable_views
-    from geostyle_lab.render.io import save_gif, save_png
 
     if not 1 <= args.views <= MAX_VIEWS:
         raise ConfigError(f"--views must lie in [1, {MAX_VIEWS}], got {args.views}")
@@ -87,8 +87,6 @@ def run(args) -> int:
         torch.empty(0, device=device)
     except (RuntimeError, AssertionError) as exc:
         raise ConfigError(f"--device {args.device!r} is not available: {exc}") from None
-
-    from geostyle_lab.geometry.samples import load_source_mesh
 
     mesh = load_source_mesh(args.mesh)[0]
     vertices, _ = normalize(mesh.vertices)

@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from geostyle_lab.config import fit_schedule
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.config import StylizeConfig, fit_schedule, preset
 from geostyle_lab.geometry.samples import load_source_mesh
+from geostyle_lab.metrics import SUMMARY_KEYS as keys
+from geostyle_lab.pipeline import stylize
 
 __all__ = ["add_run_arguments", "build_config", "run"]
 
@@ -42,7 +45,7 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("stylize", help="stylize a mesh toward a style", description=__doc__)
+    p = subparsers.add_parser("stylize", help=COMMANDS["stylize"], description=__doc__)
     p.add_argument("--mesh", required=True, help="source mesh (OBJ, PLY, OFF, STL, GLB) or sample:NAME")
     src = p.add_mutually_exclusive_group()
     src.add_argument("--style", help="folder of reference images (views.json for view conditioning)")
@@ -65,7 +68,6 @@ def register(subparsers) -> None:
 
 def build_config(args, base=None):
     """The config from --preset/--config, then explicit flags, then --set."""
-    from geostyle_lab.config import StylizeConfig, preset
 
     cfg = base if base is not None else StylizeConfig()
     if getattr(args, "preset", None):
@@ -103,8 +105,6 @@ def build_config(args, base=None):
 def run(args) -> int:
     from pathlib import Path
 
-    from geostyle_lab.pipeline import stylize
-
     cfg = build_config(args)
     mesh, labels = load_source_mesh(args.mesh)
     if cfg.parts or cfg.num_parts > 1:
@@ -123,8 +123,6 @@ def run(args) -> int:
 
 
 def print_summary(result, out) -> None:
-    from geostyle_lab.metrics import SUMMARY_KEYS as keys
-
     m = result.metrics
     width = max(len(k) for k in keys)
     for k in keys:

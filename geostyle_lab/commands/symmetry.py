@@ -15,11 +15,16 @@ See notebooks/05_symmetry.ipynb.
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.geometry.mesh import normalize
+from geostyle_lab.geometry.samples import load_source_mesh
+from geostyle_lab.geometry.symmetry import detect_symmetry
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "symmetry",
-        help="detect reflective symmetry planes of a mesh",
+        help=COMMANDS["symmetry"],
         description=__doc__.splitlines()[0],
     )
     p.add_argument("mesh", metavar="MESH", help="mesh file (OBJ, PLY, OFF, STL, GLB) or sample:NAME")
@@ -39,10 +44,6 @@ def run(args) -> int:
     import json
 
     import numpy as np
-
-    from geostyle_lab.geometry.mesh import normalize
-    from geostyle_lab.geometry.samples import load_source_mesh
-    from geostyle_lab.geometry.symmetry import detect_symmetry
 
     mesh = load_source_mesh(args.mesh)[0]
     vertices, normalization = normalize(mesh.vertices)

@@ -9,11 +9,14 @@ Paper settings are the defaults (DESIGN.md §1). See notebooks/01_style_extracti
 
 from __future__ import annotations
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.guidance.lora import train_style_lora
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "train-style",
-        help="train a style LoRA (DreamBooth) on SDXL from style images",
+        help=COMMANDS["train-style"],
         description=__doc__.splitlines()[0],
     )
     p.add_argument(
@@ -40,8 +43,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from geostyle_lab.guidance.lora import train_style_lora
-
     result = train_style_lora(
         args.images,
         args.model,

@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from geostyle_lab.errors import ConfigError, PartsError, ShapeError
+from geostyle_lab.geometry.mesh import weld
 
 __all__ = [
     "face_adjacency",
@@ -480,7 +481,6 @@ def segment_parts(mesh, num_parts: int, *, seed: int = 0, sigma: float = CONCAVE
         raise ConfigError(f"num_parts ({num_parts}) exceeds the number of faces ({num_faces})")
     if num_parts == 1:
         return np.zeros(num_faces, np.int64)
-    from geostyle_lab.geometry.mesh import weld
 
     welded = weld(vertices, faces)
     wv = np.asarray(welded.vertices, np.float64)

@@ -49,6 +49,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.geometry.mesh import Mesh, normalize
 
 if TYPE_CHECKING:
     from geostyle_lab.geometry.mesh import Mesh
@@ -579,7 +581,6 @@ def sample_name(spec) -> str | None:
 def load_source_mesh(spec) -> tuple[Mesh, np.ndarray | None]:
     """The mesh named by ``spec``: a mesh file (:func:`geostyle_lab.geometry.io.load_mesh`; labels None) or
     ``sample:NAME`` (:func:`load_sample`; with its ground-truth per-face part labels)."""
-    from geostyle_lab.geometry.io import load_mesh
 
     name = sample_name(spec)
     if name is not None:
@@ -654,7 +655,6 @@ def load_sample(name: str, **params: float) -> Sample:
     parameters raise :class:`~geostyle_lab.errors.ConfigError` listing the valid ones.
     Returns a :class:`Sample` whose arrays are fresh copies.
     """
-    from geostyle_lab.geometry.mesh import Mesh, normalize
 
     full = sample_parameters(name)
     unknown = sorted(set(params) - set(full))

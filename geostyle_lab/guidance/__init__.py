@@ -17,30 +17,21 @@ Backends are interchangeable in the pipeline:
   linear encoder (:func:`fit_linear_encoder`, :class:`LinearEncoder`, :func:`train_style_lora`;
   :func:`build_tiny_sdxl` builds random-weight SDXL-shaped components for offline tests).
 
-The SDS math both use is in :mod:`geostyle_lab.guidance.sds`. See notebooks/01_style_extraction.ipynb.
+The SDS math both use is in :mod:`geostyle_lab.guidance.sds`; diffusers, transformers and peft are
+imported on first use, by :mod:`geostyle_lab.guidance.hf` only. See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations
 
-import importlib
-
 from geostyle_lab.guidance.base import Guidance
+from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
+from geostyle_lab.guidance.lora import train_style_lora
+from geostyle_lab.guidance.oracle import OracleGuidance
+from geostyle_lab.guidance.reference import ReferenceGuidance
+from geostyle_lab.guidance.references_io import References, load_references, render_references
 from geostyle_lab.guidance.sds import SDSConfig
-
-# Backends load on first access: ``import geostyle_lab.guidance.sds`` stays light, and the
-# diffusers / transformers imports of the SDXL backend happen only when it is used.
-_LAZY = {
-    "ReferenceGuidance": "geostyle_lab.guidance.reference",
-    "OracleGuidance": "geostyle_lab.guidance.oracle",
-    "References": "geostyle_lab.guidance.references_io",
-    "load_references": "geostyle_lab.guidance.references_io",
-    "render_references": "geostyle_lab.guidance.references_io",
-    "SDXLGuidance": "geostyle_lab.guidance.sdxl",
-    "fit_linear_encoder": "geostyle_lab.guidance.encoder",
-    "LinearEncoder": "geostyle_lab.guidance.encoder",
-    "train_style_lora": "geostyle_lab.guidance.lora",
-    "build_tiny_sdxl": "geostyle_lab.guidance.tiny",
-}
+from geostyle_lab.guidance.sdxl import SDXLGuidance
+from geostyle_lab.guidance.tiny import build_tiny_sdxl
 
 __all__ = [
     "Guidance",
@@ -56,16 +47,3 @@ __all__ = [
     "render_references",
     "train_style_lora",
 ]
-
-
-def __getattr__(name: str):
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'geostyle_lab.guidance' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_LAZY))

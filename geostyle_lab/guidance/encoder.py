@@ -32,7 +32,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
+from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.sdxl_models import SDXLComponents, model_config_hash, resolve_model_folder
+from geostyle_lab.render import Renderer, sample_views
 
 __all__ = [
     "LinearEncoder",
@@ -143,7 +146,6 @@ def fit_linear_map(pixels: torch.Tensor, latents: torch.Tensor, constant: bool =
 def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a Mesh, a mesh file or a (vertices, faces) pair."""
     if isinstance(mesh, (str, Path)):
-        from geostyle_lab.geometry.io import load_mesh
 
         mesh = load_mesh(mesh)
     if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
@@ -224,7 +226,7 @@ def _model_identity(model, vae: nn.Module | None = None) -> dict[str, str]:
 
 
 def _load_vae(folder: Path) -> nn.Module:
-    from diffusers import AutoencoderKL
+    AutoencoderKL = hf.diffusers().AutoencoderKL
 
     try:
         return AutoencoderKL.from_pretrained(folder, subfolder="vae", local_files_only=True)
@@ -426,8 +428,6 @@ def fit_linear_encoder(
     is kept as ``encoder.matrix_no_constant`` and both are saved. See notebooks/02_approximate_encoder.ipynb.
     """
     from tqdm.auto import tqdm
-
-    from geostyle_lab.render import Renderer, sample_views
 
     if views is None and n_views < 1:
         raise ConfigError(f"n_views must be >= 1, got {n_views}")

@@ -33,7 +33,16 @@ import torch
 import torch.nn.functional as F
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
+from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.references_io import read_image
+from geostyle_lab.guidance.sdxl_lora import _loaded_adapters
+from geostyle_lab.guidance.sdxl_models import (
+    SDXLComponents,
+    alphas_cumprod_of,
+    default_device,
+    encode_prompt,
+    load_sdxl_components,
+)
 
 __all__ = [
     "DREAMBOOTH_PROMPT",
@@ -140,8 +149,8 @@ def _crop(image: torch.Tensor, resolution: int, center: bool, generator: torch.G
 
 def _lora_state_dicts(components, train_text_encoder: bool) -> dict[str, dict]:
     """Diffusers-format LoRA layers per component (what ``save_lora_weights`` takes)."""
-    from diffusers.utils import convert_state_dict_to_diffusers
-    from peft.utils import get_peft_model_state_dict
+    convert_state_dict_to_diffusers = hf.diffusers().utils.convert_state_dict_to_diffusers
+    get_peft_model_state_dict = hf.peft().utils.get_peft_model_state_dict
 
     def grab(module, prefix=""):
         sd = get_peft_model_state_dict(module, adapter_name=ADAPTER, save_embedding_layers=False)
@@ -169,7 +178,7 @@ def _adapter_metadata(components, train_text_encoder: bool) -> dict:
 
 
 def _save(folder: Path, components, train_text_encoder: bool) -> Path:
-    from diffusers import StableDiffusionXLPipeline
+    StableDiffusionXLPipeline = hf.diffusers().StableDiffusionXLPipeline
 
     folder.mkdir(parents=True, exist_ok=True)
     StableDiffusionXLPipeline.save_lora_weights(
@@ -239,17 +248,8 @@ def train_style_lora(
         overwrite: allow a non-empty ``out_dir``.
         progress: show a tqdm progress bar.
     """
-    from peft import LoraConfig
+    LoraConfig = hf.peft().LoraConfig
     from tqdm.auto import tqdm
-
-    from geostyle_lab.guidance.sdxl_lora import _loaded_adapters
-    from geostyle_lab.guidance.sdxl_models import (
-        SDXLComponents,
-        alphas_cumprod_of,
-        default_device,
-        encode_prompt,
-        load_sdxl_components,
-    )
 
     if rank < 1 or steps < 1 or batch_size < 1 or resolution < 8:
         raise ConfigError(f"need rank, steps, batch_size >= 1 and resolution >= 8, got {rank}, {steps}, "

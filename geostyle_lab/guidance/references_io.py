@@ -40,7 +40,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.errors import GuidanceError, ShapeError
+from geostyle_lab.errors import GuidanceError, ShapeError, write_guard
+from geostyle_lab.geometry.mesh import normalize as normalize_vertices
+from geostyle_lab.geometry.samples import load_source_mesh
+from geostyle_lab.render import Renderer, Views, turntable_views
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp", ".tif", ".tiff")
 VIEWS_FILE = "views.json"
@@ -235,8 +238,6 @@ def _parse_views(path: Path, folder: Path) -> tuple[list[str], dict[str, list[fl
 
 
 def _make_views(cols: dict[str, list[float]]):
-    from geostyle_lab.render import Views
-
     return Views(**{k: torch.tensor(v, dtype=torch.float32) for k, v in cols.items()})
 
 
@@ -318,7 +319,6 @@ def save_references(refs: References, out_dir, overwrite: bool = False) -> list[
     Refuses a non-empty ``out_dir`` unless ``overwrite``; a failed write raises
     :class:`~geostyle_lab.errors.OutputError` naming the path. Returns the written paths.
     """
-    from geostyle_lab.errors import write_guard
 
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -367,7 +367,6 @@ def _style_geometry(style) -> tuple[torch.Tensor, torch.Tensor]:
     """``style`` (mesh file, "sample:NAME", Mesh, or (vertices, faces)) -> float32 / int64 tensors."""
     if isinstance(style, (str, Path)):
         text = str(style)
-        from geostyle_lab.geometry.samples import load_source_mesh
 
         style = load_source_mesh(text)[0]
     if hasattr(style, "vertices") and hasattr(style, "faces"):
@@ -417,7 +416,6 @@ def render_references(
     :class:`~geostyle_lab.errors.OutputError` naming the path). ``progress``: a tqdm bar.
     Returns the :class:`References`.
     """
-    from geostyle_lab.render import Renderer, turntable_views
 
     if n_views < 1:
         raise GuidanceError(f"n_views must be >= 1, got {n_views}")
@@ -428,7 +426,6 @@ def render_references(
         raise GuidanceError(f"{out}: folder exists and is not empty (use --overwrite)")
     vertices, faces = _style_geometry(style)
     if normalize:
-        from geostyle_lab.geometry.mesh import normalize as normalize_vertices
 
         vertices, _ = normalize_vertices(vertices)
     vertices, faces = vertices.to(device), faces.to(device)

@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 
 from geostyle_lab.errors import GuidanceError
+from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.sds import ddpm_alphas_cumprod
 
 __all__ = [
@@ -135,7 +136,7 @@ class SDXLComponents:
     def pipeline(self):
         """A ``StableDiffusionXLPipeline`` sharing these modules (no copy): for LoRA loading and sampling."""
         if self._pipeline is None:
-            from diffusers import StableDiffusionXLPipeline
+            StableDiffusionXLPipeline = hf.diffusers().StableDiffusionXLPipeline
 
             self._pipeline = StableDiffusionXLPipeline(
                 vae=self.vae,
@@ -155,8 +156,8 @@ def _quiet_loading():
 
     A failed LoRA load is reported once, as a :class:`GuidanceError`; diffusers would also log it.
     """
-    from diffusers.utils import logging as df_logging
-    from transformers.utils import logging as hf_logging
+    df_logging = hf.diffusers().utils.logging
+    hf_logging = hf.transformers().utils.logging
 
     enabled = hf_logging.is_progress_bar_enabled()
     verbosity = df_logging.get_verbosity()
@@ -198,8 +199,18 @@ def load_sdxl_components(
     defaults to fp32 when the VAE config says ``force_upcast`` (SDXL's VAE overflows in fp16, as
     diffusers' pipelines assume), else ``dtype``. Everything is frozen and in eval mode.
     """
-    from diffusers import AutoencoderKL, DDPMScheduler, UNet2DConditionModel
-    from transformers import CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer
+    diffusers = hf.diffusers()
+    AutoencoderKL, DDPMScheduler, UNet2DConditionModel = (
+        diffusers.AutoencoderKL,
+        diffusers.DDPMScheduler,
+        diffusers.UNet2DConditionModel,
+    )
+    transformers = hf.transformers()
+    CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer = (
+        transformers.CLIPTextModel,
+        transformers.CLIPTextModelWithProjection,
+        transformers.CLIPTokenizer,
+    )
 
     folder = resolve_model_folder(model)
     device = torch.device(device) if device is not None else default_device()

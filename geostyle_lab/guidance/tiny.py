@@ -32,6 +32,7 @@ from pathlib import Path
 import torch
 
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.guidance import hf
 
 __all__ = ["TINY_WORDS", "build_tiny_sdxl", "tiny_sdxl_configs", "write_clip_vocabulary"]
 
@@ -165,8 +166,20 @@ def build_tiny_sdxl(folder: str | Path, seed: int = 0, overwrite: bool = False) 
     ``folder`` is refused unless ``overwrite=True``. Takes about a second on a CPU; the folder is
     about 2 MB. See notebooks/01_style_extraction.ipynb.
     """
-    from diffusers import AutoencoderKL, DDPMScheduler, StableDiffusionXLPipeline, UNet2DConditionModel
-    from transformers import CLIPTextConfig, CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer
+    diffusers = hf.diffusers()
+    AutoencoderKL, DDPMScheduler, StableDiffusionXLPipeline, UNet2DConditionModel = (
+        diffusers.AutoencoderKL,
+        diffusers.DDPMScheduler,
+        diffusers.StableDiffusionXLPipeline,
+        diffusers.UNet2DConditionModel,
+    )
+    transformers = hf.transformers()
+    CLIPTextConfig, CLIPTextModel, CLIPTextModelWithProjection, CLIPTokenizer = (
+        transformers.CLIPTextConfig,
+        transformers.CLIPTextModel,
+        transformers.CLIPTextModelWithProjection,
+        transformers.CLIPTokenizer,
+    )
 
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():

@@ -9,7 +9,10 @@ import numpy as np
 import torch
 
 from geostyle_lab.errors import ConfigError
-from geostyle_lab.widgets.panels import Panel, slider
+from geostyle_lab.geometry.cage import Cages, build_aux_mesh, cage_loss, rotation_6d_to_matrix
+from geostyle_lab.geometry.deform import JacobianField
+from geostyle_lab.geometry.parts import face_to_vertex_labels
+from geostyle_lab.widgets.panels import Panel, import_ipywidgets, slider
 from geostyle_lab.widgets.views import MeshItem, show_mesh
 
 
@@ -31,7 +34,6 @@ def rotation_y(degrees: float) -> torch.Tensor:
 
 def matrix_to_6d(rot: torch.Tensor) -> torch.Tensor:
     """The 6D parameters of ``rot: (3, 3)`` in the layout the kit's :class:`CageTransform` uses."""
-    from geostyle_lab.geometry.cage import rotation_6d_to_matrix
 
     for candidate in (rot[:, :2].T.reshape(6), rot[:2, :].reshape(6)):
         if torch.allclose(rotation_6d_to_matrix(candidate[None].double())[0], rot.double(), atol=1e-9):
@@ -50,9 +52,6 @@ class CageEditor:
     """
 
     def __init__(self, sample, *, num_samples: int = 256, radius: float = 0.03, seed: int = 0):
-        from geostyle_lab.geometry.cage import Cages, build_aux_mesh
-        from geostyle_lab.geometry.parts import face_to_vertex_labels
-
         self.sample = sample
         self.vertices = torch.as_tensor(sample.mesh.vertices, dtype=torch.float64)
         self.faces = np.asarray(sample.mesh.faces, np.int64)
@@ -66,8 +65,6 @@ class CageEditor:
 
     @torch.no_grad()
     def move(self, part: str, scale: float = 1.0, angle: float = 0.0, translation=(0.0, 0.0, 0.0)) -> dict:
-        from geostyle_lab.geometry.cage import cage_loss
-
         if part not in self.sample.part_names:
             raise ConfigError(f"unknown part {part!r}; expected one of {', '.join(self.sample.part_names)}")
         k = self.sample.part_names.index(part)
@@ -91,8 +88,6 @@ class CageEditor:
     def follow_cage(self, *, steps: int = 30, lr: float = 0.02) -> tuple[np.ndarray, list[float]]:
         """Adam on the Jacobians of a fresh :class:`~geostyle_lab.geometry.deform.JacobianField` minimizing
         L_cage alone against the cages as last moved; returns ``(vertices (V, 3), losses)``."""
-        from geostyle_lab.geometry.cage import cage_loss
-        from geostyle_lab.geometry.deform import JacobianField
 
         field = JacobianField((self.vertices.numpy(), self.faces), dtype=torch.float64)
         opt = torch.optim.Adam(field.parameters(), lr=lr)
@@ -137,7 +132,7 @@ def cage_panel(editor: CageEditor, *, auto: bool = True) -> Panel:
 
     Each change moves the cage and redraws (``auto``; a move is a few milliseconds plus the picture).
     """
-    import ipywidgets as w
+    w = import_ipywidgets()
 
     controls = {"part": w.Dropdown(options=list(editor.sample.part_names), description="part")}
     sliders = {

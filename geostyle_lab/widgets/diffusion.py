@@ -7,6 +7,11 @@ import os
 import numpy as np
 import torch
 
+from geostyle_lab.guidance import SDXLGuidance, build_tiny_sdxl, fit_linear_encoder, hf
+from geostyle_lab.guidance.encoder import encode_latents
+from geostyle_lab.guidance.sds import ddpm_alphas_cumprod
+from geostyle_lab.guidance.sdxl_models import load_sdxl_components
+from geostyle_lab.render import Renderer, sample_views
 from geostyle_lab.widgets.figures import _numpy
 from geostyle_lab.widgets.panels import Panel, slider
 from geostyle_lab.widgets.size import notebook_size
@@ -27,7 +32,6 @@ def noise_panel(image, *, size: int = 160, seed: int = 0) -> Panel:
     """A time-step slider over SDXL's noise schedule: the clean image, the noise, and the noisy
     image ``x_t = sqrt(ᾱ_t) x + sqrt(1 - ᾱ_t) ε`` that SDS denoises at ``t``, with the weight
     ``w(t) = 1 - ᾱ_t`` (in pixels here, for the picture; SDS works on latents)."""
-    from geostyle_lab.guidance.sds import ddpm_alphas_cumprod
 
     abar = ddpm_alphas_cumprod()
     x = _numpy(image, np.float64)
@@ -62,9 +66,6 @@ def latent_tiles(components, encoder, mesh, *, azimuth: float, elevation: float 
     channel by channel, each scaled to [0, 1]: a ``(2 × 64, C × 64, 3)`` uint8 picture and the
     per-view R² of the fitted map against the VAE."""
     import matplotlib
-
-    from geostyle_lab.guidance.encoder import encode_latents
-    from geostyle_lab.render import Renderer, sample_views
 
     view = sample_views(1, azimuth=float(azimuth), elevation=float(elevation))
     verts = torch.as_tensor(np.asarray(mesh.vertices)).float()
@@ -113,14 +114,12 @@ def quiet_hf_progress() -> None:
     """Switch off the progress bars of huggingface_hub, transformers and diffusers (they print
     timings to stderr, which stored notebook outputs must not contain)."""
     os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] = "1"
-    import diffusers.utils.logging
     import huggingface_hub.utils
-    import transformers.utils.logging
 
     huggingface_hub.utils.disable_progress_bars()
-    transformers.utils.logging.disable_progress_bar()
-    transformers.utils.logging.set_verbosity_error()  # e.g. "requires torchvision" notices on stderr
-    diffusers.utils.logging.disable_progress_bar()
+    hf.transformers().utils.logging.disable_progress_bar()
+    hf.transformers().utils.logging.set_verbosity_error()  # e.g. "requires torchvision" notices on stderr
+    hf.diffusers().utils.logging.disable_progress_bar()
 
 
 def sdxl_components(seed: int = 0, size: str | None = None):
@@ -131,9 +130,6 @@ def sdxl_components(seed: int = 0, size: str | None = None):
     folder and loaded by the same code as the real one; progress bars are switched off.
     """
     import tempfile
-
-    from geostyle_lab.guidance import build_tiny_sdxl
-    from geostyle_lab.guidance.sdxl_models import load_sdxl_components
 
     quiet_hf_progress()
     size = notebook_size() if size is None else size
@@ -150,8 +146,6 @@ def encoder_sds_steps(mesh, *, resolution: int = 64, seed: int = 0) -> dict[str,
     paths a GPU run compares with ``--set encoder_mode=vae``. Returns, per encoder, the latent
     shape and the norm of the gradient reaching the vertices.
     """
-    from geostyle_lab.guidance import SDXLGuidance, fit_linear_encoder
-    from geostyle_lab.render import Renderer, sample_views
 
     def gen():
         return torch.Generator().manual_seed(seed)

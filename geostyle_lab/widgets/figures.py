@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from geostyle_lab.viz import turntable_images
+
 
 def _pyplot():
     import matplotlib
@@ -41,7 +43,6 @@ def turntable_figure(
     Rendered with the kit's renderer (:func:`geostyle_lab.viz.turntable_images`); ``references``
     (a :class:`~geostyle_lab.guidance.references_io.References`) adds a row of style images.
     """
-    from geostyle_lab.viz import turntable_images
 
     plt = _pyplot()
     strips = {

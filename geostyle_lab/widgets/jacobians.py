@@ -9,8 +9,9 @@ import numpy as np
 import torch
 
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.deform import JacobianField
 from geostyle_lab.widgets.figures import _numpy
-from geostyle_lab.widgets.panels import Panel, slider
+from geostyle_lab.widgets.panels import Panel, import_ipywidgets, slider
 from geostyle_lab.widgets.views import MeshItem, show_mesh
 
 MATRIX_KEYS = tuple(f"J{r}{c}" for r in range(3) for c in range(3))
@@ -39,8 +40,6 @@ class JacobianEditor:
     """
 
     def __init__(self, vertices, faces, face_labels=None, part_names: Sequence[str] | None = None):
-        from geostyle_lab.geometry.deform import JacobianField
-
         self.vertices0 = _numpy(vertices, np.float64)
         self.faces = _numpy(faces, np.int64)
         self.face_labels = None if face_labels is None else _numpy(face_labels, np.int64)
@@ -69,7 +68,7 @@ class JacobianEditor:
 
 def jacobian_panel(editor: JacobianEditor, *, auto: bool = True, window_size=(360, 300)) -> Panel:
     """Nine sliders for a Jacobian and a region picker; each change re-solves the Poisson system."""
-    import ipywidgets as w
+    w = import_ipywidgets()
 
     sliders = matrix_sliders()
     region = w.Dropdown(options=list(editor.regions), value="all", description="region")

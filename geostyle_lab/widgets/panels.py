@@ -12,6 +12,13 @@ from geostyle_lab.errors import ConfigError
 from geostyle_lab.widgets.figures import _cell
 
 
+def import_ipywidgets():
+    """``ipywidgets`` (the notebooks extra), imported here only: the panels' widgets."""
+    import ipywidgets
+
+    return ipywidgets
+
+
 def slider(
     value: float,
     lo: float,
@@ -26,7 +33,7 @@ def slider(
 
     ``log=True`` gives a ``FloatLogSlider`` over ``[lo, hi]`` (both > 0) for weights spanning decades.
     """
-    import ipywidgets as w
+    w = import_ipywidgets()
 
     style = {"description_width": "initial"}
     layout = w.Layout(width="420px")
@@ -71,7 +78,7 @@ def slider(
 
 def toggle(value: bool, description: str):
     """A checkbox (ablation switch)."""
-    import ipywidgets as w
+    w = import_ipywidgets()
 
     return w.Checkbox(value=bool(value), description=description, indent=False)
 
@@ -86,7 +93,7 @@ class Progress:
     """
 
     def __init__(self, description: str = "progress"):
-        import ipywidgets as w
+        w = import_ipywidgets()
 
         self.bar = w.IntProgress(value=0, min=0, max=1, description=description, bar_style="info")
         self.label = w.Label(value="")
@@ -164,7 +171,7 @@ class Panel:
         auto: bool = False,
         run_label: str = "Run",
     ):
-        import ipywidgets as w
+        w = import_ipywidgets()
 
         self.title = title
         self.action = action

@@ -11,8 +11,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from geostyle_lab import pipeline
+from geostyle_lab.config import demo_config, preset
+from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.guidance.references_io import load_references, render_references
+from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
+from geostyle_lab.viz import turntable_images
 from geostyle_lab.widgets.figures import _in_ipython, metrics_table, rounded
-from geostyle_lab.widgets.panels import Panel, Progress, slider, toggle
+from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
 from geostyle_lab.widgets.size import notebook_size
 
 LAMBDAS = {
@@ -35,7 +41,6 @@ def notebook_config(size: str | None = None, **overrides):
     - ``full``: the paper's preset with SDXL when ``GEOSTYLE_SDXL_MODEL`` names a model (and
       ``GEOSTYLE_LORA`` a style LoRA; CUDA when available); else the full demo (160 iterations).
     """
-    from geostyle_lab.config import demo_config, preset
 
     size = notebook_size() if size is None else size
     if size == "ci":
@@ -78,8 +83,6 @@ class DemoSetup:
         """The same setup with another config. The guidance is kept when every field it is built
         from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
         encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
-        from geostyle_lab.guidance.references_io import load_references
-        from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
 
         if all(getattr(cfg, k) == getattr(self.cfg, k) for k in GUIDANCE_FIELDS):
             return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
@@ -103,9 +106,6 @@ def demo_setup(
     The references carry their views, so the reference prior is view-conditioned
     (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``).
     """
-    from geostyle_lab.geometry.samples import load_sample
-    from geostyle_lab.guidance.references_io import render_references
-    from geostyle_lab.pipeline import build_guidance
 
     cfg = notebook_config() if cfg is None else cfg
     src, sty = load_sample(source), load_sample(style)
@@ -155,7 +155,6 @@ def run_stylizer(
     ``False`` none. ``preview(stylizer)`` is called every ``preview_every`` iterations (live
     pictures in a panel). ``metrics``: keep the run's metrics (``False``: an empty dict).
     """
-    from geostyle_lab.pipeline import stylize
 
     iters = setup.cfg.iters
     bar: Any = None
@@ -183,7 +182,7 @@ def run_stylizer(
         if preview is not None and preview_every and st.iteration % preview_every == 0:
             preview(st)
 
-    result = stylize(
+    result = pipeline.stylize(
         setup.cfg,
         setup.source.mesh,
         guidance=setup.guidance,
@@ -271,8 +270,6 @@ def stylize_panel(
     panel: Panel
 
     def strip(vertices) -> np.ndarray:
-        from geostyle_lab.viz import turntable_images
-
         return np.concatenate(
             list(turntable_images(vertices, setup.source.mesh.faces, frames=frames, resolution=resolution)),
             axis=1,
@@ -378,7 +375,7 @@ def ablation_panel(setup: DemoSetup, variants: Mapping[str, Mapping] | None = No
 
 def part_picker_panel(setup: DemoSetup) -> Panel:
     """Pick the parts that may move (localized deformation) and a text condition; Run stylizes."""
-    import ipywidgets as w
+    w = import_ipywidgets()
 
     names = setup.source.part_names
     controls = {

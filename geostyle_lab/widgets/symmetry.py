@@ -8,8 +8,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from geostyle_lab.geometry.symmetry import MODES, detect_symmetry, symmetry_loss
 from geostyle_lab.widgets.figures import _numpy
-from geostyle_lab.widgets.panels import Panel, slider
+from geostyle_lab.widgets.panels import Panel, import_ipywidgets, slider
 from geostyle_lab.widgets.views import MeshItem, show_mesh
 
 
@@ -29,7 +30,6 @@ def asymmetric_bump(vertices, amplitude: float, normal=(1.0, 0.0, 0.0), width: f
 
 def symmetrize(vertices, pairs, *, steps: int = 50, lr: float = 0.01) -> tuple[np.ndarray, list[dict]]:
     """Adam on the vertices minimizing L_sym alone (a demo of its gradient); returns (vertices, history)."""
-    from geostyle_lab.geometry.symmetry import symmetry_loss
 
     v = torch.tensor(_numpy(vertices, np.float64), requires_grad=True)
     opt = torch.optim.Adam([v], lr=lr)
@@ -50,9 +50,7 @@ def symmetry_panel(samples: Mapping[str, Any], *, window_size=(360, 300), auto: 
     amplitude, the acceptance rule (``mode``) and the pair tolerance τ1; each change re-detects
     (``auto``). Choosing a rule resets τ1 to the rule's value.
     """
-    import ipywidgets as w
-
-    from geostyle_lab.geometry.symmetry import MODES, detect_symmetry
+    w = import_ipywidgets()
 
     controls = {
         "sample": w.Dropdown(options=list(samples), description="sample"),
@@ -112,7 +110,6 @@ def planes_found(sample, bump: float, mode: str = "tolerant", pair_tol: float | 
 
     ``pair_tol`` default: the rule's own τ1 (:data:`geostyle_lab.geometry.symmetry.MODES`).
     """
-    from geostyle_lab.geometry.symmetry import detect_symmetry
 
     verts = asymmetric_bump(sample.mesh.vertices, bump)
     return len(detect_symmetry(verts, mode=mode, pair_tol=pair_tol))

@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from geostyle_lab.errors import ConfigError, ShapeError
+from geostyle_lab.viz import interactive_view_html
 from geostyle_lab.widgets.figures import _numpy
 
 ENV_BACKEND = "GEOSTYLE_PYVISTA_BACKEND"
@@ -212,8 +213,6 @@ def show_mesh(
             _display_image(image)
         elif display:
             from IPython.display import display as ipy_display
-
-            from geostyle_lab.viz import interactive_view_html
 
             view = interactive_view_html(meshes, width=window_size[0], height=window_size[1], poster=image)
             names = ", ".join(it.title or f"mesh {k}" for k, it in enumerate(meshes))

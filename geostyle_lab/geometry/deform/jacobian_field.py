@@ -17,6 +17,7 @@ from torch import nn
 from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.geometry.deform.operators import DEGENERATE_EPS, as_mesh_arrays
 from geostyle_lab.geometry.deform.poisson import BACKENDS, CENTERS, PoissonSolver
+from geostyle_lab.geometry.mesh import weld
 
 
 class JacobianField(nn.Module):
@@ -182,7 +183,6 @@ def _face_mask(face_mask, num_faces: int) -> np.ndarray | None:
 
 def _weld(vertices: np.ndarray, faces: np.ndarray, tol: float | None) -> tuple[np.ndarray, np.ndarray]:
     """Welded vertices (W, 3) and the map (V,) original -> welded (``geostyle_lab.geometry.mesh.weld``)."""
-    from geostyle_lab.geometry.mesh import weld
 
     w = weld(vertices, faces, tol=tol)
     return np.asarray(w.vertices, dtype=np.float64), np.asarray(w.index, dtype=np.int64)
