@@ -7,7 +7,7 @@ STAMP   := $(VENV)/.installed
 # A CPU build of torch; on a CUDA machine run: make setup TORCH_SPEC="torch --index-url https://download.pytorch.org/whl/cu124"
 TORCH_SPEC ?= torch==2.13.0
 
-.PHONY: setup demo test test-unit test-latest lock notebooks lint bench bench-quality clean lab test-browser
+.PHONY: setup demo test test-unit test-latest lock notebooks lint lint-imports bench bench-quality clean lab test-browser
 
 # Everything but torch comes from the lock (requirements-lock.txt, made by `make lock`), so a fresh
 # machine gets the versions the suite was last run with; the package itself goes in without deps.
@@ -26,6 +26,7 @@ demo: $(STAMP)
 	$(BIN)/geostyle demo --out demo_output --overwrite
 
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest tests
 	$(BIN)/python -m pytest --nbval-lax notebooks -p no:cacheprovider
 
@@ -39,6 +40,10 @@ notebooks: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check geostyle_lab tests benchmarks tools notebooks/src tests_browser
+
+# the import contract of pyproject.toml ([tool.importlinter]: layers, no upward import, no cycle)
+lint-imports: $(STAMP)
+	$(BIN)/lint-imports
 
 # the quality benchmark: every pair, 5 seeds, the cpu preset (about an hour on 2 cores); see BENCHMARKS.md
 bench-quality: $(STAMP)

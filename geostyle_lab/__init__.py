@@ -1,8 +1,9 @@
 """geostyle_lab: image-guided geometric stylization of 3D meshes (GeoStyle, CVPR 2026).
 
-Sub-packages, following the data flow::
+Sub-packages, following the data flow (each imports only those before it; see README, Layout)::
 
-    mesh -> parts / cage / symmetry -> deform (Jacobians + Poisson) -> render -> guidance -> pipeline
+    geometry (mesh, io, parts, cage, symmetry, deform, samples) -> render -> guidance
+        -> objective / pipeline -> front ends (cli, commands, batch, widgets)
 
 Import the pieces you need, e.g. ``from geostyle_lab.geometry.io import load_mesh``.
 """

@@ -1,13 +1,19 @@
-"""The import graph: no module below the front ends imports the CLI layer; no cycle in guidance.
+"""The import graph: no module below the front ends imports the CLI layer; no cycle anywhere.
 
 Every ``import`` of every module of the package is read with ``ast`` (top-level and inside
-functions alike: a function-local import is still a dependency).
+functions alike: a function-local import is still a dependency). The whole layer contract is
+``[tool.importlinter]`` in pyproject.toml, checked by ``lint-imports`` (run here too).
 """
 
 from __future__ import annotations
 
 import ast
+import shutil
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 import geostyle_lab
 
@@ -19,6 +25,9 @@ def _module_name(path: Path) -> str:
     if parts[-1] == "__init__":
         parts.pop()
     return ".".join(parts)
+
+
+_MODULES = {_module_name(p) for p in ROOT.rglob("*.py")}
 
 
 def _imports(path: Path) -> set[str]:
@@ -36,10 +45,11 @@ def _imports(path: Path) -> set[str]:
                 mod = ".".join(base + ([node.module] if node.module else []))
             else:
                 mod = node.module or ""
-            found.add(mod)
-            found.update(f"{mod}.{a.name}" for a in node.names)
-    modules = {_module_name(p) for p in ROOT.rglob("*.py")}
-    return {m for m in found if m in modules and m != name}
+            subs = {f"{mod}.{a.name}" for a in node.names}
+            found.update(subs)
+            if not subs <= _MODULES:  # ``from pkg import name``: pkg itself only for a non-module name
+                found.add(mod)
+    return {m for m in found if m in _MODULES and m != name}
 
 
 def _graph() -> dict[str, set[str]]:
@@ -98,15 +108,36 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
-def test_guidance_package_has_no_import_cycle():
-    graph = _graph()
-    # the package's __init__ re-exports its modules lazily; the cycle that matters is between modules
-    sub = {
-        m: {d for d in deps if d.startswith("geostyle_lab.guidance.") and d != "geostyle_lab.guidance"}
-        for m, deps in graph.items()
-        if m.startswith("geostyle_lab.guidance.")
-    }
-    assert _cycles(sub) == []
+def test_no_import_cycle():
+    assert _cycles(_graph()) == []
+
+
+def test_no_function_local_import_of_the_package():
+    """Imports of the package's own modules stand at the top of each module."""
+    # the pipeline's modules are another session's; their local imports move when that work lands
+    later = {"geostyle_lab.pipeline", "geostyle_lab.quality", "geostyle_lab.objective", "geostyle_lab.config"}
+    local = []
+    for path in sorted(ROOT.rglob("*.py")):
+        if _module_name(path) in later:
+            continue
+        for fn in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for node in ast.walk(fn):
+                    names = (
+                        [node.module or ""] if isinstance(node, ast.ImportFrom)
+                        else [a.name for a in node.names] if isinstance(node, ast.Import) else []
+                    )
+                    if any(n.startswith("geostyle_lab") for n in names):
+                        local.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert local == []
+
+
+def test_import_contract_is_kept():
+    lint = shutil.which("lint-imports", path=str(Path(sys.executable).parent)) or shutil.which("lint-imports")
+    if lint is None:
+        pytest.skip("import-linter is not installed (pip install -e '.[dev]')")
+    done = subprocess.run([lint, "--no-cache"], capture_output=True, text=True, cwd=ROOT.parent)
+    assert done.returncode == 0, done.stdout[-3000:]
 
 
 def test_cycle_finder_finds_a_cycle():
