@@ -13,7 +13,9 @@ import geostyle_lab
 from geostyle_lab.errors import GeoStyleError, ShapeError
 
 #: modules other sessions own (their checks are theirs to convert)
-_NOT_HERE = {"quality.py", "objective.py", "symmetry.py", "guidance/reference.py", "guidance/oracle.py"}
+_NOT_HERE = {
+    "quality.py", "objective.py", "geometry/symmetry.py", "guidance/reference.py", "guidance/oracle.py"
+}
 
 
 def _raises(tree):
@@ -47,8 +49,12 @@ def test_shape_error_is_a_value_error_and_a_kit_error():
 @pytest.mark.parametrize(
     "call",
     [
-        lambda: __import__("geostyle_lab.mesh", fromlist=["x"]).face_normals(np.zeros((4, 2)), [[0, 1, 2]]),
-        lambda: __import__("geostyle_lab.deform", fromlist=["x"]).laplacian(np.zeros((3, 3)), [[0, 1, 2, 0]]),
+        lambda: __import__("geostyle_lab.geometry.mesh", fromlist=["x"]).face_normals(
+            np.zeros((4, 2)), [[0, 1, 2]]
+        ),
+        lambda: __import__("geostyle_lab.geometry.deform", fromlist=["x"]).laplacian(
+            np.zeros((3, 3)), [[0, 1, 2, 0]]
+        ),
         lambda: __import__("geostyle_lab.guidance.base", fromlist=["x"]).check_images(
             torch.zeros(1, 4, 8, 8)),
         lambda: __import__("geostyle_lab.render", fromlist=["x"]).rasterize(

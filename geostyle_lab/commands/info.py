@@ -1,18 +1,23 @@
 """``geostyle info MESH [--json]``: counts, topology and bounding box of a mesh file.
 
 Topology is computed on the welded mesh (UV seams are not boundaries); see
-:func:`geostyle_lab.mesh.mesh_stats` for the definitions. See notebooks/00_quickstart.ipynb.
+:func:`geostyle_lab.geometry.mesh.mesh_stats` for the definitions. See notebooks/00_quickstart.ipynb.
 """
 
 from __future__ import annotations
 
 import argparse
 
+from geostyle_lab.commands import COMMANDS
+from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.geometry.mesh import mesh_stats
+from geostyle_lab.geometry.samples import load_source_mesh, sample_name
+
 
 def register(subparsers) -> None:
     p = subparsers.add_parser(
         "info",
-        help="print vertex/face counts, topology and bounding box of a mesh",
+        help=COMMANDS["info"],
         description="Print vertex/face counts, topology (on the welded mesh) and bounding box of a mesh "
         "file (OBJ, PLY, OFF, STL, GLB, GLTF).",
     )
@@ -40,9 +45,6 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
     import warnings
-
-    from geostyle_lab.mesh import load_mesh, mesh_stats
-    from geostyle_lab.samples import load_source_mesh, sample_name
 
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

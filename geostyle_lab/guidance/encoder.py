@@ -32,7 +32,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
+from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.sdxl_models import SDXLComponents, model_config_hash, resolve_model_folder
+from geostyle_lab.render import Renderer, sample_views
 
 __all__ = [
     "LinearEncoder",
@@ -143,7 +146,6 @@ def fit_linear_map(pixels: torch.Tensor, latents: torch.Tensor, constant: bool =
 def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (V, 3) float64, faces (F, 3) int64) of a Mesh, a mesh file or a (vertices, faces) pair."""
     if isinstance(mesh, (str, Path)):
-        from geostyle_lab.mesh import load_mesh
 
         mesh = load_mesh(mesh)
     if isinstance(mesh, (tuple, list)) and len(mesh) == 2:
@@ -224,7 +226,7 @@ def _model_identity(model, vae: nn.Module | None = None) -> dict[str, str]:
 
 
 def _load_vae(folder: Path) -> nn.Module:
-    from diffusers import AutoencoderKL
+    AutoencoderKL = hf.diffusers().AutoencoderKL
 
     try:
         return AutoencoderKL.from_pretrained(folder, subfolder="vae", local_files_only=True)
@@ -407,7 +409,7 @@ def fit_linear_encoder(
     """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
 
     Args:
-        mesh: :class:`geostyle_lab.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
+        mesh: :class:`geostyle_lab.geometry.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
             rendered in normalized coordinates (normalized here).
         vae: an ``AutoencoderKL``, :class:`SDXLComponents`, or a model folder.
         n_views: random views (``sample_views``: elevation U[10°, 30°], azimuth U[0°, 360°)).
@@ -426,8 +428,6 @@ def fit_linear_encoder(
     is kept as ``encoder.matrix_no_constant`` and both are saved. See notebooks/02_approximate_encoder.ipynb.
     """
     from tqdm.auto import tqdm
-
-    from geostyle_lab.render import Renderer, sample_views
 
     if views is None and n_views < 1:
         raise ConfigError(f"n_views must be >= 1, got {n_views}")
