@@ -14,7 +14,9 @@ trilinear cage loss inside the cpu preset), ``paper_steps`` (Adam, no smoothing,
 baseline ``offsets`` (per-vertex offsets with a Laplacian penalty instead of Jacobians), and the
 kit's own departures switched off one at a time: ``frame_detached`` (re-framing factors
 detached), ``full_t`` (the paper's noise range 0.02-0.98), ``no_symmetry_check`` (the source's
-planes kept whatever the references show). Per run: Chamfer result->target and source->target
+planes kept whatever the references show), ``no_spike_clip`` (gradient spikes not clipped:
+plain Adam steps), ``hard_frame`` (the re-framing's gradient through the hard bounding box, one
+extreme vertex per side). Per run: Chamfer result->target and source->target
 (both normalized: bbox centre, unit diagonal), silhouette IoU to the references, inverted
 faces, roughness relative to the target's, time.
 
@@ -54,6 +56,8 @@ ROWS = {
     "frame_detached": ("reference", {"frame_gradient": False}),
     "full_t": ("reference", {"t_min": 0.02, "t_max": 0.98}),
     "no_symmetry_check": ("reference", {"symmetry_reference_iou": None}),
+    "no_spike_clip": ("reference", {"spike_clip": 0.0}),
+    "hard_frame": ("reference", {"frame_softness": 0.0}),
 }
 
 

@@ -93,6 +93,13 @@ m = out.metrics
 stages = [h["stage"] for h in out.history]
 print("iterations:", len(stages), "coarse:", stages.count("coarse"), "fine:", stages.count("fine"))
 print("faces identical:", m["faces_identical"], " inverted faces:", m["inverted_faces"])
+print("moved less than 5% of the extent:", m["chamfer_to_source"] < 0.05)
+
+# %% [markdown]
+# The measured values (their last digits depend on the machine's float rounding, so the check
+# above only asks what they mean):
+
+# %%
 print("silhouette IoU source -> result:", gw.rounded(m["silhouette_iou_source"], 2), "->",
       gw.rounded(m["silhouette_iou_result"], 2))
 print("chamfer to source (fraction of the extent):", gw.rounded(m["chamfer_to_source"], 2))
