@@ -28,14 +28,31 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from geostyle_lab import objective
+from geostyle_lab import objective, viz
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
-from geostyle_lab.geometry.cage import part_junctions
+from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
+from geostyle_lab.geometry.deform import JacobianField, OffsetField
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh, Normalization, normalize
+from geostyle_lab.geometry.parts import (
+    face_to_vertex_labels,
+    load_part_labels,
+    local_part_mask,
+    segment_parts,
+)
+from geostyle_lab.geometry.symmetry import detect_symmetry, reference_mirror_agreement
+from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
+from geostyle_lab.guidance.reference import ReferenceGuidance
+from geostyle_lab.guidance.references_io import load_references
+from geostyle_lab.guidance.sds import SDSConfig
+from geostyle_lab.guidance.sdxl import SDXLGuidance
+from geostyle_lab.guidance.sdxl_models import load_sdxl_components
+from geostyle_lab.metrics import evaluate
 from geostyle_lab.optim import SpikeClip, make_optimizer
+from geostyle_lab.render import Renderer, sample_views
+from geostyle_lab.viz import render_turntable_strip
 
 Callback = Callable[["Stylizer", dict], None]
 
@@ -62,8 +79,6 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
     ``mesh`` (normalized) is needed by SDXL to fit the approximate encoder when
     ``cfg.encoder`` is unset; ``references`` (loaded) overrides ``cfg.style`` for the prior.
     """
-    from geostyle_lab.guidance.sds import SDSConfig
-
     sds = SDSConfig(
         t_min=cfg.t_min,
         t_max=cfg.t_max,
@@ -81,10 +96,6 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
     if kind == "sdxl":
         if not cfg.model:
             raise ConfigError("guidance=sdxl needs a model folder (--model PATH)")
-        from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
-        from geostyle_lab.guidance.sdxl import SDXLGuidance
-        from geostyle_lab.guidance.sdxl_models import load_sdxl_components
-
         components = load_sdxl_components(cfg.model, device=cfg.device)
         encoder: object = cfg.encoder_mode
         if cfg.encoder_mode == "approx":
@@ -112,9 +123,6 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
             sds=sds,
             device=cfg.device,
         )
-    from geostyle_lab.guidance.reference import ReferenceGuidance
-    from geostyle_lab.guidance.references_io import load_references
-
     if references is None:
         if not cfg.style:
             raise ConfigError(
@@ -201,16 +209,6 @@ class Stylizer:
     """
 
     def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
-        from geostyle_lab.geometry.cage import Cages, build_aux_mesh
-        from geostyle_lab.geometry.deform import JacobianField, OffsetField
-        from geostyle_lab.geometry.parts import (
-            face_to_vertex_labels,
-            load_part_labels,
-            local_part_mask,
-            segment_parts,
-        )
-        from geostyle_lab.render import Renderer
-
         self.cfg = cfg
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
@@ -310,8 +308,6 @@ class Stylizer:
     def _detect_symmetry(self):
         if self.cfg.symmetry == "off":
             return []
-        from geostyle_lab.geometry.symmetry import detect_symmetry
-
         planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.max_symmetry_planes)
         if self.cfg.symmetry == "auto" and self.cfg.symmetry_reference_iou is not None and planes:
             planes = self._planes_the_references_keep(planes)
@@ -324,8 +320,6 @@ class Stylizer:
         a dropped plane is reported with a warning. Planes no pair of reference views can check
         are kept."""
         import warnings
-
-        from geostyle_lab.geometry.symmetry import reference_mirror_agreement
 
         if getattr(self.references, "views", None) is None:
             return planes
@@ -348,8 +342,6 @@ class Stylizer:
     def sample_views(self, count: int | None = None):
         """``count`` (default ``cfg.views_per_iter``) views drawn from the view generator: random
         in the config's ranges, or (``view_sampling="references"``) among the references' cameras."""
-        from geostyle_lab.render import sample_views
-
         cfg = self.cfg
         count = cfg.views_per_iter if count is None else count
         if self._reference_views is not None:
@@ -505,8 +497,6 @@ class Stylizer:
         return mesh
 
     def metrics(self) -> dict:
-        from geostyle_lab.metrics import evaluate
-
         v = self.normalized_result()
         return evaluate(
             self.mesh.vertices,
@@ -905,8 +895,6 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
         mesh = load_mesh(mesh)
     out = prepare_output_dir(out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
     if references is None and cfg.style and (cfg.guidance == "reference" or not cfg.model):
-        from geostyle_lab.guidance.references_io import load_references
-
         references = load_references(cfg.style)
     if guidance is None:
         verts_n, _ = normalize(mesh.vertices)
@@ -1024,14 +1012,10 @@ def _json_safe(obj):
 
 
 def _write_before(out: Path, st: Stylizer) -> None:
-    from geostyle_lab.viz import render_turntable_strip
-
     render_turntable_strip(st.source_vertices, st.faces, out / "before.png")
 
 
 def _write_preview(out: Path, st: Stylizer) -> None:
-    from geostyle_lab.viz import render_turntable_strip
-
     with torch.no_grad():
         v = st.field.vertices()
     (out / "previews").mkdir(exist_ok=True)
@@ -1040,8 +1024,6 @@ def _write_preview(out: Path, st: Stylizer) -> None:
 
 def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
     """The mesh (input format and OBJ), metrics.json, history, loss curves, GIF and grid."""
-    from geostyle_lab import viz
-
     ext = (st.source.source.suffix.lower() if st.source.source is not None else ".obj") or ".obj"
     if ext in (".gltf",):
         ext = ".glb"

@@ -25,7 +25,12 @@ import torch
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.mesh import Mesh, normalize
+from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.guidance.oracle import OracleGuidance
+from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
+from geostyle_lab.pipeline import Stylizer, build_guidance
+from geostyle_lab.render import Renderer
 
 __all__ = ["PAIRS", "Pair", "list_pairs", "load_pair", "measure", "run_pair"]
 
@@ -45,16 +50,12 @@ class Pair:
 
 
 def _sample_pair(name: str, source: str, target: str, change: str, **target_params) -> Pair:
-    from geostyle_lab.geometry.samples import load_sample
-
     src = load_sample(source)
     tgt = load_sample(target, **target_params)
     return Pair(name, src.mesh, src.face_labels, tgt.mesh, change)
 
 
 def _stretched(name: str, source: str, factors: tuple[float, float, float], change: str) -> Pair:
-    from geostyle_lab.geometry.samples import load_sample
-
     src = load_sample(source)
     v, _ = normalize(src.mesh.vertices * np.asarray(factors))
     return Pair(name, src.mesh, src.face_labels, Mesh(vertices=v, faces=src.mesh.faces.copy()), change)
@@ -157,8 +158,6 @@ def load_pair(name: str) -> Pair:
 @functools.lru_cache(maxsize=16)
 def references_for(name: str, n_views: int, distance: float, fov: float):
     """The references of a pair: the target rendered from ``n_views`` turntable views."""
-    from geostyle_lab.guidance.references_io import render_references
-
     return render_references(load_pair(name).target, n_views=n_views, distance=distance, fov=fov)
 
 
@@ -166,14 +165,9 @@ def build_pair_guidance(cfg: StylizeConfig, pair: Pair, kind: str, references):
     """``"reference"``: the offline prior on the pair's references; ``"oracle"``: the L2 to the
     target rendered from the same views with the run's renderer settings."""
     if kind == "oracle":
-        from geostyle_lab.guidance.oracle import OracleGuidance
-        from geostyle_lab.render import Renderer
-
         renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
         return OracleGuidance(pair.target.vertices, pair.target.faces, renderer)
     if kind == "reference":
-        from geostyle_lab.pipeline import build_guidance
-
         return build_guidance(cfg.override({"guidance": "reference"}), references=references)
     raise ConfigError(f"guidance kind must be 'reference' or 'oracle', got {kind!r}")
 
@@ -210,8 +204,6 @@ def run_pair(
     Returns the result vertices ``(V, 3)`` (normalized frame of the source) and the measures
     (:func:`measure`, plus ``seconds`` and ``faces_identical``).
     """
-    from geostyle_lab.pipeline import Stylizer
-
     pair = load_pair(name)
     refs = references_for(name, ref_views, float(cfg.distance), float(cfg.fov))
     t0 = time.perf_counter()

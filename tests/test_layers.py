@@ -114,12 +114,8 @@ def test_no_import_cycle():
 
 def test_no_function_local_import_of_the_package():
     """Imports of the package's own modules stand at the top of each module."""
-    # the pipeline's modules are another session's; their local imports move when that work lands
-    later = {"geostyle_lab.pipeline", "geostyle_lab.quality", "geostyle_lab.objective", "geostyle_lab.config"}
     local = []
     for path in sorted(ROOT.rglob("*.py")):
-        if _module_name(path) in later:
-            continue
         for fn in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
                 for node in ast.walk(fn):
