@@ -148,10 +148,10 @@ class StylizeConfig:
     exactly its view; falls back to ``random`` with a warning when the references carry no views)."""
     spike_clip: float = 0.0
     """Clip a step's gradient (cage step and Jacobian step, each on its own) to ``spike_clip`` ×
-    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam). A soft
-    rasterizer's gradient spikes (a thousandfold) when a pixel centre falls in a face seen
-    almost edge-on; Adam's slow second moment then shrinks every later step as much, and the
-    cages stop moving (:class:`optim.SpikeClip`)."""
+    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam). The clay
+    shading's normals make the render's gradient spike now and then (a thousandfold on the
+    benchmark's table); Adam's slow second moment then shrinks every later step as much, and
+    the cages stop moving where they are (:class:`optim.SpikeClip`)."""
     reference_view_draw: str = "replacement"
     """With ``view_sampling="references"``: how the views of one step are drawn among the
     references' cameras: ``replacement`` (independently; a step may repeat a view and miss
@@ -523,9 +523,9 @@ def cpu_config() -> StylizeConfig:
       the frame's gradient shared by the vertices near each extreme (``frame_softness=0.05``),
       not given to whichever of four tied table legs float rounding puts first;
     - gradient spikes clipped (``spike_clip=3``: a step's gradient norm at most 3x the median of
-      the last 50): a face seen edge-on made the cage gradient spike a thousandfold, Adam's
-      second moment then shrank every later step as much and the cages froze where they were,
-      a different place for every seed and thread count (BENCHMARKS.md, Quality);
+      the last 50): the shading normals made the cage gradient spike a thousandfold now and
+      then, Adam's second moment then shrank every later step as much and the cages froze where
+      they were, a different place for every seed and thread count (BENCHMARKS.md, Quality);
     - a narrow noise range (``t_min=0.4, t_max=0.6``): with one reference per view window the
       noise level only rescales the step;
     - the source's symmetry planes are kept only where the references are mirror-symmetric

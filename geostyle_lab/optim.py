@@ -63,10 +63,12 @@ class SpikeClip:
     last ``window`` steps (the clipped norm, not the raw one, is what the history keeps).
 
     Adam divides each step by the root of a slow running mean of squared gradients (β2 = 0.999:
-    a memory of about a thousand steps). One gradient a thousand times the usual size, which a
-    soft rasterizer gives when a pixel centre falls in a face seen almost edge-on (its
-    barycentrics' derivatives grow as one over its screen area), then shrinks every later step
-    of that parameter a thousandfold: the optimization stops where it is. Clipping relative to
+    a memory of about a thousand steps). One gradient a thousand times the usual size then
+    shrinks every later step of that parameter a thousandfold: the optimization stops where it
+    is. The clay-shaded renders of the coarse stage give such spikes (up to 1e3 × the median
+    norm on the benchmark's table; with the shading replaced by a constant colour, none: they
+    come from the derivative of the shading normals, a unit vector normalized from sums that
+    nearly cancel, not from the silhouette). Clipping relative to
     the run's own history needs no scale set by hand and leaves typical steps unchanged.
     ``factor <= 0`` disables it.
     """
