@@ -56,7 +56,8 @@ from geostyle_lab.viz import render_turntable_strip
 
 Callback = Callable[["Stylizer", dict], None]
 
-__all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_guidance", "stylize", "prepare_output_dir"]
+__all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_guidance", "stylize",
+           "prepare_output_dir"]
 
 
 # --------------------------------------------------------------------------------------------
