@@ -541,7 +541,8 @@ def cpu_config() -> StylizeConfig:
       with the gradients smoothed over the face graph, ``jacobian_smoothing``, and ``uniform_adam``
       steps, "Large Steps", Nicolet et al. 2021, both kept on for a fine stage added with
       ``--set iters=...``) took the table from 0.23 to 0.65 of the source's Chamfer distance to the
-      target and bent its legs (BENCHMARKS.md, Quality);
+      target and bent its legs before the spike clip; with it they neither harm nor help much
+      (0.056 -> 0.054; BENCHMARKS.md, Quality);
     - 64² renders (the posterior's size), a 3.5 camera distance, a black background and 0.5 px
       soft edges, as the ``demo`` preset.
     """
