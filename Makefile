@@ -29,6 +29,13 @@ test: $(STAMP)
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest tests
 	$(BIN)/python -m pytest --nbval-lax notebooks -p no:cacheprovider
+	@if command -v chromium >/dev/null 2>&1 || [ -n "$$GEOSTYLE_CHROMIUM" ]; then \
+	    $(MAKE) --no-print-directory test-browser || { \
+	        echo "make test: the browser test failed once; running it again (a headless browser can time out on a loaded machine)"; \
+	        $(MAKE) --no-print-directory test-browser; }; \
+	else \
+	    echo "make test: the real-browser notebook test (make test-browser) is SKIPPED: no chromium installed (apt-get install chromium, or set GEOSTYLE_CHROMIUM)"; \
+	fi
 
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest tests
@@ -83,7 +90,8 @@ lab: $(STAMP)
 
 # every notebook in JupyterLab in headless Chromium (Debian's: apt-get install chromium): Run All,
 # no errors, widgets render, sliders redraw; screenshots in tests_browser/screenshots/. Skipped,
-# with the reason, without chromium. Not part of `make test`; 8-12 minutes on 2 busy cores.
+# with the reason, without chromium. The last step of `make test` when chromium is installed (retried
+# once on failure), skipped there with a message when it is not; 4-12 minutes on 2 cores.
 test-browser: $(STAMP)
 	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 timeout 2400 $(BIN)/python -m pytest tests_browser \
 	    -p no:cacheprovider -v -rs --durations=0
