@@ -10,6 +10,7 @@ import trimesh
 
 from geostyle_lab.errors import MeshError, ShapeError
 from geostyle_lab.render import Fragments, Renderer, Views, rasterize
+from geostyle_lab.render.rasterizer import SearchTuning, _merge_groups, _sort_keys
 from geostyle_lab.render.shading import blend_weights, coverage, silhouette_alpha
 
 H = W = 32
@@ -331,12 +332,10 @@ def test_near_plane_and_degenerate_faces_are_dropped():
 
 
 @pytest.mark.parametrize("opaque", [True, False])
-def test_dense_and_gathered_row_searches_agree(monkeypatch, opaque):
+def test_dense_and_gathered_row_searches_agree(opaque):
     """The search runs over every row (invalid faces as empty windows) when most faces are valid,
     else over the gathered valid ones: the same fragments, bit for bit, with NaN, behind-camera
     and degenerate faces among them."""
-    import geostyle_lab.render.rasterizer as rast
-
     v, f = _mesh(torch.float32)
     screen = _views(torch.float32).project(v, H, W).clone()
     screen[0, 3] = float("nan")  # every face of vertex 3 in view 0 is invalid
@@ -344,8 +343,10 @@ def test_dense_and_gathered_row_searches_agree(monkeypatch, opaque):
     screen[1, 7, :2] = screen[1, 8, :2]  # a collapsed edge: degenerate faces
     frags = {}
     for name, threshold in (("dense", 0.0), ("gathered", 1.01)):
-        monkeypatch.setattr(rast, "_DENSE_ROWS", threshold)
-        frags[name] = rasterize(screen, f, H, W, blur_radius=1.5, faces_per_pixel=4, opaque=opaque)
+        tuning = SearchTuning(dense_rows=threshold)
+        frags[name] = rasterize(
+            screen, f, H, W, blur_radius=1.5, faces_per_pixel=4, opaque=opaque, tuning=tuning
+        )
     a, b = frags["dense"], frags["gathered"]
     for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
@@ -355,17 +356,17 @@ def test_dense_and_gathered_row_searches_agree(monkeypatch, opaque):
 
 
 @pytest.mark.parametrize("opaque", [True, False])
-def test_search_split_by_views_gives_the_same_fragments(monkeypatch, opaque):
+def test_search_split_by_views_gives_the_same_fragments(opaque):
     """Large meshes are searched a few views at a time: the fragments are those of one search."""
-    import geostyle_lab.render.rasterizer as rast
-
     v, f = _mesh(torch.float32)
     views = Views.from_angles([20.0, 200.0, 95.0], [15.0, -25.0, 40.0], distance=3.2, fov=40.0)
     screen = views.project(v, H, W)
     frags = {}
     for rows in (1, 10**9):  # one view per search, all views in one
-        monkeypatch.setattr(rast, "_SEARCH_ROWS", rows)
-        frags[rows] = rasterize(screen, f, H, W, blur_radius=1.5, faces_per_pixel=4, opaque=opaque)
+        tuning = SearchTuning(search_rows=rows)
+        frags[rows] = rasterize(
+            screen, f, H, W, blur_radius=1.5, faces_per_pixel=4, opaque=opaque, tuning=tuning
+        )
     a, b = frags[1], frags[10**9]
     for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
@@ -377,8 +378,6 @@ def test_search_split_by_views_gives_the_same_fragments(monkeypatch, opaque):
 def test_depth_key_sort_is_the_stable_sort(n, pixels, depths):
     """The CPU sort of the (pixel, depth) keys (packed with positions when they fit in 64 bits,
     else sorted then ties reordered) is torch's stable sort, ties included."""
-    from geostyle_lab.render.rasterizer import _sort_keys
-
     g = torch.Generator().manual_seed(n)
     key = (torch.randint(0, pixels, (n,), generator=g) << 32) | torch.randint(0, depths, (n,), generator=g)
     values, perm = _sort_keys(key)
@@ -386,11 +385,9 @@ def test_depth_key_sort_is_the_stable_sort(n, pixels, depths):
     assert torch.equal(values, expected.values) and torch.equal(perm, expected.indices)
 
 
-def test_window_group_merging(monkeypatch):
+def test_window_group_merging():
     """Consecutive small window-size groups run as one window (masked where a window is smaller)
     while that adds few slots; the fragments are the same as group by group, bit for bit."""
-    import geostyle_lab.render.rasterizer as rast
-
     sizes = [1, 2, 3, 4]
     counts = [0] * 16
     counts[0 * 4 + 0] = 6000  # 1 x 1
@@ -398,7 +395,7 @@ def test_window_group_merging(monkeypatch):
     counts[1 * 4 + 2] = 10  # 2 x 3
     counts[2 * 4 + 0] = 9000  # 3 x 1
     counts[3 * 4 + 3] = 30  # 4 x 4
-    assert list(rast._merge_groups(counts, sizes)) == [
+    assert list(_merge_groups(counts, sizes, merge_slots=16384)) == [
         (6000, 1, 1, False, False),  # alone: with the next group it would take 18,000 more slots
         (20, 2, 3, False, True),  # 2 x 2 and 2 x 3 in one 2 x 3 window, heights masked
         (9000, 3, 1, False, False),  # a 4 x 4 window for these would cost 117,000 more slots
@@ -408,8 +405,10 @@ def test_window_group_merging(monkeypatch):
     screen = _views(torch.float32).project(v, 48, 48)
     out = {}
     for slots in (0, 10**9):  # group by group (12 groups here); everything in one window
-        monkeypatch.setattr(rast, "_MERGE_SLOTS", slots)
-        out[slots] = rasterize(screen, f, 48, 48, blur_radius=2.5, faces_per_pixel=6, opaque=False)
+        tuning = SearchTuning(merge_slots=slots)
+        out[slots] = rasterize(
+            screen, f, 48, 48, blur_radius=2.5, faces_per_pixel=6, opaque=False, tuning=tuning
+        )
     a, b = out[0], out[10**9]
     for name in ("pixels", "pixel", "rank", "view", "face", "bary", "depth", "dist", "facing"):
         assert torch.equal(getattr(a, name), getattr(b, name)), name

@@ -13,6 +13,7 @@ import trimesh
 
 from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.render import Renderer, Views, sample_views, turntable_views
+from geostyle_lab.render.rasterizer import SearchTuning
 
 GOLDEN = Path(__file__).parent / "data" / "golden" / "render_clay_normal_64.png"
 
@@ -261,18 +262,15 @@ def test_bad_inputs_raise():
 
 
 @pytest.mark.parametrize("mode", ["opaque", "softras"])
-def test_device_generic_code_matches_the_cpu_fast_paths(monkeypatch, mode):
+def test_device_generic_code_matches_the_cpu_fast_paths(mode):
     """The torch code CUDA runs (nonzero, stable torch.sort, segment_reduce) instead of the CPU fast
     paths (NumPy, index_add, scatter_reduce), run here on CPU: the same fragments bit for bit, the
     same images and vertex gradients to float rounding (sums may accumulate in another order)."""
-    import geostyle_lab.render.rasterizer as rast
-
     v, f = _sphere(3, torch.float32)
     views = sample_views(4, generator=torch.Generator().manual_seed(4))
-    renderer = Renderer(64, mode=mode, sigma=0.5)
     results = []
     for fast in (True, False):
-        monkeypatch.setattr(rast, "_CPU_FAST_PATHS", fast)
+        renderer = Renderer(64, mode=mode, sigma=0.5, tuning=SearchTuning(cpu_fast_paths=fast))
         vv = v.clone().requires_grad_(True)
         out = renderer(vv, f, views)
         (out["rgb"].sum() + out["alpha"].sum() + out["depth"].sum() + out["normals"].sum()).backward()

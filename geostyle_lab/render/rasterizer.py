@@ -54,7 +54,7 @@ import torch
 from geostyle_lab.errors import MeshError, ShapeError
 from geostyle_lab.geometry.mesh import is_degenerate
 
-__all__ = ["Fragments", "check_faces", "rasterize"]
+__all__ = ["Fragments", "SearchTuning", "check_faces", "rasterize"]
 
 # A face whose float32 screen-space triangle is degenerate by the kit's rule (mesh.is_degenerate:
 # twice its area <= _MIN_AREA + _MIN_ASPECT * (longest edge)^2, in px^2) is dropped. The tolerance
@@ -62,7 +62,11 @@ __all__ = ["Fragments", "check_faces", "rasterize"]
 # degenerate in 3D (mesh.degenerate_faces) projects to a degenerate screen triangle and is dropped.
 _MIN_AREA = 1e-6
 _MIN_ASPECT = 1e-5
+# Candidate keys (see _pack_key): pixel id in the bits from _PIXEL_SHIFT up, the depth key (31 bits,
+# _DEPTH_BITS_MAX minus the IEEE bits of the float32 inverse depth) below.
+_PIXEL_SHIFT = 32
 _DEPTH_BITS_MAX = 0x7FFFFFFF
+# The defaults of SearchTuning (how the search splits its work; none of them changes the fragments).
 # search every row (invalid ones as empty windows) rather than gather the valid ones when at least
 # this fraction is valid: the same candidates either way, without the gathers
 _DENSE_ROWS = 0.75
@@ -72,14 +76,37 @@ _DENSE_ROWS = 0.75
 _SEARCH_ROWS = 96 * 1024
 # consecutive window-size groups are evaluated as one window while that adds fewer slots than this
 _MERGE_SLOTS = 16384
-# CPU fast paths (NumPy, index_add, scatter_reduce) in place of the device-generic torch code that
-# CUDA runs; off (tests), the generic code runs on CPU too
-_CPU_FAST_PATHS = True
 
 
-def _fast_cpu(t: torch.Tensor) -> bool:
-    """Whether ``t`` takes the CPU fast paths (see ``_CPU_FAST_PATHS``)."""
-    return _CPU_FAST_PATHS and t.device.type == "cpu"
+@dataclass(frozen=True)
+class SearchTuning:
+    """How the candidate search splits its work: speed and memory only, never the fragments.
+
+    Every field can be changed without changing a bit of the output (tests/test_rasterizer.py and
+    tests/test_renderer.py check each one against its other extreme):
+
+    * ``dense_rows``: search every face row (invalid ones as empty windows) when at least this
+      fraction is valid, else gather the valid rows first;
+    * ``search_rows``: views searched at once, as many as keep views x faces under this (at least
+      one view): each pixel's candidates come from its own view only;
+    * ``merge_slots``: consecutive window-size groups run as one window while that adds fewer
+      slots than this;
+    * ``cpu_fast_paths``: on CPU, NumPy / ``index_add`` / ``scatter_reduce`` in place of the
+      device-generic torch code that CUDA runs (``False``: the generic code runs on CPU too).
+    """
+
+    dense_rows: float = _DENSE_ROWS
+    search_rows: int = _SEARCH_ROWS
+    merge_slots: int = _MERGE_SLOTS
+    cpu_fast_paths: bool = True
+
+
+_DEFAULT_TUNING = SearchTuning()
+
+
+def _fast_cpu(t: torch.Tensor, enabled: bool = True) -> bool:
+    """Whether ``t`` takes the CPU fast paths (on CPU and ``enabled``: ``SearchTuning.cpu_fast_paths``)."""
+    return enabled and t.device.type == "cpu"
 
 
 @dataclass
@@ -168,20 +195,21 @@ def check_faces(faces: torch.Tensor, num_vertices: int) -> torch.Tensor:
     return faces
 
 
-def _nonzero(mask: torch.Tensor) -> torch.Tensor:
+def _nonzero(mask: torch.Tensor, fast: bool = True) -> torch.Tensor:
     """Indices ``(N,)`` int64 of the True entries of a 1-D bool ``mask`` (ascending).
 
-    On CPU through NumPy, several times faster than ``torch.nonzero`` single-threaded; same result.
+    On CPU (``fast``) through NumPy, several times faster than ``torch.nonzero`` single-threaded;
+    same result.
     """
-    if _fast_cpu(mask):
+    if _fast_cpu(mask, fast):
         return torch.from_numpy(np.flatnonzero(mask.contiguous().numpy()))
     return mask.nonzero().squeeze(1)
 
 
-def _nonzero_divmod(mask: torch.Tensor, d: int):
+def _nonzero_divmod(mask: torch.Tensor, d: int, fast: bool = True):
     """``(flat, flat // d, flat % d)`` for the indices ``flat`` of the True entries of a 1-D bool
     ``mask`` (one NumPy pass on CPU)."""
-    if _fast_cpu(mask):
+    if _fast_cpu(mask, fast):
         flat = np.flatnonzero(mask.contiguous().numpy())
         q, m = np.divmod(flat, d)
         return torch.from_numpy(flat), torch.from_numpy(q), torch.from_numpy(m)
@@ -190,23 +218,29 @@ def _nonzero_divmod(mask: torch.Tensor, d: int):
     return flat, q, flat - q * d
 
 
-def _floordiv(a: torch.Tensor, d: int) -> torch.Tensor:
+def _floordiv(a: torch.Tensor, d: int, fast: bool = True) -> torch.Tensor:
     """``a // d`` for non-negative int64 ``a`` and a positive int ``d`` (NumPy's fast path on CPU)."""
     if d == 1:
         return a
-    if _fast_cpu(a):
+    if _fast_cpu(a, fast):
         return torch.from_numpy(a.numpy() // d)
     return torch.div(a, d, rounding_mode="floor")
 
 
-def _argsort_small(keys: torch.Tensor) -> torch.Tensor:
+def _argsort_small(keys: torch.Tensor, fast: bool = True) -> torch.Tensor:
     """Stable argsort of small non-negative int64 ``keys`` (NumPy's radix sort on CPU)."""
-    if _fast_cpu(keys) and (keys.numel() == 0 or int(keys.max()) < 1 << 15):
+    if _fast_cpu(keys, fast) and (keys.numel() == 0 or int(keys.max()) < 1 << 15):
         return torch.from_numpy(np.argsort(keys.numpy().astype(np.int16), kind="stable").astype(np.int64))
     return torch.sort(keys, stable=True).indices
 
 
 def _window_ladder(limit: int) -> list[int]:
+    """The window sides a box side is rounded up to: ``1, 2, 3, 4, 6, 8, 12, 16, 24, ...``.
+
+    Invariant: sorted, distinct, and the last is ``>= limit``, so every box side in
+    ``[1, limit]`` has a ladder side at least as large (:func:`_ladder_index`); a box is then
+    evaluated in a window at most 1.5 times wider and higher than itself (exact up to 4).
+    """
     sizes = {1, 2, 3}  # exact small windows: the work is memory-bound, so slots matter more than batches
     s = 4
     while s < limit:
@@ -216,18 +250,38 @@ def _window_ladder(limit: int) -> list[int]:
     return sorted(sizes)
 
 
+def _ladder_index(ladder: torch.Tensor, limit: int) -> torch.Tensor:
+    """``(limit + 1,)`` lookup table: box side ``w`` -> index of the smallest ladder side ``>= w``."""
+    return torch.searchsorted(ladder, torch.arange(limit + 1, device=ladder.device))
+
+
 @lru_cache(maxsize=256)
 def _window_offsets(sw: int, sh: int, width: int, dtype: torch.dtype, device: torch.device):
     """Slot offsets of a ``sw x sh`` window, row-major: ``dx, dy`` (int64 and ``dtype``) and the
-    pixel-id offsets ``dy * width + dx`` (cached: the same few windows come back every render)."""
+    pixel-id offsets ``dy * width + dx`` (cached: the same few windows come back every render).
+
+    Invariant (the order of the candidates, which breaks depth ties): slot ``s`` is
+    ``(dx, dy) = (s % sw, s // sw)``, so the slots of a ``w x h`` box (``dx < w``, ``dy < h``,
+    the others masked) come in the box's own row-major order whatever ``sw >= w`` and
+    ``sh >= h``; with ``w <= width`` their pixel ids ``base + offset`` are distinct and increasing.
+    """
     dx = torch.arange(sw, device=device).repeat(sh)
     dy = torch.arange(sh, device=device).repeat_interleave(sw)
     return dx, dy, dx.to(dtype), dy.to(dtype), dy * width + dx
 
 
-def _merge_groups(counts: list[int], sizes: list[int]):
+def _row_chunks(start: int, rows: int, slots_per_row: int, max_slots: int):
+    """Slices of ``range(start, start + rows)``, in order, of at most ``max(1, max_slots //
+    slots_per_row)`` rows each: consecutive, disjoint and covering, so chunking keeps the order
+    of the rows (and of their candidates); a chunk exceeds ``max_slots`` only when one row does."""
+    step = max(1, max_slots // slots_per_row)
+    for lo in range(start, start + rows, step):
+        yield slice(lo, min(lo + step, start + rows))
+
+
+def _merge_groups(counts: list[int], sizes: list[int], merge_slots: int = _MERGE_SLOTS):
     """Runs of consecutive window-size groups evaluated as one window, as long as that adds fewer
-    than ``_MERGE_SLOTS`` slots (a small group costs a few dozen kernels whatever its size).
+    than ``merge_slots`` slots (a small group costs a few dozen kernels whatever its size).
 
     ``counts[i * len(sizes) + j]``: the rows of the ``sizes[i] x sizes[j]`` group, in the order the
     rows are sorted. Yields ``(rows, width, height, mask_w, mask_h)``; ``mask_*`` is False where
@@ -241,7 +295,7 @@ def _merge_groups(counts: list[int], sizes: list[int]):
         if n == 0:
             continue
         sw, sh = sizes[g // n_l], sizes[g % n_l]
-        if run is not None and run.extra_slots(n, sw, sh) < _MERGE_SLOTS:
+        if run is not None and run.extra_slots(n, sw, sh) < merge_slots:
             run.add(n, sw, sh)
             continue
         if run is not None:
@@ -278,52 +332,64 @@ class _Run:
         return self.rows, self.width, self.height, mask_w, mask_h
 
 
+def _drawable_faces(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, near: float) -> torch.Tensor:
+    """``(N,)`` bool: which screen triangles (corners ``x, y, z (3, N)``: pixels and camera depth)
+    the rasterizer draws.
+
+    Invariant (the degenerate-face rule, the kit's one rule :func:`geostyle_lab.geometry.mesh.
+    is_degenerate` with float32's tolerance): a face is drawn iff its nine coordinates are finite,
+    every corner lies beyond the near plane (``z > near``), and twice its screen area exceeds
+    ``_MIN_AREA + _MIN_ASPECT * (longest edge)^2`` (px^2). Scale-free but for the floor: a sliver
+    is dropped at any size, a small well-shaped triangle is kept.
+    """
+    (x0, x1, x2), (y0, y1, y2) = x.unbind(0), y.unbind(0)
+    area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
+    e0 = (x0 - x2) ** 2 + (y0 - y2) ** 2
+    e1 = (x1 - x0) ** 2 + (y1 - y0) ** 2
+    e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
+    edge2 = torch.maximum(torch.maximum(e0, e1), e2)
+    degenerate = is_degenerate(area.abs(), edge2, _MIN_ASPECT, floor=_MIN_AREA)
+    finite = torch.isfinite(x).all(0) & torch.isfinite(y).all(0) & torch.isfinite(z).all(0)
+    return finite & (z.amin(0) > near) & ~degenerate
+
+
 class _Search:
     """The no-grad candidate search over one batch of projected triangles.
 
     Triangles are stored structure-of-arrays: ``x, y, z`` are ``(3 corners, B*F)``.
     """
 
-    def __init__(self, screen, faces, height, width, near, max_slots):
+    def __init__(self, screen, faces, height, width, near, max_slots, tuning: SearchTuning = _DEFAULT_TUNING):
         self.h, self.w, self.hw = height, width, height * width
         self.nb, self.nf = screen.shape[0], faces.shape[0]
         self.max_slots = max_slots
+        self.tuning = tuning
+        self.fast = tuning.cpu_fast_paths
         self.device = screen.device
         cols = screen.permute(2, 0, 1).reshape(3, -1)  # (uvz, B*V)
         offset = torch.arange(self.nb, device=self.device)[:, None] * screen.shape[1]
         vidx = (faces.T.contiguous()[:, None, :] + offset).view(-1)  # (3*B*F,) corner, view, face
         self.x, self.y, self.z = (cols[i].index_select(0, vidx).view(3, -1) for i in range(3))
         (x0, x1, x2), (y0, y1, y2) = self.x.unbind(0), self.y.unbind(0)
-        area = (x1 - x0) * (y2 - y0) - (x2 - x0) * (y1 - y0)
         self.xmin = torch.minimum(torch.minimum(x0, x1), x2)
         self.xmax = torch.maximum(torch.maximum(x0, x1), x2)
         self.ymin = torch.minimum(torch.minimum(y0, y1), y2)
         self.ymax = torch.maximum(torch.maximum(y0, y1), y2)
-        z0, z1, z2 = self.z.unbind(0)
-        zmin, zmax = torch.minimum(torch.minimum(z0, z1), z2), torch.maximum(torch.maximum(z0, z1), z2)
-        finite = torch.isfinite(self.xmin + self.xmax + self.ymin + self.ymax + zmax)  # NaN propagates
-        e0 = (x0 - x2) ** 2 + (y0 - y2) ** 2
-        e1 = (x1 - x0) ** 2 + (y1 - y0) ** 2
-        e2 = (x2 - x1) ** 2 + (y2 - y1) ** 2
-        edge2 = torch.maximum(torch.maximum(e0, e1), e2)
-        degenerate = is_degenerate(area.abs(), edge2, _MIN_ASPECT, floor=_MIN_AREA)
-        self.valid = finite & (zmin > near) & ~degenerate
+        self.valid = _drawable_faces(self.x, self.y, self.z, near)
         self.num_valid = int(self.valid.sum())
         self.inv_z = self.z.reciprocal()  # (3, B*F) inverse corner depths (affine in screen space)
         ladder = _window_ladder(max(height, width))
         self.sizes = ladder
         self.ladder = torch.tensor(ladder, device=self.device)
-        # window size -> ladder index (the smallest ladder size >= w), for w in [0, max(H, W)]
-        lut = torch.searchsorted(self.ladder, torch.arange(max(height, width) + 1, device=self.device))
-        self.lut = lut
+        self.lut = _ladder_index(self.ladder, max(height, width))
 
     def rows(self) -> torch.Tensor:
         """The rows to search: all of them (in order) when most are valid, so that nothing needs
         gathering (the invalid ones get empty windows in :meth:`boxes`), else the valid ones."""
         n = self.valid.shape[0]
-        if self.num_valid >= _DENSE_ROWS * n:
+        if self.num_valid >= self.tuning.dense_rows * n:
             return torch.arange(n, device=self.device)
-        return _nonzero(self.valid)
+        return _nonzero(self.valid, self.fast)
 
     def boxes(self, r: float, rows: torch.Tensor):
         """Pixel windows ``(x0, y0, w, h)`` of ``rows``: bounding boxes grown by ``r``, clipped;
@@ -396,21 +462,20 @@ class _Search:
         coef = st["coef"]
         if r > 0:  # distance to edge line i = -l_i * |area| / |edge i| = -l_i / |(A_i, B_i)|
             coef = torch.cat([coef, -(r * torch.sqrt(coef[0:3] ** 2 + coef[3:6] ** 2))])  # minus, see _window
-        view = _floordiv(rows, self.nf)
+        view = _floordiv(rows, self.nf, self.fast)
         base = view * self.hw + st["y0"].long() * self.w + st["x0"].long()
         n_l = self.ladder.shape[0]
         bucket = self.lut.index_select(0, bw) * n_l + self.lut.index_select(0, bh)
         bucket = torch.where((bw > 0) & (bh > 0), bucket, n_l * n_l)  # empty windows: a bucket of their own
         # group the rows by window size once: each group is a slice of the sorted order
         counts = torch.bincount(bucket, minlength=n_l * n_l + 1)[: n_l * n_l].tolist()
-        order = _argsort_small(bucket)[: sum(counts)]  # the empty windows (sorted last) need nothing
+        # the empty windows (sorted last) need nothing
+        order = _argsort_small(bucket, self.fast)[: sum(counts)]
         coef, base = coef.index_select(1, order), base.index_select(0, order)
         rows, bw, bh = rows.index_select(0, order), bw.index_select(0, order), bh.index_select(0, order)
         start = 0
-        for n, sw, sh, mask_w, mask_h in _merge_groups(counts, self.sizes):
-            step = max(1, self.max_slots // (sw * sh))
-            for lo in range(start, start + n, step):
-                part = slice(lo, min(lo + step, start + n))
+        for n, sw, sh, mask_w, mask_h in _merge_groups(counts, self.sizes, self.tuning.merge_slots):
+            for part in _row_chunks(start, n, sw * sh, self.max_slots):
                 yield self._window(
                     coef[:, part], base[part], bw[part], bh[part], sw, sh, r, pixel_ok, rows[part], mask_w,
                     mask_h,
@@ -436,13 +501,13 @@ class _Search:
         if mask_h:
             keep &= dy < h[:, None]
         if sw * sh == 1:
-            flat = r_i = _nonzero(keep.view(-1))
+            flat = r_i = _nonzero(keep.view(-1), self.fast)
             pid = base.index_select(0, r_i)
         else:
-            flat, r_i, s_i = _nonzero_divmod(keep.view(-1), sw * sh)
+            flat, r_i, s_i = _nonzero_divmod(keep.view(-1), sw * sh, self.fast)
             pid = base.index_select(0, r_i) + offset.index_select(0, s_i)
         if pixel_ok is not None:
-            ok = _nonzero(pixel_ok.index_select(0, pid))
+            ok = _nonzero(pixel_ok.index_select(0, pid), self.fast)
             flat, r_i, pid = flat.index_select(0, ok), r_i.index_select(0, ok), pid.index_select(0, ok)
         return pid, lam.view(3, -1).index_select(1, flat), rows.index_select(0, r_i)
 
@@ -453,31 +518,76 @@ class _Search:
         return (lam * self.inv_z.index_select(1, row)).sum(0) / lam.sum(0)
 
 
-def _depth_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
-    """Integer keys sorting by pixel, then nearest first (IEEE bits are monotone for positive floats)."""
+def _pack_key(pid: torch.Tensor, inv_z: torch.Tensor) -> torch.Tensor:
+    """Candidate keys ``(N,)`` int64 from pixel ids ``pid`` and inverse depths ``inv_z``.
+
+    Layout: ``pid << _PIXEL_SHIFT | (_DEPTH_BITS_MAX - bits(float32(inv_z)))``. Invariants, for
+    ``0 <= pid < 2**31`` and ``inv_z`` a non-negative float32 (``+0`` to ``+inf``, subnormals
+    included: every candidate's, since its clipped barycentrics and corner depths are positive):
+
+    * the depth part is in ``[0, 2**31)`` (non-negative float32 bits are at most ``0x7F800000``),
+      so keys are non-negative and the pixel id is ``key >> _PIXEL_SHIFT``;
+    * ascending keys are ascending ``(pid, depth)``: IEEE bits of non-negative floats are
+      monotone, so a larger ``1/z`` (a nearer candidate) gets a smaller depth part;
+    * :func:`_unpack_key` gives ``pid`` and the float32 ``inv_z`` back bit for bit.
+
+    The depth keeps float32's rounding whatever the screen's dtype: candidates within float32
+    rounding of each other tie, and ties go to the earlier candidate (:func:`_select`).
+    """
     bits = inv_z.float().view(torch.int32).long()
-    return (pid << 32) | (_DEPTH_BITS_MAX - bits)
+    return (pid << _PIXEL_SHIFT) | (_DEPTH_BITS_MAX - bits)
 
 
-def _sort_keys(key: torch.Tensor):
-    """``torch.sort(key, stable=True)`` of non-negative depth keys (:func:`_depth_key`); on CPU
-    through NumPy's vectorized sort, several times faster single-threaded: of the keys with their
-    positions packed in when they fit in 64 bits, else of the keys, then ties put back in order."""
+def _key_pixel(key: torch.Tensor) -> torch.Tensor:
+    """The pixel ids of keys from :func:`_pack_key`."""
+    return key >> _PIXEL_SHIFT
+
+
+def _unpack_key(key: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(pid, inv_z)``, int64 and float32, of keys from :func:`_pack_key` (its exact inverse)."""
+    inv_z = (_DEPTH_BITS_MAX - (key & 0xFFFFFFFF)).int().view(torch.float32)
+    return _key_pixel(key), inv_z
+
+
+def _sort_keys(key: torch.Tensor, fast: bool = True):
+    """``torch.sort(key, stable=True)`` of non-negative keys (:func:`_pack_key`): the values and
+    the permutation, ties in input order. On CPU (``fast``) through NumPy's vectorized sort,
+    several times faster single-threaded: :func:`_sort_packed` when the keys and their positions
+    fit in 64 bits, else :func:`_sort_then_order_ties`."""
     n = key.shape[0]
-    if not _fast_cpu(key) or n < 2 or n > 1 << 31:
+    if not _fast_cpu(key, fast) or n < 2 or n > 1 << 31:
         return torch.sort(key, stable=True)
     kn = key.numpy()
-    pid_bits = int(kn.max() >> 32).bit_length()  # keys are pid << 32 | a 31-bit depth key
+    pid_bits = int(kn.max() >> _PIXEL_SHIFT).bit_length()
     index_bits = (n - 1).bit_length()
-    if pid_bits + 31 + index_bits <= 64:  # (pid, depth, position) in one uint64: a plain value sort
-        shift = np.uint64(index_bits)
-        packed = ((kn >> 32).astype(np.uint64) << np.uint64(31 + index_bits)) | (
-            (kn & 0x7FFFFFFF).astype(np.uint64) << shift
-        )
-        packed |= np.arange(n, dtype=np.uint64)
-        packed.sort()  # ties broken by position: the stable order
-        perm = (packed & np.uint64((1 << index_bits) - 1)).astype(np.int64)
+    if pid_bits + 31 + index_bits <= 64:
+        perm = _sort_packed(kn, index_bits)
         return torch.from_numpy(kn[perm]), torch.from_numpy(perm)
+    sk, perm = _sort_then_order_ties(kn)
+    return torch.from_numpy(sk), torch.from_numpy(perm)
+
+
+def _sort_packed(kn: np.ndarray, index_bits: int) -> np.ndarray:
+    """The stable sort permutation of keys ``kn`` (:func:`_pack_key`), by one plain value sort.
+
+    Invariant: ``pid << (31 + index_bits) | depth << index_bits | position`` is an order-preserving
+    injection of ``(key, position)`` into uint64 when the pixel ids have at most
+    ``64 - 31 - index_bits`` bits and ``len(kn) <= 2**index_bits``; sorting it orders the keys
+    and breaks ties by input position, which is the stable order.
+    """
+    shift = np.uint64(index_bits)
+    packed = ((kn >> _PIXEL_SHIFT).astype(np.uint64) << np.uint64(31 + index_bits)) | (
+        (kn & _DEPTH_BITS_MAX).astype(np.uint64) << shift
+    )
+    packed |= np.arange(kn.shape[0], dtype=np.uint64)
+    packed.sort()  # ties broken by position: the stable order
+    return (packed & np.uint64((1 << index_bits) - 1)).astype(np.int64)
+
+
+def _sort_then_order_ties(kn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(sorted keys, stable permutation)`` of ``kn``: an unstable sort, then each run of equal
+    keys' positions put back in ascending order (what a stable sort gives)."""
+    n = kn.shape[0]
     perm = np.argsort(kn)
     sk = kn[perm]
     eq = sk[1:] == sk[:-1]
@@ -489,19 +599,33 @@ def _sort_keys(key: torch.Tensor):
         run = np.cumsum(~eq)[idx - 1]  # run id of each sorted position (idx 0 only if tied: run 0)
         run[idx == 0] = 0
         perm[idx] = np.sort(run * n + perm[idx]) % n
-    return torch.from_numpy(sk), torch.from_numpy(perm)
+    return sk, perm
 
 
-def _select(key: torch.Tensor, row: torch.Tensor, k: int):
-    """Sort candidates by (pixel, depth) and keep the ``k`` nearest per pixel."""
-    key, perm = _sort_keys(key)
-    row = row.index_select(0, perm)
-    pid = key >> 32
+def _ranks_in_runs(pid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(first, rank)`` of sorted pixel ids ``pid (N,)``: whether each entry starts its pixel's
+    run, and its position within the run (0, 1, ... from the run's start)."""
     first = torch.ones_like(pid, dtype=torch.bool)
     first[1:] = pid[1:] != pid[:-1]
     pos = torch.arange(pid.shape[0], device=pid.device)
     rank = pos - torch.where(first, pos, 0).cummax(0).values
-    keep = _nonzero(rank < k)
+    return first, rank
+
+
+def _select(key: torch.Tensor, row: torch.Tensor, k: int, fast: bool = True):
+    """Sort candidates by key and keep the ``k`` nearest of each pixel: ``(key, row, rank, first)``.
+
+    Invariant (which fragments come out): the kept candidates of a pixel are its ``k`` smallest
+    keys (:func:`_pack_key`: nearest float32 depth first), ties going to the candidate that came
+    first; they come out sorted by (pixel, key, input order), ``rank`` 0 the nearest. Since the
+    sort is stable, selecting from a concatenation of earlier selections (:class:`_Pool`) keeps
+    the same candidates as one selection over all of them: the result depends on the order of the
+    candidates (:meth:`_Search.candidates`), not on how they were batched.
+    """
+    key, perm = _sort_keys(key, fast)
+    row = row.index_select(0, perm)
+    first, rank = _ranks_in_runs(_key_pixel(key))
+    keep = _nonzero(rank < k, fast)
     return (
         key.index_select(0, keep),
         row.index_select(0, keep),
@@ -511,10 +635,11 @@ def _select(key: torch.Tensor, row: torch.Tensor, k: int):
 
 
 class _Pool:
-    """Accumulates candidate keys, reducing them to the K nearest per pixel when they grow large."""
+    """Accumulates candidate keys, reducing them to the K nearest per pixel when they grow large
+    (the same candidates in the end whatever ``limit``: see :func:`_select`)."""
 
-    def __init__(self, k: int, limit: int, device):
-        self.k, self.limit, self.device = k, limit, device
+    def __init__(self, k: int, limit: int, device, fast: bool = True):
+        self.k, self.limit, self.device, self.fast = k, limit, device, fast
         self.keys: list[torch.Tensor] = []
         self.rows: list[torch.Tensor] = []
         self.count = 0
@@ -524,7 +649,7 @@ class _Pool:
         self.rows.append(row)
         self.count += key.shape[0]
         if self.count > self.limit and len(self.keys) > 1:
-            key, row, _, _ = _select(*self.cat(), self.k)
+            key, row, _, _ = _select(*self.cat(), self.k, self.fast)
             self.keys, self.rows, self.count = [key], [row], key.shape[0]
 
     def cat(self):
@@ -559,11 +684,15 @@ class _Pending:
 
 
 @torch.no_grad()
-def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, max_slots, max_candidates):
+def _search(
+    screen, faces, height, width, r, k, opaque, depth_tolerance, near, max_slots, max_candidates,
+    tuning: SearchTuning = _DEFAULT_TUNING,
+):  # fmt: skip
     """Return the kept (pixel id, rank, first-of-pixel flag, view, face) of every (pixel, k) slot."""
-    s = _Search(screen, faces, height, width, near, max_slots)
+    s = _Search(screen, faces, height, width, near, max_slots, tuning)
+    fast = s.fast
     rows_all = s.rows()
-    pool = _Pool(k, max_candidates, s.device)
+    pool = _Pool(k, max_candidates, s.device, fast)
     pixel_ok = None
     if opaque or r == 0:
         # pass 1: faces covering pixel centres; covered pixels keep only these
@@ -575,8 +704,8 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
             pid, inv_z, row = pending.take()
             inv_zbuf.scatter_reduce_(0, pid, inv_z, "amax")
             if cull:  # against the buffer so far (an upper bound of the final depth): bounded memory
-                pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance)
-            pool.add(_depth_key(pid, inv_z), row)
+                pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance, fast)
+            pool.add(_pack_key(pid, inv_z), row)
 
         st = s.setup(rows_all, 0.0)
         for chunk in s.candidates(st, 0.0):
@@ -588,16 +717,15 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
             flushes += 1
         if cull and flushes > 1:  # earlier flushes culled against a partial buffer: once more
             key, row = pool.cat()
-            pid = key >> 32
-            inv_z = (_DEPTH_BITS_MAX - (key & 0xFFFFFFFF)).int().view(torch.float32)  # from the keys
-            pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance)
-            pool = _Pool(k, max_candidates, s.device)
-            pool.add(_depth_key(pid, inv_z), row)
+            pid, inv_z = _unpack_key(key)
+            pid, inv_z, row = _cull(pid, inv_z, row, inv_zbuf, depth_tolerance, fast)
+            pool = _Pool(k, max_candidates, s.device, fast)
+            pool.add(_pack_key(pid, inv_z), row)
         if r > 0:
             # pass 2: faces whose grown box reaches an uncovered pixel, at uncovered pixels only
             pixel_ok = inv_zbuf == 0
             boxes = s.boxes(r, rows_all)
-            reach = _nonzero(_reaches(s, rows_all, boxes, pixel_ok))
+            reach = _nonzero(_reaches(s, rows_all, boxes, pixel_ok), fast)
             st = s.regrow(st, reach, r, tuple(t.index_select(0, reach) for t in boxes))
     elif r > 0:
         st = s.setup(rows_all, r)
@@ -606,19 +734,19 @@ def _search(screen, faces, height, width, r, k, opaque, depth_tolerance, near, m
         for chunk in s.candidates(st, r, pixel_ok):
             if pending.add(*chunk):
                 pid, inv_z, row = pending.take()
-                pool.add(_depth_key(pid, inv_z), row)
+                pool.add(_pack_key(pid, inv_z), row)
         if pending.parts:
             pid, inv_z, row = pending.take()
-            pool.add(_depth_key(pid, inv_z), row)
-    key, row, rank, first = _select(*pool.cat(), k)
-    b = _floordiv(row, s.nf)
-    return key >> 32, rank, first, b, row - b * s.nf
+            pool.add(_pack_key(pid, inv_z), row)
+    key, row, rank, first = _select(*pool.cat(), k, fast)
+    b = _floordiv(row, s.nf, fast)
+    return _key_pixel(key), rank, first, b, row - b * s.nf
 
 
-def _cull(pid, inv_z, row, inv_zbuf, depth_tolerance):
+def _cull(pid, inv_z, row, inv_zbuf, depth_tolerance, fast: bool = True):
     """Keep the candidates within ``depth_tolerance`` of the nearest covering depth of their pixel."""
     near_z = inv_zbuf.index_select(0, pid).float()  # float32 like the depth keys, so z_0 itself stays
-    keep = _nonzero(inv_z.float() >= near_z / (1 + depth_tolerance * near_z))  # z <= z_0 + tol
+    keep = _nonzero(inv_z.float() >= near_z / (1 + depth_tolerance * near_z), fast)  # z <= z_0 + tol
     return pid.index_select(0, keep), inv_z.index_select(0, keep), row.index_select(0, keep)
 
 
@@ -631,7 +759,8 @@ def _reaches(s: _Search, rows: torch.Tensor, boxes, pixel_ok: torch.Tensor) -> t
     table[:, 1:, 1:] = pixel_ok.view(s.nb, s.h, s.w).int().cumsum(1).cumsum(2)
     # table ids of the box corners (y0, x0), (y0, x1), (y1, x0), (y1, x1); an empty box counts 0
     corner = torch.empty(4, rows.shape[0], dtype=torch.long, device=s.device)
-    torch.add(_floordiv(rows, s.nf) * ((s.h + 1) * stride), y0.long() * stride, out=corner[0]).add_(x0.long())
+    view_base = _floordiv(rows, s.nf, s.fast) * ((s.h + 1) * stride)
+    torch.add(view_base, y0.long() * stride, out=corner[0]).add_(x0.long())
     torch.add(corner[0], bw.long(), out=corner[1])
     torch.add(corner[0:2], (bh.long() * stride)[None], out=corner[2:4])
     at = table.view(-1).index_select(0, corner.view(-1)).view(4, -1)
@@ -648,7 +777,7 @@ def _segment_distance2(dxj, dyj, dxk, dyk, w):
     return w * w / len2 + len2 * excess * excess
 
 
-def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
+def _pair_values(screen, faces, b, f, px, py, inside_grad=True, fast=True):
     """Differentiable barycentrics, signed distance, depth and facing of (face, pixel) pairs.
 
     ``screen (B, V, 3)`` projected vertices (u, v, depth); ``b, f, px, py (N,)``.
@@ -672,7 +801,7 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True):
         d = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
         dist = torch.where(inside, -d, d)
     else:  # only the pairs outside their face carry a distance gradient
-        out = _nonzero(~inside)
+        out = _nonzero(~inside, fast)
         parts = [t.index_select(1, out) for t in (dxj, dyj, dxk, dyk, w)]
         d_out = torch.sqrt(_segment_distance2(*parts).amin(0).clamp_min(1e-12))
         with torch.no_grad():
@@ -705,6 +834,7 @@ def rasterize(
     max_slots: int = 1 << 22,
     max_candidates: int = 1 << 24,
     inside_grad: bool = True,
+    tuning: SearchTuning | None = None,
 ) -> Fragments:
     """Find, for every pixel, the ``faces_per_pixel`` nearest faces within ``blur_radius`` pixels.
 
@@ -717,7 +847,8 @@ def rasterize(
     candidates held before they are reduced to the K nearest, so memory stays bounded for any
     mesh and camera. ``inside_grad=False`` skips the distance gradient of pairs whose pixel lies
     inside the face (their distances are still reported; the renderer's opaque mode does not need
-    it). See notebooks/00_quickstart.ipynb.
+    it). ``tuning`` (:class:`SearchTuning`) splits the work otherwise, never changing the result.
+    See notebooks/00_quickstart.ipynb.
     """
     if screen.dim() != 3 or screen.shape[-1] != 3:
         raise ShapeError(f"screen vertices must be (B, V, 3), got {tuple(screen.shape)}")
@@ -735,24 +866,28 @@ def rasterize(
         max_slots=max_slots,
         max_candidates=max_candidates,
         inside_grad=inside_grad,
+        tuning=tuning,
     )
 
 
 def _rasterize(
     screen, faces, height, width, *, blur_radius, faces_per_pixel, opaque, depth_tolerance, near, max_slots,
-    max_candidates, inside_grad,
+    max_candidates, inside_grad, tuning=None,
 ) -> Fragments:  # fmt: skip
     """:func:`rasterize` for ``faces`` already checked against ``screen`` (int64, in range)."""
     if faces_per_pixel < 1:
         raise MeshError(f"faces_per_pixel must be >= 1, got {faces_per_pixel}")
     if blur_radius < 0:
         raise MeshError(f"blur_radius must be >= 0, got {blur_radius}")
+    tuning = _DEFAULT_TUNING if tuning is None else tuning
     nb, k = screen.shape[0], int(faces_per_pixel)
     args = (float(blur_radius), k, bool(opaque), float(depth_tolerance), float(near), int(max_slots))
-    step = max(1, _SEARCH_ROWS // max(faces.shape[0], 1))  # views per search: working set in cache
+    step = max(1, tuning.search_rows // max(faces.shape[0], 1))  # views per search: working set in cache
     parts = []
     for v0 in range(0, max(nb, 1), step):  # (one search even for no views)
-        found = _search(screen[v0 : v0 + step].detach(), faces, height, width, *args, int(max_candidates))
+        found = _search(
+            screen[v0 : v0 + step].detach(), faces, height, width, *args, int(max_candidates), tuning
+        )
         if v0:  # the part's pixel ids and views are local to it
             found = (found[0] + v0 * height * width, *found[1:3], found[3] + v0, found[4])
         parts.append(found)
@@ -763,7 +898,7 @@ def _rasterize(
     rem = pid - b * (height * width)
     py = torch.div(rem, width, rounding_mode="floor")
     px = rem - py * width
-    bary, dist, depth, facing = _pair_values(screen, faces, b, f, px, py, inside_grad)
+    bary, dist, depth, facing = _pair_values(screen, faces, b, f, px, py, inside_grad, tuning.cpu_fast_paths)
     return Fragments(
         pixels=pixels,
         pixel=pixel,

@@ -46,7 +46,7 @@ import torch.nn.functional as F
 
 from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 from geostyle_lab.render.cameras import Views
-from geostyle_lab.render.rasterizer import Fragments, _rasterize, check_faces
+from geostyle_lab.render.rasterizer import Fragments, SearchTuning, _rasterize, check_faces
 from geostyle_lab.render.shading import (
     ClayMaterial,
     blend_weights,
@@ -84,6 +84,8 @@ class Renderer:
         supersample: render ``supersample`` times larger and average-pool back.
         near: faces with a vertex at depth ``<= near`` are dropped (no partial clipping).
         max_slots: bound on the (face, pixel) slots the rasterizer evaluates at once.
+        tuning: how the rasterizer splits its work (:class:`SearchTuning`, speed only; its
+            ``cpu_fast_paths`` applies to the shading too).
     """
 
     def __init__(
@@ -101,6 +103,7 @@ class Renderer:
         supersample: int = 1,
         near: float = 1e-2,
         max_slots: int = 1 << 22,
+        tuning: SearchTuning | None = None,
     ) -> None:
         if int(resolution) < 1:
             raise ConfigError(f"resolution must be >= 1, got {resolution}")
@@ -137,6 +140,7 @@ class Renderer:
         self.supersample = int(supersample)
         self.near = float(near)
         self.max_slots = int(max_slots)
+        self.tuning = SearchTuning() if tuning is None else tuning
 
     def __repr__(self) -> str:
         return (
@@ -192,6 +196,7 @@ class Renderer:
             inside_grad=self.mode == "softras",  # one-sided coverage is flat inside a face
             max_slots=self.max_slots,
             max_candidates=1 << 24,  # rasterize()'s default
+            tuning=self.tuning,
         )
 
     def _background(self, nb: int, like: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
@@ -244,23 +249,30 @@ class Renderer:
         lengths, pixel = frags.lengths, frags.pixel
         sigma = self.sigma * self.supersample
         one_sided = self.mode == "opaque"
+        fast = self.tuning.cpu_fast_paths
         cover = coverage(frags.dist, sigma, one_sided)
-        alpha = silhouette_alpha(frags.dist, lengths, sigma, one_sided, pixel)[:, None]  # (P, 1)
-        weights = blend_weights(frags.depth, cover, lengths, pixel, self.gamma, hard=self.hard)[
+        alpha = silhouette_alpha(frags.dist, lengths, sigma, one_sided, pixel, cpu_fast_paths=fast)[
             :, None
-        ]  # (N, 1)
-        normals = interpolate(vertex_normals(vertices, faces), faces, frags)  # (N, 3), flipped below
+        ]  # (P, 1)
+        weights = blend_weights(
+            frags.depth, cover, lengths, pixel, self.gamma, hard=self.hard, cpu_fast_paths=fast
+        )[:, None]  # (N, 1)
+        vnormals = vertex_normals(vertices, faces, cpu_fast_paths=fast)
+        normals = interpolate(vnormals, faces, frags)  # (N, 3), flipped below
         facing_weights = weights * frags.facing[:, None]  # normals towards the camera
         normal = F.normalize(
-            segment_sum(facing_weights * normals, lengths, pixel), dim=-1, eps=1e-12
+            segment_sum(facing_weights * normals, lengths, pixel, cpu_fast_paths=fast), dim=-1, eps=1e-12
         )  # (P, 3)
-        depth = segment_sum(weights * frags.depth[:, None], lengths, pixel)  # (P, 1)
+        depth = segment_sum(weights * frags.depth[:, None], lengths, pixel, cpu_fast_paths=fast)  # (P, 1)
         b_pix = frags.batch_index
         if self.shading == "clay":
             dirs, power = self.material.light_directions(views.rotation())
             if vertex_colors is not None:
                 albedo = segment_sum(
-                    weights * interpolate(vertex_colors.to(vertices), faces, frags), lengths, pixel
+                    weights * interpolate(vertex_colors.to(vertices), faces, frags),
+                    lengths,
+                    pixel,
+                    cpu_fast_paths=fast,
                 )
             else:
                 albedo = vertices.new_tensor(self.material.albedo)

@@ -59,18 +59,20 @@ def face_area_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tens
     return torch.linalg.cross(v1 - v0, v2 - v0, dim=-1)
 
 
-def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+def vertex_normals(
+    vertices: torch.Tensor, faces: torch.Tensor, eps: float = 1e-12, *, cpu_fast_paths: bool = True
+) -> torch.Tensor:
     """Area-weighted unit vertex normals of ``vertices (V, 3)`` or ``(B, V, 3)``, differentiable.
 
     Deterministic on every device: on CPU the corners are accumulated with ``index_add`` (a
     sequential loop there); elsewhere with a segment sum over the corners sorted by vertex
     (``index_add`` uses atomics on CUDA). Vertices in no face (or only in degenerate faces) get a
-    zero normal.
+    zero normal. ``cpu_fast_paths=False`` runs the other devices' code on CPU too (tests).
     """
     fn = face_area_normals(vertices, faces)  # (..., F, 3)
     corners = faces.T.reshape(-1)  # (3F,) corner-major: corner c of face f at c * F + f
     per_corner = fn.repeat(*([1] * (fn.dim() - 2)), 3, 1)  # (..., 3F, 3) in corner-major order
-    if _fast_cpu(vertices):
+    if _fast_cpu(vertices, cpu_fast_paths):
         acc = fn.new_zeros(*fn.shape[:-2], vertices.shape[-2], 3).index_add(-2, corners, per_corner)
     else:
         order = torch.argsort(corners, stable=True)
@@ -96,17 +98,22 @@ def interpolate(attributes: torch.Tensor, faces: torch.Tensor, fragments: Fragme
 
 
 def segment_sum(
-    values: torch.Tensor, lengths: torch.Tensor, index: torch.Tensor | None = None
+    values: torch.Tensor,
+    lengths: torch.Tensor,
+    index: torch.Tensor | None = None,
+    *,
+    cpu_fast_paths: bool = True,
 ) -> torch.Tensor:
     """Sums ``(P, *C)`` of consecutive runs of ``values (N, *C)`` with ``lengths (P,)`` (deterministic).
 
     ``index (N,)``, optional: the run of each value (``0, 0, 1, ...``). With it, CPU tensors are
     summed with ``index_add``, several times faster there than ``segment_reduce`` both ways and
-    as deterministic (it accumulates in order on CPU); other devices always use the segment sum.
+    as deterministic (it accumulates in order on CPU); other devices (and ``cpu_fast_paths=False``)
+    use the segment sum.
     """
     if lengths.numel() == 0:
         return values.new_zeros((0, *values.shape[1:]))
-    if index is not None and _fast_cpu(values):
+    if index is not None and _fast_cpu(values, cpu_fast_paths):
         return values.new_zeros((lengths.shape[0], *values.shape[1:])).index_add(0, index, values)
     return torch.segment_reduce(values, "sum", lengths=lengths, axis=0)
 
@@ -130,10 +137,13 @@ def silhouette_alpha(
     sigma: float,
     one_sided: bool = True,
     pixel: torch.Tensor | None = None,
+    *,
+    cpu_fast_paths: bool = True,
 ) -> torch.Tensor:
     """``alpha (P,) = 1 - prod_k (1 - D_k)`` over each pixel's entries (``lengths (P,)`` of them;
     ``pixel (N,)``, optional, each entry's pixel: see :func:`segment_sum`)."""
-    inside = segment_sum((dist <= 0).to(dist.dtype), lengths, pixel) > 0
+    fast = cpu_fast_paths
+    inside = segment_sum((dist <= 0).to(dist.dtype), lengths, pixel, cpu_fast_paths=fast) > 0
     if sigma == 0:
         return inside.to(dist.dtype)
     if one_sided:  # 1 - 2 sigmoid(-x) = tanh(x / 2): exactly 0 inside a face, so alpha = 1 there
@@ -143,10 +153,10 @@ def silhouette_alpha(
         return torch.where(
             inside,
             torch.ones_like(inside, dtype=dist.dtype),
-            -torch.expm1(segment_sum(log_miss, lengths, pixel)),
+            -torch.expm1(segment_sum(log_miss, lengths, pixel, cpu_fast_paths=fast)),
         )
     log_miss = F.logsigmoid(dist / sigma)  # log(1 - sigmoid(-x)) = logsigmoid(x)
-    return -torch.expm1(segment_sum(log_miss, lengths, pixel))
+    return -torch.expm1(segment_sum(log_miss, lengths, pixel, cpu_fast_paths=fast))
 
 
 def blend_weights(
@@ -156,6 +166,8 @@ def blend_weights(
     pixel: torch.Tensor,
     gamma: float,
     hard: bool = False,
+    *,
+    cpu_fast_paths: bool = True,
 ) -> torch.Tensor:
     """Depth-softmax weights ``(N,)``, normalized per pixel: ``D_k exp(-(z_k - z_min) / gamma)``.
 
@@ -167,12 +179,12 @@ def blend_weights(
         return torch.zeros_like(depth).index_fill(0, first, 1.0)
     if lengths.numel() == 0:
         return torch.zeros_like(depth)
-    if _fast_cpu(depth):  # a max-scatter: faster there, and exact in any order
+    if _fast_cpu(depth, cpu_fast_paths):  # a max-scatter: faster there, and exact in any order
         z_min = depth.new_full(lengths.shape, torch.inf).scatter_reduce_(0, pixel, depth.detach(), "amin")
     else:
         z_min = torch.segment_reduce(depth.detach(), "min", lengths=lengths, axis=0)
     w = cover * torch.exp(((z_min.index_select(0, pixel) - depth) / gamma).clamp_min(-80.0))
-    return w / (segment_sum(w, lengths, pixel).index_select(0, pixel) + 1e-12)
+    return w / (segment_sum(w, lengths, pixel, cpu_fast_paths=cpu_fast_paths).index_select(0, pixel) + 1e-12)
 
 
 @dataclass(frozen=True)
