@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     base = load_pair("legs_longer")
     cfg = preset("cpu").override({"seed": args.seed})
-    refs = references_for(base.name, 8, float(cfg.distance), float(cfg.fov))
+    refs = references_for(base.name, 8, float(cfg.render.distance), float(cfg.render.fov))
     rows = []
     for threads in [int(t) for t in args.threads.split(",")]:
         torch.set_num_threads(threads)
@@ -65,7 +65,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             st = Stylizer(cfg, pair.source, build_pair_guidance(cfg, pair, "reference", refs),
                           face_labels=pair.face_labels, references=refs)
-            for _ in range(cfg.iters):
+            for _ in range(cfg.schedule.iters):
                 st.step()
             seconds = time.perf_counter() - t0
             m = measure(pair, st.normalized_result())
@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"Chamfer ratio {m['chamfer_ratio']:.3f}, inverted {m['inverted_faces']}", flush=True)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"date": date.today().isoformat(), "machine": platform.machine(),
-                                    "torch": torch.__version__, "iters": cfg.iters, "rows": rows}, indent=1))
+                                    "torch": torch.__version__, "iters": cfg.schedule.iters, "rows": rows},
+                                   indent=1))
     print(f"wrote {args.out}")
     return 0
 

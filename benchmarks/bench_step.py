@@ -112,12 +112,13 @@ def instrumented_step(st) -> dict[str, float]:
     """The body of ``Stylizer.step`` (grad_accum = 1) with each part timed; returns seconds per part."""
     from geostyle_lab.geometry.cage import cage_loss
     from geostyle_lab.geometry.symmetry import symmetry_loss
+    from geostyle_lab.objective import cage_weight
 
     cfg = st.cfg
     clock = _Clock(st.device)
     coarse = st.stage == "coarse"
     if coarse:
-        if cfg.cage_refit:
+        if cfg.cages.cage_refit:
             st._refit_cages()
         views = st.sample_views()
         clock.lap("other")
@@ -127,15 +128,15 @@ def instrumented_step(st) -> dict[str, float]:
         clock.lap("render")
         g = st.guidance(out["rgb"], views, generator=st.generator)
         clock.lap("guidance")
-        loss_aux = cfg.lambda_aux_sds * g["sds"]
-        if st.aux_pairs is not None and cfg.lambda_aux_sym > 0:
-            loss_aux = loss_aux + cfg.lambda_aux_sym * symmetry_loss(centres, st.aux_pairs)["sym"]
+        loss_aux = cfg.weights.lambda_aux_sds * g["sds"]
+        if st.aux_pairs is not None and cfg.weights.lambda_aux_sym > 0:
+            loss_aux = loss_aux + cfg.weights.lambda_aux_sym * symmetry_loss(centres, st.aux_pairs)["sym"]
         clock.lap("losses")
         _timed_backward(clock, loss_aux, out["rgb"], centres)
         st._finite_step(loss_aux, list(st.cages.parameters()), st.opt_cage, "cage")
         clock.lap("optimizer")
 
-    lam_cage = cfg.cage_weight(st.iteration)
+    lam_cage = cage_weight(cfg, st.iteration)
     views = st.sample_views()
     clock.lap("other")
     verts = st.field.vertices()
@@ -144,9 +145,10 @@ def instrumented_step(st) -> dict[str, float]:
     clock.lap("render")
     g = st.guidance(out["rgb"], views, generator=st.generator)
     clock.lap("guidance")
-    loss = cfg.lambda_sds * g["sds"] + cfg.lambda_reg * st.field.regularization(reduction=cfg.reg_reduction)
-    if st.pairs is not None and cfg.lambda_sym > 0:
-        loss = loss + cfg.lambda_sym * symmetry_loss(verts, st.pairs)["sym"]
+    w = cfg.weights
+    loss = w.lambda_sds * g["sds"] + w.lambda_reg * st.field.regularization(reduction=w.reg_reduction)
+    if st.pairs is not None and cfg.weights.lambda_sym > 0:
+        loss = loss + cfg.weights.lambda_sym * symmetry_loss(verts, st.pairs)["sym"]
     if lam_cage > 0:
         loss = loss + lam_cage * cage_loss(verts, st.vertex_labels_tensor, st.cages, detach_cage=True)
     clock.lap("losses")
@@ -184,13 +186,13 @@ def quadruped(faces: int | None = None):
 def bench_case(name, mesh, labels, cfg, guidance, references, warmup: int, repeats: int) -> list[dict]:
     from geostyle_lab.pipeline import Stylizer
 
-    device = torch.device(cfg.device)
+    device = torch.device(cfg.run.device)
     start = time.perf_counter()
     st = Stylizer(cfg, mesh, guidance, face_labels=labels, references=references)
     _sync(device)
     setup = time.perf_counter() - start
     rows = []
-    for stage, iteration in (("coarse", 0), ("fine", cfg.cage_end)):
+    for stage, iteration in (("coarse", 0), ("fine", cfg.schedule.cage_end)):
         steps, parts = [], {k: [] for k in PARTS}
         for i in range(warmup + repeats):
             st.iteration = iteration
@@ -255,8 +257,9 @@ def main(argv: list[str] | None = None) -> int:
         for name, mesh, labels in cases:
             rows += bench_case(name, mesh, labels, cfg, guidance, references, warmup, repeats)
 
-    print(f"stylization step, preset {args.preset} ({cfg.resolution}² renders, {cfg.views_per_iter} views, "
-          f"posterior {cfg.reference_resolution}²), {args.device}, torch threads {torch.get_num_threads()}"
+    print(f"stylization step, preset {args.preset} ({cfg.render.resolution}² renders, "
+          f"{cfg.schedule.views_per_iter} views, posterior {cfg.guidance.reference_resolution}²), "
+          f"{args.device}, torch threads {torch.get_num_threads()}"
           f"{' (quick)' if args.quick else ''}; ms per iteration, median of {repeats}")
     header = ("mesh", "faces", "stage", "step", *PARTS, "total")
     table = [header] + [
@@ -275,9 +278,9 @@ def main(argv: list[str] | None = None) -> int:
               f"({verdict})")
 
     meta = {"quick": args.quick, "device": args.device, "threads": torch.get_num_threads(),
-            "preset": args.preset, "overrides": args.overrides, "sigma": cfg.sigma,
-            "resolution": cfg.resolution, "views_per_iter": cfg.views_per_iter,
-            "reference_resolution": cfg.reference_resolution, "aux_samples": cfg.aux_samples,
+            "preset": args.preset, "overrides": args.overrides, "sigma": cfg.render.sigma,
+            "resolution": cfg.render.resolution, "views_per_iter": cfg.schedule.views_per_iter,
+            "reference_resolution": cfg.guidance.reference_resolution, "aux_samples": cfg.cages.aux_samples,
             "warmup": warmup, "repeats": repeats, "target_ms": TARGET_MS, "torch": torch.__version__,
             "python": platform.python_version(), "machine": platform.machine(),
             "gpu": torch.cuda.get_device_name() if args.device == "cuda" else None}

@@ -50,7 +50,15 @@ from pathlib import Path
 import yaml
 
 from geostyle_lab import ray_reaper
-from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_overrides, preset
+from geostyle_lab.config import (
+    PRESETS,
+    StylizeConfig,
+    fit_schedule,
+    key_path,
+    parse_overrides,
+    preset,
+    short_key,
+)
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
 from geostyle_lab.geometry.samples import load_source_mesh, sample_name
 from geostyle_lab.metrics import SUMMARY_KEYS
@@ -90,7 +98,6 @@ _BASE_KEYS = ("preset", "config", "overrides", "style", "lora")
 _JOB_KEYS = ("name", "mesh", "style", "lora", "overrides")
 _GRID_KEYS = ("name", "mesh", "style", "lora", "overrides")
 _TOP_KEYS = ("base", "jobs", "grid")
-_HINTS = typing.get_type_hints(StylizeConfig)
 RAY_REQUIREMENT = "ray[default]>=2.9"
 
 
@@ -175,8 +182,8 @@ def expand_manifest(data: typing.Any, *, source: str = "manifest", root: str | P
     if base.get("config") is not None:
         cfg_file = _resolve(root, _string(base["config"], source, "base.config"))
         file_cfg = StylizeConfig.from_yaml(cfg_file)
-        defaults = base_cfg.to_dict()
-        base_over.update({k: v for k, v in file_cfg.to_dict().items() if v != defaults[k]})
+        defaults = base_cfg.flat_dict()
+        base_over.update({k: v for k, v in file_cfg.flat_dict().items() if v != defaults[k]})
     base_over.update(_overrides(base.get("overrides"), source, "base.overrides"))
     for key in ("style", "lora"):
         if base.get(key) is not None:
@@ -297,11 +304,12 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
     if resolved.get("model") and (root / str(resolved["model"])).exists():
         resolved["model"] = str(_resolve(root, resolved["model"]))
     cfg = base_cfg.override(resolved, source=f"{source}: {where}.overrides")
-    if not (cfg.style or cfg.model):
+    if not (cfg.guidance.style or cfg.guidance.model):
         raise ConfigError(f"{source}: {where}: no style (give 'style' to the job or to base, or a model)")
     cfg = fit_schedule(cfg)
     # the content: the overrides as written, coerced to the config's types (1 and 1.0 agree)
-    coerced = {k: _plain(getattr(base_cfg.override({k: v}, source=source), k)) for k, v in over.items()}
+    # (short keys: ``cages.aux_render`` and ``aux_render`` are one setting)
+    coerced = {short_key(k): _plain(base_cfg.override({k: v}, source=source).get(k)) for k, v in over.items()}
     coerced = {k: coerced[k] for k in sorted(coerced)}
     style = coerced.get("style")
     lora = coerced.get("lora")
@@ -372,10 +380,7 @@ def _overrides(value, source: str, where: str) -> dict[str, typing.Any]:
     out = {}
     for key, v in value.items():
         key = str(key)
-        if key not in _HINTS:
-            raise ConfigError(f"{source}: {where}: unknown config key {key!r}")
-        if _HINTS[key] is str and isinstance(v, bool):  # YAML reads on/off as booleans
-            v = "on" if v else "off"
+        key_path(key, source=f"{source}: {where}")  # a one-line error for an unknown key
         out[key] = v
     return out
 
@@ -449,7 +454,7 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
         if latest.is_file():
             record["resumed_from"] = str(latest)
         mesh, labels = load_source_mesh(job.mesh_path or job.mesh)
-        if cfg.parts or cfg.num_parts > 1:
+        if cfg.cages.parts or cfg.cages.num_parts > 1:
             labels = None
         result = stylize(
             cfg, mesh, face_labels=labels, out_dir=job_dir, overwrite=True, resume=True, progress=False

@@ -16,8 +16,9 @@ One function per term, named as in the paper (and as in ``history`` and ``metric
   meet (:func:`attachment_loss`); off (λ = 0) in the ``paper`` and ``official`` presets.
 
 :func:`aux_terms` and :func:`mesh_terms` evaluate the terms of one micro-batch and return them by
-name; :func:`aux_weights` and :func:`mesh_weights` give their weights from the config (λ6(t) is
-:meth:`StylizeConfig.cage_weight`); :func:`weighted_sum` combines the two. The pipeline, the
+name; :func:`aux_weights` and :func:`mesh_weights` give their weights from the config's
+``weights`` section (λ6(t) is :func:`cage_weight`, its one definition); :func:`weighted_sum`
+combines the two. The pipeline, the
 notebook helpers and batch only weight and log these terms. Adding a term is a change here.
 """
 
@@ -34,6 +35,7 @@ __all__ = [
     "MESH_TERMS",
     "aux_terms",
     "aux_weights",
+    "cage_weight",
     "mesh_terms",
     "mesh_weights",
     "weighted_sum",
@@ -56,19 +58,38 @@ def cage_jacobian_loss(jacobians: torch.Tensor, targets: torch.Tensor) -> torch.
     return (jacobians - targets.detach()).square().sum((-2, -1)).mean()
 
 
+def cage_weight(cfg: StylizeConfig, it: int) -> float:
+    """λ6(t), the cage-loss weight at iteration ``it`` (0-based); the kit's one definition of it.
+
+    Over the cage window ``[0, cage_end)`` (the coarse stage N1 of the paper schedule, the first
+    ``cage_iters`` of the official one): ``cage_decay="linear"`` gives the paper's
+    ``lambda_cage * (1 - 0.99 it / cage_end)``, a decay to about 1/100; ``"constant"`` gives
+    ``lambda_cage``. After the window (the fine stage) it is 0.
+    """
+    end = cfg.schedule.cage_end
+    if it >= end or end == 0:
+        return 0.0
+    weight = float(cfg.weights.lambda_cage)
+    if cfg.weights.cage_decay == "constant":
+        return weight
+    return weight * (1.0 - 0.99 * it / end)
+
+
 def aux_weights(cfg: StylizeConfig) -> dict[str, float]:
     """λ1, λ2 and λ_attach of the cage step."""
-    return {"aux_sds": cfg.lambda_aux_sds, "aux_sym": cfg.lambda_aux_sym, "attach": cfg.lambda_attach}
+    w = cfg.weights
+    return {"aux_sds": w.lambda_aux_sds, "aux_sym": w.lambda_aux_sym, "attach": w.lambda_attach}
 
 
 def mesh_weights(cfg: StylizeConfig, iteration: int) -> dict[str, float]:
     """λ3, λ4, λ5 and λ6(t) of the Jacobian step at ``iteration``."""
-    coarse = cfg.stage(iteration) == "coarse"
+    w = cfg.weights
+    coarse = cfg.schedule.stage(iteration) == "coarse"
     return {
-        "sds": cfg.lambda_sds_coarse if coarse and cfg.lambda_sds_coarse is not None else cfg.lambda_sds,
-        "reg": cfg.lambda_reg,
-        "sym": cfg.lambda_sym,
-        "cage": cfg.cage_weight(iteration),
+        "sds": w.lambda_sds_coarse if coarse and w.lambda_sds_coarse is not None else w.lambda_sds,
+        "reg": w.lambda_reg,
+        "sym": w.lambda_sym,
+        "cage": cage_weight(cfg, iteration),
     }
 
 
@@ -94,18 +115,18 @@ def aux_terms(st, views) -> tuple[dict[str, torch.Tensor], dict]:
     """
     cfg = st.cfg
     centres = st.aux_centres()
-    if cfg.aux_render == "surface":
+    if cfg.cages.aux_render == "surface":
         moved = st.cages.transform_points(st.source_vertices, st.vertex_labels_tensor)
         out = st.renderer(st.framed(moved), st.faces, views)
-    elif cfg.aux_render == "glued":
+    elif cfg.cages.aux_render == "glued":
         out = st.renderer(st.framed(st.field.integrate(cage_jacobians(st))), st.faces, views)
     else:
         out = st.renderer(st.framed(st.aux.mesh_vertices(centres)), st.aux.faces_tensor(st.device), views)
     g = st.guidance(out["rgb"], views, generator=st.generator)
     terms = {"aux_sds": g["sds"]}
-    if st.aux_pairs is not None and cfg.lambda_aux_sym > 0:
+    if st.aux_pairs is not None and cfg.weights.lambda_aux_sym > 0:
         terms["aux_sym"] = symmetry_loss(centres, st.aux_pairs)["sym"]
-    if cfg.lambda_attach > 0:
+    if cfg.weights.lambda_attach > 0:
         terms["attach"] = attachment_loss(st.cages, *st.junctions)
     return terms, g
 
@@ -120,11 +141,11 @@ def mesh_terms(st, views, iteration: int) -> tuple[dict[str, torch.Tensor], dict
         out = st.renderer(st.framed(verts), st.faces, views)
         g = st.guidance(out["rgb"], views, generator=st.generator)
         terms["sds"] = g["sds"]
-    terms["reg"] = st.field.regularization(reduction=cfg.reg_reduction)
-    if st.pairs is not None and cfg.lambda_sym > 0:
+    terms["reg"] = st.field.regularization(reduction=cfg.weights.reg_reduction)
+    if st.pairs is not None and cfg.weights.lambda_sym > 0:
         terms["sym"] = symmetry_loss(verts, st.pairs)["sym"]
-    if cfg.cage_weight(iteration) > 0:
-        if cfg.cage_loss_kind == "jacobian":
+    if cage_weight(cfg, iteration) > 0:
+        if cfg.cages.cage_loss_kind == "jacobian":
             terms["cage"] = cage_jacobian_loss(st.field.effective_jacobians(), cage_jacobians(st))
         else:
             terms["cage"] = cage_loss(verts, st.vertex_labels_tensor, st.cages, detach_cage=True)

@@ -29,7 +29,7 @@ import numpy as np
 import torch
 
 from geostyle_lab import objective, viz
-from geostyle_lab.config import StylizeConfig
+from geostyle_lab.config import RenderConfig, StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
 from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
 from geostyle_lab.geometry.deform import JacobianField, OffsetField
@@ -66,80 +66,87 @@ __all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_
 #: The config fields :func:`build_guidance` reads: a guidance built for one config serves another
 #: only when these agree (``widgets.DemoSetup.with_config`` rebuilds it otherwise).
 GUIDANCE_FIELDS = (
-    "guidance", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
-    "prompt", "text_condition", "cfg_scale", "cfg_form",
-    "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
-    "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
-    "background", "seed", "device",
+    *(f"guidance.{k}" for k in (
+        "backend", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
+        "prompt", "text_condition", "cfg_scale", "cfg_form",
+        "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
+        "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
+    )),
+    "render.background", "run.seed", "run.device",
 )  # fmt: skip
+
+
+def make_renderer(render: RenderConfig) -> Renderer:
+    """The soft renderer of the optimization that ``render`` describes."""
+    return Renderer(resolution=render.resolution, sigma=render.sigma, background=render.background)
 
 
 def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None):
     """The guidance the config asks for: SDXL (model set) or the offline reference prior.
 
     ``mesh`` (normalized) is needed by SDXL to fit the approximate encoder when
-    ``cfg.encoder`` is unset; ``references`` (loaded) overrides ``cfg.style`` for the prior.
+    ``cfg.guidance.encoder`` is unset; ``references`` (loaded) overrides ``cfg.guidance.style`` for the prior.
     """
     sds = SDSConfig(
-        t_min=cfg.t_min,
-        t_max=cfg.t_max,
-        weighting=cfg.weighting,
-        grad_clamp=cfg.grad_clamp,
-        reduction=cfg.sds_reduction,
+        t_min=cfg.guidance.t_min,
+        t_max=cfg.guidance.t_max,
+        weighting=cfg.guidance.weighting,
+        grad_clamp=cfg.guidance.grad_clamp,
+        reduction=cfg.guidance.sds_reduction,
     )
-    kind = cfg.guidance
-    if cfg.lora and not cfg.model:
+    kind = cfg.guidance.backend
+    if cfg.guidance.lora and not cfg.guidance.model:
         raise ConfigError(
-            f"--lora {cfg.lora}: SDXL guidance needs the model it was trained on (--model PATH)"
+            f"--lora {cfg.guidance.lora}: SDXL guidance needs the model it was trained on (--model PATH)"
         )
     if kind == "auto":
-        kind = "sdxl" if cfg.model else "reference"
+        kind = "sdxl" if cfg.guidance.model else "reference"
     if kind == "sdxl":
-        if not cfg.model:
+        if not cfg.guidance.model:
             raise ConfigError("guidance=sdxl needs a model folder (--model PATH)")
-        components = load_sdxl_components(cfg.model, device=cfg.device)
-        encoder: object = cfg.encoder_mode
-        if cfg.encoder_mode == "approx":
-            if cfg.encoder:
-                encoder = LinearEncoder.load(cfg.encoder, mesh=mesh, model=cfg.model)
+        components = load_sdxl_components(cfg.guidance.model, device=cfg.run.device)
+        encoder: object = cfg.guidance.encoder_mode
+        if cfg.guidance.encoder_mode == "approx":
+            if cfg.guidance.encoder:
+                encoder = LinearEncoder.load(cfg.guidance.encoder, mesh=mesh, model=cfg.guidance.model)
             else:
                 if mesh is None:
                     raise ConfigError("fitting the approximate encoder needs the mesh")
                 encoder = fit_linear_encoder(
                     mesh,
                     components.vae,
-                    n_views=cfg.encoder_views,
-                    model=cfg.model,
-                    generator=torch.Generator().manual_seed(cfg.seed),
-                    device=cfg.device,
+                    n_views=cfg.guidance.encoder_views,
+                    model=cfg.guidance.model,
+                    generator=torch.Generator().manual_seed(cfg.run.seed),
+                    device=cfg.run.device,
                 )
         return SDXLGuidance(
             components,
-            lora=cfg.lora,
-            lora_scale=cfg.lora_scale,
-            prompt=cfg.full_prompt,
+            lora=cfg.guidance.lora,
+            lora_scale=cfg.guidance.lora_scale,
+            prompt=cfg.guidance.full_prompt,
             encoder=encoder,
-            cfg_scale=cfg.cfg_scale,
-            cfg_form=cfg.cfg_form,
+            cfg_scale=cfg.guidance.cfg_scale,
+            cfg_form=cfg.guidance.cfg_form,
             sds=sds,
-            device=cfg.device,
+            device=cfg.run.device,
         )
     if references is None:
-        if not cfg.style:
+        if not cfg.guidance.style:
             raise ConfigError(
                 "the reference prior needs a style folder (--style DIR) or a model (--model PATH)"
             )
-        references = load_references(cfg.style)
+        references = load_references(cfg.guidance.style)
     return ReferenceGuidance(
         references,
-        space=cfg.reference_space,
-        resolution=cfg.reference_resolution,
-        augment=cfg.reference_augment,
-        background=cfg.background,
-        view_window=cfg.view_window,
+        space=cfg.guidance.reference_space,
+        resolution=cfg.guidance.reference_resolution,
+        augment=cfg.guidance.reference_augment,
+        background=cfg.render.background,
+        view_window=cfg.guidance.view_window,
         sds=sds,
-        seed=cfg.seed,
-    ).to(cfg.device)
+        seed=cfg.run.seed,
+    ).to(cfg.run.device)
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,15 +210,15 @@ class Stylizer:
         mesh: the source mesh at the user's scale (it is normalized internally).
         guidance: a guidance backend (see :mod:`geostyle_lab.guidance`), e.g. from
             :func:`build_guidance`.
-        face_labels: ``(F,)`` part label per face; None uses ``cfg.parts`` (a .npy file), or the
-            built-in segmentation into ``cfg.num_parts`` parts (one part when 1).
+        face_labels: ``(F,)`` part label per face; None uses ``cfg.cages.parts`` (a .npy file), or the
+            built-in segmentation into ``cfg.cages.num_parts`` parts (one part when 1).
         references: the loaded references: the silhouette metrics, the reference cameras of
             ``view_sampling="references"`` and the symmetry check of ``symmetry_reference_iou``.
     """
 
     def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
         self.cfg = cfg
-        self.device = torch.device(cfg.device)
+        self.device = torch.device(cfg.run.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch sees no CUDA device")
         self.source = mesh
@@ -223,10 +230,10 @@ class Stylizer:
         # parts
         part_ids = None  # the user's id of each part when labels were renumbered
         if face_labels is None:
-            if cfg.parts:
-                face_labels, part_ids = load_part_labels(cfg.parts, self.mesh, return_ids=True)
-            elif cfg.num_parts > 1:
-                face_labels = segment_parts(self.mesh, cfg.num_parts, seed=cfg.seed)
+            if cfg.cages.parts:
+                face_labels, part_ids = load_part_labels(cfg.cages.parts, self.mesh, return_ids=True)
+            elif cfg.cages.num_parts > 1:
+                face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
             else:
                 face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
         face_labels = np.asarray(face_labels, dtype=np.int64)
@@ -242,10 +249,10 @@ class Stylizer:
 
         # localized deformation
         face_mask = None
-        if cfg.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
-            face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.local_parts, part_ids))
+        if cfg.cages.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
+            face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.cages.local_parts, part_ids))
 
-        field_class = OffsetField if cfg.deformer == "offsets" else JacobianField
+        field_class = OffsetField if cfg.optim.deformer == "offsets" else JacobianField
         self.field = field_class(self.mesh, face_mask=face_mask, device=self.device)
         self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)
         self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
@@ -255,64 +262,71 @@ class Stylizer:
         self.aux = build_aux_mesh(
             verts_n,
             self.vertex_labels,
-            num_samples=min(cfg.aux_samples, mesh.num_vertices),
-            radius=cfg.aux_radius,
-            subdivisions=cfg.aux_subdivisions,
+            num_samples=min(cfg.cages.aux_samples, mesh.num_vertices),
+            radius=cfg.cages.aux_radius,
+            subdivisions=cfg.cages.aux_subdivisions,
             planes=planes,
-            seed=cfg.seed,
+            seed=cfg.run.seed,
             device=self.device,
             dtype=torch.float32,
         )
         self.cages = Cages.fit(
             verts_n,
             self.vertex_labels,
-            per_axis_scale=cfg.per_axis_scale,
-            rotation=cfg.cage_rotation,
-            bounds=cfg.cage_bounds,
+            per_axis_scale=cfg.cages.per_axis_scale,
+            rotation=cfg.cages.cage_rotation,
+            bounds=cfg.cages.cage_bounds,
             device=self.device,
             dtype=torch.float32,
         )
-        if cfg.root_cage:
-            if cfg.aux_render != "glued" and cfg.cage_loss_kind != "jacobian":
+        if cfg.cages.root_cage:
+            if cfg.cages.aux_render != "glued" and cfg.cages.cage_loss_kind != "jacobian":
                 raise ConfigError("root_cage acts through the glued render and the jacobian cage loss "
                                   "(aux_render=glued or cage_loss_kind=jacobian)")
             self.cages.add_root()
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
         self.junctions = part_junctions(self.source_vertices, mesh.faces, self.vertex_labels)
-        self.smoother = FaceSmoother(self.field.index[self.field.faces].cpu().numpy(), cfg.jacobian_smoothing)
+        face_graph = self.field.index[self.field.faces].cpu().numpy()
+        self.smoother = FaceSmoother(face_graph, cfg.optim.jacobian_smoothing)
 
-        self.renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
-        self.opt_jacobians = make_optimizer(cfg.optimizer, self.field.parameters(), cfg.lr_jacobians)
-        self.opt_cage = make_optimizer(cfg.cage_optimizer, self.cages.parameters(), cfg.lr_cage)
-        self._clips = {"cage": SpikeClip(cfg.spike_clip), "jacobian": SpikeClip(cfg.spike_clip)}
-        self.generator = torch.Generator(device=self.device).manual_seed(cfg.seed)
-        self.view_generator = torch.Generator().manual_seed(cfg.seed + 1)
+        self.renderer = make_renderer(cfg.render)
+        self.opt_jacobians = make_optimizer(
+            cfg.optim.optimizer, self.field.parameters(), cfg.optim.lr_jacobians
+        )
+        self.opt_cage = self._cage_optimizer()
+        self._clips = {"cage": SpikeClip(cfg.optim.spike_clip), "jacobian": SpikeClip(cfg.optim.spike_clip)}
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
+        self.view_generator = torch.Generator().manual_seed(cfg.run.seed + 1)
         self.iteration = 0
         self.history: list[dict] = []
         self.skipped = 0
-        self._cfg_distance = cfg.distance * (2.0 if cfg.distance_relative else 1.0)
+        self._cfg_distance = cfg.render.distance * (2.0 if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
 
     def _views_of_references(self):
-        if self.cfg.view_sampling != "references":
+        if self.cfg.render.view_sampling != "references":
             return None
         views = getattr(self.references, "views", None)
         if views is None or len(views) == 0:
             import warnings
 
-            warnings.warn("view_sampling=references: the references carry no views (views.json), "
-                          "so the views are sampled at random", stacklevel=3)
+            warnings.warn(
+                "view_sampling=references: the references carry no views (views.json), "
+                "so the views are sampled at random",
+                stacklevel=3,
+            )
             return None
         return views
 
     # ----------------------------------------------------------------------------------------
     def _detect_symmetry(self):
-        if self.cfg.symmetry == "off":
+        if self.cfg.symmetry.mode == "off":
             return []
-        planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.max_symmetry_planes)
-        if self.cfg.symmetry == "auto" and self.cfg.symmetry_reference_iou is not None and planes:
+        planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.symmetry.max_symmetry_planes)
+        sym = self.cfg.symmetry
+        if sym.mode == "auto" and sym.symmetry_reference_iou is not None and planes:
             planes = self._planes_the_references_keep(planes)
-        if self.cfg.symmetry == "on" and not planes:
+        if sym.mode == "on" and not planes:
             raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
         return planes
 
@@ -326,28 +340,30 @@ class Stylizer:
             return planes
         keep = []
         for plane, iou in zip(planes, reference_mirror_agreement(planes, self.references)):
-            if iou is not None and iou < self.cfg.symmetry_reference_iou:
+            if iou is not None and iou < self.cfg.symmetry.symmetry_reference_iou:
                 warnings.warn(
                     f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: "
                     f"the references "
                     f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
-                    f"symmetry_reference_iou={self.cfg.symmetry_reference_iou})", stacklevel=3)
+                    f"symmetry_reference_iou={self.cfg.symmetry.symmetry_reference_iou})",
+                    stacklevel=3,
+                )
                 continue
             keep.append(plane)
         return keep
 
     @property
     def stage(self) -> str:
-        return self.cfg.stage(self.iteration)
+        return self.cfg.schedule.stage(self.iteration)
 
     def sample_views(self, count: int | None = None):
-        """``count`` (default ``cfg.views_per_iter``) views drawn from the view generator: random
+        """``count`` (default ``cfg.schedule.views_per_iter``) views drawn from the view generator: random
         in the config's ranges, or (``view_sampling="references"``) among the references' cameras."""
         cfg = self.cfg
-        count = cfg.views_per_iter if count is None else count
+        count = cfg.schedule.views_per_iter if count is None else count
         if self._reference_views is not None:
             views = self._reference_views
-            if cfg.reference_view_draw == "permutation":  # each view at most once per draw
+            if cfg.render.reference_view_draw == "permutation":  # each view at most once per draw
                 n = len(views)
                 perms = [torch.randperm(n, generator=self.view_generator) for _ in range(-(-count // n))]
                 pick = torch.cat(perms)[:count]
@@ -357,21 +373,21 @@ class Stylizer:
         return sample_views(
             count,
             generator=self.view_generator,
-            fov=cfg.fov,
+            fov=cfg.render.fov,
             distance=self._cfg_distance,
-            elevation=cfg.elevation,
-            azimuth=cfg.azimuth,
+            elevation=cfg.render.elevation,
+            azimuth=cfg.render.azimuth,
         ).to(self.device)
 
     def framed(self, points: torch.Tensor) -> torch.Tensor:
-        """``points (N, 3)`` as rendered: unchanged, or (``cfg.render_normalized``) moved to their
+        """``points (N, 3)`` as rendered: unchanged, or (``cfg.render.render_normalized``) moved to their
         bounding-box centre and scaled to a diagonal of 2. The factors are differentiated through
-        when ``cfg.frame_gradient`` (the loss then has no gradient along a global move or scale,
+        when ``cfg.render.frame_gradient`` (the loss then has no gradient along a global move or scale,
         which the re-framing undoes), detached otherwise."""
-        if not self.cfg.render_normalized:
+        if not self.cfg.render.render_normalized:
             return points
-        with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.frame_gradient):
-            lo, hi = bounding_box(points, self.cfg.frame_softness)
+        with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.render.frame_gradient):
+            lo, hi = bounding_box(points, self.cfg.render.frame_softness)
             scale = 2.0 / (hi - lo).norm().clamp_min(1e-12)
         return (points - 0.5 * (lo + hi)) * scale
 
@@ -411,22 +427,22 @@ class Stylizer:
         )
 
     def step(self) -> dict[str, float]:
-        """One iteration (with ``cfg.grad_accum`` accumulated micro-batches); returns its losses.
+        """One iteration (with ``cfg.schedule.grad_accum`` accumulated micro-batches); returns its losses.
 
         The terms and their weights come from :mod:`geostyle_lab.objective`.
         """
         cfg = self.cfg
         losses = _Losses()
         coarse = self.stage == "coarse"
-        accum = cfg.grad_accum
+        accum = cfg.schedule.grad_accum
         t0 = time.perf_counter()
         self.guidance.blur = cfg.blur(self.iteration)
         if coarse:
-            if cfg.cage_refit:
+            if cfg.cages.cage_refit:
                 self._refit_cages()
             weights = objective.aux_weights(cfg)
             for _ in range(accum):
-                views = self.sample_views(cfg.aux_views_per_iter or None)
+                views = self.sample_views(cfg.schedule.aux_views_per_iter or None)
                 terms, _ = objective.aux_terms(self, views)
                 loss_aux = objective.weighted_sum(terms, weights)
                 for name, value in terms.items():
@@ -474,9 +490,13 @@ class Stylizer:
             verts = self.field.vertices().detach()
         self.aux.set_centres(centres)
         self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
-        if self.cfg.root_cage:
+        if self.cfg.cages.root_cage:
             self.cages.add_root()
-        self.opt_cage = make_optimizer(self.cfg.cage_optimizer, self.cages.parameters(), self.cfg.lr_cage)
+        self.opt_cage = self._cage_optimizer()
+
+    def _cage_optimizer(self) -> torch.optim.Optimizer:
+        """A fresh optimizer of the cage parameters (made again when the cages are refitted)."""
+        return make_optimizer(self.cfg.optim.cage_optimizer, self.cages.parameters(), self.cfg.optim.lr_cage)
 
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:
@@ -485,10 +505,10 @@ class Stylizer:
 
     def normalized_result(self) -> np.ndarray:
         """The deformed vertices ``(V, 3)`` float64 in the source's normalized frame (re-framed to
-        the source's centre and size when ``cfg.render_normalized``)."""
+        the source's centre and size when ``cfg.render.render_normalized``)."""
         with torch.no_grad():
             v = self.field.vertices().double()
-            return (self.framed(v) if self.cfg.render_normalized else v).cpu().numpy()
+            return (self.framed(v) if self.cfg.render.render_normalized else v).cpu().numpy()
 
     def result_mesh(self) -> Mesh:
         """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale)."""
@@ -532,19 +552,23 @@ class Stylizer:
         check_identity(state, run_identity(self.cfg, self.source, self.face_labels), source=source)
         mine = self.field.state_dict()
         if set(state["field"]) != set(mine):
-            raise ConfigError(f"{source}: made for another deformer (parameters {sorted(state['field'])}, "
-                              f"this run's {sorted(mine)}: see the config's 'deformer')")
+            raise ConfigError(
+                f"{source}: made for another deformer (parameters {sorted(state['field'])}, "
+                f"this run's {sorted(mine)}: see the config's 'deformer')"
+            )
         for key, value in state["field"].items():
             if tuple(value.shape) != tuple(mine[key].shape):
                 what = "faces" if key == "jacobians" else "welded vertices"
-                raise ConfigError(f"{source}: made for a mesh with {value.shape[0]} {what}, "
-                                  f"this mesh has {mine[key].shape[0]}")
+                raise ConfigError(
+                    f"{source}: made for a mesh with {value.shape[0]} {what}, "
+                    f"this mesh has {mine[key].shape[0]}"
+                )
         self.iteration = int(state["iteration"])
         self.field.load_state_dict(state["field"])
         self.aux.set_centres(state["aux_centres"])
         self.cages.load_state_dict(state["cages"])
         self.opt_jacobians.load_state_dict(state["opt_jacobians"])
-        self.opt_cage = make_optimizer(self.cfg.cage_optimizer, self.cages.parameters(), self.cfg.lr_cage)
+        self.opt_cage = self._cage_optimizer()
         self.opt_cage.load_state_dict(state["opt_cage"])
         self.generator.set_state(state["generator"])
         self.view_generator.set_state(state["view_generator"])
@@ -575,7 +599,8 @@ class Stylizer:
 # --------------------------------------------------------------------------------------------
 # run identity (what a checkpoint must match to be resumed)
 # --------------------------------------------------------------------------------------------
-#: Config fields that do not change the trajectory of the iterations a checkpoint holds: the
+#: Config keys (short names, so that checkpoints written before the config had sections still
+#: match) that do not change the trajectory of the iterations a checkpoint holds: the
 #: run length (its effect on the schedule is covered by ``cage_end``) and output-only settings.
 NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntable_frames", "extra")
 
@@ -598,12 +623,12 @@ def run_identity(cfg: StylizeConfig, mesh: Mesh, face_labels=None) -> dict:
     :data:`NON_TRAJECTORY_FIELDS`, plus the effective ``cage_end``); ``mesh_hash`` covers the
     source vertices ``(V, 3)``, faces ``(F, 3)`` and the part labels ``(F,)``.
     """
-    traj = {k: v for k, v in cfg.to_dict().items() if k not in NON_TRAJECTORY_FIELDS}
-    traj["cage_end"] = cfg.cage_end
+    traj = {k: v for k, v in cfg.flat_dict().items() if k not in NON_TRAJECTORY_FIELDS}
+    traj["cage_end"] = cfg.schedule.cage_end
     labels = b"" if face_labels is None else np.ascontiguousarray(face_labels, dtype=np.int64).tobytes()
     return {
         "config_hash": _sha256(json.dumps(_json_safe(traj), sort_keys=True, default=str).encode()),
-        "seed": int(cfg.seed),
+        "seed": int(cfg.run.seed),
         "mesh_hash": _sha256(
             np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes(),
             np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes(),
@@ -647,8 +672,16 @@ def _short_value(value) -> str:
 #: What a run writes into its output folder (``stylized.*`` besides); ``--overwrite`` removes these
 #: and nothing else, so a user's own files in the folder survive.
 OUTPUT_NAMES = (
-    "config.yaml", "before.png", "metrics.json", "history.json", "loss_curves.png", "turntable.gif",
-    "comparison.png", "previews", "checkpoints", ".staging",
+    "config.yaml",
+    "before.png",
+    "metrics.json",
+    "history.json",
+    "loss_curves.png",
+    "turntable.gif",
+    "comparison.png",
+    "previews",
+    "checkpoints",
+    ".staging",
 )
 
 
@@ -783,8 +816,11 @@ class _SigintGuard:
             self.aborted = True
             raise KeyboardInterrupt
         if not self.pending:
-            print("\nCtrl-C: stopping after this iteration and saving (Ctrl-C again to abort)",
-                  file=sys.stderr, flush=True)
+            print(
+                "\nCtrl-C: stopping after this iteration and saving (Ctrl-C again to abort)",
+                file=sys.stderr,
+                flush=True,
+            )
         self.pending = True
 
     def masked(self):
@@ -837,13 +873,14 @@ def _remove_failed_output(out: Path | None, created: bool) -> None:
 
 
 def _check_device(cfg: StylizeConfig) -> None:
-    if cfg.device.startswith("cuda"):
+    if cfg.run.device.startswith("cuda"):
         if not torch.cuda.is_available():
-            raise ConfigError(f"device={cfg.device}: torch sees no CUDA device (use --device cpu)")
+            raise ConfigError(f"device={cfg.run.device}: torch sees no CUDA device (use --device cpu)")
         try:
-            torch.empty(0, device=cfg.device)
+            torch.empty(0, device=cfg.run.device)
         except (RuntimeError, AssertionError) as exc:
-            raise ConfigError(f"device={cfg.device} is not available: {str(exc).splitlines()[0]}") from None
+            first = str(exc).splitlines()[0]
+            raise ConfigError(f"device={cfg.run.device} is not available: {first}") from None
 
 
 def stylize(
@@ -876,8 +913,16 @@ def stylize(
         created = not Path(out_dir).exists()
     try:
         return _stylize(
-            cfg, mesh, guidance=guidance, references=references, face_labels=face_labels,
-            out_dir=out_dir, overwrite=overwrite, resume=resume, callbacks=callbacks, progress=progress,
+            cfg,
+            mesh,
+            guidance=guidance,
+            references=references,
+            face_labels=face_labels,
+            out_dir=out_dir,
+            overwrite=overwrite,
+            resume=resume,
+            callbacks=callbacks,
+            progress=progress,
         )
     except BaseException:
         out = Path(out_dir) if out_dir is not None else None
@@ -885,8 +930,9 @@ def stylize(
         raise
 
 
-def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite, resume, callbacks,
-             progress) -> StylizeResult:
+def _stylize(
+    cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite, resume, callbacks, progress
+) -> StylizeResult:
     import os
     import shutil
 
@@ -895,8 +941,9 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
     if not isinstance(mesh, Mesh):
         mesh = load_mesh(mesh)
     out = prepare_output_dir(out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
-    if references is None and cfg.style and (cfg.guidance == "reference" or not cfg.model):
-        references = load_references(cfg.style)
+    g = cfg.guidance
+    if references is None and g.style and (g.backend == "reference" or not g.model):
+        references = load_references(g.style)
     if guidance is None:
         verts_n, _ = normalize(mesh.vertices)
         guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
@@ -907,9 +954,9 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
         if found is not None:
             state, path = found
             done = int(state["iteration"])
-            if done > cfg.iters:
+            if done > cfg.schedule.iters:
                 raise ConfigError(
-                    f"{path}: checkpoint is at iteration {done}, past iters={cfg.iters}; "
+                    f"{path}: checkpoint is at iteration {done}, past iters={cfg.schedule.iters}; "
                     f"resume with --iters {done} or more, or pass --overwrite to start over"
                 )
             st.load_state_dict(state, source=str(path))
@@ -919,12 +966,12 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
             _write_before(out, st)
 
     interrupted = False
-    bar = _progress(cfg.iters, st.iteration, progress)
+    bar = _progress(cfg.schedule.iters, st.iteration, progress)
     guard = _SigintGuard()
     in_step = False
     with guard:
         try:
-            while st.iteration < cfg.iters:
+            while st.iteration < cfg.schedule.iters:
                 if guard.pending:
                     raise KeyboardInterrupt
                 in_step = True
@@ -936,10 +983,10 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
                     bar.update(1)
                     bar.set_postfix(_postfix(record), refresh=False)
                 if out is not None:
-                    if cfg.preview_every and st.iteration % cfg.preview_every == 0:
+                    if cfg.run.preview_every and st.iteration % cfg.run.preview_every == 0:
                         with write_guard(out / "previews"):
                             _write_preview(out, st)
-                    if cfg.checkpoint_every and st.iteration % cfg.checkpoint_every == 0:
+                    if cfg.run.checkpoint_every and st.iteration % cfg.run.checkpoint_every == 0:
                         st.save_checkpoint(ckpt_dir)
             if guard.pending:
                 raise KeyboardInterrupt
@@ -957,7 +1004,10 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
                 "step was taken; lower the loss weights or learning rates (e.g. lambda_sds, lr_jacobians)"
             )
         result = StylizeResult(
-            mesh=st.result_mesh(), metrics=st.metrics(), history=st.history, out_dir=out,
+            mesh=st.result_mesh(),
+            metrics=st.metrics(),
+            history=st.history,
+            out_dir=out,
             interrupted=interrupted,
         )
         result.metrics["iterations"] = st.iteration
@@ -1038,9 +1088,9 @@ def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
             save_mesh(out / "stylized.obj", result.mesh)
     (out / "metrics.json").write_text(json.dumps(_json_safe(result.metrics), indent=2))
     (out / "history.json").write_text(json.dumps(_json_safe(result.history)))
-    viz.plot_loss_curves(result.history, out / "loss_curves.png", cage_end=st.cfg.cage_end)
+    viz.plot_loss_curves(result.history, out / "loss_curves.png", cage_end=st.cfg.schedule.cage_end)
     v = torch.as_tensor(st.normalized_result(), dtype=torch.float32)
-    viz.save_turntable_gif(v, st.faces, out / "turntable.gif", frames=st.cfg.turntable_frames)
+    viz.save_turntable_gif(v, st.faces, out / "turntable.gif", frames=st.cfg.run.turntable_frames)
     viz.save_comparison_grid(
         st.source_vertices, v, st.faces, out / "comparison.png", references=st.references
     )

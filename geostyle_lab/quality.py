@@ -29,8 +29,7 @@ from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
-from geostyle_lab.pipeline import Stylizer, build_guidance
-from geostyle_lab.render import Renderer
+from geostyle_lab.pipeline import Stylizer, build_guidance, make_renderer
 
 __all__ = ["PAIRS", "Pair", "list_pairs", "load_pair", "measure", "run_pair"]
 
@@ -165,7 +164,7 @@ def build_pair_guidance(cfg: StylizeConfig, pair: Pair, kind: str, references):
     """``"reference"``: the offline prior on the pair's references; ``"oracle"``: the L2 to the
     target rendered from the same views with the run's renderer settings."""
     if kind == "oracle":
-        renderer = Renderer(resolution=cfg.resolution, sigma=cfg.sigma, background=cfg.background)
+        renderer = make_renderer(cfg.render)
         return OracleGuidance(pair.target.vertices, pair.target.faces, renderer)
     if kind == "reference":
         return build_guidance(cfg.override({"guidance": "reference"}), references=references)
@@ -205,11 +204,11 @@ def run_pair(
     (:func:`measure`, plus ``seconds`` and ``faces_identical``).
     """
     pair = load_pair(name)
-    refs = references_for(name, ref_views, float(cfg.distance), float(cfg.fov))
+    refs = references_for(name, ref_views, float(cfg.render.distance), float(cfg.render.fov))
     t0 = time.perf_counter()
     g = build_pair_guidance(cfg, pair, guidance, refs)
     st = Stylizer(cfg, pair.source, g, face_labels=pair.face_labels, references=refs)
-    for _ in range(cfg.iters):
+    for _ in range(cfg.schedule.iters):
         st.step()
         if callback is not None:
             callback(st)
@@ -235,7 +234,7 @@ class CoarseTrace:
 
     @torch.no_grad()
     def __call__(self, st, record: dict | None = None) -> None:
-        if st.stage != "coarse" and st.iteration > st.cfg.cage_end:
+        if st.stage != "coarse" and st.iteration > st.cfg.schedule.cage_end:
             return
         t = st.cages.transform
         rot = t.rotations()

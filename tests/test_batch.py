@@ -65,10 +65,12 @@ def test_grid_expands_to_the_product_with_unique_readable_ids():
     first = m.jobs[0]
     assert first.id.startswith("table-refs-lambda_sym=0-symmetry=on-")
     assert first.overrides == {"lambda_sym": 0.0, "symmetry": "on"}
-    assert first.config.symmetry == "on" and first.config.lambda_sym == 0.0
-    assert first.config.iters == 4 and first.config.coarse_iters == 2  # short runs: half coarse
-    assert Path(first.config.style).is_absolute()
-    assert {j.config.symmetry for j in m.jobs} == {"on", "off"}
+    assert first.config.symmetry.mode == "on" and first.config.weights.lambda_sym == 0.0
+    assert (
+        first.config.schedule.iters == 4 and first.config.schedule.coarse_iters == 2
+    )  # short runs: half coarse
+    assert Path(first.config.guidance.style).is_absolute()
+    assert {j.config.symmetry.mode for j in m.jobs} == {"on", "off"}
 
 
 def test_ids_are_stable_content_hashes():

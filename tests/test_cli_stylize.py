@@ -61,7 +61,8 @@ def test_stylize_writes_the_outputs(stylized):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["iterations"] == 4 and metrics["faces_identical"] is True
     cfg = StylizeConfig.from_yaml(out / "config.yaml")
-    assert (cfg.iters, cfg.coarse_iters, cfg.resolution, cfg.reference_resolution) == (4, 2, 48, 32)
+    assert (cfg.schedule.iters, cfg.schedule.coarse_iters) == (4, 2)
+    assert (cfg.render.resolution, cfg.guidance.reference_resolution) == (48, 32)
     source = load_sample("quadruped").mesh
     result = load_mesh(out / "stylized.obj")
     np.testing.assert_array_equal(result.faces, source.faces)
@@ -113,12 +114,13 @@ def test_flags_build_the_config():
                               "--iters", "10", "--local-parts", "1,3", "--symmetry", "off", "--seed", "7",
                               "--set", "lambda_sym=5"])
     cfg = build_config(args)
-    assert cfg.full_prompt == "A TOK style giraffe"
-    assert (cfg.iters, cfg.coarse_iters) == (10, 5)  # a short run keeps both stages
-    assert cfg.local_parts == [1, 3] and cfg.symmetry == "off" and cfg.seed == 7 and cfg.lambda_sym == 5.0
+    assert cfg.guidance.full_prompt == "A TOK style giraffe"
+    assert (cfg.schedule.iters, cfg.schedule.coarse_iters) == (10, 5)  # a short run keeps both stages
+    assert cfg.cages.local_parts == [1, 3] and cfg.symmetry.mode == "off"
+    assert cfg.run.seed == 7 and cfg.weights.lambda_sym == 5.0
     demo = build_config(parser.parse_args(["demo", "--iters", "6"]), base=StylizeConfig().override(
         {"coarse_iters": 80, "iters": 160}))
-    assert (demo.iters, demo.coarse_iters) == (6, 3)
+    assert (demo.schedule.iters, demo.schedule.coarse_iters) == (6, 3)
 
 
 def test_eval_prints_json_metrics(stylized, style_dir, tmp_path, capsys):

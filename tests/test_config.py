@@ -2,36 +2,37 @@
 
 import pytest
 
-from geostyle_lab.config import StylizeConfig, preset
+from geostyle_lab.config import GuidanceConfig, ScheduleConfig, StylizeConfig, preset
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.objective import cage_weight
 
 
 def test_paper_schedule_linear_decay_to_one_percent():
     cfg = preset("paper")
-    assert (cfg.coarse_iters, cfg.iters) == (1800, 3600)
-    assert cfg.cage_weight(0) == pytest.approx(cfg.lambda_cage)
-    assert cfg.cage_weight(900) == pytest.approx(cfg.lambda_cage * (1 - 0.99 * 0.5))
+    assert (cfg.schedule.coarse_iters, cfg.schedule.iters) == (1800, 3600)
+    assert cage_weight(cfg, 0) == pytest.approx(cfg.weights.lambda_cage)
+    assert cage_weight(cfg, 900) == pytest.approx(cfg.weights.lambda_cage * (1 - 0.99 * 0.5))
     # λ6(t) → λ6 / 100 at the end of the coarse stage, then off
-    assert cfg.cage_weight(1799) == pytest.approx(cfg.lambda_cage * (1 - 0.99 * 1799 / 1800))
-    assert cfg.cage_weight(1800) == 0.0
-    assert cfg.stage(1799) == "coarse" and cfg.stage(1800) == "fine"
+    assert cage_weight(cfg, 1799) == pytest.approx(cfg.weights.lambda_cage * (1 - 0.99 * 1799 / 1800))
+    assert cage_weight(cfg, 1800) == 0.0
+    assert cfg.schedule.stage(1799) == "coarse" and cfg.schedule.stage(1800) == "fine"
 
 
 def test_official_schedule_overlaps_and_constant_variant():
     cfg = preset("official")
-    assert cfg.schedule == "official" and cfg.cage_end == 1000
-    assert cfg.stage(999) == "coarse" and cfg.stage(1000) == "fine"
+    assert cfg.schedule.kind == "official" and cfg.schedule.cage_end == 1000
+    assert cfg.schedule.stage(999) == "coarse" and cfg.schedule.stage(1000) == "fine"
     const = cfg.override({"cage_decay": "constant"})
-    assert const.cage_weight(0) == const.cage_weight(999) == const.lambda_cage
-    assert const.cage_weight(1000) == 0.0
+    assert cage_weight(const, 0) == cage_weight(const, 999) == const.weights.lambda_cage
+    assert cage_weight(const, 1000) == 0.0
 
 
 def test_official_schedule_linear_decay_over_cage_iters():
     cfg = preset("official").override({"cage_iters": 1000, "lambda_cage": 1000.0})
-    assert cfg.cage_weight(0) == 1000.0
-    assert cfg.cage_weight(500) == pytest.approx(505.0)
-    assert cfg.cage_weight(1000) == 0.0 and cfg.cage_weight(3599) == 0.0
-    assert StylizeConfig(iters=10, coarse_iters=0).cage_weight(0) == 0.0
+    assert cage_weight(cfg, 0) == 1000.0
+    assert cage_weight(cfg, 500) == pytest.approx(505.0)
+    assert cage_weight(cfg, 1000) == 0.0 and cage_weight(cfg, 3599) == 0.0
+    assert cage_weight(StylizeConfig(schedule=ScheduleConfig(iters=10, coarse_iters=0)), 0) == 0.0
 
 
 def test_lambda6_is_defined_once():
@@ -47,14 +48,18 @@ def test_lambda6_is_defined_once():
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.FunctionDef) and "cage_weight" in node.name:
                 defs.append(f"{path.relative_to(root)}:{node.name}")
-    assert defs == ["config.py:cage_weight"]
+    assert defs == ["objective.py:cage_weight"]
 
 
 def test_official_defaults_cited():
     cfg = StylizeConfig()
-    assert cfg.lr_jacobians == 0.002 and cfg.lambda_reg == 0.001 and cfg.cfg_scale == 100.0
-    assert cfg.grad_clamp == 2.0 and (cfg.t_min, cfg.t_max) == (0.02, 0.98)
-    assert cfg.lambda_sds == 10.0 and cfg.views_per_iter == 4 and cfg.fov == 30.0
+    assert (
+        cfg.optim.lr_jacobians == 0.002
+        and cfg.weights.lambda_reg == 0.001
+        and cfg.guidance.cfg_scale == 100.0
+    )
+    assert cfg.guidance.grad_clamp == 2.0 and (cfg.guidance.t_min, cfg.guidance.t_max) == (0.02, 0.98)
+    assert cfg.weights.lambda_sds == 10.0 and cfg.schedule.views_per_iter == 4 and cfg.render.fov == 30.0
 
 
 def test_yaml_round_trip(tmp_path):
@@ -65,19 +70,23 @@ def test_yaml_round_trip(tmp_path):
     cfg.to_yaml(path)
     back = StylizeConfig.from_yaml(path)
     assert back == cfg
-    assert back.elevation == (0.0, 40.0) and back.local_parts == [1, 3] and back.cage_refit is True
+    assert (
+        back.render.elevation == (0.0, 40.0)
+        and back.cages.local_parts == [1, 3]
+        and back.cages.cage_refit is True
+    )
 
 
 def test_yaml_with_preset_key(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("preset: official\nlambda_cage: 2000\n")
     cfg = StylizeConfig.from_yaml(path)
-    assert cfg.schedule == "official" and cfg.lambda_cage == 2000.0
+    assert cfg.schedule.kind == "official" and cfg.weights.lambda_cage == 2000.0
 
 
 def test_text_condition_replaces_sculpture():
-    assert StylizeConfig(text_condition="giraffe").full_prompt == "A TOK style giraffe"
-    assert StylizeConfig().full_prompt == "A TOK style sculpture"
+    assert GuidanceConfig(text_condition="giraffe").full_prompt == "A TOK style giraffe"
+    assert StylizeConfig().guidance.full_prompt == "A TOK style sculpture"
 
 
 def test_one_prompt_rule_for_config_and_sdxl_guidance():
@@ -91,8 +100,8 @@ def test_one_prompt_rule_for_config_and_sdxl_guidance():
     assert style_prompt("tall", "A TOK vase") == "A TOK vase tall"
     assert style_prompt("  ", "A TOK vase") == "A TOK vase"
     for prompt, cond in [("A TOK vase", "tall"), ("A TOK style sculpture", " giraffe "), ("x", None)]:
-        cfg = StylizeConfig(prompt=prompt, text_condition=cond)
-        assert cfg.full_prompt == style_prompt(cond, prompt)
+        cfg = StylizeConfig(guidance=GuidanceConfig(prompt=prompt, text_condition=cond))
+        assert cfg.guidance.full_prompt == style_prompt(cond, prompt)
 
 
 @pytest.mark.parametrize(
@@ -101,7 +110,7 @@ def test_one_prompt_rule_for_config_and_sdxl_guidance():
         ("foo=1", "unknown config key 'foo'"),
         ("iters=abc", "iters='abc'"),
         ("schedule=weird", "schedule"),
-        ("iters=0", "must be >= 1"),
+        ("iters=0", "greater than or equal to 1"),
         ("noequals", "expected key=value"),
         ("t_min=0.99", "t_min"),
     ],
@@ -134,3 +143,71 @@ def test_parse_overrides_reads_yaml_values():
     }
     with pytest.raises(ConfigError, match="m.yaml: jobs\\[0\\]: 3: expected key=value"):
         parse_overrides([3], source="m.yaml: jobs[0]:")
+
+
+# --- typed sections, short keys and paths ------------------------------------------------------
+DATA = __import__("pathlib").Path(__file__).parent / "data"
+
+
+def test_config_yaml_written_before_sections_still_loads():
+    """A flat config.yaml of the earlier layout loads to the same settings, and its flat view is
+    the file's mapping itself, so run identities (checkpoint hashes, batch digests) are unchanged."""
+    import yaml
+
+    path = DATA / "config_flat_v0.yaml"
+    cfg = StylizeConfig.from_yaml(path)
+    expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
+                                       "extra": {"note": "v0"}})
+    assert cfg == expected
+    assert cfg.flat_dict() == yaml.safe_load(path.read_text())
+    assert cfg.symmetry.mode == "off" and cfg.cages.local_parts == [1, 2] and cfg.run.seed == 3
+
+
+def test_sections_round_trip_and_mixed_keys(tmp_path):
+    cfg = preset("cpu").override(["cages.aux_render=surface", "lr_cage=0.02", "guidance=reference",
+                                  "render.elevation=[5, 25]"])
+    assert cfg.cages.aux_render == "surface" and cfg.optim.lr_cage == 0.02
+    assert cfg.guidance.backend == "reference" and cfg.render.elevation == (5.0, 25.0)
+    text = cfg.to_yaml(tmp_path / "c.yaml")
+    assert text.startswith("schedule:\n  kind: paper\n")  # sections, in order
+    assert StylizeConfig.from_yaml(tmp_path / "c.yaml") == cfg
+    # a file may mix sections and short keys, on top of a preset
+    (tmp_path / "m.yaml").write_text("preset: cpu\ncages:\n  aux_render: spheres\nlambda_sym: 2\n")
+    mixed = StylizeConfig.from_yaml(tmp_path / "m.yaml")
+    assert mixed.cages.aux_render == "spheres" and mixed.weights.lambda_sym == 2.0
+    assert mixed.optim.spike_clip == preset("cpu").optim.spike_clip
+
+
+def test_short_keys_and_paths_name_one_field_each():
+    from geostyle_lab.config import KEYS, SECTIONS, key_path, short_key
+
+    cfg = preset("official")
+    for key, path in KEYS.items():
+        assert key_path(key) == key_path(path) == path and short_key(path) == key
+        assert cfg.get(key) == cfg.get(path)
+    assert len(set(KEYS.values())) == len(KEYS) == sum(len(__import__("dataclasses").fields(c))
+                                                      for c in SECTIONS.values())
+    assert cfg.get("schedule") == cfg.schedule.kind == "official"
+
+
+def test_unknown_key_and_old_attribute_say_where_to_look():
+    from geostyle_lab.config import key_path
+
+    with pytest.raises(ConfigError, match=r"unknown config key 'lamda_cage' \(did you mean lambda_cage"):
+        key_path("lamda_cage", source="--set")
+    with pytest.raises(ConfigError, match="cages.bogus"):
+        StylizeConfig().override({"cages.bogus": 1})
+    with pytest.raises(AttributeError, match=r"it is cfg\.weights\.lambda_cage"):
+        _ = StylizeConfig().lambda_cage
+
+
+def test_a_refusal_names_its_source_and_section():
+    with pytest.raises(ConfigError, match=r"^job\.yaml render\.sigma=-1: must be greater than 0$"):
+        StylizeConfig().override({"sigma": -1}, source="job.yaml")
+    with pytest.raises(ConfigError, match=r"^config cages\.aux_render='points'"):
+        StylizeConfig(cages={"aux_render": "points"})
+    # a failed override leaves the original untouched (configs are values)
+    cfg = StylizeConfig()
+    with pytest.raises(ConfigError):
+        cfg.override({"lr_cage": 0.5, "iters": 0})
+    assert cfg == StylizeConfig()

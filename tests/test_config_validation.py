@@ -10,7 +10,7 @@ import math
 import pytest
 
 from geostyle_lab.cli import main
-from geostyle_lab.config import PRESETS, StylizeConfig, preset
+from geostyle_lab.config import KEYS, PRESETS, SECTIONS, StylizeConfig, key_path, preset
 from geostyle_lab.errors import ConfigError
 
 NAN, INF = float("nan"), float("inf")
@@ -103,7 +103,8 @@ INVALID: dict[str, list] = {
 
 
 def test_every_field_has_invalid_values_listed():
-    assert set(INVALID) == {f.name for f in dataclasses.fields(StylizeConfig)}
+    fields = {f"{name}.{f.name}" for name, cls in SECTIONS.items() for f in dataclasses.fields(cls)}
+    assert {key_path(k) for k in INVALID} == fields and len(INVALID) == len(fields) == len(KEYS)
 
 
 CASES = [(name, value) for name, values in INVALID.items() for value in values]
@@ -121,8 +122,12 @@ def test_invalid_value_is_one_line_config_error(name, value):
                                          and c[1] is not None],
                          ids=lambda c: repr(c))
 def test_invalid_value_refused_when_constructed_directly(name, value):
-    with pytest.raises(ConfigError):
-        StylizeConfig(**{name: value})
+    """Each section validates itself: made directly, or inside a StylizeConfig from a mapping."""
+    section, field = key_path(name).split(".")
+    with pytest.raises(ConfigError, match=field):
+        SECTIONS[section](**{field: value})
+    with pytest.raises(ConfigError, match=f"{section}.{field}"):
+        StylizeConfig(**{section: {field: value}})
 
 
 @pytest.mark.parametrize("name", PRESETS)
@@ -133,7 +138,7 @@ def test_presets_and_boundary_values_are_valid(name):
                          "max_symmetry_planes": 0, "coarse_iters": 0, "checkpoint_every": 0,
                          "t_min": 0.0, "t_max": 1.0, "grad_clamp": None, "local_parts": [0, 7],
                          "device": "cuda:1", "elevation": [-90, 90]})
-    assert edge.seed == 2**63 - 2 and math.isclose(edge.t_max, 1.0)
+    assert edge.run.seed == 2**63 - 2 and math.isclose(edge.guidance.t_max, 1.0)
 
 
 @pytest.mark.parametrize(

@@ -104,15 +104,15 @@ def test_torn_latest_falls_back_to_the_newest_intact_checkpoint(cfg, mesh, guida
     out = tmp_path / "run"
     run(cfg, mesh, guidance, out)
     ckpts = out / "checkpoints"
-    for name in ("latest.pt", f"ckpt_{cfg.iters:06d}.pt"):  # a kill or full disk during the write
+    for name in ("latest.pt", f"ckpt_{cfg.schedule.iters:06d}.pt"):  # a kill or full disk during the write
         data = (ckpts / name).read_bytes()
         (ckpts / name).write_bytes(data[: len(data) // 3])
     torn = r"latest\.pt: unreadable checkpoint.*ckpt_000006\.pt \(iteration 6\)"
     with pytest.warns(UserWarning, match=torn):
         resumed = run(cfg, mesh, guidance, out, resume=True)
-    assert resumed.metrics["iterations"] == cfg.iters
+    assert resumed.metrics["iterations"] == cfg.schedule.iters
     np.testing.assert_array_equal(resumed.mesh.vertices, straight)
-    assert checkpoint_iteration(ckpts / "latest.pt") == cfg.iters  # rewritten intact
+    assert checkpoint_iteration(ckpts / "latest.pt") == cfg.schedule.iters  # rewritten intact
 
 
 def test_every_checkpoint_torn_is_one_line_error(cfg, mesh, guidance, tmp_path, capsys):
@@ -292,7 +292,7 @@ def test_sigint_at_a_random_moment_then_resume_equals_the_straight_run(
     cfg, mesh, guidance, straight, tmp_path
 ):
     rng = random.Random(int.from_bytes(os.urandom(4), "little"))
-    start, delay = rng.randrange(0, cfg.iters - 3), rng.uniform(0.0, 0.3)
+    start, delay = rng.randrange(0, cfg.schedule.iters - 3), rng.uniform(0.0, 0.3)
     reached = threading.Event()
     in_loop = [False]
 
@@ -330,7 +330,7 @@ def test_sigint_at_a_random_moment_then_resume_equals_the_straight_run(
     assert checkpoint_iteration(out / "checkpoints" / "latest.pt") == done
     resumed = run(cfg, mesh, guidance, out, resume=True)
     assert np.array_equal(resumed.mesh.vertices, straight), (start, delay)
-    assert [h["iteration"] for h in resumed.history] == list(range(cfg.iters))
+    assert [h["iteration"] for h in resumed.history] == list(range(cfg.schedule.iters))
 
 
 def test_second_ctrl_c_while_writing_leaves_the_previous_outputs(cfg, mesh, guidance, tmp_path, monkeypatch):

@@ -12,13 +12,13 @@ import torch
 import trimesh
 
 from geostyle_lab import metrics as M
-from geostyle_lab.config import StylizeConfig
+from geostyle_lab.config import CageConfig, GuidanceConfig, LossWeights, ScheduleConfig, StylizeConfig
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.cage import Cages, CageTransform, attachment_loss, part_junctions
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother, face_graph_laplacian
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
-from geostyle_lab.objective import MESH_TERMS, mesh_weights, weighted_sum
+from geostyle_lab.objective import MESH_TERMS, cage_weight, mesh_weights, weighted_sum
 from geostyle_lab.optim import UniformAdam
 from geostyle_lab.render import Renderer, sample_views
 
@@ -133,7 +133,7 @@ def test_bounds_are_validated():
     with pytest.raises(ConfigError, match="bounds"):
         CageTransform(1, bounds=(0.9, 10.0, 0.1))
     with pytest.raises(ConfigError, match="cage_bounds"):
-        StylizeConfig(cage_bounds=(2.0, -1.0, 0.1))
+        CageConfig(cage_bounds=(2.0, -1.0, 0.1))
 
 
 # --- attachment ------------------------------------------------------------------------------
@@ -224,10 +224,11 @@ def test_uniform_adam_matches_adam_for_one_entry_and_a_naive_reference():
 
 
 def test_mesh_weights_name_every_term_and_weighted_sum_skips_zero_weights():
-    cfg = StylizeConfig(iters=10, coarse_iters=5, lambda_sds_coarse=0.0)
+    cfg = StylizeConfig(schedule=ScheduleConfig(iters=10, coarse_iters=5),
+                        weights=LossWeights(lambda_sds_coarse=0.0))
     assert set(mesh_weights(cfg, 0)) == set(MESH_TERMS)
-    assert mesh_weights(cfg, 0)["sds"] == 0.0 and mesh_weights(cfg, 7)["sds"] == cfg.lambda_sds
-    assert mesh_weights(cfg, 0)["cage"] == cfg.cage_weight(0) and mesh_weights(cfg, 7)["cage"] == 0.0
+    assert mesh_weights(cfg, 0)["sds"] == 0.0 and mesh_weights(cfg, 7)["sds"] == cfg.weights.lambda_sds
+    assert mesh_weights(cfg, 0)["cage"] == cage_weight(cfg, 0) and mesh_weights(cfg, 7)["cage"] == 0.0
     x = torch.tensor(2.0, requires_grad=True)
     total = weighted_sum({"sds": x, "reg": torch.tensor(float("nan"))}, {"sds": 3.0, "reg": 0.0})
     assert float(total) == 6.0
@@ -255,10 +256,10 @@ def test_blur_gradient_is_a_normalized_self_adjoint_gaussian():
 
 
 def test_blur_schedule_runs_from_start_to_end():
-    cfg = StylizeConfig(iters=11, sds_blur=(0.1, 0.0))
+    cfg = StylizeConfig(schedule=ScheduleConfig(iters=11), guidance=GuidanceConfig(sds_blur=(0.1, 0.0)))
     assert cfg.blur(0) == pytest.approx(0.1) and cfg.blur(10) == 0.0 and cfg.blur(5) == pytest.approx(0.05)
     with pytest.raises(ConfigError, match="sds_blur"):
-        StylizeConfig(sds_blur=(0.7, 0.0))
+        GuidanceConfig(sds_blur=(0.7, 0.0))
 
 
 def test_a_round_part_gets_a_world_axis_box():

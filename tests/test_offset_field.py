@@ -117,9 +117,10 @@ def test_stylizer_runs_the_offsets_baseline_and_refuses_a_jacobian_checkpoint():
     cfg = preset("cpu").override({**small, "deformer": "offsets", "lambda_reg": 1.0})
     from geostyle_lab.render import Renderer
 
-    g = OracleGuidance(target, f, Renderer(resolution=32, sigma=cfg.sigma, background=cfg.background))
+    renderer = Renderer(resolution=32, sigma=cfg.render.sigma, background=cfg.render.background)
+    g = OracleGuidance(target, f, renderer)
     st = Stylizer(cfg, Mesh(vertices=v, faces=f), g)
-    for _ in range(cfg.iters):
+    for _ in range(cfg.schedule.iters):
         st.step()
     assert np.array_equal(st.mesh.faces, f)
     assert np.isfinite(st.normalized_result()).all()

@@ -19,13 +19,14 @@ import torch
 import trimesh
 from PIL import Image
 
-from geostyle_lab.config import StylizeConfig
+from geostyle_lab.config import GuidanceConfig, StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.references_io import render_references
+from geostyle_lab.objective import cage_weight
 from geostyle_lab.pipeline import Stylizer, StylizeResult, build_guidance, prepare_output_dir, stylize
 
 UV_CUBE = "geostyle_lab/data/meshes/uv_cube.obj"
@@ -121,7 +122,7 @@ def test_stylize_returns_same_topology_moved_vertices_in_user_frame(cfg, mesh, g
     assert 0 < moved.max() < 0.2 * SCALE  # it deformed, a little, at the user's scale
     centre = 0.5 * (result.mesh.vertices.max(0) + result.mesh.vertices.min(0))
     assert np.abs(centre - OFFSET).max() < 0.1 * SCALE  # still where the user put it
-    assert len(result.history) == cfg.iters and result.metrics["iterations"] == cfg.iters
+    assert len(result.history) == cfg.schedule.iters and result.metrics["iterations"] == cfg.schedule.iters
     assert [h["stage"] for h in result.history] == ["coarse"] * 4 + ["fine"] * 2
     for key in METRIC_KEYS:
         assert key in result.metrics
@@ -152,15 +153,15 @@ def test_output_folder_contents_for_a_ply_input(cfg, mesh, guidance, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     for key in METRIC_KEYS:
         assert key in metrics
-    assert metrics["iterations"] == cfg.iters and metrics["faces_identical"] is True
+    assert metrics["iterations"] == cfg.schedule.iters and metrics["faces_identical"] is True
     history = json.loads((out / "history.json").read_text())
-    assert [h["iteration"] for h in history] == list(range(cfg.iters))
+    assert [h["iteration"] for h in history] == list(range(cfg.schedule.iters))
     for name in ("stylized.obj", "stylized.ply"):
         saved = load_mesh(out / name)
         np.testing.assert_array_equal(saved.faces, mesh.faces)
         assert relative_error(saved.vertices, result.mesh.vertices) < 1e-6  # PLY stores float32
     with Image.open(out / "turntable.gif") as gif:
-        assert gif.n_frames == cfg.turntable_frames
+        assert gif.n_frames == cfg.run.turntable_frames
     for name in ("loss_curves.png", "comparison.png"):
         with Image.open(out / name) as im:
             assert im.size[0] > 0 and im.size[1] > 0
@@ -200,17 +201,17 @@ def test_same_seed_is_bitwise_reproducible_and_another_seed_differs(cfg, mesh, g
 def test_state_dict_round_trip_resumes_exactly(cfg, mesh, guidance, variant):
     run_cfg = cfg.override(variant)
     straight = Stylizer(run_cfg, mesh, guidance)
-    for _ in range(run_cfg.iters):
+    for _ in range(run_cfg.schedule.iters):
         straight.step()
     first = Stylizer(run_cfg, mesh, guidance)
-    for _ in range(run_cfg.iters // 2):  # stop inside the coarse stage
+    for _ in range(run_cfg.schedule.iters // 2):  # stop inside the coarse stage
         first.step()
     buffer = io.BytesIO()
     torch.save(first.state_dict(), buffer)
     buffer.seek(0)
     second = Stylizer(run_cfg, mesh, guidance)
     second.load_state_dict(torch.load(buffer, weights_only=False))
-    while second.iteration < run_cfg.iters:
+    while second.iteration < run_cfg.schedule.iters:
         second.step()
     with torch.no_grad():
         assert torch.equal(straight.vertices(), second.vertices())
@@ -222,16 +223,16 @@ def test_interrupted_run_resumes_to_the_straight_result(cfg, mesh, guidance, tmp
     straight = stylize(cfg, mesh, guidance=guidance, progress=False)
 
     def interrupt_at_half(st, record):
-        if st.iteration == cfg.iters // 2:
+        if st.iteration == cfg.schedule.iters // 2:
             raise KeyboardInterrupt
 
     out = tmp_path / "run"
     part = stylize(cfg, mesh, guidance=guidance, out_dir=out, callbacks=[interrupt_at_half], progress=False)
     assert part.interrupted and part.metrics["interrupted"] is True
-    assert part.metrics["iterations"] == cfg.iters // 2
+    assert part.metrics["iterations"] == cfg.schedule.iters // 2
     assert (out / "stylized.obj").is_file() and (out / "checkpoints" / "latest.pt").is_file()
     resumed = stylize(cfg, mesh, guidance=guidance, out_dir=out, resume=True, progress=False)
-    assert not resumed.interrupted and resumed.metrics["iterations"] == cfg.iters
+    assert not resumed.interrupted and resumed.metrics["iterations"] == cfg.schedule.iters
     assert np.array_equal(straight.mesh.vertices, resumed.mesh.vertices)
     assert [h["sds"] for h in resumed.history] == [h["sds"] for h in straight.history]
 
@@ -283,20 +284,20 @@ def test_schedules_run_their_stages(cfg, mesh, guidance, variant):
     run_cfg = cfg.override(variant)
     st = Stylizer(run_cfg, mesh, guidance)
     source_centres = st.aux.centres_tensor().clone()
-    records = [st.step() for _ in range(run_cfg.iters)]
-    end = run_cfg.cage_end
+    records = [st.step() for _ in range(run_cfg.schedule.iters)]
+    end = run_cfg.schedule.cage_end
     assert end == 4
-    assert [r["stage"] for r in records] == ["coarse"] * end + ["fine"] * (run_cfg.iters - end)
+    assert [r["stage"] for r in records] == ["coarse"] * end + ["fine"] * (run_cfg.schedule.iters - end)
     for r in records:
         coarse = r["stage"] == "coarse"
         assert ("aux_sds" in r) == coarse and ("cage" in r) == coarse
-        assert r["lambda_cage"] == pytest.approx(run_cfg.cage_weight(r["iteration"]))
+        assert r["lambda_cage"] == pytest.approx(cage_weight(run_cfg, r["iteration"]))
         assert np.isfinite(r["total"])
-    assert records[0]["lambda_cage"] == pytest.approx(run_cfg.lambda_cage)
+    assert records[0]["lambda_cage"] == pytest.approx(run_cfg.weights.lambda_cage)
     assert records[-1]["lambda_cage"] == 0.0
     assert st.skipped == 0
     moved = not torch.equal(st.aux.centres_tensor(), source_centres)
-    assert moved == bool(run_cfg.cage_refit)  # the refit commits the cage motion to the spheres
+    assert moved == bool(run_cfg.cages.cage_refit)  # the refit commits the cage motion to the spheres
 
 
 def test_symmetry_off_auto_on(cfg, mesh, guidance):
@@ -315,11 +316,11 @@ def test_symmetry_off_auto_on(cfg, mesh, guidance):
 
 
 def test_text_condition_changes_the_prompt():
-    assert StylizeConfig().full_prompt == "A TOK style sculpture"
-    assert StylizeConfig(text_condition="giraffe").full_prompt == "A TOK style giraffe"
-    assert StylizeConfig(prompt="A TOK vase", text_condition="tall").full_prompt == "A TOK vase tall"
+    assert StylizeConfig().guidance.full_prompt == "A TOK style sculpture"
+    assert GuidanceConfig(text_condition="giraffe").full_prompt == "A TOK style giraffe"
+    assert GuidanceConfig(prompt="A TOK vase", text_condition="tall").full_prompt == "A TOK vase tall"
     cfg = StylizeConfig().override(["text_condition=giraffe"])
-    assert cfg.full_prompt == "A TOK style giraffe"
+    assert cfg.guidance.full_prompt == "A TOK style giraffe"
 
 
 # --- UVs ---------------------------------------------------------------------------------------------------

@@ -49,12 +49,12 @@ def test_by_size_picks_and_reads_env(monkeypatch):
 def test_notebook_config_sizes(monkeypatch):
     monkeypatch.delenv("GEOSTYLE_SDXL_MODEL", raising=False)
     ci, full = gw.notebook_config("ci"), gw.notebook_config("full")
-    assert ci.iters < full.iters == demo_config().iters
-    assert 0 < ci.coarse_iters < ci.iters
-    assert gw.notebook_config("ci", iters=5).iters == 5
+    assert ci.schedule.iters < full.schedule.iters == demo_config().schedule.iters
+    assert 0 < ci.schedule.coarse_iters < ci.schedule.iters
+    assert gw.notebook_config("ci", iters=5).schedule.iters == 5
     monkeypatch.setenv("GEOSTYLE_SDXL_MODEL", "/models/sdxl")
     sdxl = gw.notebook_config("full")
-    assert (sdxl.guidance, sdxl.model, sdxl.iters) == ("sdxl", "/models/sdxl", 3600)
+    assert (sdxl.guidance.backend, sdxl.guidance.model, sdxl.schedule.iters) == ("sdxl", "/models/sdxl", 3600)
 
 
 # --- pyvista backend and VTK window -----------------------------------------------------------
@@ -212,14 +212,25 @@ def test_config_from_values_maps_widgets():
     cfg = gw.config_from_values(
         base, {"lambda_sym": 5.0, "lambda_cage": 10.0, "iters": 80, "cage": True, "symmetry": True}
     )
-    expected_coarse = round(base.coarse_iters * 80 / base.iters)  # the preset's coarse share kept
-    assert (cfg.lambda_sym, cfg.lambda_cage, cfg.iters, cfg.coarse_iters) == (5.0, 10.0, 80, expected_coarse)
+    # the preset's coarse share kept
+    expected_coarse = round(base.schedule.coarse_iters * 80 / base.schedule.iters)
+    assert (
+        cfg.weights.lambda_sym,
+        cfg.weights.lambda_cage,
+        cfg.schedule.iters,
+        cfg.schedule.coarse_iters,
+    ) == (5.0, 10.0, 80, expected_coarse)
     off = gw.config_from_values(
         base, {"cage": False, "symmetry": False, "local_parts": (1, 2), "text": " giraffe "}
     )
-    assert (off.coarse_iters, off.lambda_cage, off.symmetry, off.cage_end) == (0, 0.0, "off", 0)
-    assert off.local_parts == [1, 2] and off.full_prompt == "A TOK style giraffe"
-    assert gw.config_from_values(base, {"local_parts": (), "text": ""}).local_parts is None
+    assert (off.schedule.coarse_iters, off.weights.lambda_cage, off.symmetry.mode, off.schedule.cage_end) == (
+        0,
+        0.0,
+        "off",
+        0,
+    )
+    assert off.cages.local_parts == [1, 2] and off.guidance.full_prompt == "A TOK style giraffe"
+    assert gw.config_from_values(base, {"local_parts": (), "text": ""}).cages.local_parts is None
 
 
 def test_jacobian_panel_updates_vertices():
@@ -334,9 +345,16 @@ def test_run_stylizer_drives_pipeline_stylize_without_global_seed(tiny_setup, mo
     assert torch.equal(torch.get_rng_state(), state)  # torch's global generator untouched
     assert previews == [1, 2] and len(out.history) == 2 and out.stylizer.iteration == 2
     # the same run as the pipeline's (seeded by the config alone)
-    again = real(tiny_setup.cfg, tiny_setup.source.mesh, guidance=gw.demo_setup(
-        tiny_setup.cfg, source="table", style="table_tall", ref_views=2, ref_resolution=32).guidance,
-        references=tiny_setup.references, face_labels=tiny_setup.source.face_labels, progress=False)
+    again = real(
+        tiny_setup.cfg,
+        tiny_setup.source.mesh,
+        guidance=gw.demo_setup(
+            tiny_setup.cfg, source="table", style="table_tall", ref_views=2, ref_resolution=32
+        ).guidance,
+        references=tiny_setup.references,
+        face_labels=tiny_setup.source.face_labels,
+        progress=False,
+    )
     assert [h["sds"] for h in again.history] == [h["sds"] for h in out.history]
 
 
@@ -394,7 +412,9 @@ def test_guidance_fields_cover_what_build_guidance_reads():
     from geostyle_lab import pipeline
 
     tree = ast.parse(textwrap.dedent(inspect.getsource(pipeline.build_guidance)))
-    read = {n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute)
-            and isinstance(n.value, ast.Name) and n.value.id == "cfg"}  # fmt: skip
-    read = (read - {"full_prompt"}) | {"prompt", "text_condition"}
+    read = {f"{n.value.attr}.{n.attr}" for n in ast.walk(tree) if isinstance(n, ast.Attribute)
+            and isinstance(n.value, ast.Attribute) and isinstance(n.value.value, ast.Name)
+            and n.value.value.id == "cfg"}  # fmt: skip  (cfg.<section>.<field>)
+    assert "guidance.t_min" in read and "run.seed" in read  # the scan sees the reads
+    read = (read - {"guidance.full_prompt"}) | {"guidance.prompt", "guidance.text_condition"}
     assert read <= set(pipeline.GUIDANCE_FIELDS), read - set(pipeline.GUIDANCE_FIELDS)

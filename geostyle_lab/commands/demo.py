@@ -55,15 +55,15 @@ def run(args) -> int:
             style.mesh,
             n_views=args.ref_views,
             out_dir=style_dir,
-            distance=cfg.distance,
-            fov=cfg.fov,
+            distance=cfg.render.distance,
+            fov=cfg.render.fov,
             overwrite=True,
         )
     save_mesh(out / "source.obj", source.mesh)
     cfg = cfg.override({"style": str(style_dir)}, source="demo")
     print(
         f"demo: {args.source} ({source.mesh.num_faces} faces) -> style of {args.style_sample}, "
-        f"{cfg.iters} iterations on {cfg.device}"
+        f"{cfg.schedule.iters} iterations on {cfg.run.device}"
     )
     result = stylize(
         cfg,

@@ -25,7 +25,8 @@ def add_run_arguments(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KEY=VALUE",
-        help="override a config key (repeatable), e.g. --set lambda_sym=5",
+        help="override a config key, short or section.key (repeatable), e.g. --set lambda_sym=5 "
+        "--set cages.aux_render=glued",
     )
     p.add_argument("--iters", type=int, help="total iterations")
     p.add_argument("--seed", type=int, help="random seed")
@@ -94,7 +95,8 @@ def build_config(args, base=None):
             flags[key] = value
     if getattr(args, "local_parts", None):
         flags["local_parts"] = args.local_parts
-    coarse_fraction = cfg.cage_end / max(cfg.iters, 1)  # the preset's (or config's) proportions
+    # the preset's (or config's) proportions
+    coarse_fraction = cfg.schedule.cage_end / max(cfg.schedule.iters, 1)
     if flags:
         cfg = cfg.override(flags, source="option")
     if args.overrides:
@@ -107,7 +109,7 @@ def run(args) -> int:
 
     cfg = build_config(args)
     mesh, labels = load_source_mesh(args.mesh)
-    if cfg.parts or cfg.num_parts > 1:
+    if cfg.cages.parts or cfg.cages.num_parts > 1:
         labels = None
     result = stylize(
         cfg,

@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from geostyle_lab.objective import cage_weight
 from geostyle_lab.viz import turntable_images
 
 
@@ -103,16 +104,17 @@ def plot_schedule(cfg, ax=None):
     plt = _pyplot()
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 2.4))
-    its = np.arange(cfg.iters)
-    lam = np.array([cfg.cage_weight(int(i)) for i in its])
+    its = np.arange(cfg.schedule.iters)
+    lam = np.array([cage_weight(cfg, int(i)) for i in its])
     ax.plot(its, lam, lw=1.5, label=r"$\lambda_6(t)$ (cage)")
-    end = cfg.cage_end
+    end = cfg.schedule.cage_end
     if end > 0:
         ax.axvspan(0, end, color="tab:orange", alpha=0.12, label="aux (cage) steps")
     ax.axvline(end, color="k", ls="--", lw=0.8)
     ax.set_xlabel("iteration")
     ax.set_ylabel(r"$\lambda_6$")
-    ax.set_title(f"schedule={cfg.schedule}: coarse [0, {end}), fine [{end}, {cfg.iters})", fontsize=9)
+    sched = cfg.schedule
+    ax.set_title(f"schedule={sched.kind}: coarse [0, {end}), fine [{end}, {sched.iters})", fontsize=9)
     ax.legend(fontsize=8, loc="upper right")
     return ax
 

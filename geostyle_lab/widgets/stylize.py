@@ -84,11 +84,11 @@ class DemoSetup:
         from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
         encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
 
-        if all(getattr(cfg, k) == getattr(self.cfg, k) for k in GUIDANCE_FIELDS):
+        if all(cfg.get(k) == self.cfg.get(k) for k in GUIDANCE_FIELDS):
             return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
         references = self.references
-        if cfg.style != self.cfg.style and cfg.style:
-            references = load_references(cfg.style)
+        if cfg.guidance.style != self.cfg.guidance.style and cfg.guidance.style:
+            references = load_references(cfg.guidance.style)
         guidance = build_guidance(cfg, self.source.mesh, references)
         return DemoSetup(self.source, self.style, references, cfg, guidance)
 
@@ -147,7 +147,7 @@ def run_stylizer(
     """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.pipeline.stylize`,
     no output folder) with a progress bar; its callback drives the bar and the previews.
 
-    Every random draw is seeded by ``setup.cfg.seed``, as in ``geostyle stylize`` (torch's global
+    Every random draw is seeded by ``setup.cfg.run.seed``, as in ``geostyle stylize`` (torch's global
     generator is left alone), and the kit's warnings (e.g. a skipped non-finite step) are shown.
     ``progress``: ``True`` displays a new :class:`Progress` bar in the cell's output (in IPython;
     a tqdm bar on stderr elsewhere), a :class:`Progress` reports to that bar (a panel's: a
@@ -156,7 +156,7 @@ def run_stylizer(
     pictures in a panel). ``metrics``: keep the run's metrics (``False``: an empty dict).
     """
 
-    iters = setup.cfg.iters
+    iters = setup.cfg.schedule.iters
     bar: Any = None
     if isinstance(progress, Progress):
         bar = progress
@@ -233,12 +233,12 @@ def config_from_values(base, values: Mapping[str, Any]):
     if "iters" in values:
         iters = int(values["iters"])
         changes["iters"] = iters
-        changes["coarse_iters"] = round(base.coarse_iters * iters / base.iters)
-        changes["cage_iters"] = round(base.cage_iters * iters / base.iters)
+        changes["coarse_iters"] = round(base.schedule.coarse_iters * iters / base.schedule.iters)
+        changes["cage_iters"] = round(base.schedule.cage_iters * iters / base.schedule.iters)
     if "cage" in values and not values["cage"]:
         changes.update(coarse_iters=0, cage_iters=0, lambda_cage=0.0)
     if "symmetry" in values:
-        changes["symmetry"] = base.symmetry if values["symmetry"] else "off"
+        changes["symmetry"] = base.symmetry.mode if values["symmetry"] else "off"
     if "encoder" in values:
         changes["encoder_mode"] = values["encoder"]
     if "local_parts" in values:
@@ -259,13 +259,14 @@ def stylize_panel(
     """
     cfg = setup.cfg
     sliders = {
-        k: slider(getattr(cfg, k), lo, hi, log=True, description=label)
+        k: slider(cfg.get(k), lo, hi, log=True, description=label)
         for k, (label, lo, hi) in LAMBDAS.items()
     }
-    sliders["iters"] = slider(cfg.iters, 1, max(4 * cfg.iters, 8), integer=True, description="iterations N2")
+    iters = cfg.schedule.iters
+    sliders["iters"] = slider(iters, 1, max(4 * iters, 8), integer=True, description="iterations N2")
     toggles = {
         "cage": toggle(True, "coarse stage (cages)"),
-        "symmetry": toggle(cfg.symmetry != "off", "symmetry"),
+        "symmetry": toggle(cfg.symmetry.mode != "off", "symmetry"),
     }
     panel: Panel
 
@@ -277,7 +278,7 @@ def stylize_panel(
 
     def action(values):
         run_setup = setup.with_config(config_from_values(cfg, values))
-        every = preview_every if preview_every is not None else max(run_setup.cfg.iters // 4, 1)
+        every = preview_every if preview_every is not None else max(run_setup.cfg.schedule.iters // 4, 1)
         return run_stylizer(
             run_setup,
             progress=panel.progress,
@@ -338,7 +339,7 @@ def run_ablations(
     """
     variants = ABLATIONS if variants is None else variants
     configs = {name: config_from_values(setup.cfg, values) for name, values in variants.items()}
-    total = sum(cfg.iters for cfg in configs.values())
+    total = sum(cfg.schedule.iters for cfg in configs.values())
     bar: Any = progress
     if progress is True and _in_ipython():
         from IPython.display import display
@@ -395,7 +396,8 @@ def part_picker_panel(setup: DemoSetup) -> Panel:
     def show(result: RunOutput) -> str:
         cfg = result.stylizer.cfg
         moved = moved_parts(result, names)
-        return f"prompt: {cfg.full_prompt!r}; local parts {cfg.local_parts}; parts that moved: {moved}"
+        prompt, parts = cfg.guidance.full_prompt, cfg.cages.local_parts
+        return f"prompt: {prompt!r}; local parts {parts}; parts that moved: {moved}"
 
     panel = Panel("Localized deformation and text", action, controls=controls, show=show)
     return panel

@@ -49,7 +49,7 @@ print("notebook size:", SIZE)
 # %%
 setup = gw.demo_setup()  # source "quadruped", style references from "quadruped_giraffe"
 cfg = setup.cfg
-print(f"{cfg.iters} iterations ({cfg.coarse_iters} coarse), {cfg.views_per_iter} views/iteration, {cfg.resolution}^2 renders")
+print(f"{cfg.schedule.iters} iterations ({cfg.schedule.coarse_iters} coarse), {cfg.schedule.views_per_iter} views/iteration, {cfg.render.resolution}^2 renders")
 fig = gw.turntable_figure({"source": (setup.source.mesh.vertices, setup.source.mesh.faces)},
                           references=setup.references, resolution=96)
 

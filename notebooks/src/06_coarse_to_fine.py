@@ -47,11 +47,12 @@ print("notebook size:", SIZE)
 import matplotlib.pyplot as plt
 
 from geostyle_lab.config import preset
+from geostyle_lab.objective import cage_weight
 
 paper, official = preset("paper"), preset("official")
 for name, c in (("paper", paper), ("official", official)):
-    print(f"{name}: cage window [0, {c.cage_end}) of {c.iters}; lambda_6 at 0, N1/2, N1-1:",
-          [gw.rounded(c.cage_weight(t), 4) for t in (0, c.cage_end // 2, c.cage_end - 1)])
+    print(f"{name}: cage window [0, {c.schedule.cage_end}) of {c.schedule.iters}; lambda_6 at 0, N1/2, N1-1:",
+          [gw.rounded(cage_weight(c, t), 4) for t in (0, c.schedule.cage_end // 2, c.schedule.cage_end - 1)])
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(11, 2.6))
@@ -80,10 +81,10 @@ result = panel.run()  # what the Run button does
 # %%
 # NBVAL_CHECK_OUTPUT
 cfg = result.stylizer.cfg
-print("config from the sliders: lambda_sym =", cfg.lambda_sym, " lambda_cage =", cfg.lambda_cage, " iters =", cfg.iters)
+print("config from the sliders: lambda_sym =", cfg.weights.lambda_sym, " lambda_cage =", cfg.weights.lambda_cage, " iters =", cfg.schedule.iters)
 stages = [h["stage"] for h in result.history]
 print("stages:", {s: stages.count(s) for s in ("coarse", "fine")})
-print("lambda_6 used:", [gw.rounded(h["lambda_cage"], 3) for h in result.history[:: max(cfg.iters // 4, 1)]])
+print("lambda_6 used:", [gw.rounded(h["lambda_cage"], 3) for h in result.history[:: max(cfg.schedule.iters // 4, 1)]])
 print("cage terms only in the coarse stage:", all(("cage" in h) == (h["stage"] == "coarse") for h in result.history))
 print("inverted faces:", result.metrics["inverted_faces"])
 
@@ -102,7 +103,7 @@ print("inverted faces:", result.metrics["inverted_faces"])
 # ([docs/method.md §8](../docs/method.md#schedule)).
 
 # %%
-fig = gw.plot_history(result.history, cage_end=cfg.cage_end)
+fig = gw.plot_history(result.history, cage_end=cfg.schedule.cage_end)
 
 # %% [markdown]
 # ## 4. Stepping by hand

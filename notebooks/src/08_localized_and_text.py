@@ -64,12 +64,12 @@ gw.show_mesh((setup.source.mesh.vertices, faces), (result.vertices, faces),
 # %%
 # NBVAL_CHECK_OUTPUT
 cfg = result.stylizer.cfg
-print("local parts:", [names[i] for i in cfg.local_parts])
+print("local parts:", [names[i] for i in cfg.cages.local_parts])
 change = gw.edge_change_by_part(result, names)
-inside = max(change[names[i]] for i in cfg.local_parts)
-outside = max(v for k, v in change.items() if names.index(k) not in cfg.local_parts)
+inside = max(change[names[i]] for i in cfg.cages.local_parts)
+outside = max(v for k, v in change.items() if names.index(k) not in cfg.cages.local_parts)
 print("picked parts change more than 5x the others:", inside > 5 * outside)
-print("prompt:", repr(cfg.full_prompt))
+print("prompt:", repr(cfg.guidance.full_prompt))
 
 # %% [markdown]
 # ## 2. The text reaches SDXL
