@@ -61,6 +61,22 @@ gw.plot_schedule(official, axes[1])
 fig.tight_layout()
 
 # %% [markdown]
+# A config is made of typed sections, one per component: `schedule` (above), `weights`
+# ($\lambda_1 \ldots \lambda_6$), `optim`, `cages`, `symmetry`, `guidance`, `render` and `run`.
+# Each checks its own values. A key can be given short (`lambda_cage`) or with its section
+# (`weights.lambda_cage`), in `geostyle stylize --set`, in a YAML file and here:
+
+# %%
+# NBVAL_CHECK_OUTPUT
+print(paper.schedule)
+mine = paper.override(["weights.lambda_cage=500", "aux_render=glued"])
+print("lambda_cage:", mine.weights.lambda_cage, " aux_render:", mine.cages.aux_render)
+try:
+    paper.override(["sigma=-1"])
+except Exception as exc:  # a one-line ConfigError naming the key
+    print(type(exc).__name__ + ":", exc)
+
+# %% [markdown]
 # ## 2. The panel
 #
 # Six log sliders for $\lambda_1 \ldots \lambda_6$, the number of iterations, toggles for the
