@@ -7,8 +7,10 @@ with code 2, without a traceback. Sub-commands live in :mod:`geostyle_lab.comman
 from __future__ import annotations
 
 import argparse
+import errno
 import importlib
 import sys
+import warnings
 
 from geostyle_lab import __version__
 from geostyle_lab.commands import COMMANDS
@@ -47,8 +49,6 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    import warnings
-
     saved_format = warnings.formatwarning
     _one_line_warnings(args.command)
     try:
@@ -64,8 +64,6 @@ def _run(args) -> int:
         print(f"geostyle {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a failed read or write the command did not name itself
-        import errno
-
         if getattr(exc, "filename", None) is None:
             raise
         writing = (errno.ENOSPC, errno.EFBIG, errno.EROFS, errno.EDQUOT, errno.ENOTDIR, errno.EISDIR)
@@ -79,7 +77,6 @@ def _run(args) -> int:
 
 def _one_line_warnings(command: str) -> None:
     """Warnings print as one stderr line ``geostyle CMD: warning: message`` (no source line)."""
-    import warnings
 
     def format_warning(message, category, filename, lineno, line=None):
         text = " ".join(str(message).split())

@@ -7,6 +7,8 @@ traceback. Messages name the file (when there is one) and the problem.
 
 from __future__ import annotations
 
+import errno
+
 
 class GeoStyleError(Exception):
     """Base class of user-facing errors (bad input, missing files, inconsistent options)."""
@@ -44,22 +46,20 @@ def describe_write_error(exc: BaseException, path=None) -> str:
     ``exc`` is the OSError (or torch's RuntimeError for a failed ``torch.save``); ``path`` the
     file or folder being written (the exception's own ``filename`` wins when it has one).
     """
-    import errno as _errno
-
     target = getattr(exc, "filename", None) or path
     code = getattr(exc, "errno", None)
     text = str(exc)
-    if code in (_errno.ENOSPC, _errno.EFBIG, _errno.EDQUOT) or "enforce fail" in text or (
+    if code in (errno.ENOSPC, errno.EFBIG, errno.EDQUOT) or "enforce fail" in text or (
         isinstance(exc, RuntimeError) and "file write failed" in text
     ):
         reason, hint = "disk full or file too large", "free some space or choose another --out"
-    elif code == _errno.EROFS:
+    elif code == errno.EROFS:
         reason, hint = "read-only file system", "choose a writable --out"
-    elif code in (_errno.EACCES, _errno.EPERM):
+    elif code in (errno.EACCES, errno.EPERM):
         reason, hint = "permission denied", "choose a writable --out or fix the permissions"
-    elif code == _errno.ENOTDIR or isinstance(exc, NotADirectoryError):
+    elif code == errno.ENOTDIR or isinstance(exc, NotADirectoryError):
         reason, hint = "a parent of it is a file, not a folder", "choose another --out"
-    elif code == _errno.EISDIR or isinstance(exc, IsADirectoryError):
+    elif code == errno.EISDIR or isinstance(exc, IsADirectoryError):
         reason, hint = "it is a folder", "choose a file name for --out"
     else:
         strerror = getattr(exc, "strerror", None) or (text.splitlines()[0] if text.strip() else "")

@@ -6,6 +6,10 @@ views, and the view-conditioned reference prior guides the paper's coarse-to-fin
 
 from __future__ import annotations
 
+import time
+
+import torch
+
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.commands.stylize import add_run_arguments, build_config, print_summary
 from geostyle_lab.config import cpu_config
@@ -36,10 +40,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    import time
-
-    import torch
-
     if args.threads < 1:
 
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")

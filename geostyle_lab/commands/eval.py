@@ -5,6 +5,8 @@ unit diagonal) and roughness against the target's."""
 
 from __future__ import annotations
 
+import json
+
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.geometry.mesh import normalize
 from geostyle_lab.geometry.samples import load_source_mesh
@@ -24,8 +26,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    import json
-
     src = load_source_mesh(args.source)[0]
     res = load_source_mesh(args.result)[0]
 

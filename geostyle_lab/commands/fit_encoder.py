@@ -9,6 +9,10 @@ pipeline refuses it for another mesh or model. See notebooks/02_approximate_enco
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import torch
+
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.io import load_mesh
@@ -39,8 +43,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     out = Path(args.out)
     if args.views < 1:
         raise ConfigError(f"--views must be >= 1, got {args.views}")
@@ -52,8 +54,6 @@ def run(args) -> int:
         raise ConfigError(f"{out}: exists (use --overwrite to replace it)")
     if out.suffix != ".safetensors":
         raise ConfigError(f"{out}: the output file must end in .safetensors")
-
-    import torch
 
     model = resolve_model_folder(args.model)  # fail fast on a bad model folder
     mesh = load_mesh(args.mesh)

@@ -7,6 +7,9 @@ Topology is computed on the welded mesh (UV seams are not boundaries); see
 from __future__ import annotations
 
 import argparse
+import json
+import sys
+import warnings
 
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.geometry.io import load_mesh
@@ -42,10 +45,6 @@ def format_table(path: str, stats: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    import json
-    import sys
-    import warnings
-
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         if sample_name(args.mesh) is not None:

@@ -11,6 +11,10 @@ See notebooks/04_parts_and_cages.ipynb (parts feed the cages).
 
 from __future__ import annotations
 
+from pathlib import Path
+
+import numpy as np
+
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.errors import ConfigError, write_guard
 from geostyle_lab.geometry.parts import save_parts_png, segment_parts
@@ -32,10 +36,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    from pathlib import Path
-
-    import numpy as np
-
     out = Path(args.out)
     if out.suffix != ".npy":
         raise ConfigError(f"--out must end in .npy, got {out}")

@@ -13,6 +13,12 @@ non-empty DIR is refused unless ``--overwrite``. See notebooks/00_quickstart.ipy
 
 from __future__ import annotations
 
+import math
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.errors import ConfigError, write_guard
 from geostyle_lab.geometry.mesh import normalize
@@ -58,12 +64,6 @@ def _background(text: str) -> tuple[float, float, float]:
 
 
 def run(args) -> int:
-    import math
-    from pathlib import Path
-
-    import torch
-    from tqdm.auto import tqdm
-
     if not 1 <= args.views <= MAX_VIEWS:
         raise ConfigError(f"--views must lie in [1, {MAX_VIEWS}], got {args.views}")
     if not (math.isfinite(args.fps) and 0 < args.fps <= 100):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.config import StylizeConfig, fit_schedule, preset
@@ -103,8 +104,6 @@ def build_config(args, base=None):
 
 
 def run(args) -> int:
-    from pathlib import Path
-
     cfg = build_config(args)
     mesh, labels = load_source_mesh(args.mesh)
     if cfg.parts or cfg.num_parts > 1:

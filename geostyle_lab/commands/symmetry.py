@@ -15,6 +15,10 @@ See notebooks/05_symmetry.ipynb.
 
 from __future__ import annotations
 
+import json
+
+import numpy as np
+
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.geometry.mesh import normalize
 from geostyle_lab.geometry.samples import load_source_mesh
@@ -41,10 +45,6 @@ def register(subparsers) -> None:
 
 
 def run(args) -> int:
-    import json
-
-    import numpy as np
-
     mesh = load_source_mesh(args.mesh)[0]
     vertices, normalization = normalize(mesh.vertices)
     planes = detect_symmetry(vertices, mode=args.mode, pair_tol=args.pair_tol,
