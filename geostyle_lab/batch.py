@@ -47,7 +47,9 @@ import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import torch
 import yaml
+from tqdm.auto import tqdm
 
 from geostyle_lab import ray_reaper
 from geostyle_lab.config import PRESETS, StylizeConfig, fit_schedule, parse_overrides, preset
@@ -438,8 +440,6 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
         record.update(status="failed", error=one_line_error(exc), finished=time.time())
         return _row(job, record, job_dir.parent.parent)
     try:
-        import torch
-
         if threads:
             torch.set_num_threads(max(1, int(threads)))
         cfg = job.config
@@ -542,7 +542,11 @@ class BatchResult:
 
 
 def import_ray():
-    """``ray``, or a ConfigError saying how to install it."""
+    """``ray``, or a ConfigError saying how to install it; imported on first use and only here.
+
+    Lazy because Ray is the batch extra (``pip install 'geostyle_lab[batch]'``) and takes seconds
+    to import: manifests are read, checked and expanded into jobs without it.
+    """
     try:
         import ray
     except ImportError:
@@ -694,8 +698,6 @@ def _run_on_ray(
             ref = task.remote(job, str(out / "jobs" / job.id), device, threads)
             refs[ref] = job
         if progress:
-            from tqdm.auto import tqdm
-
             bar = tqdm(total=total, initial=initial, desc="batch", unit="job", dynamic_ncols=True)
         pending = list(refs)
         ran = []

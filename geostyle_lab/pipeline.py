@@ -18,15 +18,25 @@ notebooks/06_coarse_to_fine.ipynb.
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import io
 import json
 import math
+import os
+import shutil
+import signal
+import sys
+import threading
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from geostyle_lab import objective, viz
 from geostyle_lab.config import StylizeConfig
@@ -298,8 +308,6 @@ class Stylizer:
             return None
         views = getattr(self.references, "views", None)
         if views is None or len(views) == 0:
-            import warnings
-
             warnings.warn("view_sampling=references: the references carry no views (views.json), "
                           "so the views are sampled at random", stacklevel=3)
             return None
@@ -320,8 +328,6 @@ class Stylizer:
         """The source's planes that the references do not contradict (``symmetry_reference_iou``);
         a dropped plane is reported with a warning. Planes no pair of reference views can check
         are kept."""
-        import warnings
-
         if getattr(self.references, "views", None) is None:
             return planes
         keep = []
@@ -404,8 +410,6 @@ class Stylizer:
         return True
 
     def _log_skip(self, name: str, what: str) -> None:
-        import warnings
-
         warnings.warn(
             f"iteration {self.iteration}: non-finite {what} in the {name} step, step skipped", stacklevel=3
         )
@@ -558,8 +562,6 @@ class Stylizer:
         """Write ``ckpt_NNNNNN.pt`` and ``latest.pt`` atomically (temp file, fsync, ``os.replace``):
         a kill or a full disk during the write leaves the previous files intact. A failed write
         raises :class:`~geostyle_lab.errors.OutputError` naming the file."""
-        import io
-
         folder = Path(folder)
         path = folder / f"ckpt_{self.iteration:06d}.pt"
         buffer = io.BytesIO()
@@ -581,8 +583,6 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 
 
 def _sha256(*parts: bytes) -> str:
-    import hashlib
-
     h = hashlib.sha256()
     for part in parts:
         h.update(len(part).to_bytes(8, "little"))
@@ -656,8 +656,6 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     """Write ``data`` to a temp file beside ``path``, fsync it and ``os.replace`` it onto ``path``;
     on any failure the temp file is removed, ``path`` is untouched and OSError becomes
     :class:`~geostyle_lab.errors.OutputError`."""
-    import os
-
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
@@ -686,8 +684,6 @@ def load_checkpoint(folder: str | Path) -> tuple[dict, Path] | None:
     skipped with a warning naming it and the checkpoint used instead; when every file is
     unreadable, :class:`ConfigError` says so.
     """
-    import warnings
-
     folder = Path(folder)
     files = _checkpoint_files(folder) if folder.is_dir() else []
     if not files:
@@ -722,8 +718,6 @@ def prepare_output_dir(out_dir: str | Path, *, overwrite: bool = False, resume: 
     (:data:`OUTPUT_NAMES`, ``stylized.*``) and keeps any other file. Failures to create or
     clear the folder raise :class:`~geostyle_lab.errors.OutputError` naming the path.
     """
-    import shutil
-
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder")
@@ -757,9 +751,6 @@ class _SigintGuard:
         self.installed = False
 
     def __enter__(self):
-        import signal
-        import threading
-
         if threading.current_thread() is threading.main_thread():
             try:
                 self.previous = signal.signal(signal.SIGINT, self._handle)
@@ -769,16 +760,12 @@ class _SigintGuard:
         return self
 
     def __exit__(self, *exc):
-        import signal
-
         if self.installed:
             signal.signal(signal.SIGINT, self.previous)
             self.installed = False
         return False
 
     def _handle(self, signum, frame):
-        import sys
-
         if self.pending and self.masked_depth == 0:
             self.aborted = True
             raise KeyboardInterrupt
@@ -788,8 +775,6 @@ class _SigintGuard:
         self.pending = True
 
     def masked(self):
-        import contextlib
-
         @contextlib.contextmanager
         def section():
             self.masked_depth += 1
@@ -805,9 +790,6 @@ def _commit_staged(stage: Path, out: Path) -> None:
     """Move every file of ``stage`` to the same place under ``out`` (``os.replace``), metrics.json
     last, then remove ``stage``. A file that is not a run output (the copied material library)
     never replaces an existing file of the same name."""
-    import os
-    import shutil
-
     files = sorted((p for p in stage.rglob("*") if p.is_file()), key=lambda p: p.name == "metrics.json")
     with write_guard(out):
         for path in files:
@@ -824,8 +806,6 @@ def _commit_staged(stage: Path, out: Path) -> None:
 def _remove_failed_output(out: Path | None, created: bool) -> None:
     """After a failed run: remove the output folder this run created, unless it holds a checkpoint
     (the user's computing time) or a file this run did not write."""
-    import shutil
-
     if out is None or not created or not out.is_dir():
         return
     if (out / "checkpoints").is_dir() and any((out / "checkpoints").glob("*.pt")):
@@ -887,9 +867,6 @@ def stylize(
 
 def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite, resume, callbacks,
              progress) -> StylizeResult:
-    import os
-    import shutil
-
     cfg.validate()
     _check_device(cfg)
     if not isinstance(mesh, Mesh):
@@ -986,7 +963,6 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
 def _progress(total: int, start: int, enabled: bool):
     if not enabled:
         return None
-    from tqdm.auto import tqdm
 
     return tqdm(total=total, initial=start, desc="stylize", unit="it", dynamic_ncols=True)
 
@@ -1048,8 +1024,6 @@ def write_outputs(out: Path, st: Stylizer, result: StylizeResult) -> None:
 
 def _copy_material(source: Mesh, out: Path) -> None:
     """Copy the OBJ's material library beside the output so that ``mtllib`` resolves."""
-    import shutil
-
     if source.mtllib and source.source is not None:
         mtl = source.source.parent / source.mtllib
         target = out / source.mtllib

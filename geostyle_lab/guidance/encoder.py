@@ -29,7 +29,10 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
+from safetensors.torch import save_file
 from torch import nn
+from tqdm.auto import tqdm
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.geometry.io import load_mesh
@@ -294,8 +297,6 @@ class LinearEncoder(nn.Module):
 
     def save(self, path: str | Path, overwrite: bool = True, extra: dict | None = None) -> Path:
         """Write a safetensors file: ``matrix`` (and ``matrix_no_constant`` when known) and the metadata."""
-        from safetensors.torch import save_file
-
         path = Path(path)
         if path.exists() and not overwrite:
             raise ConfigError(f"{path}: exists (pass overwrite=True to replace it)")
@@ -321,8 +322,6 @@ class LinearEncoder(nn.Module):
         a mismatch raises :class:`GuidanceError`. Pass None to skip a check. ``constant=False``
         loads the map without the constant column.
         """
-        from safetensors import safe_open
-
         path = Path(path)
         if not path.is_file():
             raise GuidanceError(f"{path}: encoder fit file not found")
@@ -427,8 +426,6 @@ def fit_linear_encoder(
     Returns a :class:`LinearEncoder` with the affine ``(C, 4)`` map; the map without the constant
     is kept as ``encoder.matrix_no_constant`` and both are saved. See notebooks/02_approximate_encoder.ipynb.
     """
-    from tqdm.auto import tqdm
-
     if views is None and n_views < 1:
         raise ConfigError(f"n_views must be >= 1, got {n_views}")
     if batch_size < 1:

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from tqdm.auto import tqdm
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance import hf
@@ -249,7 +250,6 @@ def train_style_lora(
         progress: show a tqdm progress bar.
     """
     LoraConfig = hf.peft().LoraConfig
-    from tqdm.auto import tqdm
 
     if rank < 1 or steps < 1 or batch_size < 1 or resolution < 8:
         raise ConfigError(f"need rank, steps, batch_size >= 1 and resolution >= 8, got {rank}, {steps}, "

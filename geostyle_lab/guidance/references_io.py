@@ -39,6 +39,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from PIL import Image, ImageOps, UnidentifiedImageError
+from scipy import ndimage
+from tqdm.auto import tqdm
 
 from geostyle_lab.errors import GuidanceError, ShapeError, write_guard
 from geostyle_lab.geometry.mesh import normalize as normalize_vertices
@@ -97,8 +100,6 @@ def estimate_alpha(rgb: torch.Tensor, tol: float = 0.08, border: int | None = No
     ``tol`` and that are connected (4-neighbourhood) to the image border. Returns all ones when
     fewer than half of the border pixels match the border colour.
     """
-    from scipy import ndimage
-
     if rgb.dim() != 3 or rgb.shape[0] != 3:
         raise ShapeError(f"rgb must be (3, H, W), got {tuple(rgb.shape)}")
     img = rgb.detach().cpu().double().numpy()
@@ -145,8 +146,6 @@ def read_image(path, *, alpha: bool = True) -> torch.Tensor:
     raises :class:`GuidanceError` with one line naming it. Used by the reference prior
     (:func:`load_references`) and by LoRA training (:func:`geostyle_lab.guidance.lora.load_style_images`).
     """
-    from PIL import Image, ImageOps, UnidentifiedImageError
-
     path = Path(path)
     try:
         with Image.open(path) as im:
@@ -167,10 +166,6 @@ def _has_alpha(im) -> bool:
 
 
 def _is_pil(item) -> bool:
-    try:
-        from PIL import Image
-    except ImportError:  # pragma: no cover - PIL is a dependency
-        return False
     return isinstance(item, Image.Image)
 
 
@@ -330,8 +325,6 @@ def save_references(refs: References, out_dir, overwrite: bool = False) -> list[
 
 
 def _write_references(refs: References, out: Path, overwrite: bool) -> list[Path]:
-    from PIL import Image
-
     out.mkdir(parents=True, exist_ok=True)
     if overwrite:  # stale views of an earlier, larger set would break load_references
         for old in [*out.glob("view_[0-9][0-9][0-9].png"), out / VIEWS_FILE]:
@@ -439,8 +432,6 @@ def render_references(
     chunks = []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
         bar = tqdm(total=n_views, desc="references", unit="view", dynamic_ncols=True)
     with torch.no_grad():
         for i in range(0, n_views, 4):

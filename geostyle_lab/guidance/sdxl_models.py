@@ -13,6 +13,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import huggingface_hub
 import torch
 
 from geostyle_lab.errors import GuidanceError
@@ -78,9 +79,7 @@ def resolve_model_folder(model: str | Path) -> Path:
     model_id = str(model)
     if model_id.count("/") == 1 and not model_id.startswith((".", "/", "~")):
         try:
-            from huggingface_hub import snapshot_download
-
-            folder = Path(snapshot_download(model_id, local_files_only=True))
+            folder = Path(huggingface_hub.snapshot_download(model_id, local_files_only=True))
         except Exception:  # noqa: BLE001 - any failure means "not in the local cache"
             folder = None
         if folder is not None:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 
 from geostyle_lab.errors import ConfigError, ShapeError
 
@@ -48,8 +49,6 @@ def _check_target(path: Path, overwrite: bool) -> Path:
 
 def save_png(path: str | Path, image, *, overwrite: bool = False) -> Path:
     """Write one image (see the module docstring for layouts) as a PNG; returns the path."""
-    from PIL import Image
-
     path = _check_target(Path(path), overwrite)
     Image.fromarray(to_uint8(image)).save(path, format="PNG")
     return path
@@ -92,8 +91,6 @@ def save_gif(
 ) -> Path:
     """Write ``frames`` (``(N, C, H, W)`` or a sequence of images) as an animated GIF (``loop=0``:
     forever); returns the path."""
-    from PIL import Image
-
     path = _check_target(Path(path), overwrite)
     images = [to_uint8(f) for f in (frames.unbind(0) if isinstance(frames, torch.Tensor) else frames)]
     if not images:
