@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from matplotlib.figure import Figure
 
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
@@ -255,16 +256,14 @@ class CoarseTrace:
 
     def plot(self, path, title: str = ""):
         """Four panels over the iterations: scales, angles and translations per part, distances.
-        Returns the path, or None when no coarse iteration was recorded (``coarse_iters=0``)."""
+        Returns the path, or None when no coarse iteration was recorded (``coarse_iters=0``).
+        The figure is not pyplot's (see :func:`geostyle_lab.viz.plot_loss_curves`): no backend is
+        chosen or changed, no figure is left open."""
         if not self.rows:
             return None
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
         its = [r["iteration"] for r in self.rows]
-        fig, axes = plt.subplots(1, 4, figsize=(16, 3.2))
+        fig = Figure(figsize=(16, 3.2))
+        axes = fig.subplots(1, 4)
         s = np.array([r["scales"] for r in self.rows])
         a = np.array([r["angles"] for r in self.rows])
         tr = np.array([r["translations"] for r in self.rows])
@@ -282,5 +281,4 @@ class CoarseTrace:
         fig.suptitle(title, fontsize=10)
         fig.tight_layout()
         fig.savefig(path, dpi=80)
-        plt.close(fig)
         return path

@@ -7,11 +7,21 @@ See notebooks/00_quickstart.ipynb.
 
 from __future__ import annotations
 
+import base64
+import hashlib
+import html
+import io
+import json
 from collections.abc import Sequence
 from pathlib import Path
 
+import imageio.v3 as iio
+import matplotlib
+import matplotlib.colors as mcolors
 import numpy as np
 import torch
+from matplotlib.figure import Figure
+from PIL import Image, ImageDraw
 
 from geostyle_lab.render import Renderer, turntable_views
 
@@ -44,8 +54,6 @@ def render_turntable_strip(
     vertices, faces, path: str | Path, *, frames: int = 4, resolution: int = 192
 ) -> Path:
     """A PNG with ``frames`` views side by side."""
-    from PIL import Image
-
     imgs = turntable_images(vertices, faces, frames=frames, resolution=resolution)
     Image.fromarray(np.concatenate(list(imgs), axis=1)).save(path)
     return Path(path)
@@ -53,26 +61,27 @@ def render_turntable_strip(
 
 def save_turntable_gif(vertices, faces, path: str | Path, *, frames: int = 24, resolution: int = 192) -> Path:
     """An animated GIF turning once around the mesh."""
-    import imageio.v3 as iio
-
     imgs = turntable_images(vertices, faces, frames=frames, resolution=resolution)
     iio.imwrite(path, imgs, duration=80, loop=0)
     return Path(path)
 
 
-def plot_loss_curves(history: Sequence[dict], path: str | Path | None = None, *, cage_end: int | None = None):
-    """Loss terms against iterations, one panel each, the coarse/fine boundary dashed."""
-    import matplotlib
+def plot_loss_curves(
+    history: Sequence[dict], path: str | Path | None = None, *, cage_end: int | None = None
+) -> Figure:
+    """Loss terms against iterations, one panel each, the coarse/fine boundary dashed; written to
+    ``path`` when given.
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
+    The figure is a :class:`matplotlib.figure.Figure` of its own, not pyplot's: drawing it chooses
+    no backend and changes none (a notebook keeps its inline backend) and leaves no figure open.
+    """
     keys = [
         k
         for k in ("sds", "aux_sds", "reg", "sym", "aux_sym", "cage", "total")
         if any(k in h for h in history)
     ]
-    fig, axes = plt.subplots(1, max(len(keys), 1), figsize=(3.2 * max(len(keys), 1), 2.6), squeeze=False)
+    fig = Figure(figsize=(3.2 * max(len(keys), 1), 2.6))
+    axes = fig.subplots(1, max(len(keys), 1), squeeze=False)
     for ax, key in zip(axes[0], keys):
         its = [h["iteration"] for h in history if key in h]
         vals = [h[key] for h in history if key in h]
@@ -84,7 +93,6 @@ def plot_loss_curves(history: Sequence[dict], path: str | Path | None = None, *,
     fig.tight_layout()
     if path is not None:
         fig.savefig(path, dpi=100)
-        plt.close(fig)
     return fig
 
 
@@ -99,8 +107,6 @@ def save_comparison_grid(
     resolution: int = 160,
 ) -> Path:
     """Rows labelled on the left: source, result, and (when given) up to ``frames`` references."""
-    from PIL import Image, ImageDraw
-
     rows = [
         np.concatenate(
             list(turntable_images(source_vertices, faces, frames=frames, resolution=resolution)), axis=1
@@ -141,15 +147,11 @@ VIEWER_JS = Path(__file__).parent / "data" / "viewer3d.js"
 
 
 def _b64(array: np.ndarray) -> str:
-    import base64
-
     return base64.b64encode(np.ascontiguousarray(array).tobytes()).decode("ascii")
 
 
 def _face_colors(scalars, n_vertices: int, faces: np.ndarray, cmap: str, clim) -> tuple[np.ndarray, list]:
     """(F,) uint8 palette indices and the palette (0-255 RGB) of per-vertex or per-face scalars."""
-    import matplotlib
-
     s = np.asarray(scalars)
     if len(s) == n_vertices and len(s) != len(faces):
         s = s[faces].mean(axis=1)
@@ -186,15 +188,6 @@ def interactive_view_html(
     turn (all views together), scroll to zoom. ``poster`` (the static picture, ``(H, W, 3)`` uint8,
     all items side by side) is shown where scripts do not run (an untrusted notebook, GitHub).
     """
-    import base64
-    import hashlib
-    import html
-    import io
-    import json
-
-    import matplotlib.colors as mcolors
-    from PIL import Image
-
     specs = []
     for it in items:
         v, f = (t.double().numpy() for t in _as_tensors(it.vertices, it.faces))
