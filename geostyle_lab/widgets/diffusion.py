@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import os
+import tempfile
 
+import huggingface_hub.utils
+import matplotlib
 import numpy as np
 import torch
 
@@ -65,8 +68,6 @@ def latent_tiles(components, encoder, mesh, *, azimuth: float, elevation: float 
     """The latents of one view of ``mesh`` through the VAE (top row) and the fitted map (bottom),
     channel by channel, each scaled to [0, 1]: a ``(2 × 64, C × 64, 3)`` uint8 picture and the
     per-view R² of the fitted map against the VAE."""
-    import matplotlib
-
     view = sample_views(1, azimuth=float(azimuth), elevation=float(elevation))
     verts = torch.as_tensor(np.asarray(mesh.vertices)).float()
     rgb = Renderer(resolution=resolution)(verts, torch.as_tensor(np.asarray(mesh.faces)), view)["rgb"]
@@ -114,8 +115,6 @@ def quiet_hf_progress() -> None:
     """Switch off the progress bars of huggingface_hub, transformers and diffusers (they print
     timings to stderr, which stored notebook outputs must not contain)."""
     os.environ["HF_HUB_DISABLE_PROGRESS_BARS"] = "1"
-    import huggingface_hub.utils
-
     huggingface_hub.utils.disable_progress_bars()
     hf.transformers().utils.logging.disable_progress_bar()
     hf.transformers().utils.logging.set_verbosity_error()  # e.g. "requires torchvision" notices on stderr
@@ -129,8 +128,6 @@ def sdxl_components(seed: int = 0, size: str | None = None):
     The tiny model (:func:`geostyle_lab.guidance.build_tiny_sdxl`) is written to a new temporary
     folder and loaded by the same code as the real one; progress bars are switched off.
     """
-    import tempfile
-
     quiet_hf_progress()
     size = notebook_size() if size is None else size
     model = os.environ.get("GEOSTYLE_SDXL_MODEL") if size == "full" else None

@@ -6,6 +6,7 @@ import math
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import matplotlib
 import numpy as np
 import torch
 
@@ -13,8 +14,12 @@ from geostyle_lab.viz import turntable_images
 
 
 def _pyplot():
-    import matplotlib
+    """``matplotlib.pyplot``, imported on first use and only here.
 
+    Lazy because importing pyplot fixes the process's backend: it comes after the check, so that
+    in IPython the notebook's own (inline) backend is kept and elsewhere (scripts, tests) Agg is
+    chosen first and no window opens. The kit's other figures do not use pyplot at all.
+    """
     if not _in_ipython():
         matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
@@ -22,12 +27,26 @@ def _pyplot():
     return plt
 
 
+def import_ipython():
+    """``IPython``, with ``IPython.display`` loaded; imported on first use and only here.
+
+    Lazy because IPython comes with Jupyter (the notebooks extra), while the figures and panels
+    also run headless in plain Python (tests, scripts) where it may be missing: an ImportError
+    then, which :func:`_in_ipython` turns into False.
+    """
+    import IPython
+    import IPython.display
+
+    return IPython
+
+
 def _in_ipython() -> bool:
+    """True in an IPython shell or a Jupyter kernel (False where IPython is not installed)."""
     try:
-        from IPython import get_ipython
+        ipython = import_ipython()
     except ImportError:
         return False
-    return get_ipython() is not None
+    return ipython.get_ipython() is not None
 
 
 def turntable_figure(

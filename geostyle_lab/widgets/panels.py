@@ -2,18 +2,26 @@
 
 from __future__ import annotations
 
+import base64
+import contextlib
+import io
 import math
 from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from geostyle_lab.errors import ConfigError
-from geostyle_lab.widgets.figures import _cell
+from geostyle_lab.widgets.figures import _cell, import_ipython
 
 
 def import_ipywidgets():
-    """``ipywidgets`` (the notebooks extra), imported here only: the panels' widgets."""
+    """``ipywidgets``, the panels' widgets; imported on first use and only here.
+
+    Lazy because it is the notebooks extra: the widgets package imports without it, and its
+    helpers that build no widget (sizes, figures, rounded numbers, the runs) work in plain Python.
+    """
     import ipywidgets
 
     return ipywidgets
@@ -134,9 +142,7 @@ class Progress:
         return bundle
 
     def _ipython_display_(self) -> None:
-        from IPython.display import display
-
-        self._handle = display(self._bundle(), raw=True, display_id=True)
+        self._handle = import_ipython().display.display(self._bundle(), raw=True, display_id=True)
 
 
 class Panel:
@@ -227,8 +233,6 @@ class Panel:
 
     def hold(self):
         """A context in which control changes do not re-run an auto panel (one run after several changes)."""
-        import contextlib
-
         @contextlib.contextmanager
         def held():
             previous, self._hold = self._hold, True
@@ -286,22 +290,17 @@ class Panel:
     def snapshot(self) -> None:
         """Display the panel's current picture as a separate static image."""
         if self.image.value:
-            from IPython.display import Image, display
-
-            display(Image(data=self.image.value, format="png"))
+            ipd = import_ipython().display
+            ipd.display(ipd.Image(data=self.image.value, format="png"))
 
     def _ipython_display_(self) -> None:
         """The panel's widget; the bundle also carries its current picture as ``image/png``, which
         a viewer without live widgets (GitHub, an untrusted notebook) shows instead."""
-        from IPython.display import display
-
         bundle = self.widget._repr_mimebundle_() or {}
         if self.image.value:
-            import base64
-
             bundle["image/png"] = base64.b64encode(self.image.value).decode("ascii")
         bundle["text/plain"] = repr(self)
-        display(bundle, raw=True)
+        import_ipython().display.display(bundle, raw=True)
 
     def __repr__(self) -> str:
         vals = ", ".join(
@@ -312,10 +311,6 @@ class Panel:
 
 def png_bytes(image: np.ndarray) -> bytes:
     """PNG encoding of an ``(H, W, 3)`` uint8 image."""
-    import io
-
-    from PIL import Image
-
     buf = io.BytesIO()
     Image.fromarray(np.asarray(image)).save(buf, format="PNG")
     return buf.getvalue()

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from tqdm.auto import tqdm
 
 from geostyle_lab import pipeline
 from geostyle_lab.config import demo_config, preset
@@ -17,7 +18,7 @@ from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import load_references, render_references
 from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
 from geostyle_lab.viz import turntable_images
-from geostyle_lab.widgets.figures import _in_ipython, metrics_table, rounded
+from geostyle_lab.widgets.figures import _in_ipython, import_ipython, metrics_table, rounded
 from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
 from geostyle_lab.widgets.size import notebook_size
 
@@ -164,12 +165,8 @@ def run_stylizer(
             bar.begin(iters)
     elif progress and _in_ipython():
         bar = Progress("stylize").begin(iters)
-        from IPython.display import display
-
-        display(bar)
+        import_ipython().display.display(bar)
     elif progress:
-        from tqdm.auto import tqdm
-
         bar = _TqdmProgress(tqdm(total=iters, desc="stylize", unit="it"))
 
     stylizers: list = []
@@ -341,10 +338,8 @@ def run_ablations(
     total = sum(cfg.iters for cfg in configs.values())
     bar: Any = progress
     if progress is True and _in_ipython():
-        from IPython.display import display
-
         bar = Progress("ablations")
-        display(bar)
+        import_ipython().display.display(bar)
     if isinstance(bar, Progress):
         bar.begin(total)
     out = {}

@@ -11,10 +11,11 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from PIL import Image
 
 from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.viz import interactive_view_html
-from geostyle_lab.widgets.figures import _numpy
+from geostyle_lab.widgets.figures import _numpy, import_ipython
 
 ENV_BACKEND = "GEOSTYLE_PYVISTA_BACKEND"
 ENV_VTK_WINDOW = "GEOSTYLE_VTK_WINDOW"
@@ -87,7 +88,11 @@ def select_pyvista_backend(
 
 
 def import_pyvista():
-    """Import pyvista with the headless window class configured (see :func:`configure_vtk_window`)."""
+    """Import pyvista with the headless window class configured (see :func:`configure_vtk_window`).
+
+    Imported on first use and only here: pyvista is the notebooks extra and heavy (VTK), and the
+    VTK window class must be chosen before it is imported.
+    """
     configure_vtk_window()
     import pyvista as pv
 
@@ -212,18 +217,14 @@ def show_mesh(
         if display and backend == "static":
             _display_image(image)
         elif display:
-            from IPython.display import display as ipy_display
-
             view = interactive_view_html(meshes, width=window_size[0], height=window_size[1], poster=image)
             names = ", ".join(it.title or f"mesh {k}" for k, it in enumerate(meshes))
-            ipy_display({"text/html": view, "text/plain": f"<3D view: {names}>"}, raw=True)
+            bundle = {"text/html": view, "text/plain": f"<3D view: {names}>"}
+            import_ipython().display.display(bundle, raw=True)
         return None if display else image
     plotter = mesh_plotter(meshes, window_size=window_size, off_screen=False)
     return plotter.show(jupyter_backend=backend)
 
 
 def _display_image(image: np.ndarray) -> None:
-    from IPython.display import display
-    from PIL import Image
-
-    display(Image.fromarray(np.asarray(image)))
+    import_ipython().display.display(Image.fromarray(np.asarray(image)))
