@@ -1,4 +1,6 @@
-"""The import graph: no module below the front ends imports the CLI layer; no cycle anywhere.
+"""The import graph: no module below the front ends imports the CLI layer; no cycle anywhere;
+imports at the top of each module, except the heavy optional libraries, imported lazily in one
+place each (:data:`LAZY_IMPORTS`).
 
 Every ``import`` of every module of the package is read with ``ast`` (top-level and inside
 functions alike: a function-local import is still a dependency). The whole layer contract is
@@ -126,6 +128,125 @@ def test_no_function_local_import_of_the_package():
                     if any(n.startswith("geostyle_lab") for n in names):
                         local.append(f"{path.relative_to(ROOT)}:{node.lineno}")
     assert local == []
+
+
+#: The heavy or optional libraries that are imported lazily, each inside a function of ONE module
+#: (its named helper, e.g. ``hf.diffusers()``, ``batch.import_ray()``): module -> that file.
+#: Every other import stands at the top of its module.
+LAZY_IMPORTS = {
+    # the SDXL stack: seconds to import, used only by the SDXL backend, encoder fitting, LoRA training
+    "diffusers": "guidance/hf.py",
+    "transformers": "guidance/hf.py",
+    "peft": "guidance/hf.py",
+    "ray": "batch.py",  # the batch extra
+    "pyvista": "widgets/views.py",  # the notebooks extra; VTK's window class is set before it
+    "ipywidgets": "widgets/panels.py",  # the notebooks extra
+    "IPython": "widgets/figures.py",  # comes with Jupyter; the widgets also run headless without it
+    "matplotlib.pyplot": "widgets/figures.py",  # importing pyplot fixes the backend: after the check
+}
+
+#: Files whose function-local imports are moved on another branch of the same change (the
+#: geometry package, config.py, metrics.py); checked once that branch is merged: then empty this.
+_PENDING = ("geometry/", "config.py", "metrics.py")
+
+
+def _lazy_home(name: str) -> str | None:
+    """The one file allowed to import ``name`` lazily (None: no file may)."""
+    for module, home in LAZY_IMPORTS.items():
+        if name == module or name.startswith(module + "."):
+            return home
+    return None
+
+
+def _imported_names(node: ast.AST) -> list[str]:
+    if isinstance(node, ast.Import):
+        return [a.name for a in node.names]
+    if isinstance(node, ast.ImportFrom):
+        return ["." * node.level + (node.module or "")]
+    return []
+
+
+def _function_local_imports(root: Path) -> list[tuple[str, int, str]]:
+    """``(file, line, module)`` of every import inside a function body under ``root``."""
+    found = set()
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        for fn in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                for node in ast.walk(fn):
+                    found.update((rel, node.lineno, name) for name in _imported_names(node))
+    return sorted(found)
+
+
+def _top_level_imports(root: Path) -> list[tuple[str, int, str]]:
+    """``(file, line, module)`` of every import outside function bodies (module, class, if/try)."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root).as_posix()
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        inside = {
+            id(node)
+            for fn in ast.walk(tree)
+            if isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef))
+            for node in ast.walk(fn)
+        }
+        for node in ast.walk(tree):
+            if id(node) not in inside:
+                found.extend((rel, node.lineno, name) for name in _imported_names(node))
+    return found
+
+
+def _misplaced_imports(root: Path, pending: tuple[str, ...] = ()) -> list[str]:
+    """One line per import in the wrong place: inside a function (unless it is an allowed lazy
+    import in its one home), or an allowed lazy module imported at the top of a module."""
+    wrong = []
+    for rel, line, name in _function_local_imports(root):
+        if rel.startswith(pending):
+            continue
+        home = _lazy_home(name)
+        if home is None:
+            wrong.append(f"{rel}:{line}: 'import {name}' inside a function; imports stand at the top of "
+                         f"the module (only {', '.join(LAZY_IMPORTS)} are imported lazily)")
+        elif rel != home:
+            wrong.append(f"{rel}:{line}: 'import {name}' inside a function; {name.split('.')[0]} is "
+                         f"imported lazily in one place only, {home}: call its helper there")
+    for rel, line, name in _top_level_imports(root):
+        home = _lazy_home(name)
+        if home is not None and not rel.startswith(pending):
+            wrong.append(f"{rel}:{line}: 'import {name}' at the top of the module; it is heavy or "
+                         f"optional and imported lazily in one place only, {home}: call its helper there")
+    return wrong
+
+
+def test_imports_at_the_top_except_the_lazy_ones_in_one_place_each():
+    """Standard-library and third-party imports stand at the top of each module; only the heavy
+    or optional libraries of :data:`LAZY_IMPORTS` are imported inside a function, each in one file."""
+    wrong = _misplaced_imports(ROOT, _PENDING)
+    assert not wrong, "misplaced imports:\n" + "\n".join(wrong)
+
+
+def test_lazy_import_homes_exist_and_import_their_module():
+    """Each allowed lazy import is still made, in a named function of its file (a stale entry fails)."""
+    made = {(rel, name.split(".")[0]) for rel, _, name in _function_local_imports(ROOT)}
+    made |= {(rel, name) for rel, _, name in _function_local_imports(ROOT)}
+    missing = [f"{home}: {module}" for module, home in LAZY_IMPORTS.items() if (home, module) not in made]
+    assert missing == []
+
+
+def test_misplaced_import_finder_finds_them(tmp_path):
+    (tmp_path / "pkg").mkdir()
+    (tmp_path / "pkg" / "mod.py").write_text(
+        "import json\nimport ray\n\n\ndef f():\n    import os\n    from pyvista import Plotter\n"
+        "    import diffusers\n    return os\n"
+    )
+    (tmp_path / "guidance").mkdir()
+    (tmp_path / "guidance" / "hf.py").write_text(  # the home of diffusers: allowed there
+        "def diffusers():\n    import diffusers\n    return diffusers\n"
+    )
+    wrong = _misplaced_imports(tmp_path)
+    where = [w.split(": ")[0] for w in wrong]
+    assert where == ["pkg/mod.py:6", "pkg/mod.py:7", "pkg/mod.py:8", "pkg/mod.py:2"]
+    assert "inside a function" in wrong[0] and "guidance/hf.py" in wrong[2] and "at the top" in wrong[3]
 
 
 def test_import_contract_is_kept():
