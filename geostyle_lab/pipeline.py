@@ -963,7 +963,6 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
 def _progress(total: int, start: int, enabled: bool):
     if not enabled:
         return None
-
     return tqdm(total=total, initial=start, desc="stylize", unit="it", dynamic_ncols=True)
 
 
