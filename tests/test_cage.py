@@ -297,6 +297,75 @@ def test_rotation_parametrizations():
     assert torch.autograd.gradcheck(axis_angle_to_matrix, (w[:3].clone().requires_grad_(True),))
 
 
+def _naive_rodrigues(w: np.ndarray) -> np.ndarray:
+    """R = I + sin t [k]x + (1 - cos t) [k]x^2 with the unit axis k, one vector at a time (float64)."""
+    t = float(np.linalg.norm(w))
+    if t == 0.0:
+        return np.eye(3)
+    k = w / t
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(t) * kx + (1.0 - math.cos(t)) * (kx @ kx)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-12, 1e-8, 1e-5, 9e-5, 1.1e-4, 1e-3, 0.1, 1.0, 3.0, math.pi, 10.0])
+def test_axis_angle_matches_naive_rodrigues_in_float64(angle):
+    g = torch.Generator().manual_seed(11)
+    axis = torch.nn.functional.normalize(torch.randn(64, 3, generator=g, dtype=F64), dim=-1)
+    w = axis * angle * (0.5 + torch.rand(64, 1, generator=g, dtype=F64))  # around the Taylor switch too
+    ref = np.stack([_naive_rodrigues(x) for x in w.numpy()])
+    tol = 2e-15 * max(1.0, angle)
+    np.testing.assert_allclose(axis_angle_to_matrix(w).numpy(), ref, rtol=0, atol=tol)
+    np.testing.assert_allclose(axis_angle_to_matrix(w[0]).numpy(), ref[0], rtol=0, atol=tol)  # no batch
+
+
+def _naive_rodrigues_generator(e: torch.Tensor) -> np.ndarray:
+    x, y, z = e.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-9, 1e-5, 9.9e-5, 1e-4, 1.01e-4, 1e-2, 1.0])
+def test_axis_angle_gradients_are_finite_and_exact_at_and_near_zero(scale):
+    g = torch.Generator().manual_seed(12)
+    w = (scale * torch.randn(4, 3, generator=g, dtype=F64)).requires_grad_(True)
+    assert torch.autograd.gradcheck(axis_angle_to_matrix, (w,))
+    assert torch.autograd.gradgradcheck(axis_angle_to_matrix, (w,))
+    jac = torch.autograd.functional.jacobian(axis_angle_to_matrix, w.detach())  # (4, 3, 3, 4, 3)
+    assert torch.isfinite(jac).all()
+    if scale == 0.0:  # dR/dw_i at 0 is the generator [e_i]x
+        for i in range(3):
+            e = torch.zeros(3, dtype=F64)
+            e[i] = 1.0
+            np.testing.assert_array_equal(jac[0, :, :, 0, i].numpy(), _naive_rodrigues_generator(e))
+
+
+def test_axis_angle_agrees_with_kornia_from_0_9():
+    """kornia >= 0.9 computes the same matrices (tests the reason given in the docstring); earlier
+    kornia releases are not orthogonal, so the kit keeps its own formula."""
+    kornia = pytest.importorskip("kornia")
+    from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+    if tuple(int(p) for p in kornia.__version__.split(".")[:2]) < (0, 9):
+        pytest.skip(f"kornia {kornia.__version__} < 0.9")
+    g = torch.Generator().manual_seed(13)
+    w = torch.randn(500, 3, generator=g, dtype=F64) * torch.logspace(-9, 1, 500, dtype=F64)[:, None]
+    np.testing.assert_allclose(axis_angle_to_matrix(w).numpy(), axis_angle_to_rotation_matrix(w).numpy(),
+                               rtol=0, atol=4e-15)
+
+
+def test_rotation_6d_columns_convention():
+    """The first three numbers give the first column's direction, Gram-Schmidt gives the second."""
+    g = torch.Generator().manual_seed(14)
+    x = torch.randn(20, 6, generator=g, dtype=F64)
+    r = rotation_6d_to_matrix(x).numpy()
+    a1, a2 = x[:, :3].numpy(), x[:, 3:].numpy()
+    c1 = a1 / np.linalg.norm(a1, axis=1, keepdims=True)
+    c2 = a2 - (c1 * a2).sum(1, keepdims=True) * c1
+    c2 /= np.linalg.norm(c2, axis=1, keepdims=True)
+    np.testing.assert_allclose(r[:, :, 0], c1, atol=1e-15)
+    np.testing.assert_allclose(r[:, :, 1], c2, atol=1e-15)
+    np.testing.assert_allclose(r[:, :, 2], np.cross(c1, c2), atol=1e-15)
+
+
 @pytest.mark.parametrize("per_axis_scale", [False, True])
 @pytest.mark.parametrize("rotation", ["6d", "axis_angle"])
 def test_cage_transform_moves_boxes_with_their_points(per_axis_scale, rotation):

@@ -504,7 +504,8 @@ def trilinear_coordinates(points: torch.Tensor, box: OrientedBox,
 
 def rotation_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
     """(..., 6) -> (..., 3, 3) rotation by Gram-Schmidt (Zhou et al. 2019); the first three numbers
-    give the first COLUMN direction, the last three the second. ``[1,0,0, 0,1,0]`` is the identity."""
+    give the first COLUMN direction, the last three the second. ``[1,0,0, 0,1,0]`` is the identity.
+    (kornia 0.9 has no 6D conversion.)"""
     a1, a2 = x[..., :3], x[..., 3:]
     b1 = a1 / a1.norm(dim=-1, keepdim=True)
     b2 = a2 - (b1 * a2).sum(-1, keepdim=True) * b1
@@ -516,7 +517,12 @@ def rotation_6d_to_matrix(x: torch.Tensor) -> torch.Tensor:
 def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
     """(..., 3) axis-angle (direction = axis, norm = angle in radians) -> (..., 3, 3) by Rodrigues,
     ``R = I + a K + b K^2`` with ``K = [w]_x``, ``a = sin t / t``, ``b = (1 - cos t) / t^2``, Taylor
-    series near t = 0 (finite gradients at the identity)."""
+    series near t = 0 (finite gradients at the identity).
+
+    Equal to ``kornia.geometry.conversions.axis_angle_to_rotation_matrix`` of kornia >= 0.9 up to
+    float64 rounding (tests/test_cage.py), but kept here: kornia 0.9 needs Python >= 3.11 and torch
+    >= 2.5.1, while this package allows Python 3.10, torch 2.1 and kornia 0.7, whose version divides
+    the axis by ``t + 1e-6`` (matrices off by ~2.5e-6, not orthogonal)."""
     t2 = w.square().sum(-1)
     small = t2 < 1e-8
     t2_safe = torch.where(small, torch.ones_like(t2), t2)
