@@ -59,7 +59,12 @@ def _unit(x: np.ndarray, eps: float = 1e-20) -> np.ndarray:
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
-    """Area-uniform surface samples (n, 3), deterministic for a seed."""
+    """Area-uniform surface samples (n, 3), deterministic for a seed.
+
+    Not ``trimesh.sample.sample_surface``: its seeded draws (cumulative-area search, folded
+    parallelogram) are as uniform but different points, which would move every recorded Chamfer
+    value by Monte Carlo noise (~1e-3 relative at 20000 samples).
+    """
     rng = np.random.default_rng(seed)
     _, normals = _face_frames(vertices, faces)
     area = 0.5 * np.linalg.norm(normals, axis=1)

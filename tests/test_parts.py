@@ -195,6 +195,16 @@ def test_face_adjacency_of_a_closed_mesh():
         assert set(e) <= set(ico.faces[a]) & set(ico.faces[b])
 
 
+def test_face_adjacency_chains_the_faces_of_a_non_manifold_edge():
+    """Three faces on the edge (0, 1) stay linked (trimesh's face_adjacency drops such edges), a
+    degenerate face is not its own neighbour, and a boundary edge links nothing."""
+    f = np.array([[0, 1, 2], [1, 0, 3], [0, 1, 4], [2, 1, 5], [5, 5, 6]])
+    pairs, edges = face_adjacency(f)
+    assert pairs.tolist() == [[0, 1], [1, 2], [0, 3]]
+    assert edges.tolist() == [[0, 1], [0, 1], [1, 2]]
+    assert face_adjacency(np.zeros((0, 3), np.int64))[0].shape == (0, 2)
+
+
 def test_crease_weights_cut_concave_folds_only():
     # two triangles sharing the edge (0,0,0)-(1,0,0); the second folded up (concave) or down (convex)
     for lift, concave in ((0.5, True), (-0.5, False), (0.0, False)):

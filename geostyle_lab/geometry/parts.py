@@ -235,6 +235,9 @@ def face_adjacency(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ``faces``: (F, 3) int64 of a welded mesh. Returns ``pairs`` (E, 2) int64 (face indices,
     ``pairs[:, 0] < pairs[:, 1]`` not guaranteed) and ``edges`` (E, 2) int64 (vertex indices of
     the shared edge). An edge used by more than two faces links them in a chain in sorted order.
+
+    Not ``trimesh.graph.face_adjacency``: that one drops every edge with more than two faces, which
+    would cut the face graph (segmentation, connected parts) at non-manifold edges.
     """
     faces = _to_numpy(faces).astype(np.int64)
     num_faces = len(faces)
