@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from geostyle_lab.errors import ShapeError
@@ -262,8 +263,6 @@ def silhouette_iou(
     None). A reference with a view is compared at that view; without views, the best IoU over
     ``candidates`` azimuths × ``elevations`` is taken.
     """
-    import torch.nn.functional as F
-
     v = torch.as_tensor(np.asarray(vertices) if not torch.is_tensor(vertices) else vertices).float()
     f = torch.as_tensor(np.asarray(faces) if not torch.is_tensor(faces) else faces).long()
     images = torch.as_tensor(references.images).float()

@@ -831,6 +831,22 @@ def test_deformation_on_welded_mesh_maps_back_without_crack():
     assert weld(cracked, cube.faces).num_vertices == 24
     t = w.unweld(torch.tensor(deformed, requires_grad=True))
     assert isinstance(t, torch.Tensor) and t.shape == (24, 3) and t.requires_grad
+    np.testing.assert_array_equal(t.detach().numpy(), w.unweld(deformed))
+
+
+@pytest.mark.cuda
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_unweld_and_normalization_keep_the_cuda_device():
+    cube = load_quiet(UV_CUBE)
+    w = weld(cube.vertices, cube.faces)
+    values = torch.tensor(w.vertices, device="cuda", dtype=torch.float32, requires_grad=True)
+    t = w.unweld(values)
+    assert t.device == values.device and t.dtype == torch.float32 and t.requires_grad
+    np.testing.assert_array_equal(t.detach().cpu().numpy(), w.unweld(w.vertices.astype(np.float32)))
+    vn, norm = normalize(cube.vertices)
+    out = norm.apply(torch.tensor(cube.vertices, device="cuda"))
+    assert out.device == values.device and out.dtype == torch.float64
+    np.testing.assert_allclose(out.cpu().numpy(), vn, rtol=0, atol=1e-15)
 
 
 # ------------------------------------------------------------------------------------------------

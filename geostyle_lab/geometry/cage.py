@@ -40,6 +40,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+import trimesh
+from scipy.spatial import cKDTree
 from torch import nn
 
 from geostyle_lab.errors import ConfigError, MeshError, PartsError, ShapeError
@@ -262,9 +264,6 @@ def build_aux_mesh(vertices, vertex_labels=None, num_samples: int | None = None,
     ``renderer(aux.mesh_vertices(centres), aux.faces, views)``.
     See notebooks/04_parts_and_cages.ipynb.
     """
-    import trimesh
-    from scipy.spatial import cKDTree
-
     verts = _as_points(vertices)
     verts = verts.to(device=device or verts.device, dtype=dtype or verts.dtype)
     labels = _as_labels(vertex_labels, verts.shape[0], verts.device)

@@ -31,6 +31,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from geostyle_lab.errors import MeshError, ShapeError
 
@@ -239,9 +243,7 @@ class Welding:
         Seam copies of a vertex receive the same value, so a deformed mesh has no crack.
         """
         if _is_torch(values):
-            import torch
-
-            return values[torch.as_tensor(self.index, device=values.device)]
+            return values[self.index]  # torch indexes with the int64 array (moved to the device)
         return np.asarray(values)[self.index]
 
 
@@ -274,10 +276,6 @@ def weld(vertices: Any, faces: Any, tol: float | None = None) -> Welding:
     else:
         if tol < 0:
             raise ValueError(f"tol must be >= 0, got {tol}")
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-        from scipy.spatial import cKDTree
-
         radius = float(tol) * _diagonal(v)
         pairs = cKDTree(v).query_pairs(radius, output_type="ndarray") if radius > 0 else np.zeros((0, 2))
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
@@ -333,9 +331,7 @@ class Normalization:
 
     def _center_like(self, v: Any) -> Any:
         if _is_torch(v):
-            import torch
-
-            return torch.as_tensor(self.center, dtype=v.dtype, device=v.device)
+            return v.new_tensor(self.center)  # v's dtype and device
         return self.center.astype(v.dtype if v.dtype.kind == "f" else np.float64)
 
     def apply(self, vertices: Any) -> Any:
@@ -470,9 +466,6 @@ def mesh_hash(mesh: Mesh) -> str:
 
 def _topology(vertices: np.ndarray, faces: np.ndarray) -> dict:
     """Counts of the welded mesh used by :func:`mesh_stats` and the load-time warning."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     w = weld(vertices, faces)
     f = w.faces
     nw = w.num_vertices
@@ -646,8 +639,6 @@ def to_trimesh(mesh: Mesh):
     :func:`split_seams` first to carry seamed UVs at the cost of extra vertices. Vertex colours
     become 8-bit RGBA.
     """
-    import trimesh
-
     split, index = split_seams(mesh)
     per_vertex = len(index) == mesh.num_vertices
     kwargs: dict = {}

@@ -39,10 +39,19 @@ See notebooks/04_parts_and_cages.ipynb (parts feed the cages).
 
 from __future__ import annotations
 
+import colorsys
 import math
 from pathlib import Path
 
+import matplotlib
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from matplotlib.figure import Figure
+from matplotlib.patches import Patch
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+from scipy.optimize import linear_sum_assignment
+from scipy.sparse.csgraph import connected_components
 
 from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 from geostyle_lab.geometry.mesh import weld
@@ -131,8 +140,6 @@ def face_to_vertex_labels(faces: np.ndarray, face_labels: np.ndarray, num_vertic
     Ties take the lowest label; vertices no face uses get -1. ``faces``: (F, 3) int64,
     ``face_labels``: (F,) non-negative int64. Used to assign cage vertices to parts.
     """
-    import scipy.sparse as sp
-
     faces = _to_numpy(faces)
     _check_faces(faces, num_vertices)
     face_labels = _check_labels(face_labels, len(faces))
@@ -279,9 +286,6 @@ def _crease_weights(vertices, faces, pairs, edges, normals, sigma: float) -> np.
 
 def _spectral_embedding(num_faces: int, pairs: np.ndarray, weights: np.ndarray, k: int, seed: int):
     """Rows of the k smallest eigenvectors of the normalized Laplacian, unit length (F, k)."""
-    import scipy.sparse as sp
-    import scipy.sparse.linalg as spla
-
     w = sp.coo_matrix(
         (np.concatenate([weights, weights]), (np.concatenate(pairs.T[::-1]), np.concatenate(pairs.T))),
         shape=(num_faces, num_faces),
@@ -312,8 +316,6 @@ def _kmeans(x: np.ndarray, weights: np.ndarray, k: int, seed: int, n_init: int =
     Run 0 starts from farthest points (the first: the point farthest from the weighted mean);
     the other runs from seeded k-means++ draws. The run with the lowest inertia wins.
     """
-    import scipy.sparse as sp
-
     rng = np.random.default_rng(seed)
     n = len(x)
     p = weights / weights.sum()
@@ -360,9 +362,6 @@ def _kmeans(x: np.ndarray, weights: np.ndarray, k: int, seed: int, n_init: int =
 
 def _components(num_faces: int, pairs: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """Connected components (F,) of the face graph restricted to the edges in ``mask``."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
     p = pairs if mask is None else pairs[mask]
     graph = sp.coo_matrix((np.ones(len(p)), (p[:, 0], p[:, 1])), shape=(num_faces, num_faces))
     return connected_components(graph, directed=False)[1].astype(np.int64)
@@ -514,8 +513,6 @@ def part_miou(pred: np.ndarray, gt: np.ndarray, face_areas: np.ndarray | None = 
     mean runs over the ground-truth parts, an unmatched one (more GT than predicted parts)
     counting 0.
     """
-    from scipy.optimize import linear_sum_assignment
-
     pred = _to_numpy(pred).astype(np.int64)
     gt = _to_numpy(gt).astype(np.int64)
     if pred.shape != gt.shape or pred.ndim != 1:
@@ -544,8 +541,6 @@ _TAB10 = (
 
 def part_colors(k: int) -> np.ndarray:
     """A stable palette: (k, 3) float64 RGB in [0, 1]; color i never depends on k."""
-    import colorsys
-
     cols = [_TAB10[i] if i < len(_TAB10) else colorsys.hsv_to_rgb((i * 0.618033988749895) % 1.0, 0.65, 0.9)
             for i in range(k)]
     return np.array(cols, np.float64).reshape(k, 3)
@@ -567,12 +562,7 @@ def save_parts_png(
     ``vertices``: (V, 3), ``faces``: (F, 3) int64, ``face_labels``: (F,) int64. Offline
     matplotlib picture (Poly3DCollection, Y up, Lambert-shaded colours of :func:`part_colors`).
     """
-    import matplotlib
-
     matplotlib.use("Agg", force=False)
-    from matplotlib.figure import Figure
-    from matplotlib.patches import Patch
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     vertices, faces = _as_arrays((vertices, faces))
     face_labels = _check_labels(face_labels, len(faces))

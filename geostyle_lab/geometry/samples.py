@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import manifold3d
 import numpy as np
 
 from geostyle_lab.errors import ConfigError
@@ -227,8 +228,6 @@ def _ellipsoid(part: str, center, axis, half_length: float, radius: float, edge:
 
 def _box(part: str, center, size, edge: float) -> _Primitive:
     """Axis-aligned box (sharp convex edges), refined by manifold3d to edges of about ``edge``."""
-    import manifold3d
-
     size = np.asarray(size, np.float64)
     cube = manifold3d.Manifold.cube(tuple(size), True).refine_to_length(edge)
     mesh = cube.to_mesh64()
@@ -256,8 +255,6 @@ def _union_half(primitives: list[_Primitive], planes: tuple[int, ...], edge: flo
     Returns vertices (V, 3), faces (F, 3) with the cut caps removed (open along the planes,
     seam coordinates snapped to exactly 0) and the primitive index of every face.
     """
-    import manifold3d
-
     solids, ids = [], []
     for prim in primitives:
         mesh = manifold3d.Mesh64(

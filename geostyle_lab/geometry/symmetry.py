@@ -46,6 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 
 from geostyle_lab.errors import ConfigError, MeshError
 
@@ -156,8 +157,6 @@ class _MirrorMatcher:
     """Nearest-vertex queries of mirrored points against one KD-tree of the vertices (memory O(V))."""
 
     def __init__(self, vertices: np.ndarray, workers: int):
-        from scipy.spatial import cKDTree
-
         self.vertices = vertices
         self.tree = cKDTree(vertices)
         self.workers = workers

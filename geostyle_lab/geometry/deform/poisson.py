@@ -43,6 +43,11 @@ import scipy.sparse.csgraph as csgraph
 import scipy.sparse.linalg as spla
 import torch
 
+try:  # a core dependency, but the solve falls back to scipy where it is not installed (backend "auto")
+    import cholespy
+except ImportError:  # pragma: no cover - cholespy is in the lock
+    cholespy = None
+
 from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.geometry.deform.operators import DEGENERATE_EPS, as_mesh_arrays, discrete_operators
 
@@ -385,16 +390,9 @@ def _key(device: torch.device, dtype: torch.dtype) -> tuple[torch.device, torch.
 
 def _resolve_backend(backend: str) -> str:
     if backend == "auto":
-        try:
-            import cholespy  # noqa: F401
-        except ImportError:
-            return "scipy"
-        return "cholespy"
-    if backend == "cholespy":
-        try:
-            import cholespy  # noqa: F401
-        except ImportError as err:
-            raise ConfigError("solver backend 'cholespy' needs the cholespy package installed") from err
+        return "scipy" if cholespy is None else "cholespy"
+    if backend == "cholespy" and cholespy is None:
+        raise ConfigError("solver backend 'cholespy' needs the cholespy package installed")
     return backend
 
 
@@ -407,16 +405,14 @@ def _make_factor(backend: str, matrix: sp.csr_matrix, key):
     """
     device, dtype = key
     if backend == "cholespy":
-        from cholespy import CholeskySolverD, CholeskySolverF, MatrixType
-
-        cls = CholeskySolverF if dtype == torch.float32 else CholeskySolverD
+        cls = cholespy.CholeskySolverF if dtype == torch.float32 else cholespy.CholeskySolverD
         indptr = matrix.indptr.astype(np.int32)
         indices = matrix.indices.astype(np.int32)
         data = matrix.data.astype(np.float64)
         if device.type == "cpu":
-            return cls(matrix.shape[0], indptr, indices, data, MatrixType.CSR)
+            return cls(matrix.shape[0], indptr, indices, data, cholespy.MatrixType.CSR)
         as_t = lambda a: torch.as_tensor(a, device=device)  # noqa: E731
-        return cls(matrix.shape[0], as_t(indptr), as_t(indices), as_t(data), MatrixType.CSR)
+        return cls(matrix.shape[0], as_t(indptr), as_t(indices), as_t(data), cholespy.MatrixType.CSR)
     if backend == "scipy":
         lu = spla.splu(
             matrix.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0, options={"SymmetricMode": True}

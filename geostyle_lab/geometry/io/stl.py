@@ -6,6 +6,8 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import trimesh
+from trimesh.exchange.stl import load_stl
 
 from geostyle_lab.geometry.io.common import (
     _Bad,
@@ -17,8 +19,6 @@ from geostyle_lab.geometry.mesh import (
 
 
 def _read_stl(path: Path) -> dict:
-    from trimesh.exchange.stl import load_stl
-
     with open(path, "rb") as fh:
         try:
             kw = load_stl(fh)
@@ -42,7 +42,5 @@ def _stl_bytes(mesh: Mesh, path: Path) -> bytes:
             GeoStyleWarning,
             stacklevel=3,
         )
-    import trimesh
-
     tm = trimesh.Trimesh(vertices=mesh.vertices, faces=mesh.faces, process=False)
     return tm.export(file_type="stl")
