@@ -147,7 +147,7 @@ LAZY_IMPORTS = {
 
 #: Files whose function-local imports are moved on another branch of the same change (the
 #: geometry package, config.py, metrics.py); checked once that branch is merged: then empty this.
-_PENDING = ("geometry/", "metrics.py")
+_PENDING: tuple[str, ...] = ()
 
 
 def _lazy_home(name: str) -> str | None:

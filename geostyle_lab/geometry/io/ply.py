@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from geostyle_lab.geometry.io.common import (
     _Bad,
@@ -21,7 +22,9 @@ from geostyle_lab.geometry.mesh import (
 )
 
 # trimesh's PLY reader re-orders mixed triangle/quad faces (triangles first) and misreads binary
-# files whose polygons have different sizes, so PLY is parsed here; trimesh writes it.
+# files whose polygons have different sizes, so PLY is parsed here; trimesh writes it. plyfile, the
+# other well-kept reader, is GPL-3.0 (this package is MIT) and was 7x slower on large ASCII files
+# when tried (2026-12-19), so it is not used either.
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
@@ -246,8 +249,6 @@ def _read_ply(path: Path) -> dict:
 
 
 def _ply_bytes(mesh: Mesh, path: Path) -> bytes:
-    import trimesh
-
     split, index = split_seams(mesh)
     _warn_split(mesh, index, "PLY", path)
     kwargs = {} if split.normals is None else {"vertex_normals": split.normals}
