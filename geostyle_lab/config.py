@@ -491,6 +491,12 @@ class RenderConfig:
     others none). > 0: shared by the vertices within about ``frame_softness`` × the extent of
     each extreme (softmax weights); the box keeps its exact values and still moves and scales
     with the points, so a global move or scale has no gradient (:func:`pipeline.bounding_box`)."""
+    normal_floor: Annotated[Real, Field(ge=0.0, lt=1.0)] = 0.0
+    """Floor of the shading normal's length (kit): each pixel's normal is the blend ``n`` of its
+    faces' normals over ``max(|n|, normal_floor)`` (``render.pixel_normal``). 0 (paper): unit
+    normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases):
+    on the benchmark's table such pixels made the cage gradient spike 260x its median. A floor
+    bounds it by 1/normal_floor and changes only those pixels (shaded toward the ambient)."""
 
 
 @section

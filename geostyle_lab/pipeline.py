@@ -88,7 +88,8 @@ GUIDANCE_FIELDS = (
 
 def make_renderer(render: RenderConfig) -> Renderer:
     """The soft renderer of the optimization that ``render`` describes."""
-    return Renderer(resolution=render.resolution, sigma=render.sigma, background=render.background)
+    return Renderer(resolution=render.resolution, sigma=render.sigma, background=render.background,
+                    normal_floor=render.normal_floor)
 
 
 def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None):
@@ -604,6 +605,11 @@ class Stylizer:
 NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntable_frames", "extra")
 
 
+#: Config keys added after checkpoints were first written, with their defaults: left out of the
+#: run identity while at the default, so a checkpoint from before the key existed still resumes.
+ADDED_FIELDS = {"normal_floor": 0.0}
+
+
 def _sha256(*parts: bytes) -> str:
     h = hashlib.sha256()
     for part in parts:
@@ -617,10 +623,12 @@ def run_identity(cfg: StylizeConfig, mesh: Mesh, face_labels=None) -> dict:
     "config"}``.
 
     ``config`` holds the fields that change the trajectory (every field but
-    :data:`NON_TRAJECTORY_FIELDS`, plus the effective ``cage_end``); ``mesh_hash`` covers the
+    :data:`NON_TRAJECTORY_FIELDS` and the :data:`ADDED_FIELDS` at their defaults, plus the
+    effective ``cage_end``); ``mesh_hash`` covers the
     source vertices ``(V, 3)``, faces ``(F, 3)`` and the part labels ``(F,)``.
     """
-    traj = {k: v for k, v in cfg.flat_dict().items() if k not in NON_TRAJECTORY_FIELDS}
+    traj = {k: v for k, v in cfg.flat_dict().items() if k not in NON_TRAJECTORY_FIELDS
+            and not (k in ADDED_FIELDS and v == ADDED_FIELDS[k])}
     traj["cage_end"] = cfg.schedule.cage_end
     labels = b"" if face_labels is None else np.ascontiguousarray(face_labels, dtype=np.int64).tobytes()
     return {

@@ -159,7 +159,17 @@ def test_config_yaml_written_before_sections_still_loads():
     expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
                                        "extra": {"note": "v0"}})
     assert cfg == expected
-    assert cfg.flat_dict() == yaml.safe_load(path.read_text())
+    flat, written = cfg.flat_dict(), yaml.safe_load(path.read_text())
+    assert {k: flat[k] for k in written} == written
+    # keys added since are at their defaults, and left out of the run identity while they are
+    from geostyle_lab.pipeline import ADDED_FIELDS, run_identity
+
+    assert set(flat) - set(written) == set(ADDED_FIELDS)
+    assert all(flat[k] == v for k, v in ADDED_FIELDS.items())
+    mesh = __import__("geostyle_lab.geometry.samples", fromlist=["x"]).load_sample("table").mesh
+    assert set(run_identity(cfg, mesh)["config"]) == (set(written) | {"cage_end"}) - {
+        "iters", "checkpoint_every", "preview_every", "turntable_frames", "extra"}
+    assert "normal_floor" in run_identity(cfg.override({"normal_floor": 0.05}), mesh)["config"]
     assert cfg.symmetry.mode == "off" and cfg.cages.local_parts == [1, 2] and cfg.run.seed == 3
 
 

@@ -34,6 +34,7 @@ INVALID: dict[str, list] = {
     "spike_clip": [-1.0, NAN],
     "jacobian_smoothing": [-1.0, NAN, INF],
     "frame_softness": [-0.1, 0.6, NAN, INF],
+    "normal_floor": [-0.1, 1.0, NAN, INF],
     "render_normalized": ["yes please"],
     "root_cage": ["sure"],
     "cage_loss_kind": ["l1"],

@@ -397,3 +397,44 @@ def test_face_normal_names_have_one_meaning_each():
     expected = torch.tensor([[0.0, 0.0, 6.0]], dtype=torch.float64)  # length = twice the area
     assert torch.allclose(shading.face_area_normals(v, f), expected)
     assert np.allclose(face_normals(v.numpy(), f.numpy()), [[0.0, 0.0, 1.0]])
+
+
+def test_pixel_normal_floor_bounds_the_derivative_and_keeps_long_normals():
+    """``n / max(|n|, floor)``: unchanged where ``|n| >= floor``; where blended normals nearly
+    cancel, the unit normal's derivative grows as 1/|n| while the floored one stays <= 1/floor."""
+    from geostyle_lab.render.renderer import pixel_normal
+
+    gen = torch.Generator().manual_seed(0)
+    long = torch.nn.functional.normalize(torch.randn(64, 3, generator=gen, dtype=torch.float64), dim=-1)
+    long = long * (0.2 + torch.rand(64, 1, generator=gen, dtype=torch.float64))  # |n| in [0.2, 1.2]
+    torch.testing.assert_close(pixel_normal(long, 0.1), pixel_normal(long, 0.0), rtol=0, atol=0)
+    torch.testing.assert_close(pixel_normal(long, 0.0).norm(dim=-1), torch.ones(64, dtype=torch.float64))
+    torch.autograd.gradcheck(lambda x: pixel_normal(x, 0.05), (long.clone().requires_grad_(),))
+
+    def jac_norm(n, floor):
+        jac = torch.autograd.functional.jacobian(lambda x: pixel_normal(x[None], floor)[0], n)  # (3, 3)
+        return torch.linalg.matrix_norm(jac, 2)
+
+    # two unit normals, nearly opposite: their equal-weight blend has length 1e-4
+    a = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    b = torch.tensor([1e-4 * 2, 0.0, -1.0], dtype=torch.float64)
+    blend = 0.5 * a + 0.5 * b
+    assert float(blend.norm()) < 2e-4
+    assert float(jac_norm(blend, 0.0)) > 1e3  # the spike
+    assert float(jac_norm(blend, 0.05)) <= 1 / 0.05 + 1e-9
+    assert float(pixel_normal(blend[None], 0.05).norm()) < 0.01  # shaded toward the ambient, no swing
+
+
+def test_normal_floor_default_is_the_unit_normal_render_and_floor_changes_few_pixels():
+    mesh = trimesh.creation.icosphere(subdivisions=2)
+    v = torch.tensor(mesh.vertices, dtype=torch.float32)
+    f = torch.tensor(mesh.faces, dtype=torch.int64)
+    views = turntable_views(3, elevation=20.0, distance=3.0)
+    base = Renderer(48, sigma=0.5)(v, f, views)["rgb"]
+    same = Renderer(48, sigma=0.5, normal_floor=0.0)(v, f, views)["rgb"]
+    assert torch.equal(base, same)
+    floored = Renderer(48, sigma=0.5, normal_floor=0.05)(v, f, views)["rgb"]
+    changed = (floored - base).abs().amax(1) > 1e-6
+    assert changed.float().mean() < 0.02  # only pixels whose blended normals nearly cancel
+    with pytest.raises(ConfigError, match="normal_floor"):
+        Renderer(48, normal_floor=1.0)

@@ -59,10 +59,23 @@ from geostyle_lab.render.shading import (
     vertex_normals,
 )
 
-__all__ = ["Renderer", "COVERAGE_CUTOFF"]
+__all__ = ["Renderer", "COVERAGE_CUTOFF", "pixel_normal"]
 
 #: Default blur radius: faces farther than this contribute less than this coverage.
 COVERAGE_CUTOFF = 1e-2
+
+
+def pixel_normal(blend: torch.Tensor, floor: float = 0.0) -> torch.Tensor:
+    """The shading normal ``n / max(|n|, floor)`` of blended normals ``blend (P, 3)``.
+
+    ``floor = 0``: the unit normal (``1e-12`` guards a zero blend). Its Jacobian has norm
+    ``1 / |n|``: where a pixel's faces point in nearly opposite directions (the blend of unit
+    normals weighted by coverage and depth nearly cancels), a tiny move of the mesh swings the
+    shading normal, and the render's gradient spikes by orders of magnitude (BENCHMARKS.md,
+    Quality). ``floor > 0`` bounds the Jacobian by ``1 / floor``: such pixels get a shorter normal
+    (shaded toward the ambient colour) instead; pixels with ``|n| >= floor`` are unchanged.
+    """
+    return F.normalize(blend, dim=-1, eps=max(float(floor), 1e-12))
 
 
 class Renderer:
@@ -86,6 +99,11 @@ class Renderer:
         max_slots: bound on the (face, pixel) slots the rasterizer evaluates at once.
         tuning: how the rasterizer splits its work (:class:`SearchTuning`, speed only; its
             ``cpu_fast_paths`` applies to the shading too).
+        normal_floor: the pixel's shading normal is the blend ``n`` of its faces' (camera-facing)
+            normals divided by ``max(|n|, normal_floor)`` (see :func:`pixel_normal`). 0 (default):
+            a unit normal everywhere, whose derivative ``1 / |n|`` is unbounded where the blended
+            normals nearly cancel (at silhouettes and creases); a floor bounds it by
+            ``1 / normal_floor`` and leaves every pixel with ``|n| >= normal_floor`` as it was.
     """
 
     def __init__(
@@ -104,6 +122,7 @@ class Renderer:
         near: float = 1e-2,
         max_slots: int = 1 << 22,
         tuning: SearchTuning | None = None,
+        normal_floor: float = 0.0,
     ) -> None:
         if int(resolution) < 1:
             raise ConfigError(f"resolution must be >= 1, got {resolution}")
@@ -117,6 +136,8 @@ class Renderer:
             raise ConfigError(f"mode must be 'opaque' or 'softras', got {mode!r}")
         if shading not in ("clay", "normal"):
             raise ConfigError(f"shading must be 'clay' or 'normal', got {shading!r}")
+        if not 0.0 <= normal_floor < 1.0:
+            raise ConfigError(f"normal_floor must lie in [0, 1), got {normal_floor}")
         if int(supersample) < 1:
             raise ConfigError(f"supersample must be >= 1, got {supersample}")
         if isinstance(background, str):
@@ -141,6 +162,7 @@ class Renderer:
         self.near = float(near)
         self.max_slots = int(max_slots)
         self.tuning = SearchTuning() if tuning is None else tuning
+        self.normal_floor = float(normal_floor)
 
     def __repr__(self) -> str:
         return (
@@ -260,8 +282,8 @@ class Renderer:
         vnormals = vertex_normals(vertices, faces, cpu_fast_paths=fast)
         normals = interpolate(vnormals, faces, frags)  # (N, 3), flipped below
         facing_weights = weights * frags.facing[:, None]  # normals towards the camera
-        normal = F.normalize(
-            segment_sum(facing_weights * normals, lengths, pixel, cpu_fast_paths=fast), dim=-1, eps=1e-12
+        normal = pixel_normal(
+            segment_sum(facing_weights * normals, lengths, pixel, cpu_fast_paths=fast), self.normal_floor
         )  # (P, 3)
         depth = segment_sum(weights * frags.depth[:, None], lengths, pixel, cpu_fast_paths=fast)  # (P, 1)
         b_pix = frags.batch_index
