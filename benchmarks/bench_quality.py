@@ -16,9 +16,8 @@ kit's own departures switched off one at a time: ``frame_detached`` (re-framing 
 detached), ``full_t`` (the paper's noise range 0.02-0.98), ``no_symmetry_check`` (the source's
 planes kept whatever the references show), ``no_spike_clip`` (gradient spikes not clipped:
 plain Adam steps), ``hard_frame`` (the re-framing's gradient through the hard bounding box, one
-extreme vertex per side), and ``normal_floor`` / ``normal_floor_no_clip`` (the shading normal's
-length floored at 0.05, which bounds the derivative that made the spikes; with and without the
-clip). Per run: Chamfer result->target and source->target
+extreme vertex per side), ``unit_normals`` (unit shading normals, not floored in length: the
+preset before 2026-12-19). Per run: Chamfer result->target and source->target
 (both normalized: bbox centre, unit diagonal), silhouette IoU to the references, inverted
 faces, roughness relative to the target's, time.
 
@@ -60,8 +59,7 @@ ROWS = {
     "no_symmetry_check": ("reference", {"symmetry_reference_iou": None}),
     "no_spike_clip": ("reference", {"spike_clip": 0.0}),
     "hard_frame": ("reference", {"frame_softness": 0.0}),
-    "normal_floor": ("reference", {"normal_floor": 0.05}),
-    "normal_floor_no_clip": ("reference", {"normal_floor": 0.05, "spike_clip": 0.0}),
+    "unit_normals": ("reference", {"normal_floor": 0.0}),
 }
 
 

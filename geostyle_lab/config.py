@@ -745,10 +745,13 @@ def cpu_config() -> StylizeConfig:
       differentiated through (``frame_gradient``), so the loss has no gradient along them, with
       the frame's gradient shared by the vertices near each extreme (``frame_softness=0.05``),
       not given to whichever of four tied table legs float rounding puts first;
-    - gradient spikes clipped (``spike_clip=3``: a step's gradient norm at most 3x the median of
-      the last 50): the shading normals made the cage gradient spike a thousandfold now and
-      then, Adam's second moment then shrank every later step as much and the cages froze where
-      they were, a different place for every seed and thread count (BENCHMARKS.md, Quality);
+    - gradient spikes removed at their source and clipped: the shading normal of a pixel whose
+      blended normals nearly cancel is floored in length (``normal_floor=0.05``) instead of
+      normalized, which bounds its derivative (unit normals made the cage gradient spike up to a
+      thousandfold; Adam's second moment then shrank every later step as much and the cages froze
+      where they were, a different place for every seed and thread count), and what remains is
+      clipped (``spike_clip=3``: a step's gradient norm at most 3x the median of the last 50;
+      BENCHMARKS.md, Quality);
     - a narrow noise range (``t_min=0.4, t_max=0.6``): with one reference per view window the
       noise level only rescales the step;
     - the source's symmetry planes are kept only where the references are mirror-symmetric
@@ -781,6 +784,6 @@ def cpu_config() -> StylizeConfig:
                                 sds_blur=(0.1, 0.02)),
         render=RenderConfig(resolution=64, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
                             render_normalized=True, frame_gradient=True, frame_softness=0.05,
-                            view_sampling="references"),
+                            normal_floor=0.05, view_sampling="references"),
         run=RunConfig(checkpoint_every=0, preview_every=0, turntable_frames=12),
     )

@@ -156,8 +156,9 @@ def test_config_yaml_written_before_sections_still_loads():
 
     path = DATA / "config_flat_v0.yaml"
     cfg = StylizeConfig.from_yaml(path)
+    # (the file predates normal_floor, which the cpu preset has now: unit normals then)
     expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
-                                       "extra": {"note": "v0"}})
+                                       "extra": {"note": "v0"}, "normal_floor": 0.0})
     assert cfg == expected
     flat, written = cfg.flat_dict(), yaml.safe_load(path.read_text())
     assert {k: flat[k] for k in written} == written
