@@ -454,7 +454,7 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
         if latest.is_file():
             record["resumed_from"] = str(latest)
         mesh, labels = load_source_mesh(job.mesh_path or job.mesh)
-        if cfg.cages.parts or cfg.cages.num_parts > 1:
+        if cfg.cages.parts or cfg.cages.num_parts != "auto":  # the user chose the parts
             labels = None
         result = stylize(
             cfg, mesh, face_labels=labels, out_dir=job_dir, overwrite=True, resume=True, progress=False

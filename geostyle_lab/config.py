@@ -151,6 +151,18 @@ def _cage_bounds(value: tuple[float, float, float]) -> tuple[float, float, float
     return value
 
 
+def _part_count(value):
+    if isinstance(value, str) and value.strip().lower() == "auto":
+        return "auto"
+    if isinstance(value, float) and value.is_integer():
+        value = int(value)
+    if isinstance(value, str) and value.strip().isdigit():
+        value = int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"expected a positive integer or 'auto', got {value!r}")
+    return value
+
+
 def _device(value: str) -> str:
     if not re.fullmatch(r"cpu|cuda(:\d+)?", value):
         raise ValueError("expected cpu, cuda or cuda:N")
@@ -179,6 +191,7 @@ Positive = Annotated[Real, Field(gt=0.0)]
 Fraction = Annotated[Real, Field(gt=0.0, le=1.0)]
 Text = Annotated[str, AfterValidator(_non_blank)]
 Device = Annotated[str, AfterValidator(_device)]
+PartCount = Annotated[int | str, BeforeValidator(_part_count)]
 PartIds = Annotated[list[Annotated[int, Field(ge=0), BeforeValidator(_not_bool)]],
                     BeforeValidator(_part_ids), AfterValidator(_non_empty)]
 Colour = Annotated[tuple[Annotated[Real, Field(ge=0.0, le=1.0)], Annotated[Real, Field(ge=0.0, le=1.0)],
@@ -325,8 +338,11 @@ class CageConfig:
 
     parts: Text | None = None
     """Per-face part labels (.npy, PartField's format)."""
-    num_parts: IntIn(1, 10**6) = 1
-    """Parts of the built-in segmentation when ``parts`` is unset (1 = the whole mesh is one part)."""
+    num_parts: PartCount = "auto"
+    """Parts of the built-in segmentation when ``parts`` is unset: ``auto`` (kit default; a mesh
+    of several connected components is cut along them, a connected one into the count its
+    spectral gap suggests, :func:`geometry.parts.auto_parts`), or a count (1 = the whole mesh is
+    one part). A bundled sample keeps its own labels unless a count is given."""
     local_parts: PartIds | None = None
     """Localized deformation: only the faces of these parts move (paper §9)."""
     aux_render: Choice("spheres", "surface", "glued") = "spheres"
@@ -354,6 +370,11 @@ class CageConfig:
     root_cage: bool = False
     """A whole-shape cage on top of the part cages (kit): its bounded per-axis scale and rotation
     multiply every part's linear map in the ``glued`` render and the ``jacobian`` cage loss."""
+    component_contact: NonNegative | None = 0.02
+    """On a mesh of several connected components, each component is translated after its cages
+    and components closer than this fraction of the diagonal stay touching
+    (:class:`geometry.deform.ComponentMotion`; kit: the official code's Poisson solve fails on
+    such meshes, the paper is silent). None: each component keeps its centroid (pinned)."""
     cage_loss_kind: Choice("trilinear", "jacobian") = "trilinear"
     """How the cage pulls the mesh: ``trilinear`` (paper: trilinear cage coordinates of every
     vertex) or ``jacobian`` (kit: mean over faces of ‖J_f − A_l(f)‖², each face's Jacobian toward

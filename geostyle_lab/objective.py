@@ -119,7 +119,8 @@ def aux_terms(st, views) -> tuple[dict[str, torch.Tensor], dict]:
         moved = st.cages.transform_points(st.source_vertices, st.vertex_labels_tensor)
         out = st.renderer(st.framed(moved), st.faces, views)
     elif cfg.cages.aux_render == "glued":
-        out = st.renderer(st.framed(st.field.integrate(cage_jacobians(st))), st.faces, views)
+        glued = st.field.integrate(cage_jacobians(st), anchors=st.anchors())
+        out = st.renderer(st.framed(glued), st.faces, views)
     else:
         out = st.renderer(st.framed(st.aux.mesh_vertices(centres)), st.aux.faces_tensor(st.device), views)
     g = st.guidance(out["rgb"], views, generator=st.generator)
@@ -135,7 +136,7 @@ def mesh_terms(st, views, iteration: int) -> tuple[dict[str, torch.Tensor], dict
     """The Jacobian-step terms of ``st`` for ``views`` at ``iteration`` (the cage term only while
     λ6(t) > 0; no render when λ3 is 0). Returns the terms by name and the guidance's output."""
     cfg = st.cfg
-    verts = st.field.vertices()
+    verts = st.vertices()
     terms, g = {}, {}
     if mesh_weights(cfg, iteration)["sds"] != 0:
         out = st.renderer(st.framed(verts), st.faces, views)

@@ -50,6 +50,8 @@ from geostyle_lab.geometry.parts import (
     face_to_vertex_labels,
     load_part_labels,
     local_part_mask,
+    auto_parts,
+    save_parts_png,
     segment_parts,
 )
 from geostyle_lab.geometry.symmetry import detect_symmetry, reference_mirror_agreement
@@ -240,13 +242,20 @@ class Stylizer:
 
         # parts
         part_ids = None  # the user's id of each part when labels were renumbered
+        self.parts_note = "part labels given"
         if face_labels is None:
             if cfg.cages.parts:
                 face_labels, part_ids = load_part_labels(cfg.cages.parts, self.mesh, return_ids=True)
+                self.parts_note = f"part labels from {cfg.cages.parts}"
+            elif cfg.cages.num_parts == "auto":
+                chosen = auto_parts(self.mesh, seed=cfg.run.seed)
+                face_labels, self.parts_note = chosen.labels, f"parts: auto, {chosen.reason}"
             elif cfg.cages.num_parts > 1:
                 face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
+                self.parts_note = f"parts: {cfg.cages.num_parts} from the built-in segmentation"
             else:
                 face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
+                self.parts_note = "parts: 1 (the whole mesh)"
         face_labels = np.asarray(face_labels, dtype=np.int64)
         if face_labels.shape != (mesh.num_faces,):
             raise ShapeError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
@@ -264,9 +273,11 @@ class Stylizer:
             face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.cages.local_parts, part_ids))
 
         field_class = OffsetField if cfg.optim.deformer == "offsets" else JacobianField
-        self.field = field_class(self.mesh, face_mask=face_mask, device=self.device)
+        extra = {} if field_class is OffsetField else {"contact": cfg.cages.component_contact}
+        self.field = field_class(self.mesh, face_mask=face_mask, device=self.device, **extra)
         self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)
         self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
+        self._anchor_base = self.source_vertices  # what the cages move: the source, or the last refit
 
         # auxiliary mesh and cages
         planes = self.planes if self.planes else None
@@ -396,8 +407,18 @@ class Stylizer:
         return (points - 0.5 * (lo + hi)) * scale
 
     def vertices(self) -> torch.Tensor:
-        """Current deformed vertices ``(V, 3)`` in the normalized frame."""
-        return self.field.vertices()
+        """Current deformed vertices ``(V, 3)`` in the normalized frame; on a mesh of several
+        components each is translated after its cages (held fixed here)."""
+        anchors = self.anchors(detach=True)
+        return self.field.vertices() if anchors is None else self.field.vertices(anchors=anchors)
+
+    def anchors(self, detach: bool = False) -> torch.Tensor | None:
+        """``(V, 3)`` where the cages take each vertex, the target of each component's
+        translation (``cages.component_contact``); None when the components do not move."""
+        if getattr(self.field, "motion", None) is None:
+            return None
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not detach):
+            return self.cages.transform_points(self._anchor_base, self.vertex_labels_tensor)
 
     def aux_centres(self) -> torch.Tensor:
         """Current sphere centres ``(S, 3)`` moved by the cages."""
@@ -489,8 +510,9 @@ class Stylizer:
         """Official variant: commit the current cage motion, refit the boxes, fresh parameters."""
         with torch.no_grad():
             centres = self.aux_centres().detach()
-            verts = self.field.vertices().detach()
+            verts = self.vertices().detach()
         self.aux.set_centres(centres)
+        self._anchor_base = verts
         self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
         if self.cfg.cages.root_cage:
             self.cages.add_root()
@@ -509,7 +531,7 @@ class Stylizer:
         """The deformed vertices ``(V, 3)`` float64 in the source's normalized frame (re-framed to
         the source's centre and size when ``cfg.render.render_normalized``)."""
         with torch.no_grad():
-            v = self.field.vertices().double()
+            v = self.vertices().double()
             return (self.framed(v) if self.cfg.render.render_normalized else v).cpu().numpy()
 
     def result_mesh(self) -> Mesh:
@@ -521,7 +543,7 @@ class Stylizer:
 
     def metrics(self) -> dict:
         v = self.normalized_result()
-        return evaluate(
+        return {"num_parts": int(self.cages.num_parts), "parts": self.parts_note} | evaluate(
             self.mesh.vertices,
             self.mesh.faces,
             v,
@@ -607,7 +629,7 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 
 #: Config keys added after checkpoints were first written, with their defaults: left out of the
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
-ADDED_FIELDS = {"normal_floor": 0.0}
+ADDED_FIELDS = {"normal_floor": 0.0, "component_contact": 0.02}
 
 
 def _sha256(*parts: bytes) -> str:
@@ -929,6 +951,8 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
         verts_n, _ = normalize(mesh.vertices)
         guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
+    if progress:
+        tqdm.write(st.parts_note, file=sys.stderr)
     ckpt_dir = out / "checkpoints" if out is not None else None
     if resume and ckpt_dir is not None:
         found = load_checkpoint(ckpt_dir)
@@ -943,7 +967,7 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
             st.load_state_dict(state, source=str(path))
     if out is not None:
         with write_guard(out / "config.yaml"):
-            _atomic_write_bytes(out / "config.yaml", cfg.to_yaml().encode())
+            _atomic_write_bytes(out / "config.yaml", (cfg.to_yaml() + f"# {st.parts_note}\n").encode())
             _write_before(out, st)
 
     interrupted = False
@@ -1043,11 +1067,13 @@ def _json_safe(obj):
 
 def _write_before(out: Path, st: Stylizer) -> None:
     render_turntable_strip(st.source_vertices, st.faces, out / "before.png")
+    if st.cages.num_parts > 1:  # the parts the cages were fitted to
+        save_parts_png(out / "parts.png", st.mesh.vertices, st.mesh.faces, st.face_labels)
 
 
 def _write_preview(out: Path, st: Stylizer) -> None:
     with torch.no_grad():
-        v = st.field.vertices()
+        v = st.vertices()
     (out / "previews").mkdir(exist_ok=True)
     render_turntable_strip(v, st.faces, out / "previews" / f"iter_{st.iteration:06d}.png")
 

@@ -108,7 +108,7 @@ def build_config(args, base=None):
 def run(args) -> int:
     cfg = build_config(args)
     mesh, labels = load_source_mesh(args.mesh)
-    if cfg.cages.parts or cfg.cages.num_parts > 1:
+    if cfg.cages.parts or cfg.cages.num_parts != "auto":  # the user chose the parts
         labels = None
     result = stylize(
         cfg,

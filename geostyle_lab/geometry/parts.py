@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import colorsys
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import matplotlib
@@ -52,11 +53,14 @@ from matplotlib.patches import Patch
 from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 from scipy.optimize import linear_sum_assignment
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 from geostyle_lab.geometry.mesh import weld
 
 __all__ = [
+    "AutoParts",
+    "auto_parts",
     "face_adjacency",
     "face_to_vertex_labels",
     "load_part_labels",
@@ -64,6 +68,7 @@ __all__ = [
     "part_miou",
     "save_parts_png",
     "segment_parts",
+    "spectral_part_count",
     "vertex_to_face_labels",
 ]
 
@@ -284,8 +289,8 @@ def _crease_weights(vertices, faces, pairs, edges, normals, sigma: float) -> np.
 # ---------------------------------------------------------------------------------------------
 
 
-def _spectral_embedding(num_faces: int, pairs: np.ndarray, weights: np.ndarray, k: int, seed: int):
-    """Rows of the k smallest eigenvectors of the normalized Laplacian, unit length (F, k)."""
+def _normalized_laplacian(num_faces: int, pairs: np.ndarray, weights: np.ndarray) -> sp.csc_matrix:
+    """``I - D^-1/2 W D^-1/2`` of the weighted face graph, CSC ``(F, F)``."""
     w = sp.coo_matrix(
         (np.concatenate([weights, weights]), (np.concatenate(pairs.T[::-1]), np.concatenate(pairs.T))),
         shape=(num_faces, num_faces),
@@ -293,19 +298,29 @@ def _spectral_embedding(num_faces: int, pairs: np.ndarray, weights: np.ndarray, 
     degree = np.asarray(w.sum(axis=1)).ravel()
     degree = degree + 1e-12 * max(float(degree.mean()), 1e-300)  # isolated faces stay finite
     d = sp.diags(1.0 / np.sqrt(degree))
-    lap = (sp.identity(num_faces, format="csr") - d @ w @ d).tocsc()
-    if num_faces <= max(200, 4 * k):
-        _, vecs = np.linalg.eigh(lap.toarray())
-        vecs = vecs[:, :k]
-    else:
-        v0 = np.random.default_rng(seed).standard_normal(num_faces)
-        # Shift-invert just below 0 (L is PSD, so L + 1e-5 I factors stably): eigenvalues near 0
-        # become huge and well separated. A few extra vectors make ARPACK resolve the nearly
-        # degenerate cluster of almost-disconnected parts reliably.
-        extra = min(k + 4, num_faces - 2)
-        ncv = min(num_faces - 1, 2 * extra + 8)
-        vals, vecs = spla.eigsh(lap, k=extra, sigma=-1e-5, which="LM", v0=v0, ncv=ncv)
-        vecs = vecs[:, np.argsort(vals, kind="stable")[:k]]
+    return (sp.identity(num_faces, format="csr") - d @ w @ d).tocsc()
+
+
+def _smallest_eigenpairs(lap: sp.csc_matrix, k: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` smallest eigenvalues ``(k,)`` (ascending) and eigenvectors ``(F, k)`` of ``lap``."""
+    n = lap.shape[0]
+    if n <= max(200, 4 * k):
+        vals, vecs = np.linalg.eigh(lap.toarray())
+        return vals[:k], vecs[:, :k]
+    v0 = np.random.default_rng(seed).standard_normal(n)
+    # Shift-invert just below 0 (L is PSD, so L + 1e-5 I factors stably): eigenvalues near 0
+    # become huge and well separated. A few extra vectors make ARPACK resolve the nearly
+    # degenerate cluster of almost-disconnected parts reliably.
+    extra = min(k + 4, n - 2)
+    ncv = min(n - 1, 2 * extra + 8)
+    vals, vecs = spla.eigsh(lap, k=extra, sigma=-1e-5, which="LM", v0=v0, ncv=ncv)
+    order = np.argsort(vals, kind="stable")[:k]
+    return vals[order], vecs[:, order]
+
+
+def _spectral_embedding(num_faces: int, pairs: np.ndarray, weights: np.ndarray, k: int, seed: int):
+    """Rows of the k smallest eigenvectors of the normalized Laplacian, unit length (F, k)."""
+    _, vecs = _smallest_eigenpairs(_normalized_laplacian(num_faces, pairs, weights), k, seed)
     rows = vecs / np.maximum(np.linalg.norm(vecs, axis=1, keepdims=True), 1e-300)
     return rows
 
@@ -498,6 +513,114 @@ def segment_parts(mesh, num_parts: int, *, seed: int = 0, sigma: float = CONCAVE
     labels = _make_connected(labels, pairs, border, mass)
     labels = _merge_to(labels, pairs, weights, mass, num_parts)
     return _first_appearance(labels)
+
+
+#: Range of part counts :func:`auto_parts` chooses from on a single-component mesh.
+AUTO_PART_RANGE = (3, 8)
+#: At most this many parts on a mesh of many components (the smallest join their nearest).
+AUTO_MAX_PARTS = 16
+#: A component under this share of the surface area joins its nearest component's part.
+AUTO_MIN_COMPONENT_AREA = 0.005
+
+
+@dataclass(frozen=True)
+class AutoParts:
+    """What :func:`auto_parts` chose: ``labels (F,)`` int64, their count, and why, in words."""
+
+    labels: np.ndarray
+    num_parts: int
+    reason: str
+
+
+def spectral_part_count(mesh, *, seed: int = 0, parts_range: tuple[int, int] = AUTO_PART_RANGE,
+                        sigma: float = CONCAVE_SIGMA) -> tuple[int, np.ndarray]:
+    """Part count of a connected mesh from the eigengap of its crease-weighted face graph.
+
+    With eigenvalues ``0 = λ_0 ≤ λ_1 ≤ …`` of the normalized Laplacian, ``k`` nearly separate
+    parts give ``k`` small eigenvalues followed by a jump; the count is the ``k`` in
+    ``parts_range`` with the largest ratio ``λ_k / λ_{k-1}``. Returns ``(k, eigenvalues)``.
+    Only the largest connected component is examined.
+    """
+    lo, hi = parts_range
+    if not 2 <= lo <= hi:
+        raise ConfigError(f"parts_range must satisfy 2 <= lo <= hi, got {parts_range}")
+    vertices, faces = _as_arrays(mesh)
+    welded = weld(vertices, faces)
+    wv = np.asarray(welded.vertices, np.float64)
+    wf = np.asarray(welded.faces, np.int64)
+    pairs, edges = face_adjacency(wf)
+    comp = _components(len(wf), pairs)
+    main = np.flatnonzero(comp == np.bincount(comp).argmax())
+    if len(main) <= hi + 2:
+        return 1, np.zeros(1)
+    remap = np.full(len(wf), -1, np.int64)
+    remap[main] = np.arange(len(main))
+    keep = (remap[pairs[:, 0]] >= 0) & (remap[pairs[:, 1]] >= 0)
+    normals, _ = _face_normals_areas(wv, wf)
+    weights = _crease_weights(wv, wf, pairs[keep], edges[keep], normals, sigma)
+    lap = _normalized_laplacian(len(main), remap[pairs[keep]], weights)
+    vals, _ = _smallest_eigenpairs(lap, hi + 1, seed)
+    vals = np.maximum(vals, 0.0)
+    ks = np.arange(lo, hi + 1)
+    ratios = vals[ks] / np.maximum(vals[ks - 1], 1e-12 * max(float(vals[-1]), 1e-300))
+    return int(ks[int(np.argmax(ratios))]), vals
+
+
+def _merge_components(vertices: np.ndarray, faces: np.ndarray, comp: np.ndarray, areas: np.ndarray,
+                      min_share: float, max_parts: int) -> np.ndarray:
+    """Component labels ``(F,)`` with small components merged into their nearest neighbour:
+    every part keeps at least ``min_share`` of the area (unless it stands alone), at most
+    ``max_parts`` parts; the smallest part goes first, to the part with the nearest vertex."""
+    labels = comp.copy()
+    total = float(areas.sum()) or 1.0
+    while True:
+        ids, inv = np.unique(labels, return_inverse=True)
+        if len(ids) <= 1:
+            return labels
+        area = np.bincount(inv, weights=areas)
+        small = int(np.argmin(area))
+        if area[small] >= min_share * total and len(ids) <= max_parts:
+            return labels
+        inside = inv == small
+        mine = np.unique(faces[inside])
+        other_faces = faces[~inside]
+        tree = cKDTree(vertices[other_faces.reshape(-1)])
+        dist, idx = tree.query(vertices[mine])
+        nearest_face = np.flatnonzero(~inside)[idx[int(np.argmin(dist))] // 3]
+        labels[inside] = labels[nearest_face]
+
+
+def auto_parts(mesh, *, seed: int = 0) -> AutoParts:
+    """Parts of an unlabelled mesh, chosen automatically (the default of ``num_parts="auto"``).
+
+    A mesh of several connected components (separate legs, wheels, eyes) is cut along them:
+    each component is a part, components under ``AUTO_MIN_COMPONENT_AREA`` of the area join
+    their nearest component, and at most ``AUTO_MAX_PARTS`` parts are kept. A mesh with one
+    significant component is segmented by :func:`segment_parts` into the count that
+    :func:`spectral_part_count` reads off its spectrum. Deterministic for a given ``seed``.
+    """
+    vertices, faces = _as_arrays(mesh)
+    welded = weld(vertices, faces)
+    wv = np.asarray(welded.vertices, np.float64)
+    wf = np.asarray(welded.faces, np.int64)
+    pairs, _ = face_adjacency(wf)
+    _, areas = _face_normals_areas(wv, wf)
+    comp = _components(len(wf), pairs)
+    n_comp = int(comp.max()) + 1 if len(comp) else 0
+    merged = _merge_components(wv, wf, comp, areas, AUTO_MIN_COMPONENT_AREA, AUTO_MAX_PARTS)
+    n_merged = len(np.unique(merged))
+    if n_merged >= 2:
+        labels = _first_appearance(merged)
+        reason = f"{n_comp} connected components -> {n_merged} parts (small components joined their nearest)"
+        return AutoParts(labels, n_merged, reason)
+    k, vals = spectral_part_count((wv, wf), seed=seed)
+    k = min(k, len(wf))
+    labels = segment_parts((wv, wf), k, seed=seed)
+    gap = ""
+    if k > 1:
+        gap = f" (eigengap: lambda_{k}/lambda_{k - 1} = {vals[k] / max(vals[k - 1], 1e-300):.2f})"
+    what = "1 connected component" if n_comp == 1 else f"{n_comp} components, one significant"
+    return AutoParts(labels, int(labels.max()) + 1, f"{what} -> {k} parts from the spectral gap{gap}")
 
 
 # ---------------------------------------------------------------------------------------------

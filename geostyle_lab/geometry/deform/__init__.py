@@ -4,11 +4,14 @@
   (``discrete_operators`` builds them all in one pass).
 - ``poisson``: ``PoissonSolver`` (one pin per connected component, Cholesky factor reused every
   step, autograd backward = a second solve); ``poisson_solve`` for a one-off solve.
+- ``components``: ``ComponentMotion``, the translation of each connected component (the solve's
+  null space), toward its cages, touching components kept touching.
 - ``jacobian_field``: ``JacobianField``, the nn.Module that owns the Jacobians.
 
 See notebooks/03_jacobian_deformer.ipynb and DESIGN.md §4.
 """
 
+from geostyle_lab.geometry.deform.components import ComponentMotion, contact_pairs
 from geostyle_lab.geometry.deform.jacobian_field import JacobianField
 from geostyle_lab.geometry.deform.offset_field import OffsetField
 from geostyle_lab.geometry.deform.operators import (
@@ -34,6 +37,8 @@ from geostyle_lab.geometry.deform.poisson import (
 )
 
 __all__ = [
+    "ComponentMotion",
+    "contact_pairs",
     "OffsetField",
     "BACKENDS",
     "DEGENERATE_EPS",

@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from geostyle_lab.errors import ConfigError, ShapeError
+from geostyle_lab.geometry.deform.components import ComponentMotion
 from geostyle_lab.geometry.deform.operators import DEGENERATE_EPS, as_mesh_arrays
 from geostyle_lab.geometry.deform.poisson import BACKENDS, CENTERS, PoissonSolver
 from geostyle_lab.geometry.mesh import weld
@@ -44,6 +45,10 @@ class JacobianField(nn.Module):
             position, so identity Jacobians return the welded positions), ``False`` keeps every
             vertex (then each UV-seam duplicate is a separate boundary and seams open).
         eps: degenerate-face threshold (``operators.DEGENERATE_EPS``).
+        contact: on a mesh of several connected components, the contact distance (a fraction of
+            the bounding-box diagonal) of :class:`~geostyle_lab.geometry.deform.components.ComponentMotion`:
+            :meth:`vertices` and :meth:`integrate` then take ``anchors`` that move each component
+            (touching components stay touching). None: every component keeps its centroid.
 
     Convention: ``jacobians[f, d, a] = ∂phi_d/∂x_a`` on face ``f``. ``J_f = A`` on every face
     gives ``A @ v`` up to translation; the identity (the initial value) gives the source.
@@ -60,6 +65,7 @@ class JacobianField(nn.Module):
         center: str = "component",
         weld: bool | float = True,
         eps: float = DEGENERATE_EPS,
+        contact: float | None = None,
     ):
         super().__init__()
         vertices, faces = _mesh_arrays(mesh)
@@ -102,6 +108,14 @@ class JacobianField(nn.Module):
         self.num_vertices, self.num_faces = len(v), num_faces
         self._num_active = num_faces if mask is None else int(mask.sum())  # faces that can deform
         self._welds = not np.array_equal(index, np.arange(len(v)))  # False: welded layout = original
+        # where the components go (None: each keeps its centroid); not with a face mask, whose
+        # frozen faces hold their components in place
+        self.motion = None
+        if contact is not None and mask is None and self.solver.num_components > 1:
+            diag = float(np.linalg.norm(welded.max(0) - welded.min(0))) if len(welded) else 0.0
+            self.motion = ComponentMotion(welded, index[f], self.solver.labels, contact * diag)
+            first = np.unique(index, return_index=True)[1]  # an original vertex of each welded one
+            self.register_buffer("_representative", torch.as_tensor(first, device=device), persistent=False)
 
     def effective_jacobians(self) -> torch.Tensor:
         """(F, 3, 3) the parameters where the face mask is set, the identity elsewhere."""
@@ -109,19 +123,27 @@ class JacobianField(nn.Module):
             return self.jacobians
         return torch.where(self.face_mask[:, None, None], self.jacobians, self.identity)
 
-    def vertices(self) -> torch.Tensor:
-        """Deformed vertices ``(V, 3)`` in the mesh's original layout (dtype/device of the module)."""
-        return self._integrate(self.effective_jacobians())
+    def vertices(self, anchors: torch.Tensor | None = None) -> torch.Tensor:
+        """Deformed vertices ``(V, 3)`` in the mesh's original layout (dtype/device of the module).
 
-    def integrate(self, jacobians: torch.Tensor) -> torch.Tensor:
+        ``anchors: (V, 3)``: where the cages take each vertex; with ``contact`` set on a mesh of
+        several components, each component is translated toward them (:attr:`motion`)."""
+        return self._integrate(self.effective_jacobians(), anchors)
+
+    def integrate(self, jacobians: torch.Tensor, anchors: torch.Tensor | None = None) -> torch.Tensor:
         """Vertices ``(V, 3)`` that the given Jacobians ``(F, 3, 3)`` integrate to (the same solve as
-        :meth:`vertices`, differentiable in ``jacobians``; masked faces keep the identity)."""
+        :meth:`vertices`, differentiable in ``jacobians`` and ``anchors``; masked faces keep the
+        identity)."""
         if self.face_mask is not None:
             jacobians = torch.where(self.face_mask[:, None, None], jacobians, self.identity.to(jacobians))
-        return self._integrate(jacobians)
+        return self._integrate(jacobians, anchors)
 
-    def _integrate(self, jacobians: torch.Tensor) -> torch.Tensor:
+    def _integrate(self, jacobians: torch.Tensor, anchors: torch.Tensor | None = None) -> torch.Tensor:
         welded = self.solver.vertices(jacobians, center=self.center)  # (W, 3)
+        if self.motion is not None and anchors is not None:
+            if anchors.shape != (self.num_vertices, 3):
+                raise ShapeError(f"anchors must be ({self.num_vertices}, 3), got {tuple(anchors.shape)}")
+            welded = self.motion.apply(welded, anchors.to(welded).index_select(0, self._representative))
         if self._welds:
             return welded.index_select(0, self.index)
         return welded
@@ -157,7 +179,8 @@ class JacobianField(nn.Module):
         s = self.solver
         return (
             f"vertices={self.num_vertices}, welded={s.num_vertices}, faces={self.num_faces}, "
-            f"components={s.num_components}, solver={s.backend!r}, center={self.center!r}"
+            f"components={s.num_components}, solver={s.backend!r}, center={self.center!r}, "
+            f"moving_components={self.motion is not None}"
         )
 
 
