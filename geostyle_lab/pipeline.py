@@ -47,10 +47,10 @@ from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh, Normalization, normalize
 from geostyle_lab.geometry.parts import (
+    auto_parts,
     face_to_vertex_labels,
     load_part_labels,
     local_part_mask,
-    auto_parts,
     save_parts_png,
     segment_parts,
 )

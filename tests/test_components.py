@@ -90,8 +90,8 @@ def test_contact_pairs_only_between_components_and_within_tol():
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_translations_minimize_the_energy(seed):
     rng = np.random.default_rng(seed)
-    v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((1.02, 0.1, 0), (1, 0.5, 0.5)), ((0, 1.01, 0), (0.5, 1, 0.5)),
-                          ((4, 0, 0), (1, 1, 1))])
+    v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((1.02, 0.1, 0), (1, 0.5, 0.5)),
+                          ((0, 1.01, 0), (0.5, 1, 0.5)), ((4, 0, 0), (1, 1, 1))])
     motion = ComponentMotion(v, f, labels, tol=0.1)
     assert motion.num_contacts > 0
     x = torch.as_tensor(v + 0.05 * rng.standard_normal(v.shape))
@@ -134,8 +134,9 @@ def test_gradcheck_float64():
     v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((1.02, 0, 0), (1, 1, 1)), ((3, 0, 0), (1, 1, 1))])
     motion = ComponentMotion(v, f, labels, tol=0.1)
     gen = torch.Generator().manual_seed(0)
-    x = (torch.as_tensor(v) + 0.01 * torch.randn(v.shape, generator=gen, dtype=torch.float64)).requires_grad_()
-    a = (torch.as_tensor(v) + 0.1 * torch.randn(v.shape, generator=gen, dtype=torch.float64)).requires_grad_()
+    noise = [torch.randn(v.shape, generator=gen, dtype=torch.float64) for _ in range(2)]
+    x = (torch.as_tensor(v) + 0.01 * noise[0]).requires_grad_()
+    a = (torch.as_tensor(v) + 0.1 * noise[1]).requires_grad_()
     assert torch.autograd.gradcheck(lambda p, q: motion.apply(p, q), (x, a))
 
 
@@ -179,7 +180,7 @@ def test_leg_lengthened_about_its_centre_stays_attached():
     moving = JacobianField((v, f), dtype=torch.float64, contact=0.02).integrate(jac, anchors=anchors)
     moving = moving.detach().numpy()
     assert pinned[top, 1].min() - v[: len(body_v), 1].min() > gap0 + 0.25  # grew into the body
-    assert abs(moving[top, 1].min() - moving[: len(body_v), 1].min() - gap0) < 2e-3  # still touching (soft: μ > 0)
+    assert abs(moving[top, 1].min() - moving[: len(body_v), 1].min() - gap0) < 2e-3  # touching (μ > 0)
     assert np.abs(moving[: len(body_v)] - v[: len(body_v)]).max() < 0.05  # the body barely moves
     leg_len = moving[len(body_v):, 1].max() - moving[len(body_v):, 1].min()
     assert abs(leg_len - 1.6) < 1e-6  # the leg got longer, downward

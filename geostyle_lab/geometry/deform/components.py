@@ -187,7 +187,8 @@ class ComponentMotion:
         rhs = self._weight.to(device, dtype)[:, None] * target
         if self.num_contacts:
             i = self.vertex.to(device)
-            other = torch.einsum("pk,pkd->pd", self.corner_weights.to(device, dtype), positions[self.corners.to(device)])
+            corners = positions[self.corners.to(device)]  # (P, 3, 3)
+            other = torch.einsum("pk,pkd->pd", self.corner_weights.to(device, dtype), corners)
             offset = positions[i] - other - self._source_offset.to(device, dtype)
             delta = offset * self._rho.to(device, dtype)[:, None]  # ρ ((x_i − x_j) − (s_i − s_j))
             rhs = rhs.index_add(0, self._a.to(device), -delta).index_add(0, self._b.to(device), delta)
