@@ -3,8 +3,13 @@
     .venv/bin/python benchmarks/bench_quality.py                      # every pair, 5 seeds, cpu preset
     .venv/bin/python benchmarks/bench_quality.py --rows cpu,oracle,no_cages,no_symmetry --seeds 0,1
     .venv/bin/python benchmarks/bench_quality.py --pairs legs_longer --seeds 0 --threads 1,2
+    .venv/bin/python benchmarks/fetch_meshes.py && \
+        .venv/bin/python benchmarks/bench_quality.py --pairs real --out ...  # meshes the kit did not make
 
-Each pair (geostyle_lab/quality.py) is a source and a target whose shape is known; the
+Each pair (geostyle_lab/quality.py) is a source and a target whose shape is known (``samples``:
+the kit's own procedural meshes with part labels; ``real``: public meshes from Debian packages,
+no part labels, targets made by known maps, with the *affine ceiling*, the best affine map per
+part, as what cages alone could reach); the
 references are the target rendered from 8 turntable views (with their views, as
 ``geostyle references`` writes them). A *row* is a way of running: ``cpu`` (the cpu preset with
 the offline reference prior), ``oracle`` (the same preset with the oracle guidance: the L2 to
@@ -40,7 +45,7 @@ import numpy as np
 import torch
 
 from geostyle_lab.config import preset
-from geostyle_lab.quality import CoarseTrace, list_pairs, load_pair, run_pair
+from geostyle_lab.quality import REAL_PAIRS, CoarseTrace, list_pairs, load_pair, run_pair
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -95,6 +100,22 @@ def gallery(blocks: list[tuple[str, list[np.ndarray]]], path: Path) -> Path:
     return path
 
 
+def meets_bar(pair: str, rs: list[dict]) -> bool:
+    """The bar of a pair's runs: the bundled pairs, Chamfer ratio max <= 0.6 and median <= 0.4; the
+    real ones, max <= 0.5 and median <= 0.35, and on the non-affine pairs at most 0.75x the
+    Chamfer distance of the affine ceiling; always 0 inverted faces, roughness <= 1.15x the
+    target's, finite vertices, faces identical."""
+    ratios = [r["chamfer_ratio"] for r in rs]
+    common = (max(r["inverted_faces"] for r in rs) == 0 and max(r["roughness_ratio"] for r in rs) <= 1.15
+              and all(r["finite"] and r["faces_identical"] for r in rs))
+    if pair not in REAL_PAIRS:
+        return bool(common and max(ratios) <= 0.6 and statistics.median(ratios) <= 0.4)
+    ok = max(ratios) <= 0.5 and statistics.median(ratios) <= 0.35
+    if "non-affine" in load_pair(pair).change:
+        ok = ok and all(r["chamfer_result"] <= 0.75 * r["chamfer_affine"] for r in rs)
+    return bool(common and ok)
+
+
 def summarize(runs: list[dict]) -> list[dict]:
     table = []
     keys = sorted({(r["row"], r["pair"], r["threads"]) for r in runs},
@@ -111,22 +132,23 @@ def summarize(runs: list[dict]) -> list[dict]:
             "inverted_max": max(r["inverted_faces"] for r in rs),
             "roughness_ratio_max": max(r["roughness_ratio"] for r in rs),
             "seconds_median": statistics.median(r["seconds"] for r in rs),
-            "meets_bar": bool(max(ratios) <= 0.6 and statistics.median(ratios) <= 0.4
-                              and max(r["inverted_faces"] for r in rs) == 0
-                              and max(r["roughness_ratio"] for r in rs) <= 1.15
-                              and all(r["finite"] and r["faces_identical"] for r in rs)),
+            "affine_ratio": rs[0].get("affine_ratio"),
+            "num_parts": rs[0].get("num_parts"),
+            "meets_bar": meets_bar(pair, rs),
         })
     return table
 
 
 def print_table(table: list[dict]) -> str:
-    head = ("| row | pair | thr | seeds | Chamfer src | ratio med | ratio max | IoU src -> med | inv max "
-            "| rough/target max | s med | bar |")
-    lines = [head, "|" + "---|" * 12]
+    head = ("| row | pair | thr | seeds | parts | Chamfer src | ratio med | ratio max | affine ceiling "
+            "| IoU src -> med | inv max | rough/target max | s med | bar |")
+    lines = [head, "|" + "---|" * 14]
     for t in table:
+        affine = "" if t.get("affine_ratio") is None else f"{t['affine_ratio']:.2f}"
         lines.append(
-            f"| {t['row']} | {t['pair']} | {t['threads']} | {t['seeds']} | {t['chamfer_source']:.4f} | "
-            f"{t['chamfer_ratio_median']:.2f} | {t['chamfer_ratio_max']:.2f} | "
+            f"| {t['row']} | {t['pair']} | {t['threads']} | {t['seeds']} | {t.get('num_parts', '')} | "
+            f"{t['chamfer_source']:.4f} | "
+            f"{t['chamfer_ratio_median']:.2f} | {t['chamfer_ratio_max']:.2f} | {affine} | "
             f"{t['iou_source']:.2f} -> {t['iou_result_median']:.2f} | {t['inverted_max']} | "
             f"{t['roughness_ratio_max']:.2f} | {t['seconds_median']:.0f} | "
             f"{'yes' if t['meets_bar'] else 'no'} |"
@@ -152,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
                              "and plot it next to the gallery")
     args = parser.parse_args(argv)
     pairs = [p for p in args.pairs.split(",") if p]
+    pairs = [q for p in pairs for q in (list_pairs(p) if p in ("real", "samples") else [p])]
     seeds = [int(s) for s in args.seeds.split(",") if s]
     rows = [r for r in args.rows.split(",") if r]
     unknown = [r for r in rows if r not in ROWS]
@@ -178,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
                         trace.plot(f"{stem}_trace_{row}_{name}.png", f"{row} / {name} / seed {seed}")
                     runs.append({"row": row, "pair": name, "seed": seed, "threads": threads, **m})
                     print(f"{row:12s} {name:15s} seed {seed} thr {threads}: "
-                          f"chamfer x{m['chamfer_ratio']:.2f} "
+                          f"chamfer x{m['chamfer_ratio']:.2f} (affine x{m['affine_ratio']:.2f}, "
+                          f"{m['num_parts']} parts) "
                           f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} "
                           f"iou {m['iou_source']:.2f}->{m['iou_result']:.2f} {m['seconds']:.0f}s", flush=True)
                     tiles.append(_label(_images(verts, pair.source.faces),

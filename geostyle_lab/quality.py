@@ -15,9 +15,11 @@ seeds and presets, and draws the gallery. See notebooks/07_ablations.ipynb.
 from __future__ import annotations
 
 import functools
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -25,14 +27,18 @@ from matplotlib.figure import Figure
 
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.deform.poisson import connected_components
+from geostyle_lab.geometry.io import load_mesh
 from geostyle_lab.geometry.mesh import Mesh, normalize
+from geostyle_lab.geometry.parts import face_to_vertex_labels
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
 from geostyle_lab.pipeline import Stylizer, build_guidance, make_renderer
 
-__all__ = ["PAIRS", "Pair", "list_pairs", "load_pair", "measure", "run_pair"]
+__all__ = ["PAIRS", "REAL_MESHES", "REAL_PAIRS", "Pair", "affine_ceiling", "list_pairs", "load_pair", "measure",
+           "real_mesh_path", "run_pair"]
 
 
 @dataclass(eq=False)
@@ -44,7 +50,7 @@ class Pair:
 
     name: str
     source: Mesh
-    face_labels: np.ndarray
+    face_labels: np.ndarray | None  # None: the run chooses (num_parts)
     target: Mesh
     change: str
 
@@ -138,20 +144,230 @@ PAIRS: dict[str, Callable[[], Pair]] = {
 }
 
 
-def list_pairs() -> list[str]:
-    """Names accepted by :func:`load_pair`."""
+# --- meshes the kit did not make ----------------------------------------------------------------
+# Public meshes that ship in Debian packages; ``benchmarks/fetch_meshes.py`` downloads the
+# packages and extracts the files into ``real_mesh_dir()`` (they are not shipped with the kit).
+
+#: mesh name -> (Debian package, path of the file inside it; "a.tar.gz:b" = file b of tarball a)
+REAL_MESHES: dict[str, tuple[str, str]] = {
+    "spider": ("assimp-testmodels", "usr/share/assimp/models/OBJ/spider.obj"),
+    "cow": ("libcgal-demo", "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/cow.off"),
+    "cactus": ("libcgal-demo", "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/cactus.off"),
+    "pig": ("libcgal-demo", "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/pig.off"),
+    "mushroom": ("libcgal-demo", "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/mushroom.off"),
+    "blobby_3cc": ("libcgal-demo", "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/blobby_3cc.off"),
+    "elephant_holes": ("libcgal-demo",
+                       "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/elephant-with-holes.off"),
+    "armadillo": ("libcgal-demo", "usr/share/doc/libcgal-dev/data.tar.gz:data/meshes/armadillo.off"),
+}
+
+
+def real_mesh_dir() -> Path:
+    """Where the fetched meshes live: ``$GEOSTYLE_REAL_MESHES`` or ``~/.cache/geostyle_lab/meshes``."""
+    return Path(os.environ.get("GEOSTYLE_REAL_MESHES", Path.home() / ".cache" / "geostyle_lab" / "meshes"))
+
+
+def real_mesh_path(name: str) -> Path:
+    """The fetched file of :data:`REAL_MESHES` ``name``; a clear error when it is not there."""
+    if name not in REAL_MESHES:
+        raise ConfigError(f"unknown real mesh {name!r}; available: {', '.join(REAL_MESHES)}")
+    path = real_mesh_dir() / Path(REAL_MESHES[name][1].split(":")[-1]).name
+    if not path.is_file():
+        raise ConfigError(f"{path}: not fetched; run python benchmarks/fetch_meshes.py first")
+    return path
+
+
+def radial_stretch(v: np.ndarray, *, r0: float, factor: float, up: int = 1) -> np.ndarray:
+    """Points farther than ``r0`` from the ``up`` axis move outward: the distance beyond ``r0``
+    grows by ``factor`` (legs spread and lengthened around a body); the rest stays."""
+    out = v.copy()
+    h = [k for k in range(3) if k != up]
+    r = np.linalg.norm(v[:, h], axis=1)
+    beyond = np.maximum(r - r0, 0.0)
+    scale = np.where(r > 1e-12, (r + (factor - 1.0) * beyond) / np.maximum(r, 1e-12), 1.0)
+    out[:, h] = v[:, h] * scale[:, None]
+    return out
+
+
+def radial_arch(v: np.ndarray, *, r0: float, height: float, up: int = 1) -> np.ndarray:
+    """Points beyond ``r0`` from the ``up`` axis rise by ``height · sin(π s)``, ``s`` their
+    position from ``r0`` to the farthest point: each leg arched at its middle."""
+    out = v.copy()
+    h = [k for k in range(3) if k != up]
+    r = np.linalg.norm(v[:, h], axis=1)
+    s = np.clip((r - r0) / max(float(r.max()) - r0, 1e-12), 0.0, 1.0)
+    out[:, up] += height * np.sin(np.pi * s)
+    return out
+
+
+def lengthen_below(v: np.ndarray, *, level: float, factor: float, band: float = 0.1,
+                   up: int = 1) -> np.ndarray:
+    """What lies below ``level`` along ``up`` is stretched downward by ``factor``; the stretch
+    fades in over ``band`` above it (smoothstep), so the map is smooth (legs lengthened below
+    the belly)."""
+    out = v.copy()
+    y = v[:, up]
+    s = np.clip((y - level) / band, 0.0, 1.0)
+    above = band * (0.5 - s + s**3 - 0.5 * s**4)  # ∫_s^1 (1 − smoothstep), times band
+    below = (level - y) + 0.5 * band
+    out[:, up] = y - (factor - 1.0) * np.where(y <= level, below, above)
+    return out
+
+
+def bend(v: np.ndarray, *, along: int, toward: int, amount: float) -> np.ndarray:
+    """A parabolic bend: ``v[toward] += amount · u²`` with ``u`` in [0, 1] from the lowest to the
+    highest point along ``along`` (a cactus bent sideways, wings into a gull curve)."""
+    out = v.copy()
+    lo, hi = v[:, along].min(), v[:, along].max()
+    u = (v[:, along] - lo) / max(hi - lo, 1e-12)
+    out[:, toward] += amount * u**2
+    return out
+
+
+def taper(v: np.ndarray, *, along: int, amount: float) -> np.ndarray:
+    """The cross-section scales by ``1 + amount · u``, ``u`` in [−1, 1] along ``along``."""
+    out = v.copy()
+    lo, hi = v[:, along].min(), v[:, along].max()
+    u = 2.0 * (v[:, along] - lo) / max(hi - lo, 1e-12) - 1.0
+    h = [k for k in range(3) if k != along]
+    c = v[:, h].mean(0)
+    out[:, h] = c + (v[:, h] - c) * (1.0 + amount * u)[:, None]
+    return out
+
+
+def twist(v: np.ndarray, *, along: int, degrees: float) -> np.ndarray:
+    """A twist about ``along``: rotation by ``degrees · u``, ``u`` in [−1, 1] along it."""
+    out = v.copy()
+    lo, hi = v[:, along].min(), v[:, along].max()
+    u = 2.0 * (v[:, along] - lo) / max(hi - lo, 1e-12) - 1.0
+    a, b = [k for k in range(3) if k != along]
+    th = np.deg2rad(degrees) * u
+    ca, cb = v[:, a].mean(), v[:, b].mean()
+    x, y = v[:, a] - ca, v[:, b] - cb
+    out[:, a] = ca + np.cos(th) * x - np.sin(th) * y
+    out[:, b] = cb + np.sin(th) * x + np.cos(th) * y
+    return out
+
+
+def bulge(v: np.ndarray, *, center, radius: float, amount: float) -> np.ndarray:
+    """Points near ``center`` pushed away from the shape's centroid by ``amount`` times a
+    Gaussian of their distance to ``center`` (a belly or chest that swells)."""
+    c = np.asarray(center, np.float64)
+    g = np.exp(-np.sum((v - c) ** 2, axis=1) / (2 * radius**2))
+    d = v - v.mean(0)
+    d = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    return v + amount * g[:, None] * d
+
+
+def separate_components(v: np.ndarray, faces: np.ndarray, *, distance: float, scale: float) -> np.ndarray:
+    """Every connected component moved away from the centroid by ``distance`` and scaled by
+    ``scale`` about its own centroid (a per-part affine change)."""
+    _, comp = connected_components(len(v), faces)
+    out = v.copy()
+    centre = v.mean(0)
+    for c in np.unique(comp):
+        sel = comp == c
+        cc = v[sel].mean(0)
+        d = cc - centre
+        d = d / max(float(np.linalg.norm(d)), 1e-12)
+        out[sel] = cc + distance * d + scale * (v[sel] - cc)
+    return out
+
+
+def thin_components(v: np.ndarray, faces: np.ndarray, ratio: float = 0.1) -> np.ndarray:
+    """``(V,)`` bool: vertices of the connected components that are thin (their smallest
+    principal extent under ``ratio`` times the largest): legs, straight or bent in a plane,
+    antennae, wires; not bodies."""
+    _, comp = connected_components(len(v), faces)
+    thin = np.zeros(len(v), bool)
+    for c in np.unique(comp):
+        sel = comp == c
+        x = v[sel] - v[sel].mean(0)
+        s = np.linalg.svd(x, compute_uv=False) if sel.sum() >= 3 else np.ones(3)
+        thin[sel] = s[-1] < ratio * max(float(s[0]), 1e-12)
+    return thin
+
+
+def only_thin(v: np.ndarray, faces: np.ndarray, moved: np.ndarray) -> np.ndarray:
+    """``moved`` on the thin components (:func:`thin_components`), ``v`` elsewhere."""
+    return np.where(thin_components(v, faces)[:, None], moved, v)
+
+
+def _real_pair(name: str, mesh: str, change: str, make_target) -> Pair:
+    source = load_mesh(real_mesh_path(mesh))
+    src, _ = normalize(source.vertices)
+    tgt, _ = normalize(make_target(src, source.faces))
+    return Pair(name, Mesh(vertices=src, faces=source.faces.copy()), None,
+                Mesh(vertices=tgt, faces=source.faces.copy()), change)
+
+
+#: name -> builder of the pairs on meshes the kit did not make (need ``fetch_meshes.py``); no part
+#: labels: a run chooses its own (``num_parts="auto"``). ``affine`` in the change: cages can reach it.
+REAL_PAIRS: dict[str, Callable[[], Pair]] = {
+    "spider_legs_longer": lambda: _real_pair(
+        "spider_legs_longer", "spider", "18 components: the legs 1.5x longer beyond the body (radial)",
+        lambda v, f: only_thin(v, f, radial_stretch(v, r0=0.2, factor=1.5))),
+    "spider_legs_arched": lambda: _real_pair(
+        "spider_legs_arched", "spider", "18 components: the legs arched upward at their middle (non-affine)",
+        lambda v, f: only_thin(v, f, radial_arch(v, r0=0.2, height=0.25))),
+    "cow_legs_longer": lambda: _real_pair(
+        "cow_legs_longer", "cow", "legs 1.6x longer below the belly (smooth blend)",
+        lambda v, f: lengthen_below(v, level=-0.2, factor=1.6)),
+    "cactus_bent": lambda: _real_pair(
+        "cactus_bent", "cactus", "bent sideways, parabolic (non-affine)",
+        lambda v, f: bend(v, along=1, toward=0, amount=0.5)),
+    "pig_tapered": lambda: _real_pair(
+        "pig_tapered", "pig", "low poly (891 faces): tapered front to back (non-affine)",
+        lambda v, f: taper(v, along=2, amount=0.4)),
+    "mushroom_twisted": lambda: _real_pair(
+        "mushroom_twisted", "mushroom", "open surface: twisted 30 degrees end to end (non-affine)",
+        lambda v, f: twist(v, along=1, degrees=30.0)),
+    "blobby_apart": lambda: _real_pair(
+        "blobby_apart", "blobby_3cc", "3 open components moved apart and 1.2x larger (affine per part)",
+        lambda v, f: separate_components(v, f, distance=0.2, scale=1.2)),
+    "elephant_tapered": lambda: _real_pair(
+        "elephant_tapered", "elephant_holes", "open surface with holes: tapered bottom to top (non-affine)",
+        lambda v, f: taper(v, along=1, amount=-0.35)),
+    "armadillo_bulge": lambda: _real_pair(
+        "armadillo_bulge", "armadillo", "52k faces: the belly swells (non-affine)",
+        lambda v, f: bulge(v, center=(0.0, -0.05, 0.35), radius=0.2, amount=0.2)),
+}
+
+
+def list_pairs(kind: str = "samples") -> list[str]:
+    """Names accepted by :func:`load_pair`: the bundled ``samples`` pairs, or the ``real`` ones."""
+    if kind == "real":
+        return list(REAL_PAIRS)
     return list(PAIRS)
+
+
+def affine_ceiling(pair: Pair, face_labels: np.ndarray) -> dict[str, float]:
+    """What cages alone could reach: per part, the affine map that best takes the source's
+    vertices to the target's (least squares over the known correspondence), applied to them;
+    returns its Chamfer distance to the target and the ratio to the source's."""
+    src, tgt, faces = pair.source.vertices, pair.target.vertices, pair.source.faces
+    vlabels = face_to_vertex_labels(faces, np.asarray(face_labels), len(src))
+    out = src.copy()
+    for part in np.unique(vlabels):
+        sel = vlabels == part
+        x = np.c_[src[sel], np.ones(sel.sum())]
+        a, *_ = np.linalg.lstsq(x, tgt[sel], rcond=None)
+        out[sel] = x @ a
+    out, _ = normalize(out)
+    c_src = chamfer_to_target(src, faces, tgt, faces)
+    c_aff = chamfer_to_target(out, faces, tgt, faces)
+    return {"chamfer_affine": c_aff, "affine_ratio": c_aff / max(c_src, 1e-12)}
 
 
 @functools.lru_cache(maxsize=16)
 def _load(name: str) -> Pair:
-    return PAIRS[name]()
+    return PAIRS[name]() if name in PAIRS else REAL_PAIRS[name]()
 
 
 def load_pair(name: str) -> Pair:
     """The benchmark pair ``name`` (cached; treat the arrays as read-only)."""
-    if name not in PAIRS:
-        raise ConfigError(f"unknown pair {name!r}; available: {', '.join(PAIRS)}")
+    if name not in PAIRS and name not in REAL_PAIRS:
+        raise ConfigError(f"unknown pair {name!r}; available: {', '.join([*PAIRS, *REAL_PAIRS])}")
     return _load(name)
 
 
@@ -218,6 +434,8 @@ def run_pair(
     out = measure(pair, verts, refs)
     out["seconds"] = seconds
     out["faces_identical"] = bool(np.array_equal(st.mesh.faces, pair.source.faces))
+    out["num_parts"] = int(st.cages.num_parts)
+    out.update(affine_ceiling(pair, st.face_labels))
     return verts, out
 
 

@@ -184,3 +184,10 @@ def test_leg_lengthened_about_its_centre_stays_attached():
     assert np.abs(moving[: len(body_v)] - v[: len(body_v)]).max() < 0.05  # the body barely moves
     leg_len = moving[len(body_v):, 1].max() - moving[len(body_v):, 1].min()
     assert abs(leg_len - 1.6) < 1e-6  # the leg got longer, downward
+
+
+def test_components_near_but_not_within_tol_have_no_contacts():
+    """Candidate triangles within reach but no point within tol: no contacts, no error."""
+    v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((1.3, 0, 0), (1, 1, 1))])
+    vertex, corners, w = contact_pairs(v, f, labels, tol=0.1)
+    assert len(vertex) == 0 and corners.shape == (0, 3) and w.shape == (0, 3)

@@ -100,6 +100,8 @@ def contact_pairs(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, t
     dist = np.linalg.norm(v[rows] - point, axis=1)
     near = dist < tol
     rows, cand, bary, dist = rows[near], cand[near], bary[near], dist[near]
+    if not len(rows):
+        return empty
     # the closest triangle per (vertex, other component)
     key = rows * (labels.max() + 1) + face_label[cand]
     order = np.lexsort((cand, dist, key))
