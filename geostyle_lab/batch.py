@@ -462,8 +462,6 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
         metrics = result.metrics
         if result.interrupted:
             raise RuntimeError("interrupted")
-        if metrics.get("iterations") and metrics.get("skipped_steps", 0) >= metrics["iterations"]:
-            raise FloatingPointError(f"every one of the {metrics['iterations']} steps had a non-finite loss")
         bad = [
             k for k in METRIC_COLUMNS if isinstance(metrics.get(k), float) and not math.isfinite(metrics[k])
         ]

@@ -19,6 +19,7 @@ notebooks/06_coarse_to_fine.ipynb.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import io
 import json
@@ -40,7 +41,7 @@ from tqdm.auto import tqdm
 
 from geostyle_lab import objective, viz
 from geostyle_lab.config import RenderConfig, StylizeConfig
-from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
+from geostyle_lab.errors import ConfigError, GeoStyleError, OutputError, ShapeError, describe_write_error, write_guard
 from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
 from geostyle_lab.geometry.deform import JacobianField, OffsetField
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
@@ -66,8 +67,8 @@ from geostyle_lab.viz import render_turntable_strip
 
 Callback = Callable[["Stylizer", dict], None]
 
-__all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_guidance", "stylize",
-           "prepare_output_dir"]
+__all__ = ["OutputLock", "StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_guidance",
+           "prepare_output_dir", "stylize"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -233,16 +234,26 @@ class Stylizer:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch sees no CUDA device")
         self.source = mesh
-        verts_n, self.normalization = normalize(mesh.vertices)
-        self.mesh = mesh.with_vertices(verts_n)
+        # vertices no face uses take no part in the run and stay where they are (result_vertices)
+        used = np.unique(mesh.faces)
+        self._used = None if len(used) == mesh.num_vertices else used
+        if self._used is None:
+            verts_n, self.normalization = normalize(mesh.vertices)
+            self.mesh = mesh.with_vertices(verts_n)
+        else:
+            remap = np.full(mesh.num_vertices, -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            verts_n, self.normalization = normalize(mesh.vertices[used])
+            self.mesh = Mesh(vertices=verts_n, faces=remap[mesh.faces])
         self.references = references
         self.guidance = guidance
 
         # parts
         part_ids = None  # the user's id of each part when labels were renumbered
         if face_labels is None:
-            if cfg.cages.parts:
-                face_labels, part_ids = load_part_labels(cfg.cages.parts, self.mesh, return_ids=True)
+            if cfg.cages.parts:  # per-vertex labels count the source's vertices, unused ones included
+                labelled = self.mesh if self._used is None else Mesh(vertices=mesh.vertices, faces=mesh.faces)
+                face_labels, part_ids = load_part_labels(cfg.cages.parts, labelled, return_ids=True)
             elif cfg.cages.num_parts > 1:
                 face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
             else:
@@ -251,7 +262,7 @@ class Stylizer:
         if face_labels.shape != (mesh.num_faces,):
             raise ShapeError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
         self.face_labels = face_labels
-        self.vertex_labels = face_to_vertex_labels(mesh.faces, face_labels, mesh.num_vertices)
+        self.vertex_labels = face_to_vertex_labels(self.mesh.faces, face_labels, self.mesh.num_vertices)
 
         # symmetry
         self.planes = self._detect_symmetry()
@@ -260,12 +271,15 @@ class Stylizer:
 
         # localized deformation
         face_mask = None
+        self._pinned = None  # (V,) bool, the source's vertices a localized edit keeps exactly
         if cfg.cages.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
             face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.cages.local_parts, part_ids))
+            self._pinned = np.zeros(mesh.num_vertices, dtype=bool)
+            self._pinned[mesh.faces[~face_mask.numpy()].reshape(-1)] = True
 
         field_class = OffsetField if cfg.optim.deformer == "offsets" else JacobianField
         self.field = field_class(self.mesh, face_mask=face_mask, device=self.device)
-        self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)
+        self.faces = torch.as_tensor(self.mesh.faces, dtype=torch.long, device=self.device)
         self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
 
         # auxiliary mesh and cages
@@ -273,7 +287,7 @@ class Stylizer:
         self.aux = build_aux_mesh(
             verts_n,
             self.vertex_labels,
-            num_samples=min(cfg.cages.aux_samples, mesh.num_vertices),
+            num_samples=min(cfg.cages.aux_samples, self.mesh.num_vertices),
             radius=cfg.cages.aux_radius,
             subdivisions=cfg.cages.aux_subdivisions,
             planes=planes,
@@ -296,7 +310,7 @@ class Stylizer:
                                   "(aux_render=glued or cage_loss_kind=jacobian)")
             self.cages.add_root()
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
-        self.junctions = part_junctions(self.source_vertices, mesh.faces, self.vertex_labels)
+        self.junctions = part_junctions(self.source_vertices, self.mesh.faces, self.vertex_labels)
         face_graph = self.field.index[self.field.faces].cpu().numpy()
         self.smoother = FaceSmoother(face_graph, cfg.optim.jacobian_smoothing)
 
@@ -310,7 +324,8 @@ class Stylizer:
         self.view_generator = torch.Generator().manual_seed(cfg.run.seed + 1)
         self.iteration = 0
         self.history: list[dict] = []
-        self.skipped = 0
+        self.skipped = 0  # optimizer steps skipped (cage and Jacobian steps)
+        self.skipped_mesh = 0  # of them, Jacobian steps: the mesh did not move in that iteration
         self._cfg_distance = cfg.render.distance * (2.0 if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
 
@@ -387,13 +402,20 @@ class Stylizer:
         """``points (N, 3)`` as rendered: unchanged, or (``cfg.render.render_normalized``) moved to their
         bounding-box centre and scaled to a diagonal of 2. The factors are differentiated through
         when ``cfg.render.frame_gradient`` (the loss then has no gradient along a global move or scale,
-        which the re-framing undoes), detached otherwise."""
-        if not self.cfg.render.render_normalized:
+        which the re-framing undoes), detached otherwise. A localized edit (``local_parts``) is never
+        re-framed: its pinned vertices already fix the position and the size, and re-framing would
+        move them whenever the edited part changes the bounding box."""
+        if not self.reframes:
             return points
         with torch.set_grad_enabled(torch.is_grad_enabled() and self.cfg.render.frame_gradient):
             lo, hi = bounding_box(points, self.cfg.render.frame_softness)
             scale = 2.0 / (hi - lo).norm().clamp_min(1e-12)
         return (points - 0.5 * (lo + hi)) * scale
+
+    @property
+    def reframes(self) -> bool:
+        """Whether renders and the result are re-framed to their bounding box (:meth:`framed`)."""
+        return bool(self.cfg.render.render_normalized) and self._pinned is None
 
     def vertices(self) -> torch.Tensor:
         """Current deformed vertices ``(V, 3)`` in the normalized frame."""
@@ -409,19 +431,23 @@ class Stylizer:
     def _finite_step(self, loss: torch.Tensor, params: Sequence[torch.nn.Parameter], opt, name: str) -> bool:
         if not torch.isfinite(loss):
             opt.zero_grad(set_to_none=True)
-            self.skipped += 1
-            self._log_skip(name, "loss")
+            self._count_skip(name, "loss")
             return False
         for p in params:
             if p.grad is not None and not torch.isfinite(p.grad).all():
                 opt.zero_grad(set_to_none=True)
-                self.skipped += 1
-                self._log_skip(name, "gradient")
+                self._count_skip(name, "gradient")
                 return False
         self._clips[name](params)
         opt.step()
         opt.zero_grad(set_to_none=True)
         return True
+
+    def _count_skip(self, name: str, what: str) -> None:
+        self.skipped += 1
+        if name == "jacobian":
+            self.skipped_mesh += 1
+        self._log_skip(name, what)
 
     def _log_skip(self, name: str, what: str) -> None:
         warnings.warn(
@@ -502,15 +528,27 @@ class Stylizer:
 
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:
-        """The deformed vertices at the user's scale and position, ``(V, 3)`` float64."""
-        return self.normalization.invert(self.normalized_result())
+        """The deformed vertices at the user's scale and position, ``(V, 3)`` float64, in the
+        source's layout. Vertices that cannot move are the source's own, bit for bit: those of
+        the faces a localized edit leaves alone (the Poisson solve pins them, and the round trip
+        through the normalized frame would otherwise round them) and those no face uses."""
+        moved = self.normalization.invert(self.normalized_result())
+        if self._used is None:
+            out = np.array(moved, dtype=np.float64)
+        else:
+            out = np.array(self.source.vertices, dtype=np.float64)
+            out[self._used] = moved
+        if self._pinned is not None:
+            out[self._pinned] = self.source.vertices[self._pinned]
+        return out
 
     def normalized_result(self) -> np.ndarray:
-        """The deformed vertices ``(V, 3)`` float64 in the source's normalized frame (re-framed to
-        the source's centre and size when ``cfg.render.render_normalized``)."""
+        """The deformed vertices ``(V_used, 3)`` float64 in the source's normalized frame (re-framed
+        to the source's centre and size when :attr:`reframes`); ``V_used`` leaves out the vertices
+        no face uses."""
         with torch.no_grad():
             v = self.field.vertices().double()
-            return (self.framed(v) if self.cfg.render.render_normalized else v).cpu().numpy()
+            return (self.framed(v) if self.reframes else v).cpu().numpy()
 
     def result_mesh(self) -> Mesh:
         """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale)."""
@@ -543,6 +581,7 @@ class Stylizer:
             "view_generator": self.view_generator.get_state(),
             "history": self.history,
             "skipped": self.skipped,
+            "skipped_mesh": self.skipped_mesh,
             "spike_clip": {k: c.state_dict() for k, c in self._clips.items()},
             "config": self.cfg.to_dict(),
             "identity": run_identity(self.cfg, self.source, self.face_labels),
@@ -576,6 +615,7 @@ class Stylizer:
         self.view_generator.set_state(state["view_generator"])
         self.history = list(state["history"])
         self.skipped = int(state.get("skipped", 0))
+        self.skipped_mesh = int(state.get("skipped_mesh", 0))
         for key, clip_state in state.get("spike_clip", {}).items():
             if key in self._clips:
                 self._clips[key].load_state_dict(clip_state)
@@ -729,7 +769,7 @@ def load_checkpoint(folder: str | Path) -> tuple[dict, Path] | None:
     bad: list[Path] = []
     for path in files:
         try:
-            state = torch.load(path, map_location="cpu", weights_only=False)
+            state = torch.load(path, map_location="cpu", weights_only=True)  # tensors and plain data only
         except Exception:  # noqa: BLE001 - any unreadable file is skipped
             bad.append(path)
             continue
@@ -752,46 +792,202 @@ def load_checkpoint(folder: str | Path) -> tuple[dict, Path] | None:
 def prepare_output_dir(out_dir: str | Path, *, overwrite: bool = False, resume: bool = False) -> Path:
     """Create ``out_dir``; an existing non-empty folder needs ``overwrite`` or ``resume``.
 
-    ``overwrite`` without ``resume`` removes the previous run's outputs and checkpoints
-    (:data:`OUTPUT_NAMES`, ``stylized.*``) and keeps any other file. Failures to create or
-    clear the folder raise :class:`~geostyle_lab.errors.OutputError` naming the path.
+    Nothing is removed here: with ``overwrite``, :func:`stylize` moves the previous run's outputs
+    aside only once the new run's inputs are validated (see :class:`OutputLock` for the lock that
+    keeps a second run out). Failures to create the folder raise
+    :class:`~geostyle_lab.errors.OutputError` naming the path.
     """
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ConfigError(f"{out}: exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not (overwrite or resume):
+    if out.is_dir() and any(p.name != LOCK_NAME for p in out.iterdir()) and not (overwrite or resume):
         raise ConfigError(f"{out}: output folder exists and is not empty (use --overwrite or --resume)")
     with write_guard(out):
-        if overwrite and not resume and out.is_dir():
-            for path in [*(out / n for n in OUTPUT_NAMES), *out.glob("stylized.*")]:
-                if path.is_dir() and not path.is_symlink():
-                    shutil.rmtree(path)
-                elif path.exists() or path.is_symlink():
-                    path.unlink()
         out.mkdir(parents=True, exist_ok=True)
     return out
 
 
-class _SigintGuard:
-    """Defers Ctrl-C (SIGINT) so that the run's state is only ever saved between iterations.
+#: The lock file of an output folder in use (it holds the running process's pid).
+LOCK_NAME = ".lock"
+#: Where ``--overwrite`` keeps the previous run's outputs until the new run has committed its own.
+ASIDE_NAME = ".previous"
 
-    While installed, a first SIGINT sets :attr:`pending` (the driver stops after the current
-    iteration, or finishes writing the outputs); a second one raises KeyboardInterrupt at once,
-    except inside :meth:`masked` sections (the final renames), where it is only recorded. Only
-    the main thread can install signal handlers; elsewhere the guard does nothing.
+
+class OutputLock:
+    """An exclusive lock on an output folder: ``flock`` on ``FOLDER/.lock``, which holds the pid.
+
+    :meth:`acquire` fails at once (:class:`~geostyle_lab.errors.OutputError` naming the other
+    process) while another process holds it. The kernel drops the lock of a process that dies,
+    however it dies, so a lock file left by a killed run is taken over, not obeyed. :meth:`release`
+    removes the file; a process that opened it just before is caught by the inode check.
     """
+
+    def __init__(self, folder: str | Path):
+        self.folder = Path(folder)
+        self.path = self.folder / LOCK_NAME
+        self.fd: int | None = None
+
+    def acquire(self) -> OutputLock:
+        while True:
+            try:
+                fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            except OSError as exc:
+                raise OutputError(describe_write_error(OSError(exc.errno, exc.strerror), self.folder)) from None
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                other = _read_pid(fd)
+                os.close(fd)
+                who = f"pid {other}" if other else "another process"
+                raise OutputError(
+                    f"{self.folder}: in use by another run ({who}); wait for it to finish or choose another --out"
+                ) from None
+            except OSError:  # a file system without locks: run unlocked, as before
+                os.close(fd)
+                warnings.warn(f"{self.folder}: cannot lock the output folder (the file system has no locks)",
+                              stacklevel=2)
+                return self
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if not same:  # released and removed between our open and our lock: take the new file
+                os.close(fd)
+                continue
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()}\n".encode())
+            self.fd = fd
+            return self
+
+    def release(self) -> None:
+        if self.fd is None:
+            return
+        with contextlib.suppress(OSError):
+            self.path.unlink()
+        os.close(self.fd)
+        self.fd = None
+
+    def __enter__(self):
+        return self.acquire()
+
+    def __exit__(self, *exc):
+        self.release()
+        return False
+
+
+def _read_pid(fd: int) -> int | None:
+    try:
+        text = os.pread(fd, 64, 0).decode("ascii", "replace").strip()
+        return int(text) if text.isdigit() else None
+    except OSError:
+        return None
+
+
+def _our_outputs(out: Path) -> list[Path]:
+    """The run outputs present in ``out`` (:data:`OUTPUT_NAMES`, ``stylized.*``)."""
+    return [p for p in [*(out / n for n in OUTPUT_NAMES), *sorted(out.glob("stylized.*"))]
+            if p.exists() or p.is_symlink()]
+
+
+def _remove(path: Path) -> None:
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()
+
+
+class _OutputFolder:
+    """One run's hold on its output folder: the lock, whether the run created the folder, and the
+    previous outputs that ``--overwrite`` moved aside (put back if the run fails, removed once it
+    has committed its own)."""
+
+    def __init__(self, out: Path, *, overwrite: bool, resume: bool):
+        self.out = out
+        self.created = not out.exists()
+        self.aside: Path | None = None
+        self.committed = False
+        if out.exists() and not out.is_dir():
+            raise ConfigError(f"{out}: exists and is not a folder")
+        with write_guard(out):
+            out.mkdir(parents=True, exist_ok=True)
+        self.lock = OutputLock(out).acquire()  # refused: the folder is the other run's, left alone
+        try:
+            prepare_output_dir(out, overwrite=overwrite, resume=resume)
+        except BaseException:
+            self.lock.release()
+            raise
+
+    def move_aside(self) -> None:
+        """Move the previous run's outputs into ``.previous`` (renames within the folder). A
+        ``.previous`` left by a run killed during an earlier ``--overwrite`` is kept when the
+        folder holds no finished result, else replaced by that result."""
+        out, prev = self.out, self.out / ASIDE_NAME
+        present = _our_outputs(out)
+        if not present:
+            return
+        with write_guard(out):
+            if prev.is_dir() and not (out / "metrics.json").is_file():
+                for path in present:
+                    _remove(path)
+            else:
+                _remove(prev)
+                prev.mkdir()
+                for path in present:
+                    os.replace(path, prev / path.name)
+        self.aside = prev
+
+    def done(self) -> None:
+        """The new outputs are committed: the previous ones go."""
+        self.committed = True
+        if self.aside is not None:
+            shutil.rmtree(self.aside, ignore_errors=True)
+            self.aside = None
+
+    def failed(self) -> None:
+        """The run failed: put the previous outputs back, or remove a folder this run created (see
+        :func:`_remove_failed_output`)."""
+        if self.aside is not None and self.aside.is_dir():
+            for path in _our_outputs(self.out):
+                with contextlib.suppress(OSError):
+                    _remove(path)
+            for path in self.aside.iterdir():
+                with contextlib.suppress(OSError):
+                    os.replace(path, self.out / path.name)
+            with contextlib.suppress(OSError):
+                self.aside.rmdir()
+            self.aside = None
+            return
+        _remove_failed_output(self.out, self.created)
+
+    def close(self) -> None:
+        self.lock.release()
+
+
+class _SigintGuard:
+    """Defers Ctrl-C (SIGINT) and SIGTERM so that the run's state is only ever saved between
+    iterations.
+
+    While installed, a first SIGINT or SIGTERM (what schedulers, ``timeout``, ``kill`` and docker
+    send) sets :attr:`pending` (the driver stops after the current iteration, saves a checkpoint
+    and the partial outputs); a second one raises KeyboardInterrupt at once, except inside
+    :meth:`masked` sections (the final renames), where it is only recorded. Only the main thread
+    can install signal handlers; elsewhere the guard does nothing.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self):
         self.pending = False
-        self.aborted = False  # a second Ctrl-C: stop at once, save nothing
+        self.aborted = False  # a second signal: stop at once, save nothing
         self.masked_depth = 0
-        self.previous = None
+        self.previous: dict = {}
         self.installed = False
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
             try:
-                self.previous = signal.signal(signal.SIGINT, self._handle)
+                for signum in self.SIGNALS:
+                    self.previous[signum] = signal.signal(signum, self._handle)
                 self.installed = True
             except (ValueError, OSError):  # pragma: no cover - embedded interpreters
                 self.installed = False
@@ -799,7 +995,9 @@ class _SigintGuard:
 
     def __exit__(self, *exc):
         if self.installed:
-            signal.signal(signal.SIGINT, self.previous)
+            for signum, handler in self.previous.items():
+                signal.signal(signum, handler)
+            self.previous = {}
             self.installed = False
         return False
 
@@ -808,8 +1006,9 @@ class _SigintGuard:
             self.aborted = True
             raise KeyboardInterrupt
         if not self.pending:
+            name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
             print(
-                "\nCtrl-C: stopping after this iteration and saving (Ctrl-C again to abort)",
+                f"\n{name}: stopping after this iteration and saving (Ctrl-C again to abort)",
                 file=sys.stderr,
                 flush=True,
             )
@@ -853,7 +1052,7 @@ def _remove_failed_output(out: Path | None, created: bool) -> None:
         shutil.rmtree(out / ".staging", ignore_errors=True)
         return
     names = {p.name for p in out.iterdir()}
-    if names <= {"config.yaml", "before.png", "previews", "checkpoints", ".staging"}:
+    if names <= {"config.yaml", "before.png", "previews", "checkpoints", ".staging", LOCK_NAME}:
         shutil.rmtree(out, ignore_errors=True)
 
 
@@ -891,37 +1090,36 @@ def stylize(
     mesh, seed and trajectory settings, else :class:`ConfigError`); ``overwrite`` clears the
     previous run's outputs. A run whose every optimizer step was skipped (non-finite losses)
     raises :class:`GeoStyleError`. Write failures raise :class:`~geostyle_lab.errors.OutputError`.
+
+    The output folder is locked for the run (:class:`OutputLock`): a second run into it fails at
+    once. ``overwrite`` touches nothing before the inputs (mesh, style, parts, checkpoint) are
+    validated; it then moves the previous outputs aside and removes them only once the new ones
+    are in place (a failed run puts them back). SIGTERM is handled as Ctrl-C.
     """
-    out = None
-    created = False
-    if out_dir is not None:
-        created = not Path(out_dir).exists()
-    try:
-        return _stylize(
-            cfg,
-            mesh,
-            guidance=guidance,
-            references=references,
-            face_labels=face_labels,
-            out_dir=out_dir,
-            overwrite=overwrite,
-            resume=resume,
-            callbacks=callbacks,
-            progress=progress,
-        )
-    except BaseException:
-        out = Path(out_dir) if out_dir is not None else None
-        _remove_failed_output(out, created)
-        raise
-
-
-def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite, resume, callbacks,
-             progress) -> StylizeResult:
     cfg.validate()
     _check_device(cfg)
+    if out_dir is None:
+        return _stylize(cfg, mesh, guidance=guidance, references=references, face_labels=face_labels,
+                        folder=None, overwrite=overwrite, resume=resume, callbacks=callbacks,
+                        progress=progress)
+    folder = _OutputFolder(Path(out_dir), overwrite=overwrite, resume=resume)
+    try:
+        return _stylize(cfg, mesh, guidance=guidance, references=references, face_labels=face_labels,
+                        folder=folder, overwrite=overwrite, resume=resume, callbacks=callbacks,
+                        progress=progress)
+    except BaseException:
+        if not folder.committed:
+            folder.failed()
+        raise
+    finally:
+        folder.close()
+
+
+def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite, resume, callbacks,
+             progress) -> StylizeResult:
     if not isinstance(mesh, Mesh):
         mesh = load_mesh(mesh)
-    out = prepare_output_dir(out_dir, overwrite=overwrite, resume=resume) if out_dir is not None else None
+    out = folder.out if folder is not None else None
     g = cfg.guidance
     if references is None and g.style and (g.backend == "reference" or not g.model):
         references = load_references(g.style)
@@ -942,6 +1140,8 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
                 )
             st.load_state_dict(state, source=str(path))
     if out is not None:
+        if overwrite and not resume:  # the inputs are valid: only now do the old results step aside
+            folder.move_aside()
         with write_guard(out / "config.yaml"):
             _atomic_write_bytes(out / "config.yaml", cfg.to_yaml().encode())
             _write_before(out, st)
@@ -979,10 +1179,11 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
             if bar is not None:
                 bar.close()
 
-        if not interrupted and st.iteration > 0 and st.skipped >= st.iteration:
+        if not interrupted and st.iteration > 0 and st.skipped_mesh >= st.iteration:
             raise GeoStyleError(
-                f"every one of the {st.iteration} iterations had a non-finite loss or gradient, so no "
-                "step was taken; lower the loss weights or learning rates (e.g. lambda_sds, lr_jacobians)"
+                f"every one of the {st.iteration} iterations had a non-finite loss or gradient in its mesh "
+                "(Jacobian) step, so the mesh never moved; lower the loss weights or learning rates "
+                "(e.g. lambda_sds, lr_jacobians)"
             )
         result = StylizeResult(
             mesh=st.result_mesh(),
@@ -1004,6 +1205,7 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
                 st.save_checkpoint(stage / "checkpoints")
                 with guard.masked():
                     _commit_staged(stage, out)
+                    folder.done()
             except GeoStyleError as exc:  # name the final path, not the staging folder
                 shutil.rmtree(stage, ignore_errors=True)
                 message = str(exc).replace(f"{stage}{os.sep}", f"{out}{os.sep}").replace(str(stage), str(out))

@@ -384,24 +384,191 @@ def test_resume_refuses_another_runs_checkpoint(cfg, mesh, guidance, tmp_path):
     assert longer.metrics["iterations"] == 10 and len(longer.history) == 10
 
 
-def test_overwrite_clears_the_previous_run(cfg, mesh, guidance, tmp_path):
+def snapshot(folder: Path) -> dict:
+    return {p.relative_to(folder): p.read_bytes() for p in folder.rglob("*") if p.is_file()}
+
+
+def test_a_failed_overwrite_puts_the_previous_results_back(cfg, mesh, guidance, tmp_path):
+    out = tmp_path / "run"
+    run(cfg, mesh, guidance, out)
+    (out / "notes.txt").write_text("mine")
+    before = snapshot(out)
+    new = cfg.override({"lambda_sym": 5.0, "checkpoint_every": 1})
+
+    def crash(st, record):
+        if st.iteration == 3:  # after the new run's own checkpoints of iterations 1-3
+            raise RuntimeError("killed in the middle of the new run")
+
+    with pytest.raises(RuntimeError):
+        run(new, mesh, guidance, out, overwrite=True, callbacks=[crash])
+    assert snapshot(out) == before  # the old results, whole; nothing of the failed run left
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == []
+
+
+def test_overwrite_replaces_the_previous_run_once_the_new_one_is_complete(cfg, mesh, guidance, tmp_path):
     out = tmp_path / "run"
     run(cfg, mesh, guidance, out)
     (out / "notes.txt").write_text("mine")
     new = cfg.override({"lambda_sym": 5.0, "checkpoint_every": 100})
+    seen = []
 
-    def crash(st, record):
-        raise RuntimeError("killed before the first checkpoint")
+    def look(st, record):  # during the new run the old results are kept aside, not deleted
+        seen.append((out / ".previous" / "stylized.obj").is_file())
 
-    with pytest.raises(RuntimeError):
-        run(new, mesh, guidance, out, overwrite=True, callbacks=[crash])
-    assert not list((out / "checkpoints").glob("*.pt")) if (out / "checkpoints").exists() else True
-    assert not (out / "stylized.obj").exists() and not (out / "metrics.json").exists()
+    result = run(new, mesh, guidance, out, overwrite=True, callbacks=[look])
+    assert all(seen) and not (out / ".previous").exists()
     assert (out / "notes.txt").read_text() == "mine"  # not ours: kept
-    resumed = run(new, mesh, guidance, out, resume=True)  # nothing to resume: starts afresh
-    fresh = stylize(new, mesh, guidance=guidance, progress=False)
-    np.testing.assert_array_equal(resumed.mesh.vertices, fresh.mesh.vertices)
     assert StylizeConfig.from_yaml(out / "config.yaml") == new
+    fresh = stylize(new, mesh, guidance=guidance, progress=False)
+    np.testing.assert_array_equal(result.mesh.vertices, fresh.mesh.vertices)
+    names = sorted(p.name for p in (out / "checkpoints").iterdir())  # the old run's checkpoints are gone
+    assert names == [f"ckpt_{new.schedule.iters:06d}.pt", "latest.pt"]
+
+
+@pytest.mark.parametrize("bad", ["style", "parts"])
+def test_overwrite_with_a_bad_input_changes_nothing(bad, style_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    base = ["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out), "--iters", "2",
+            *SMALL]
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(base) == 0
+    before = snapshot(out)
+    if bad == "style":
+        argv = [*base, "--overwrite"]
+        argv[argv.index(str(style_dir))] = str(tmp_path / "style_typo")
+    else:
+        np.save(tmp_path / "p6.npy", np.zeros(6, dtype=np.int64))
+        argv = [*base, "--overwrite", "--parts", str(tmp_path / "p6.npy")]
+    capsys.readouterr()
+    assert main(argv) == 2
+    assert ("style_typo" if bad == "style" else "p6.npy") in one_error_line(capsys.readouterr().err, "stylize")
+    assert snapshot(out) == before
+
+
+# --- two runs, one folder --------------------------------------------------------------------------------
+HOLDER = """
+import sys, time, pathlib
+import torch
+torch.set_num_threads(1)
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.pipeline import stylize
+cfg = StylizeConfig.from_yaml(sys.argv[1])
+out, marker, go = (pathlib.Path(a) for a in sys.argv[3:6])
+def hold(st, record):
+    if st.iteration == 1:
+        marker.write_text("running")
+        for _ in range(30000):
+            if go.exists():
+                break
+            time.sleep(0.01)
+stylize(cfg, sys.argv[2], out_dir=out, progress=False, callbacks=[hold])
+"""
+
+
+def test_a_second_run_on_a_folder_in_use_fails_at_once(cfg, mesh, style_dir, tmp_path, capsys):
+    from geostyle_lab.geometry.io import save_mesh
+
+    out, marker, go = tmp_path / "run", tmp_path / "marker", tmp_path / "go"
+    (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
+    save_mesh(tmp_path / "m.obj", mesh)
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    first = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "cfg.yaml"), str(tmp_path / "m.obj"),
+                              str(out), str(marker), str(go)], env=env, stderr=subprocess.PIPE, text=True)
+    try:
+        for _ in range(60000):  # the first run is past its first iteration, holding the folder
+            if marker.exists() or first.poll() is not None:
+                break
+            time.sleep(0.01)
+        assert marker.exists(), first.stderr.read() if first.poll() is not None else "first run never started"
+        for extra in ([], ["--overwrite"], ["--resume"]):
+            code = main(["stylize", "--mesh", str(tmp_path / "m.obj"), "--style", str(style_dir), "--out", str(out),
+                         "--seed", "1", "--iters", "8", *SMALL, *extra])
+            line = one_error_line(capsys.readouterr().err, "stylize")
+            assert code == 2 and f"pid {first.pid}" in line and "in use" in line, line
+    finally:
+        go.write_text("go")
+        first.wait(600)
+    assert first.returncode == 0, first.stderr.read()
+    # the first run's result, whole and its own
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == cfg.schedule.iters
+    assert StylizeConfig.from_yaml(out / "config.yaml").run.seed == 0
+    state = torch.load(out / "checkpoints" / "latest.pt", weights_only=True)
+    assert state["identity"]["seed"] == 0 and state["iteration"] == cfg.schedule.iters
+    assert not (out / ".lock").exists() and not (out / ".staging").exists()
+
+
+def test_a_lock_left_by_a_dead_process_is_taken_over(cfg, mesh, guidance, tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / ".lock").write_text(f"{dead.pid}\n")  # a run killed with -9 leaves its lock file
+    result = run(cfg, mesh, guidance, out)
+    assert result.metrics["iterations"] == cfg.schedule.iters and not (out / ".lock").exists()
+
+
+def test_the_lock_is_exclusive_and_names_its_holder(tmp_path):
+    from geostyle_lab.errors import OutputError
+    from geostyle_lab.pipeline import OutputLock
+
+    with OutputLock(tmp_path):
+        assert (tmp_path / ".lock").read_text().strip() == str(os.getpid())
+        with pytest.raises(OutputError, match=rf"in use by another run \(pid {os.getpid()}\)"):
+            OutputLock(tmp_path).acquire()
+    assert not (tmp_path / ".lock").exists()
+    with OutputLock(tmp_path):  # released: free again
+        pass
+
+
+# --- SIGTERM --------------------------------------------------------------------------------------------
+def test_sigterm_saves_like_ctrl_c_and_resume_gives_the_straight_run(cfg, mesh, guidance, straight, tmp_path):
+    out = tmp_path / "run"
+    cfg_long = cfg.override({"checkpoint_every": 0})  # as the cpu and demo presets: nothing saved on the way
+
+    class Terminated(Exception):
+        pass
+
+    def unhandled(signum, frame):  # reached only when the run does not handle SIGTERM itself
+        raise Terminated
+
+    def terminate_at(n):
+        def cb(st, record):
+            if st.iteration == n:
+                os.kill(os.getpid(), signal.SIGTERM)
+
+        return cb
+
+    previous = signal.signal(signal.SIGTERM, unhandled)
+    try:
+        part = run(cfg_long, mesh, guidance, out, callbacks=[terminate_at(3)])
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    assert part.interrupted and part.metrics["iterations"] == 3
+    assert checkpoint_iteration(out / "checkpoints" / "latest.pt") == 3
+    assert json.loads((out / "metrics.json").read_text())["iterations"] == 3
+    resumed = run(cfg_long, mesh, guidance, out, resume=True)
+    np.testing.assert_array_equal(resumed.mesh.vertices, straight)
+
+
+# --- a crafted checkpoint --------------------------------------------------------------------------------
+class WritesAFile:
+    """Unpickling this object creates the file ``path`` (what a hostile checkpoint could do)."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def __reduce__(self):
+        return (open, (self.path, "w"))
+
+
+def test_resume_never_runs_code_from_a_checkpoint(cfg, mesh, guidance, tmp_path):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    marker = tmp_path / "PICKLE_RAN"
+    torch.save({"iteration": 1, "field": WritesAFile(marker)}, out / "checkpoints" / "latest.pt")
+    with pytest.raises(ConfigError, match="no readable checkpoint"):
+        run(cfg, mesh, guidance, out, resume=True)
+    assert not marker.exists()
 
 
 def test_cli_mismatched_resume_names_the_file(style_dir, tmp_path, capsys):

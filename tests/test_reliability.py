@@ -147,6 +147,40 @@ def test_local_parts_use_the_ids_of_the_parts_file(cfg, guidance, tmp_path):
         Stylizer(cfg.override({"parts": str(path), "local_parts": [1], "symmetry": "off"}), mesh, guidance)
 
 
+@pytest.mark.parametrize("preset_name", ["cpu", "paper"])
+def test_local_parts_keep_every_unselected_vertex_bitwise_in_every_preset(preset_name, style_dir):
+    from geostyle_lab.config import preset
+
+    sphere = seamed_sphere()
+    labels = upper_part(sphere)
+    # float64, off-centre: the round trip through the normalized frame would round it
+    mesh = sphere.with_vertices(sphere.vertices * 3.7 + [0.3, 1e3, -2.0])
+    run_cfg = preset(preset_name).override({
+        "iters": 3, "coarse_iters": 2, "resolution": 32, "reference_resolution": 16, "views_per_iter": 1,
+        "aux_views_per_iter": 1, "aux_samples": 16, "style": str(style_dir), "checkpoint_every": 0,
+        "turntable_frames": 2, "lr_jacobians": 0.05, "lr_cage": 0.05, "local_parts": [1], "symmetry": "off",
+        "symmetry_reference_iou": None, "view_sampling": "random",
+    })
+    result = stylize(run_cfg, mesh, face_labels=labels, progress=False)
+    frozen = np.zeros(mesh.num_vertices, dtype=bool)
+    frozen[mesh.faces[labels == 0].reshape(-1)] = True
+    assert 0 < frozen.sum() < mesh.num_vertices
+    np.testing.assert_array_equal(result.mesh.vertices[frozen], mesh.vertices[frozen])  # bit for bit
+    assert np.abs(result.mesh.vertices[~frozen] - mesh.vertices[~frozen]).max() > 0  # the selection moved
+
+
+def test_unreferenced_vertices_stay_where_they_are(cfg, guidance):
+    sphere = seamed_sphere()
+    extra = np.array([[5.0, 5.0, 5.0], [6.0, -6.0, 6.0]])
+    mesh = Mesh(vertices=np.vstack([extra[:1], sphere.vertices, extra[1:]]), faces=sphere.faces + 1)
+    result = stylize(cfg, mesh, progress=False, guidance=guidance)
+    v = result.mesh.vertices
+    assert v.shape == mesh.vertices.shape and np.isfinite(v).all()
+    np.testing.assert_array_equal(v[[0, -1]], extra)  # used by no face: not moved
+    alone = stylize(cfg, sphere, progress=False, guidance=guidance).mesh.vertices
+    np.testing.assert_array_equal(v[1:-1], alone)  # the rest as if they were not there
+
+
 # --- every step skipped ---------------------------------------------------------------------------------
 class NaNGuidance(Guidance):
     def __init__(self, inner):
@@ -166,6 +200,17 @@ def test_a_run_whose_every_step_was_skipped_fails(cfg, guidance, tmp_path):
         with pytest.raises(GeoStyleError, match="every one of the 4 iterations had a non-finite"):
             stylize(cfg, seamed_sphere(), guidance=NaNGuidance(guidance), out_dir=out, progress=False)
     assert not out.exists()  # the folder it created is gone, nothing of value was in it
+
+
+def test_skipped_cage_steps_alone_are_not_a_failed_run(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    coarse_only = cfg.override({"iters": 3, "coarse_iters": 3, "lambda_aux_sds": 1e308})  # cage loss inf
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = stylize(coarse_only, seamed_sphere(), guidance=guidance, out_dir=out, progress=False)
+    assert all("cage step" in str(w.message) for w in caught if "skipped" in str(w.message))
+    assert result.metrics["skipped_steps"] == 3 and result.metrics["iterations"] == 3
+    assert (out / "stylized.obj").is_file()
 
 
 def test_cli_all_steps_skipped_exits_2_with_one_line(style_dir, tmp_path, capsys):
