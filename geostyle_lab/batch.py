@@ -55,7 +55,7 @@ from geostyle_lab import ray_reaper
 from geostyle_lab.config import (
     PRESETS,
     StylizeConfig,
-    fit_schedule,
+    configure,
     key_path,
     parse_overrides,
     preset,
@@ -181,11 +181,12 @@ def expand_manifest(data: typing.Any, *, source: str = "manifest", root: str | P
         raise ConfigError(f"{source}: base.preset={preset_name!r}: expected one of {', '.join(PRESETS)}")
     base_cfg = preset(preset_name) if preset_name else StylizeConfig()
     base_over: dict[str, typing.Any] = {}
-    if base.get("config") is not None:
+    if base.get("config") is not None:  # on top of the preset, as stylize --preset P --config F
         cfg_file = _resolve(root, _string(base["config"], source, "base.config"))
-        file_cfg = StylizeConfig.from_yaml(cfg_file)
+        file_cfg = StylizeConfig.from_yaml(cfg_file, base=base_cfg, base_name=preset_name)
         defaults = base_cfg.flat_dict()
         base_over.update({k: v for k, v in file_cfg.flat_dict().items() if v != defaults[k]})
+        base_cfg = file_cfg  # the schedule's proportions are the preset's and the file's
     base_over.update(_overrides(base.get("overrides"), source, "base.overrides"))
     for key in ("style", "lora"):
         if base.get(key) is not None:
@@ -305,10 +306,9 @@ def _make_job(spec, where, base_cfg, base_over, preset_name, source, root) -> Jo
             resolved[key] = str(_resolve(root, resolved[key]))
     if resolved.get("model") and (root / str(resolved["model"])).exists():
         resolved["model"] = str(_resolve(root, resolved["model"]))
-    cfg = base_cfg.override(resolved, source=f"{source}: {where}.overrides")
+    cfg = configure(base_cfg, (resolved, f"{source}: {where}.overrides"))
     if not (cfg.guidance.style or cfg.guidance.model):
         raise ConfigError(f"{source}: {where}: no style (give 'style' to the job or to base, or a model)")
-    cfg = fit_schedule(cfg)
     # the content: the overrides as written, coerced to the config's types (1 and 1.0 agree)
     # (short keys: ``cages.aux_render`` and ``aux_render`` are one setting)
     coerced = {short_key(k): _plain(base_cfg.override({k: v}, source=source).get(k)) for k, v in over.items()}

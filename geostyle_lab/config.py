@@ -615,12 +615,24 @@ class StylizeConfig:
         return text
 
     @classmethod
-    def from_dict(cls, data: dict[str, typing.Any], *, source: str = "config") -> StylizeConfig:
+    def from_dict(cls, data: dict[str, typing.Any], *, source: str = "config",
+                  base: StylizeConfig | None = None, base_name: str | None = None) -> StylizeConfig:
         """A config from sections (``{cages: {aux_render: glued}}``), short keys
         (``{aux_render: glued}``, as older ``config.yaml`` files) or both, on top of ``preset``
-        when the mapping names one (else the defaults)."""
+        when the mapping names one, else on top of ``base`` (default: the paper's defaults).
+
+        ``base_name`` is the preset ``base`` was made from (e.g. ``--preset cpu``): a mapping
+        naming another preset is refused (ConfigError) rather than one of the two being ignored.
+        """
         data = dict(data)
-        base = preset(data.pop("preset")) if "preset" in data else cls()
+        if "preset" in data:
+            named = data.pop("preset")
+            if base_name is not None and named != base_name:
+                raise ConfigError(f"{source}: preset: {named!r} conflicts with the preset {base_name!r} given "
+                                  "beside it; name one preset")
+            base = preset(named)
+        elif base is None:
+            base = cls()
         flat: dict[str, typing.Any] = {}
         for key, value in data.items():
             if key in SECTIONS and isinstance(value, dict):
@@ -630,7 +642,9 @@ class StylizeConfig:
         return base.override(flat, source=source)
 
     @classmethod
-    def from_yaml(cls, path: str | Path) -> StylizeConfig:
+    def from_yaml(cls, path: str | Path, *, base: StylizeConfig | None = None,
+                  base_name: str | None = None) -> StylizeConfig:
+        """The config of a YAML file, on top of ``base`` (see :meth:`from_dict`)."""
         path = Path(path)
         if not path.is_file():
             raise ConfigError(f"{path}: config file not found")
@@ -644,7 +658,7 @@ class StylizeConfig:
             raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
-        return cls.from_dict(data, source=str(path))
+        return cls.from_dict(data, source=str(path), base=base, base_name=base_name)
 
     def override(self, values: dict[str, typing.Any] | list[str], *, source: str = "--set") -> StylizeConfig:
         """A copy with ``values`` applied: a dict or ``["key=value", ...]`` strings (YAML values);
@@ -704,6 +718,22 @@ def fit_schedule(cfg: StylizeConfig, coarse_fraction: float = 0.5) -> StylizeCon
     if sched.iters < sched.cage_end or (sched.iters == sched.cage_end and coarse_fraction < 1.0):
         cfg = cfg.override({key: int(sched.iters * min(coarse_fraction, 1.0))}, source="option")
     return cfg
+
+
+def configure(base: StylizeConfig, *changes: tuple[typing.Any, str]) -> StylizeConfig:
+    """The run config of ``base`` (a preset, or a preset and a config file) with the user's
+    ``changes`` applied in order, each ``(values, source)`` as :meth:`StylizeConfig.override`
+    takes them, then the cage window fitted with ``base``'s own proportions (:func:`fit_schedule`).
+
+    The one way ``geostyle stylize``, ``demo`` and ``batch`` turn settings into a run: the same
+    settings give the same schedule everywhere.
+    """
+    coarse_fraction = base.schedule.cage_end / max(base.schedule.iters, 1)
+    cfg = base
+    for values, source in changes:
+        if values:
+            cfg = cfg.override(values, source=source)
+    return fit_schedule(cfg, coarse_fraction)
 
 
 def demo_config() -> StylizeConfig:

@@ -332,3 +332,50 @@ def test_a_users_file_beside_the_outputs_is_never_replaced(cfg, guidance, tmp_pa
     stylize(cfg, src, guidance=guidance, out_dir=out, overwrite=True, progress=False)
     assert (out / src.mtllib).read_text() == "# the user's own material library\n"
     assert (out / "stylized.obj").is_file() and not (out / ".staging").exists()
+
+
+# --- one config path for stylize and batch ------------------------------------------------------------
+def stylize_args(*words):
+    from geostyle_lab.cli import build_parser
+
+    return build_parser().parse_args(["stylize", "--mesh", "sample:table", "--out", "o", *words])
+
+
+@pytest.mark.parametrize("preset_name", ["paper", "official", "demo", "cpu"])
+@pytest.mark.parametrize("iters", [20, 5000])
+def test_batch_and_stylize_make_the_same_run_of_the_same_settings(preset_name, iters, style_dir):
+    from geostyle_lab.batch import expand_manifest
+    from geostyle_lab.commands.stylize import build_config
+    from geostyle_lab.pipeline import run_identity
+
+    manifest = expand_manifest({"base": {"preset": preset_name, "style": str(style_dir),
+                                         "overrides": {"iters": iters, "seed": 3}},
+                                "jobs": [{"mesh": "sample:table"}]})
+    job = manifest.jobs[0].config
+    cli = build_config(stylize_args("--preset", preset_name, "--style", str(style_dir), "--iters", str(iters),
+                                    "--seed", "3"))
+    assert job.to_dict() == cli.to_dict()
+    mesh = load_sample("table").mesh
+    assert run_identity(job, mesh) == run_identity(cli, mesh)  # one schedule, one trajectory
+
+
+def test_preset_and_config_combine_preset_first(tmp_path):
+    from geostyle_lab.batch import expand_manifest
+    from geostyle_lab.commands.stylize import build_config
+    from geostyle_lab.config import preset
+
+    empty, some, other = tmp_path / "empty.yaml", tmp_path / "some.yaml", tmp_path / "other.yaml"
+    empty.write_text("")
+    some.write_text("weights: {lambda_sym: 3}\n")
+    other.write_text("preset: paper\nlambda_sym: 3\n")
+    cpu = build_config(stylize_args("--preset", "cpu"))
+    assert build_config(stylize_args("--preset", "cpu", "--config", str(empty))).to_dict() == cpu.to_dict()
+    combined = build_config(stylize_args("--preset", "cpu", "--config", str(some)))
+    assert combined.to_dict() == cpu.override({"lambda_sym": 3}).to_dict()
+    assert combined.cages.aux_render == preset("cpu").cages.aux_render == "glued"
+    with pytest.raises(GeoStyleError, match=r"other\.yaml: preset: 'paper' conflicts with the preset 'cpu'"):
+        build_config(stylize_args("--preset", "cpu", "--config", str(other)))
+    # the same in a batch manifest's base
+    job = expand_manifest({"base": {"preset": "cpu", "config": str(some), "style": "s"},
+                           "jobs": [{"mesh": "sample:table"}]}).jobs[0].config
+    assert job.cages.aux_render == "glued" and job.weights.lambda_sym == 3

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from geostyle_lab.commands import COMMANDS
-from geostyle_lab.config import StylizeConfig, fit_schedule, preset
+from geostyle_lab.config import StylizeConfig, configure, preset
 from geostyle_lab.geometry.samples import load_source_mesh
 from geostyle_lab.metrics import SUMMARY_KEYS as keys
 from geostyle_lab.pipeline import stylize
@@ -69,13 +69,16 @@ def register(subparsers) -> None:
 
 
 def build_config(args, base=None):
-    """The config from --preset/--config, then explicit flags, then --set."""
+    """The config: ``--preset`` (else ``base``, else the paper's defaults), then ``--config`` on
+    top of it (a config naming another preset is refused), then explicit flags, then ``--set``;
+    the schedule is fitted by :func:`geostyle_lab.config.configure`, as batch jobs are."""
 
     cfg = base if base is not None else StylizeConfig()
-    if getattr(args, "preset", None):
-        cfg = preset(args.preset)
+    name = getattr(args, "preset", None)
+    if name:
+        cfg = preset(name)
     if getattr(args, "config", None):
-        cfg = StylizeConfig.from_yaml(args.config)
+        cfg = StylizeConfig.from_yaml(args.config, base=cfg, base_name=name)
     flags = {}
     for key in (
         "style",
@@ -96,13 +99,7 @@ def build_config(args, base=None):
             flags[key] = value
     if getattr(args, "local_parts", None):
         flags["local_parts"] = args.local_parts
-    # the preset's (or config's) proportions
-    coarse_fraction = cfg.schedule.cage_end / max(cfg.schedule.iters, 1)
-    if flags:
-        cfg = cfg.override(flags, source="option")
-    if args.overrides:
-        cfg = cfg.override(args.overrides)
-    return fit_schedule(cfg, coarse_fraction)
+    return configure(cfg, (flags, "option"), (args.overrides, "--set"))
 
 
 def run(args) -> int:
