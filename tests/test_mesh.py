@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 import geostyle_lab
 from geostyle_lab.geometry.io import load_mesh, save_mesh
@@ -303,10 +304,9 @@ def test_ply_colors_round_trip(tmp_path):
     m = Mesh(v * 0.3 + 0.1, f, vertex_colors=colors)
     m1 = load_quiet(save_mesh(tmp_path / "c.ply", m))
     np.testing.assert_array_equal(m1.faces, f)
-    np.testing.assert_allclose(m1.vertices, m.vertices, rtol=0, atol=1e-7)  # PLY stores float32
-    np.testing.assert_array_equal(m1.vertices, m.vertices.astype(np.float32))
+    np.testing.assert_array_equal(m1.vertices, m.vertices)  # PLY stores double positions
     np.testing.assert_array_equal(m1.vertex_colors, colors)
-    m2 = load_quiet(save_mesh(tmp_path / "c2.ply", m1))  # float32 data round-trips exactly
+    m2 = load_quiet(save_mesh(tmp_path / "c2.ply", m1))
     for name in ("vertices", "faces", "vertex_colors"):
         np.testing.assert_array_equal(getattr(m2, name), getattr(m1, name))
 
@@ -319,6 +319,17 @@ def test_ply_rgba_and_uvs_round_trip(tmp_path):
     np.testing.assert_array_equal(m2.vertex_colors, colors)
     np.testing.assert_array_equal(m2.faces, m.faces)
     np.testing.assert_allclose(m2.uvs[m2.face_uvs], m.uvs[m.face_uvs], atol=1e-7)
+
+
+def test_ply_keeps_a_float64_mesh_far_from_the_origin(tmp_path):
+    v, f = octahedron()
+    m = Mesh(v * 0.37 + [1e7, -3e6, 0.1], f)
+    back = load_quiet(save_mesh(tmp_path / "far.ply", m))
+    np.testing.assert_array_equal(back.vertices, m.vertices)  # every bit
+    assert len(np.unique(back.vertices[:, 0])) == len(np.unique(m.vertices[:, 0]))
+    tm = trimesh.load(tmp_path / "far.ply", process=False)  # a standard reader agrees
+    np.testing.assert_array_equal(np.asarray(tm.vertices), m.vertices)
+    np.testing.assert_array_equal(np.asarray(tm.faces), f)
 
 
 PLY_MIXED = """\

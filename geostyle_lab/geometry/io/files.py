@@ -150,8 +150,8 @@ def save_mesh(path: str | os.PathLike, mesh: Mesh, overwrite: bool = True) -> Pa
     - ``.obj``: lossless. Vertices (and colours) written with ``repr`` floats, which read back to
       the identical float64; ``vt``/``vn`` with per-corner ``f v/vt/vn`` indices; ``mtllib`` and
       ``usemtl`` lines kept (the .mtl file itself is not copied).
-    - ``.ply`` (trimesh, binary) and ``.glb`` (trimesh): per-vertex attributes only, float32
-      positions, 8-bit colours. Seamed UVs or normals split vertices (:func:`split_seams`) with a
+    - ``.ply`` (binary, float64 positions, float32 normals and UVs) and ``.glb`` (trimesh, float32
+      positions): per-vertex attributes only, 8-bit colours. Seamed UVs or normals split vertices (:func:`split_seams`) with a
       :class:`GeoStyleWarning`; the vertex order then differs from the source. Materials are not
       written.
     - ``.off``: text, ``repr`` floats, per-vertex attributes (split like PLY).

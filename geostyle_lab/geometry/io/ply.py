@@ -1,4 +1,5 @@
-"""PLY, ASCII and binary: parsed here (trimesh re-orders mixed polygon files), written by trimesh."""
+"""PLY, ASCII and binary: parsed and written here (trimesh re-orders mixed polygon files on reading
+and writes positions as float32)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from geostyle_lab.geometry.io.common import (
     _Bad,
@@ -22,7 +22,8 @@ from geostyle_lab.geometry.mesh import (
 )
 
 # trimesh's PLY reader re-orders mixed triangle/quad faces (triangles first) and misreads binary
-# files whose polygons have different sizes, so PLY is parsed here; trimesh writes it. plyfile, the
+# files whose polygons have different sizes, so PLY is parsed here; its writer stores positions as
+# float32 only, so PLY is written here too (positions as double). plyfile, the
 # other well-kept reader, is GPL-3.0 (this package is MIT) and was 7x slower on large ASCII files
 # when tried (2026-12-19), so it is not used either.
 
@@ -249,14 +250,35 @@ def _read_ply(path: Path) -> dict:
 
 
 def _ply_bytes(mesh: Mesh, path: Path) -> bytes:
+    """Binary little-endian PLY: positions as double (a float64 mesh far from the origin keeps
+    every digit), normals and ``s t`` texture coordinates as float, colours as uchar, triangles
+    as ``list uchar int``."""
     split, index = split_seams(mesh)
     _warn_split(mesh, index, "PLY", path)
-    kwargs = {} if split.normals is None else {"vertex_normals": split.normals}
-    tm = trimesh.Trimesh(vertices=split.vertices, faces=split.faces, process=False, **kwargs)
+    columns: list[tuple[str, str, np.ndarray]] = [
+        (name, "<f8", split.vertices[:, k]) for k, name in enumerate("xyz")
+    ]
+    if split.normals is not None:
+        columns += [(name, "<f4", split.normals[:, k]) for k, name in enumerate(("nx", "ny", "nz"))]
     if split.uvs is not None:
-        tm.visual = trimesh.visual.TextureVisuals(uv=split.uvs)
+        columns += [(name, "<f4", split.uvs[:, k]) for k, name in enumerate("st")]
     if split.vertex_colors is not None:
         c = np.round(np.clip(split.vertex_colors, 0.0, 1.0) * 255.0).astype(np.uint8)
-        for k, name in enumerate(("red", "green", "blue", "alpha")[: c.shape[1]]):
-            tm.vertex_attributes[name] = c[:, k]
-    return tm.export(file_type="ply", vertex_normal=split.normals is not None)
+        columns += [(name, "u1", c[:, k]) for k, name in enumerate(("red", "green", "blue", "alpha")[: c.shape[1]])]
+    vertex = np.empty(len(split.vertices), dtype=[(name, dt) for name, dt, _ in columns])
+    for name, _, values in columns:
+        vertex[name] = values
+    face = np.empty(len(split.faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"] = 3
+    face["v"] = split.faces
+    ply_type = {"<f8": "double", "<f4": "float", "u1": "uchar"}
+    header = [
+        "ply",
+        "format binary_little_endian 1.0",
+        f"element vertex {len(vertex)}",
+        *(f"property {ply_type[dt]} {name}" for name, dt, _ in columns),
+        f"element face {len(face)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
+    return ("\n".join(header) + "\n").encode("ascii") + vertex.tobytes() + face.tobytes()
