@@ -248,6 +248,57 @@ def test_full_disk_is_one_line_error(style_dir, tmp_path):
     assert not list(out.rglob("*.tmp*")) and not (out / "s" / ".staging").exists()
 
 
+def _full_disk(after: int):
+    """A writer that succeeds ``after`` times, then writes half its data and fails as a full disk."""
+    calls = [0]
+
+    def fail(path, data):
+        calls[0] += 1
+        if calls[0] > after:
+            Path(path).write_bytes(bytes(data)[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        Path(path).write_bytes(bytes(data))
+
+    return fail
+
+
+def test_parts_overwrite_on_a_full_disk_keeps_the_earlier_files(tmp_path, monkeypatch, capsys):
+    from geostyle_lab.commands import parts as parts_command
+
+    out = tmp_path / "good.npy"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["parts", "sample:table", "--num-parts", "3", "--out", str(out)]) == 0
+    before = snapshot(tmp_path)
+
+    def torn_png(path, *args, **kwargs):  # the disk fills up in the middle of the picture
+        Path(path).write_bytes(b"\x89PNG half a picture")
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(parts_command, "save_parts_png", torn_png)
+    capsys.readouterr()
+    assert main(["parts", "sample:table", "--num-parts", "4", "--out", str(out), "--overwrite"]) == 2
+    line = one_error_line(capsys.readouterr().err, "parts")
+    assert "good.png: cannot write (disk full" in line and ".tmp" not in line
+    assert snapshot(tmp_path) == before  # the 3-part labels and their picture, no temporary file
+
+
+def test_references_overwrite_on_a_full_disk_keeps_the_earlier_set(tmp_path, monkeypatch, capsys):
+    from geostyle_lab.guidance import references_io
+
+    out = tmp_path / "refs"
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["references", "sample:table", "--out", str(out), "--views", "4", "--res", "16",
+                     "--no-progress"]) == 0
+    before = snapshot(out)
+    monkeypatch.setattr(references_io, "_write_file", _full_disk(after=2), raising=False)
+    capsys.readouterr()
+    assert main(["references", "sample:table_tall", "--out", str(out), "--views", "3", "--res", "16",
+                 "--overwrite", "--no-progress"]) == 2
+    line = one_error_line(capsys.readouterr().err, "references")
+    assert "cannot write (disk full" in line and ".tmp" not in line
+    assert snapshot(out) == before  # the four earlier views and their views.json, nothing else
+
+
 # --- Ctrl-C ------------------------------------------------------------------------------------------
 @contextlib.contextmanager
 def sigint_catcher():

@@ -11,6 +11,7 @@ See notebooks/04_parts_and_cages.ipynb (parts feed the cages).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -56,12 +57,33 @@ def run(args) -> int:
     if args.num_parts > mesh.num_faces:
         raise ConfigError(f"--num-parts ({args.num_parts}) exceeds the mesh's {mesh.num_faces} faces")
     labels = segment_parts(mesh, args.num_parts, seed=args.seed)
-    with write_guard(out):
-        np.save(out, labels)
-    with write_guard(png):
-        save_parts_png(png, mesh.vertices, mesh.faces, labels)
+    _write_both(out, png, labels, mesh)
     counts = np.bincount(labels, minlength=args.num_parts)
     summary = ", ".join(f"{k}: {int(c)}" for k, c in enumerate(counts))
     print(f"{args.mesh}: {mesh.num_faces} faces in {args.num_parts} parts (faces per part: {summary})")
     print(f"wrote {out} and {png}")
     return 0
+
+
+def _write_both(out: Path, png: Path, labels: np.ndarray, mesh) -> None:
+    """Write the labels and their picture to temporary files beside them, then rename both into
+    place: a failed write (a full disk) leaves any earlier ``out`` and ``png`` as they were."""
+    tmp_npy = out.with_name(f".{out.name}.tmp{os.getpid()}.npy")
+    tmp_png = png.with_name(f".{png.name}.tmp{os.getpid()}.png")
+    try:
+        with write_guard(out):
+            try:
+                np.save(tmp_npy, labels)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, str(out)) from None
+        with write_guard(png):
+            try:
+                save_parts_png(tmp_png, mesh.vertices, mesh.faces, labels)
+            except OSError as exc:
+                raise OSError(exc.errno, exc.strerror, str(png)) from None
+        with write_guard(out):
+            os.replace(tmp_npy, out)
+            os.replace(tmp_png, png)
+    finally:
+        tmp_npy.unlink(missing_ok=True)
+        tmp_png.unlink(missing_ok=True)

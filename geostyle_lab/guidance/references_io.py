@@ -32,7 +32,10 @@ See notebooks/01_style_extraction.ipynb.
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -325,16 +328,16 @@ def save_references(refs: References, out_dir, overwrite: bool = False) -> list[
 
 
 def _write_references(refs: References, out: Path, overwrite: bool) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    if overwrite:  # stale views of an earlier, larger set would break load_references
-        for old in [*out.glob("view_[0-9][0-9][0-9].png"), out / VIEWS_FILE]:
-            old.unlink(missing_ok=True)
-    written, entries = [], []
+    """Encode every PNG (and views.json) in memory, write them into a temporary folder inside
+    ``out``, then move them into place: a full disk or a kill leaves the folder as it was."""
+    payloads: dict[str, bytes] = {}
+    entries = []
     for i, im in enumerate(refs.images):
         name = f"view_{i:03d}.png"
         arr = (im.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-        Image.fromarray(arr).save(out / name)
-        written.append(out / name)
+        buffer = io.BytesIO()
+        Image.fromarray(arr).save(buffer, format="PNG")
+        payloads[name] = buffer.getvalue()
         if refs.views is not None:
             v = refs.views
             entries.append(
@@ -347,9 +350,35 @@ def _write_references(refs: References, out: Path, overwrite: bool) -> list[Path
                 }
             )
     if refs.views is not None:
-        (out / VIEWS_FILE).write_text(json.dumps({"views": entries}, indent=2) + "\n")
-        written.append(out / VIEWS_FILE)
-    return written
+        payloads[VIEWS_FILE] = (json.dumps({"views": entries}, indent=2) + "\n").encode()
+    out.mkdir(parents=True, exist_ok=True)
+    stage = out / f".references.tmp{os.getpid()}"
+    try:
+        shutil.rmtree(stage, ignore_errors=True)
+        stage.mkdir()
+        for name, data in payloads.items():
+            _write_file(stage / name, data)
+        # stale views of an earlier, larger set would break load_references
+        stale = [*out.glob("view_[0-9][0-9][0-9].png"), out / VIEWS_FILE] if overwrite else []
+        for name in payloads:  # views.json last: the set is complete when it appears
+            os.replace(stage / name, out / name)
+        for old in stale:
+            if old.name not in payloads:
+                old.unlink(missing_ok=True)
+    except OSError as exc:  # name the final file, not the temporary one
+        if exc.filename and str(stage) in str(exc.filename):
+            exc.filename = str(out / Path(exc.filename).name)
+        raise
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return [out / name for name in payloads]
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 # --------------------------------------------------------------------------------------------
