@@ -379,3 +379,50 @@ def test_preset_and_config_combine_preset_first(tmp_path):
     job = expand_manifest({"base": {"preset": "cpu", "config": str(some), "style": "s"},
                            "jobs": [{"mesh": "sample:table"}]}).jobs[0].config
     assert job.cages.aux_render == "glued" and job.weights.lambda_sym == 3
+
+
+# --- references that would be silently wrong ---------------------------------------------------------------
+def test_a_16_bit_grayscale_reference_keeps_its_shading(tmp_path):
+    from geostyle_lab.guidance.references_io import load_references
+
+    refs = render_references(load_sample("table").mesh, n_views=1, resolution=32)
+    rgba = refs.images[0]
+    gray8 = (rgba[:3].mean(0) * rgba[3] + (1 - rgba[3])).numpy()  # on white
+    (tmp_path / "g8").mkdir()
+    (tmp_path / "g16").mkdir()
+    Image.fromarray((gray8 * 255 + 0.5).astype(np.uint8), "L").save(tmp_path / "g8" / "a.png")
+    Image.fromarray((gray8 * 65535 + 0.5).astype(np.uint16)).save(tmp_path / "g16" / "a.png")
+    assert Image.open(tmp_path / "g16" / "a.png").mode.startswith("I")
+    eight, sixteen = load_references(tmp_path / "g8"), load_references(tmp_path / "g16")
+    inside = eight.images[0, 3] > 0.5
+    assert inside.any() and torch.equal(inside, sixteen.images[0, 3] > 0.5)
+    diff = (eight.images[0, :3] - sixteen.images[0, :3]).abs()[:, inside]
+    assert float(diff.max()) <= 1.5 / 255  # the same picture, not a flat white silhouette
+    assert float(sixteen.images[0, :3, inside].std()) > 0.02
+
+
+@pytest.mark.parametrize("kind", ["1x1", "white", "transparent"])
+def test_an_empty_reference_is_refused_naming_the_file(kind, style_dir, tmp_path, capsys):
+    folder = tmp_path / "empty_style"
+    folder.mkdir()
+    image = {"1x1": Image.new("RGB", (1, 1), (40, 40, 40)),
+             "white": Image.new("RGB", (64, 64), (255, 255, 255)),
+             "transparent": Image.new("RGBA", (64, 64), (200, 10, 10, 0))}[kind]
+    image.save(folder / "a.png")
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(out), "--iters", "2",
+                 *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and "a.png: the reference shows no shape" in line
+    assert not out.exists()
+
+
+def test_an_image_over_the_pixel_limit_is_one_line(tmp_path, monkeypatch, capsys):
+    folder = tmp_path / "big"
+    folder.mkdir()
+    Image.new("1", (400, 400)).save(folder / "big.png")
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 400 * 400 // 4)  # as a 14000² picture is to the default
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(tmp_path / "o"),
+                 "--iters", "2", *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and "big.png: image too large" in line

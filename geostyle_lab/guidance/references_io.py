@@ -159,6 +159,9 @@ def read_image(path, *, alpha: bool = True) -> torch.Tensor:
                 im = Image.alpha_composite(Image.new("RGBA", rgba.size, (255, 255, 255, 255)), rgba)
                 im = im.convert("RGB")
             return _pil_to_chw(im)[0]
+    except Image.DecompressionBombError:
+        raise GuidanceError(f"{path}: image too large to read safely (more than "
+                            f"{2 * (Image.MAX_IMAGE_PIXELS or 0):,} pixels); scale it down") from None
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:
         reason = (str(exc).splitlines() or [type(exc).__name__])[0]
         raise GuidanceError(f"{path}: cannot read image ({reason})") from None
@@ -173,7 +176,16 @@ def _is_pil(item) -> bool:
 
 
 def _pil_to_chw(im) -> tuple[torch.Tensor, bool]:
-    """A PIL image as (C, H, W) float32 in [0, 1], C = 4 when it has transparency, else 3."""
+    """A PIL image as (C, H, W) float32 in [0, 1], C = 4 when it has transparency, else 3.
+    Grayscale images of more than 8 bits (16-bit PNG: modes ``I;16``, ``I``; float: ``F``) are
+    scaled from their own range, not clipped by Pillow's conversion to 8 bits."""
+    if im.mode.startswith("I;16") or im.mode in ("I", "F"):
+        gray = np.asarray(im, dtype=np.float64)
+        if im.mode != "F":
+            top = 65535.0 if im.mode.startswith("I;16") or gray.max(initial=0) <= 65535 else 2.0**32 - 1
+            gray = gray / top
+        gray = np.clip(np.nan_to_num(gray), 0.0, 1.0).astype(np.float32)
+        return torch.from_numpy(np.repeat(gray[None], 3, axis=0)), False
     has_alpha = _has_alpha(im)
     arr = np.asarray(im.convert("RGBA" if has_alpha else "RGB"), dtype=np.float32) / 255.0
     return torch.from_numpy(arr.copy()).permute(2, 0, 1), has_alpha
@@ -302,6 +314,10 @@ def load_references(source, size: int | None = None, tol: float = 0.08) -> Refer
         else:
             chw = _to_chw(item, name)
         im, est = _to_rgba(chw, tol)
+        if float(im[3].max()) < 0.5:
+            what = "fully transparent" if not est else "all background (one flat colour)"
+            raise GuidanceError(f"{name}: the reference shows no shape ({what}, {im.shape[2]}x{im.shape[1]} "
+                                "pixels); give a picture of the object")
         rgba.append(im)
         estimated.append(est)
     if size is None:
