@@ -147,6 +147,40 @@ def test_local_parts_use_the_ids_of_the_parts_file(cfg, guidance, tmp_path):
         Stylizer(cfg.override({"parts": str(path), "local_parts": [1], "symmetry": "off"}), mesh, guidance)
 
 
+@pytest.mark.parametrize("preset_name", ["cpu", "paper"])
+def test_local_parts_keep_every_unselected_vertex_bitwise_in_every_preset(preset_name, style_dir):
+    from geostyle_lab.config import preset
+
+    sphere = seamed_sphere()
+    labels = upper_part(sphere)
+    # float64, off-centre: the round trip through the normalized frame would round it
+    mesh = sphere.with_vertices(sphere.vertices * 3.7 + [0.3, 1e3, -2.0])
+    run_cfg = preset(preset_name).override({
+        "iters": 3, "coarse_iters": 2, "resolution": 32, "reference_resolution": 16, "views_per_iter": 1,
+        "aux_views_per_iter": 1, "aux_samples": 16, "style": str(style_dir), "checkpoint_every": 0,
+        "turntable_frames": 2, "lr_jacobians": 0.05, "lr_cage": 0.05, "local_parts": [1], "symmetry": "off",
+        "symmetry_reference_iou": None, "view_sampling": "random",
+    })
+    result = stylize(run_cfg, mesh, face_labels=labels, progress=False)
+    frozen = np.zeros(mesh.num_vertices, dtype=bool)
+    frozen[mesh.faces[labels == 0].reshape(-1)] = True
+    assert 0 < frozen.sum() < mesh.num_vertices
+    np.testing.assert_array_equal(result.mesh.vertices[frozen], mesh.vertices[frozen])  # bit for bit
+    assert np.abs(result.mesh.vertices[~frozen] - mesh.vertices[~frozen]).max() > 0  # the selection moved
+
+
+def test_unreferenced_vertices_stay_where_they_are(cfg, guidance):
+    sphere = seamed_sphere()
+    extra = np.array([[5.0, 5.0, 5.0], [6.0, -6.0, 6.0]])
+    mesh = Mesh(vertices=np.vstack([extra[:1], sphere.vertices, extra[1:]]), faces=sphere.faces + 1)
+    result = stylize(cfg, mesh, progress=False, guidance=guidance)
+    v = result.mesh.vertices
+    assert v.shape == mesh.vertices.shape and np.isfinite(v).all()
+    np.testing.assert_array_equal(v[[0, -1]], extra)  # used by no face: not moved
+    alone = stylize(cfg, sphere, progress=False, guidance=guidance).mesh.vertices
+    np.testing.assert_array_equal(v[1:-1], alone)  # the rest as if they were not there
+
+
 # --- every step skipped ---------------------------------------------------------------------------------
 class NaNGuidance(Guidance):
     def __init__(self, inner):
@@ -166,6 +200,17 @@ def test_a_run_whose_every_step_was_skipped_fails(cfg, guidance, tmp_path):
         with pytest.raises(GeoStyleError, match="every one of the 4 iterations had a non-finite"):
             stylize(cfg, seamed_sphere(), guidance=NaNGuidance(guidance), out_dir=out, progress=False)
     assert not out.exists()  # the folder it created is gone, nothing of value was in it
+
+
+def test_skipped_cage_steps_alone_are_not_a_failed_run(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    coarse_only = cfg.override({"iters": 3, "coarse_iters": 3, "lambda_aux_sds": 1e308})  # cage loss inf
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        result = stylize(coarse_only, seamed_sphere(), guidance=guidance, out_dir=out, progress=False)
+    assert all("cage step" in str(w.message) for w in caught if "skipped" in str(w.message))
+    assert result.metrics["skipped_steps"] == 3 and result.metrics["iterations"] == 3
+    assert (out / "stylized.obj").is_file()
 
 
 def test_cli_all_steps_skipped_exits_2_with_one_line(style_dir, tmp_path, capsys):
@@ -287,3 +332,97 @@ def test_a_users_file_beside_the_outputs_is_never_replaced(cfg, guidance, tmp_pa
     stylize(cfg, src, guidance=guidance, out_dir=out, overwrite=True, progress=False)
     assert (out / src.mtllib).read_text() == "# the user's own material library\n"
     assert (out / "stylized.obj").is_file() and not (out / ".staging").exists()
+
+
+# --- one config path for stylize and batch ------------------------------------------------------------
+def stylize_args(*words):
+    from geostyle_lab.cli import build_parser
+
+    return build_parser().parse_args(["stylize", "--mesh", "sample:table", "--out", "o", *words])
+
+
+@pytest.mark.parametrize("preset_name", ["paper", "official", "demo", "cpu"])
+@pytest.mark.parametrize("iters", [20, 5000])
+def test_batch_and_stylize_make_the_same_run_of_the_same_settings(preset_name, iters, style_dir):
+    from geostyle_lab.batch import expand_manifest
+    from geostyle_lab.commands.stylize import build_config
+    from geostyle_lab.pipeline import run_identity
+
+    manifest = expand_manifest({"base": {"preset": preset_name, "style": str(style_dir),
+                                         "overrides": {"iters": iters, "seed": 3}},
+                                "jobs": [{"mesh": "sample:table"}]})
+    job = manifest.jobs[0].config
+    cli = build_config(stylize_args("--preset", preset_name, "--style", str(style_dir), "--iters", str(iters),
+                                    "--seed", "3"))
+    assert job.to_dict() == cli.to_dict()
+    mesh = load_sample("table").mesh
+    assert run_identity(job, mesh) == run_identity(cli, mesh)  # one schedule, one trajectory
+
+
+def test_preset_and_config_combine_preset_first(tmp_path):
+    from geostyle_lab.batch import expand_manifest
+    from geostyle_lab.commands.stylize import build_config
+    from geostyle_lab.config import preset
+
+    empty, some, other = tmp_path / "empty.yaml", tmp_path / "some.yaml", tmp_path / "other.yaml"
+    empty.write_text("")
+    some.write_text("weights: {lambda_sym: 3}\n")
+    other.write_text("preset: paper\nlambda_sym: 3\n")
+    cpu = build_config(stylize_args("--preset", "cpu"))
+    assert build_config(stylize_args("--preset", "cpu", "--config", str(empty))).to_dict() == cpu.to_dict()
+    combined = build_config(stylize_args("--preset", "cpu", "--config", str(some)))
+    assert combined.to_dict() == cpu.override({"lambda_sym": 3}).to_dict()
+    assert combined.cages.aux_render == preset("cpu").cages.aux_render == "glued"
+    with pytest.raises(GeoStyleError, match=r"other\.yaml: preset: 'paper' conflicts with the preset 'cpu'"):
+        build_config(stylize_args("--preset", "cpu", "--config", str(other)))
+    # the same in a batch manifest's base
+    job = expand_manifest({"base": {"preset": "cpu", "config": str(some), "style": "s"},
+                           "jobs": [{"mesh": "sample:table"}]}).jobs[0].config
+    assert job.cages.aux_render == "glued" and job.weights.lambda_sym == 3
+
+
+# --- references that would be silently wrong ---------------------------------------------------------------
+def test_a_16_bit_grayscale_reference_keeps_its_shading(tmp_path):
+    from geostyle_lab.guidance.references_io import load_references
+
+    refs = render_references(load_sample("table").mesh, n_views=1, resolution=32)
+    rgba = refs.images[0]
+    gray8 = (rgba[:3].mean(0) * rgba[3] + (1 - rgba[3])).numpy()  # on white
+    (tmp_path / "g8").mkdir()
+    (tmp_path / "g16").mkdir()
+    Image.fromarray((gray8 * 255 + 0.5).astype(np.uint8), "L").save(tmp_path / "g8" / "a.png")
+    Image.fromarray((gray8 * 65535 + 0.5).astype(np.uint16)).save(tmp_path / "g16" / "a.png")
+    assert Image.open(tmp_path / "g16" / "a.png").mode.startswith("I")
+    eight, sixteen = load_references(tmp_path / "g8"), load_references(tmp_path / "g16")
+    inside = eight.images[0, 3] > 0.5
+    assert inside.any() and torch.equal(inside, sixteen.images[0, 3] > 0.5)
+    diff = (eight.images[0, :3] - sixteen.images[0, :3]).abs()[:, inside]
+    assert float(diff.max()) <= 1.5 / 255  # the same picture, not a flat white silhouette
+    assert float(sixteen.images[0, :3, inside].std()) > 0.02
+
+
+@pytest.mark.parametrize("kind", ["1x1", "white", "transparent"])
+def test_an_empty_reference_is_refused_naming_the_file(kind, style_dir, tmp_path, capsys):
+    folder = tmp_path / "empty_style"
+    folder.mkdir()
+    image = {"1x1": Image.new("RGB", (1, 1), (40, 40, 40)),
+             "white": Image.new("RGB", (64, 64), (255, 255, 255)),
+             "transparent": Image.new("RGBA", (64, 64), (200, 10, 10, 0))}[kind]
+    image.save(folder / "a.png")
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(out), "--iters", "2",
+                 *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and "a.png: the reference shows no shape" in line
+    assert not out.exists()
+
+
+def test_an_image_over_the_pixel_limit_is_one_line(tmp_path, monkeypatch, capsys):
+    folder = tmp_path / "big"
+    folder.mkdir()
+    Image.new("1", (400, 400)).save(folder / "big.png")
+    monkeypatch.setattr(Image, "MAX_IMAGE_PIXELS", 400 * 400 // 4)  # as a 14000² picture is to the default
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(tmp_path / "o"),
+                 "--iters", "2", *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and "big.png: image too large" in line

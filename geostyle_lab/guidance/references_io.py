@@ -32,7 +32,10 @@ See notebooks/01_style_extraction.ipynb.
 
 from __future__ import annotations
 
+import io
 import json
+import os
+import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -156,6 +159,9 @@ def read_image(path, *, alpha: bool = True) -> torch.Tensor:
                 im = Image.alpha_composite(Image.new("RGBA", rgba.size, (255, 255, 255, 255)), rgba)
                 im = im.convert("RGB")
             return _pil_to_chw(im)[0]
+    except Image.DecompressionBombError:
+        raise GuidanceError(f"{path}: image too large to read safely (more than "
+                            f"{2 * (Image.MAX_IMAGE_PIXELS or 0):,} pixels); scale it down") from None
     except (OSError, UnidentifiedImageError, ValueError, SyntaxError) as exc:
         reason = (str(exc).splitlines() or [type(exc).__name__])[0]
         raise GuidanceError(f"{path}: cannot read image ({reason})") from None
@@ -170,7 +176,16 @@ def _is_pil(item) -> bool:
 
 
 def _pil_to_chw(im) -> tuple[torch.Tensor, bool]:
-    """A PIL image as (C, H, W) float32 in [0, 1], C = 4 when it has transparency, else 3."""
+    """A PIL image as (C, H, W) float32 in [0, 1], C = 4 when it has transparency, else 3.
+    Grayscale images of more than 8 bits (16-bit PNG: modes ``I;16``, ``I``; float: ``F``) are
+    scaled from their own range, not clipped by Pillow's conversion to 8 bits."""
+    if im.mode.startswith("I;16") or im.mode in ("I", "F"):
+        gray = np.asarray(im, dtype=np.float64)
+        if im.mode != "F":
+            top = 65535.0 if im.mode.startswith("I;16") or gray.max(initial=0) <= 65535 else 2.0**32 - 1
+            gray = gray / top
+        gray = np.clip(np.nan_to_num(gray), 0.0, 1.0).astype(np.float32)
+        return torch.from_numpy(np.repeat(gray[None], 3, axis=0)), False
     has_alpha = _has_alpha(im)
     arr = np.asarray(im.convert("RGBA" if has_alpha else "RGB"), dtype=np.float32) / 255.0
     return torch.from_numpy(arr.copy()).permute(2, 0, 1), has_alpha
@@ -299,6 +314,10 @@ def load_references(source, size: int | None = None, tol: float = 0.08) -> Refer
         else:
             chw = _to_chw(item, name)
         im, est = _to_rgba(chw, tol)
+        if float(im[3].max()) < 0.5:
+            what = "fully transparent" if not est else "all background (one flat colour)"
+            raise GuidanceError(f"{name}: the reference shows no shape ({what}, {im.shape[2]}x{im.shape[1]} "
+                                "pixels); give a picture of the object")
         rgba.append(im)
         estimated.append(est)
     if size is None:
@@ -325,16 +344,16 @@ def save_references(refs: References, out_dir, overwrite: bool = False) -> list[
 
 
 def _write_references(refs: References, out: Path, overwrite: bool) -> list[Path]:
-    out.mkdir(parents=True, exist_ok=True)
-    if overwrite:  # stale views of an earlier, larger set would break load_references
-        for old in [*out.glob("view_[0-9][0-9][0-9].png"), out / VIEWS_FILE]:
-            old.unlink(missing_ok=True)
-    written, entries = [], []
+    """Encode every PNG (and views.json) in memory, write them into a temporary folder inside
+    ``out``, then move them into place: a full disk or a kill leaves the folder as it was."""
+    payloads: dict[str, bytes] = {}
+    entries = []
     for i, im in enumerate(refs.images):
         name = f"view_{i:03d}.png"
         arr = (im.permute(1, 2, 0).clamp(0, 1).numpy() * 255.0 + 0.5).astype(np.uint8)
-        Image.fromarray(arr).save(out / name)
-        written.append(out / name)
+        buffer = io.BytesIO()
+        Image.fromarray(arr).save(buffer, format="PNG")
+        payloads[name] = buffer.getvalue()
         if refs.views is not None:
             v = refs.views
             entries.append(
@@ -347,9 +366,35 @@ def _write_references(refs: References, out: Path, overwrite: bool) -> list[Path
                 }
             )
     if refs.views is not None:
-        (out / VIEWS_FILE).write_text(json.dumps({"views": entries}, indent=2) + "\n")
-        written.append(out / VIEWS_FILE)
-    return written
+        payloads[VIEWS_FILE] = (json.dumps({"views": entries}, indent=2) + "\n").encode()
+    out.mkdir(parents=True, exist_ok=True)
+    stage = out / f".references.tmp{os.getpid()}"
+    try:
+        shutil.rmtree(stage, ignore_errors=True)
+        stage.mkdir()
+        for name, data in payloads.items():
+            _write_file(stage / name, data)
+        # stale views of an earlier, larger set would break load_references
+        stale = [*out.glob("view_[0-9][0-9][0-9].png"), out / VIEWS_FILE] if overwrite else []
+        for name in payloads:  # views.json last: the set is complete when it appears
+            os.replace(stage / name, out / name)
+        for old in stale:
+            if old.name not in payloads:
+                old.unlink(missing_ok=True)
+    except OSError as exc:  # name the final file, not the temporary one
+        if exc.filename and str(stage) in str(exc.filename):
+            exc.filename = str(out / Path(exc.filename).name)
+        raise
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return [out / name for name in payloads]
+
+
+def _write_file(path: Path, data: bytes) -> None:
+    with open(path, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 # --------------------------------------------------------------------------------------------
