@@ -112,7 +112,7 @@ def meets_bar(pair: str, rs: list[dict]) -> bool:
         return bool(common and max(ratios) <= 0.6 and statistics.median(ratios) <= 0.4)
     ok = max(ratios) <= 0.5 and statistics.median(ratios) <= 0.35
     if "non-affine" in load_pair(pair).change:
-        ok = ok and all(r["chamfer_result"] <= 0.75 * r["chamfer_affine"] for r in rs)
+        ok = ok and all(r["chamfer_result"] <= 0.75 * (r["chamfer_affine"] or 0.0) for r in rs)
     return bool(common and ok)
 
 
@@ -201,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
                         trace.plot(f"{stem}_trace_{row}_{name}.png", f"{row} / {name} / seed {seed}")
                     runs.append({"row": row, "pair": name, "seed": seed, "threads": threads, **m})
                     print(f"{row:12s} {name:15s} seed {seed} thr {threads}: "
-                          f"chamfer x{m['chamfer_ratio']:.2f} (affine x{m['affine_ratio']:.2f}, "
+                          f"chamfer x{m['chamfer_ratio']:.2f} (affine x{m['affine_ratio'] or float('nan'):.2f}, "
                           f"{m['num_parts']} parts) "
                           f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} "
                           f"iou {m['iou_source']:.2f}->{m['iou_result']:.2f} {m['seconds']:.0f}s", flush=True)

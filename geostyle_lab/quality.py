@@ -344,8 +344,11 @@ def list_pairs(kind: str = "samples") -> list[str]:
 def affine_ceiling(pair: Pair, face_labels: np.ndarray) -> dict[str, float]:
     """What cages alone could reach: per part, the affine map that best takes the source's
     vertices to the target's (least squares over the known correspondence), applied to them;
-    returns its Chamfer distance to the target and the ratio to the source's."""
+    returns its Chamfer distance to the target and the ratio to the source's (None for both
+    when the target's vertices do not correspond to the source's)."""
     src, tgt, faces = pair.source.vertices, pair.target.vertices, pair.source.faces
+    if tgt.shape != src.shape:  # no vertex correspondence (a target built as a mesh of its own)
+        return {"chamfer_affine": None, "affine_ratio": None}
     vlabels = face_to_vertex_labels(faces, np.asarray(face_labels), len(src))
     out = src.copy()
     for part in np.unique(vlabels):
