@@ -267,14 +267,15 @@ class LossWeights:
     :mod:`geostyle_lab.objective`)."""
 
     lambda_aux_sds: NonNegative = 10.0
-    """λ1, SDS on the auxiliary (sphere) render (official: the SDS weight 10)."""
+    """λ1, SDS on the auxiliary (sphere) render. Kit default (and ``cpu`` preset) 10; the official
+    configs' ``aux_sds_weight`` is 1 (``paper`` and ``official`` presets; the paper gives no value)."""
     lambda_aux_sym: NonNegative = 1.0
     """λ2, symmetry of the sphere centres (paper: not stated; kit: 1)."""
     lambda_attach: NonNegative = 0.0
     """λ_attach, keeps adjacent part cages attached where their parts meet (kit; the paper has no
     such term, so 0 in the ``paper`` and ``official`` presets)."""
     lambda_sds: NonNegative = 10.0
-    """λ3, SDS on the mesh render (official: SDS weight 10 with mean reduction)."""
+    """λ3, SDS on the mesh render (official: 10, with the ``batch_mean`` reduction)."""
     lambda_sds_coarse: NonNegative | None = None
     """λ3 during the coarse stage (kit; None = ``lambda_sds``, as the paper)."""
     lambda_reg: NonNegative = 0.001
@@ -287,8 +288,9 @@ class LossWeights:
     lambda_cage: NonNegative = 1000.0
     """λ6, cage loss weight at the start (official: 1000–2000)."""
     cage_decay: Choice("linear", "constant") = "linear"
-    """λ6(t): ``linear`` = λ6 (1 − 0.99 t / N) (paper), ``constant`` = λ6 until the end of the
-    cage window, then 0 (one official variant)."""
+    """λ6(t): ``linear`` = λ6 (1 − 0.99 t / N) (paper; the official code decays the same way, over
+    N − 1), ``constant`` = λ6 until the end of the cage window, then 0 (a kit ablation: neither the
+    paper nor the official code has it)."""
 
 
 @section
@@ -411,8 +413,11 @@ class GuidanceConfig:
     """SDS weight w(t): ``1-alpha_bar`` (paper), ``uniform``, ``sqrt_alpha_bar_1m``."""
     grad_clamp: Positive | None = 2.0
     """Clamp of the SDS gradient (official: ±2)."""
-    sds_reduction: Choice("mean", "sum") = "mean"
-    """Reduction of the detached-target MSE (official: mean)."""
+    sds_reduction: Choice("mean", "sum", "batch_mean") = "mean"
+    """Reduction of the detached-target MSE: ``batch_mean`` is the official code's
+    ``(0.5 / B) · mse_mean`` over the B views of a step (``paper`` and ``official`` presets; the
+    paper states no scale); ``mean`` (kit default, the ``cpu`` preset) is B times larger, so the same
+    λ3 weighs the SDS term B× (4× at 4 views) against the other terms."""
     sds_blur: BlurRange = (0.0, 0.0)
     """Std of the Gaussian blur of the SDS gradient, as a fraction of the image side, at the first
     and at the last iteration (linear in between; kit, coarse to fine). A blurred gradient reaches
@@ -684,15 +689,38 @@ def parse_overrides(items: typing.Sequence[str], *, source: str = "--set") -> di
 def preset(name: str) -> StylizeConfig:
     """The named preset: ``paper``, ``official``, ``demo`` or ``cpu``."""
     if name == "paper":
-        return StylizeConfig()
+        return paper_config()
     if name == "official":
-        return StylizeConfig(schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
-                             weights=LossWeights(cage_decay="linear"))
+        return official_config()
     if name == "demo":
         return demo_config()
     if name == "cpu":
         return cpu_config()
     raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+
+
+def paper_config() -> StylizeConfig:
+    """The ``paper`` preset: the paper's method, with the official code's values where the paper
+    states none. Each choice is a row of :data:`geostyle_lab.fidelity.MECHANICS` (docs/fidelity.md).
+
+    Against the field defaults (the kit's): the SDS loss at the official scale
+    (``sds_reduction="batch_mean"``) and the official auxiliary SDS weight (λ1 = 1).
+    """
+    return StylizeConfig(
+        weights=LossWeights(lambda_aux_sds=1.0),
+        guidance=GuidanceConfig(sds_reduction="batch_mean"),
+    )
+
+
+def official_config() -> StylizeConfig:
+    """The ``official`` preset: the authors' code (``changwoonchoi/GeoStyle``) where it and the paper
+    differ: the official schedule (Jacobians every iteration for 3600, cage window 1000), on top of
+    :func:`paper_config`'s official values where the paper is silent."""
+    cfg = paper_config()
+    return dataclasses.replace(
+        cfg,
+        schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
+    )
 
 
 def fit_schedule(cfg: StylizeConfig, coarse_fraction: float = 0.5) -> StylizeConfig:

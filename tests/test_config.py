@@ -222,3 +222,12 @@ def test_a_refusal_names_its_source_and_section():
     with pytest.raises(ConfigError):
         cfg.override({"lr_cage": 0.5, "iters": 0})
     assert cfg == StylizeConfig()
+
+
+def test_paper_and_official_presets_use_the_official_sds_scale():
+    for name in ("paper", "official"):
+        cfg = preset(name)
+        assert cfg.guidance.sds_reduction == "batch_mean" and cfg.weights.lambda_aux_sds == 1.0
+        assert cfg.weights.lambda_sds == 10.0
+    cpu = preset("cpu")  # the cpu preset keeps its own scale
+    assert cpu.guidance.sds_reduction == "mean" and cpu.weights.lambda_aux_sds == 10.0

@@ -200,3 +200,28 @@ def test_noise_follows_like_and_generator():
     assert a.dtype == torch.float64 and a.shape == like.shape and torch.equal(a, b)
     ref = torch.randn(2, 4, 3, 3, generator=torch.Generator().manual_seed(5))
     torch.testing.assert_close(a, ref.double())
+
+
+def test_batch_mean_reduction_is_the_official_half_mse_over_b():
+    """``batch_mean`` is the official ``(0.5 / B) · mse_mean(z, sg(z - g))``: value and gradient."""
+    for b in (1, 2, 4):
+        z, eps, eps_hat, _ = _case(shape=(b, 4, 3, 3), seed=b)
+        t = torch.full((b,), 500)
+        abar = ddpm_alphas_cumprod()
+        cfg = SDSConfig(reduction="batch_mean", grad_clamp=None)
+        loss, g = sds_from_noise_pred(z, eps, eps_hat, t, abar, cfg)
+        (grad_z,) = torch.autograd.grad(loss, z)
+        # the official formula written out by hand, on a separate leaf
+        z2 = z.detach().clone().requires_grad_(True)
+        target = (z2 - g).detach()
+        official = (0.5 / b) * torch.nn.functional.mse_loss(z2, target, reduction="mean")
+        official.backward()
+        torch.testing.assert_close(loss, official)
+        torch.testing.assert_close(grad_z, z2.grad)
+        # closed form: ½ ‖g‖² / (B · numel) and g / (B · numel)
+        torch.testing.assert_close(loss, 0.5 * g.square().sum() / (b * z.numel()))
+        torch.testing.assert_close(grad_z, g / (b * z.numel()))
+        # the kit's "mean" is B times as large
+        mean_loss, _ = sds_from_noise_pred(z, eps, eps_hat, t, abar, SDSConfig(grad_clamp=None))
+        torch.testing.assert_close(mean_loss, b * loss)
+

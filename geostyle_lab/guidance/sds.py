@@ -22,7 +22,8 @@ The recipe (DESIGN.md §3, official GeoStyle code)::
     t ~ U{t_lo, ..., t_hi},  eps ~ N(0, I),  z_t = sqrt(abar_t) z + sqrt(1 - abar_t) eps
     eps_hat = backend(z_t, t)                         (no gradient through the backend)
     g = w(t) (eps_hat - eps),  g = nan_to_num(g),  g = clamp(g, -c, c)
-    loss = weight * 1/2 ||z - sg(z - g)||^2           (sum, or mean over all elements)
+    loss = weight * 1/2 ||z - sg(z - g)||^2           (sum, mean over all elements, or
+                                                       that mean over the B views: "batch_mean")
 
 Timesteps. ``SDSConfig.t_min`` / ``t_max`` are *fractions* of the training schedule, as in
 threestudio's ``min_step_percent`` / ``max_step_percent``; they are turned into inclusive
@@ -46,7 +47,7 @@ import torch.nn.functional as F
 from geostyle_lab.errors import ConfigError, ShapeError
 
 WEIGHTINGS = ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m")
-REDUCTIONS = ("mean", "sum")
+REDUCTIONS = ("mean", "sum", "batch_mean")
 SCHEDULES = ("scaled_linear", "linear")
 
 
@@ -89,7 +90,9 @@ class SDSConfig:
     grad_clamp: float | None = 2.0
     """Clamp g element-wise to [-c, c] (official code: 2); None disables."""
     reduction: str = "mean"
-    """"mean" over all elements of z (official code) or "sum"."""
+    """How the squared residual is reduced: "mean" over all elements of z, "sum", or
+    "batch_mean", the mean divided once more by the batch size B (the official code's
+    ``(0.5 / B) · mse_mean``: its gradient per element is ``g / (B · numel(z))``, 1/B of "mean"'s)."""
     weight: float = 1.0
     """Multiplier of the returned loss. Kept at 1: the official SDS weight 10 is the pipeline's
     lambda_sds (see the module docstring)."""
@@ -207,8 +210,9 @@ def sds_from_noise_pred(
 
     ``eps`` is the noise that was added, ``eps_hat`` the backend's prediction (both detached,
     same shape as ``z``), ``t: (B,)`` the timesteps. Returns ``(loss, grad)``: a scalar whose
-    gradient with respect to ``z`` is ``cfg.weight * g`` (reduction "sum") or
-    ``cfg.weight * g / z.numel()`` ("mean"), and the detached ``g = clamp(nan_to_num(w(t)(eps_hat - eps)))``,
+    gradient with respect to ``z`` is ``cfg.weight * g`` (reduction "sum"),
+    ``cfg.weight * g / z.numel()`` ("mean") or ``cfg.weight * g / (B * z.numel())`` ("batch_mean",
+    the official code's), and the detached ``g = clamp(nan_to_num(w(t)(eps_hat - eps)))``,
     blurred by :func:`blur_gradient` when ``blur > 0``.
     """
     if not (z.shape == eps.shape == eps_hat.shape):
@@ -222,9 +226,11 @@ def sds_from_noise_pred(
         grad = grad.clamp(-cfg.grad_clamp, cfg.grad_clamp)
     if blur > 0 and z.dim() == 4:
         grad = blur_gradient(grad, blur)
-    # Detached-target trick: loss = 1/2 ||z - sg(z - g)||^2, so d loss / d z = g ("sum")
-    # or g / numel(z) ("mean"); the backend itself is never differentiated.
+    # Detached-target trick: loss = 1/2 ||z - sg(z - g)||^2, so d loss / d z = g ("sum"),
+    # g / numel(z) ("mean") or g / (B numel(z)) ("batch_mean"); the backend is never differentiated.
     target = (z - grad).detach()
     sq = (z - target).square()
     loss = 0.5 * (sq.sum() if cfg.reduction == "sum" else sq.mean())
+    if cfg.reduction == "batch_mean":
+        loss = loss / z.shape[0]
     return cfg.weight * loss, grad
