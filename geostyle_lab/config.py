@@ -339,7 +339,9 @@ class CageConfig:
     aux_samples: IntIn(1, 10**7) = 256
     """Farthest-point samples of the auxiliary mesh (kit; the official count varies)."""
     aux_radius: Positive = 0.03
-    """Icosphere radius relative to the normalized mesh (official: 0.03)."""
+    """Icosphere radius in units of the normalized source's half bounding-box diagonal (official:
+    0.03 in its ``largest_side`` frame; with ``frame=largest_side`` the kit takes the radius in
+    normalized units, as the official code, so the spheres do not grow with the frame)."""
     aux_subdivisions: IntIn(0, 6) = 0
     """Icosphere subdivisions (official: 0)."""
     cage_refit: bool = False
@@ -454,10 +456,18 @@ class RenderConfig:
     kit: renders 128² directly)."""
     fov: Annotated[Real, Field(gt=0.0, lt=180.0)] = 30.0
     """Field of view in degrees (paper: 30)."""
+    frame: Choice("diagonal", "largest_side") = "diagonal"
+    """How the source is normalized before anything is rendered: bounding-box centre at the origin
+    and ``diagonal`` 2 (kit default, the ``cpu`` preset) or ``largest_side`` 2 (the official code,
+    nvdiffrec's ``unit_size``; ``paper`` and ``official`` presets, the paper does not say). At the
+    same camera the object covers up to √3× more of the image in the ``largest_side`` frame
+    (a cube: 1.73×, the bundled table: about 1.35×)."""
     distance: Positive = 5.0
-    """Camera distance (paper: 5; official: 5 × bbox extent, see ``distance_relative``)."""
+    """Camera distance in normalized units (paper: 5; the official code: a fixed 5)."""
     distance_relative: bool = False
-    """Multiply ``distance`` by the normalized mesh's bbox extent (official code)."""
+    """Multiply ``distance`` by the normalized source's bounding-box diagonal (kit: 2 in the
+    ``diagonal`` frame, 2 to 2√3 in the ``largest_side`` frame). Not the official code: its
+    ``adapt_dist`` sets attributes its camera never reads, so its distance stays 5."""
     elevation: DegreeRange(-90.0, 90.0) = (10.0, 30.0)
     """Elevation range in degrees (paper: U[10, 30])."""
     azimuth: DegreeRange(-720.0, 720.0) = (0.0, 360.0)
@@ -704,11 +714,13 @@ def paper_config() -> StylizeConfig:
     states none. Each choice is a row of :data:`geostyle_lab.fidelity.MECHANICS` (docs/fidelity.md).
 
     Against the field defaults (the kit's): the SDS loss at the official scale
-    (``sds_reduction="batch_mean"``) and the official auxiliary SDS weight (λ1 = 1).
+    (``sds_reduction="batch_mean"``), the official auxiliary SDS weight (λ1 = 1), the official
+    framing (largest side 2, camera at a fixed 5).
     """
     return StylizeConfig(
         weights=LossWeights(lambda_aux_sds=1.0),
         guidance=GuidanceConfig(sds_reduction="batch_mean"),
+        render=RenderConfig(frame="largest_side"),
     )
 
 

@@ -82,7 +82,7 @@ GUIDANCE_FIELDS = (
         "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
         "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
     )),
-    "render.background", "run.seed", "run.device",
+    "render.background", "render.frame", "run.seed", "run.device",
 )  # fmt: skip
 
 
@@ -130,6 +130,7 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
                     model=cfg.guidance.model,
                     generator=torch.Generator().manual_seed(cfg.run.seed),
                     device=cfg.run.device,
+                    frame=cfg.render.frame,
                 )
         return SDXLGuidance(
             components,
@@ -233,7 +234,7 @@ class Stylizer:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch sees no CUDA device")
         self.source = mesh
-        verts_n, self.normalization = normalize(mesh.vertices)
+        verts_n, self.normalization = normalize(mesh.vertices, frame=cfg.render.frame)
         self.mesh = mesh.with_vertices(verts_n)
         self.references = references
         self.guidance = guidance
@@ -274,7 +275,9 @@ class Stylizer:
             verts_n,
             self.vertex_labels,
             num_samples=min(cfg.cages.aux_samples, mesh.num_vertices),
-            radius=cfg.cages.aux_radius,
+            # build_aux_mesh scales the radius by the half-diagonal (1 in the diagonal frame); the
+            # official radius is in normalized units of its largest_side frame
+            radius=cfg.cages.aux_radius / (0.5 * self._diagonal()),
             subdivisions=cfg.cages.aux_subdivisions,
             planes=planes,
             seed=cfg.run.seed,
@@ -311,8 +314,14 @@ class Stylizer:
         self.iteration = 0
         self.history: list[dict] = []
         self.skipped = 0
-        self._cfg_distance = cfg.render.distance * (2.0 if cfg.render.distance_relative else 1.0)
+        self._cfg_distance = cfg.render.distance * (self._diagonal() if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
+
+    def _diagonal(self) -> float:
+        """Bounding-box diagonal of the normalized source: 2 in the ``diagonal`` frame."""
+        if self.cfg.render.frame == "diagonal":
+            return 2.0
+        return _diagonal(self.mesh.vertices)
 
     def _views_of_references(self):
         if self.cfg.render.view_sampling != "references":
@@ -607,7 +616,7 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 
 #: Config keys added after checkpoints were first written, with their defaults: left out of the
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
-ADDED_FIELDS = {"normal_floor": 0.0}
+ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal"}
 
 
 def _sha256(*parts: bytes) -> str:
@@ -926,7 +935,7 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
     if references is None and g.style and (g.backend == "reference" or not g.model):
         references = load_references(g.style)
     if guidance is None:
-        verts_n, _ = normalize(mesh.vertices)
+        verts_n, _ = normalize(mesh.vertices, frame=cfg.render.frame)
         guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
     ckpt_dir = out / "checkpoints" if out is not None else None
@@ -1085,6 +1094,12 @@ def _copy_material(source: Mesh, out: Path) -> None:
             shutil.copy2(mtl, target)
 
 
-def normalization_of(mesh: Mesh) -> Normalization:
-    """The normalization the pipeline applies to ``mesh``."""
-    return normalize(mesh.vertices)[1]
+def normalization_of(mesh: Mesh, frame: str = "diagonal") -> Normalization:
+    """The normalization the pipeline applies to ``mesh`` (``cfg.render.frame``)."""
+    return normalize(mesh.vertices, frame=frame)[1]
+
+
+def _diagonal(vertices: np.ndarray) -> float:
+    """Bounding-box diagonal of ``vertices (V, 3)``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))

@@ -36,7 +36,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from geostyle_lab.errors import MeshError, ShapeError
+from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 
 __all__ = [
     "GeoStyleWarning",
@@ -45,6 +45,7 @@ __all__ = [
     "Normalization",
     "Welding",
     "DEGENERATE_EPS",
+    "FRAMES",
     "degenerate_faces",
     "face_normals",
     "from_trimesh",
@@ -356,15 +357,23 @@ class Normalization:
         return f"Normalization(center={self.center.tolist()}, scale={self.scale!r})"
 
 
-def normalize(vertices: Any) -> tuple[Any, Normalization]:
-    """Centre the bounding box at the origin and scale its diagonal to 2.
+#: How :func:`normalize` sizes a mesh: its bounding-box diagonal or its largest side to 2.
+FRAMES = ("diagonal", "largest_side")
+
+
+def normalize(vertices: Any, frame: str = "diagonal") -> tuple[Any, Normalization]:
+    """Centre the bounding box at the origin and scale its diagonal (or its largest side) to 2.
 
     Args:
         vertices: (V, 3) numpy array or torch tensor.
+        frame: ``diagonal`` (kit: bounding-box diagonal 2, every vertex in the unit ball) or
+            ``largest_side`` (the official code, nvdiffrec's ``unit_size``: the longest side of
+            the bounding box 2, every vertex in the cube [-1, 1]³; a mesh is up to √3 times larger
+            than in the ``diagonal`` frame).
 
     Returns:
-        ``(normalized (V, 3) of the same kind, Normalization)``. Every normalized vertex lies in
-        the unit ball; ``normalization.invert(result)`` brings a result back to world coordinates.
+        ``(normalized (V, 3) of the same kind, Normalization)``;
+        ``normalization.invert(result)`` brings a result back to world coordinates.
 
     Raises:
         MeshError: the bounding box has zero size, or coordinates are not finite.
@@ -374,11 +383,13 @@ def normalize(vertices: Any) -> tuple[Any, Normalization]:
         raise MeshError("cannot normalize an empty vertex array")
     if not np.isfinite(v).all():
         raise MeshError("cannot normalize vertices with NaN or infinite coordinates")
+    if frame not in FRAMES:
+        raise ConfigError(f"frame must be one of {FRAMES}, got {frame!r}")
     lo, hi = v.min(axis=0), v.max(axis=0)
-    diag = float(np.linalg.norm(hi - lo))
-    if not diag > 0:
+    size = float(np.linalg.norm(hi - lo)) if frame == "diagonal" else float((hi - lo).max())
+    if not size > 0:
         raise MeshError("cannot normalize: all vertices are at the same position (zero-size bounding box)")
-    norm = Normalization(center=(lo + hi) / 2.0, scale=2.0 / diag)
+    norm = Normalization(center=(lo + hi) / 2.0, scale=2.0 / size)
     return norm.apply(vertices if _is_torch(vertices) else v), norm
 
 

@@ -36,6 +36,7 @@ from tqdm.auto import tqdm
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.geometry.mesh import FRAMES
 from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.sdxl_models import SDXLComponents, model_config_hash, resolve_model_folder
 from geostyle_lab.render import Renderer, sample_views
@@ -168,11 +169,12 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _normalized(vertices: np.ndarray) -> np.ndarray:
-    """Bbox centre at the origin, bbox diagonal 2 (the kit's normalized coordinates)."""
+def _normalized(vertices: np.ndarray, frame: str = "diagonal") -> np.ndarray:
+    """Bbox centre at the origin, bbox diagonal (``frame="largest_side"``: largest side) 2, the
+    normalized coordinates of :func:`geostyle_lab.geometry.mesh.normalize`."""
     lo, hi = vertices.min(0), vertices.max(0)
-    diag = float(np.linalg.norm(hi - lo))
-    return (vertices - (lo + hi) / 2) * (2.0 / diag if diag > 0 else 1.0)
+    size = float(np.linalg.norm(hi - lo)) if frame == "diagonal" else float((hi - lo).max())
+    return (vertices - (lo + hi) / 2) * (2.0 / size if size > 0 else 1.0)
 
 
 def mesh_fingerprint(mesh) -> str:
@@ -404,6 +406,7 @@ def fit_linear_encoder(
     views=None,
     device: torch.device | str | None = None,
     progress: bool = False,
+    frame: str = "diagonal",
 ) -> LinearEncoder:
     """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
 
@@ -422,6 +425,8 @@ def fit_linear_encoder(
         views: explicit :class:`Views` instead of random ones (``n_views`` is then ignored).
         device: where to render and encode (default: the VAE's device).
         progress: show a tqdm progress bar.
+        frame: the normalization the mesh is rendered in (``cfg.render.frame``: ``diagonal`` or
+            ``largest_side``), so that the fit sees the object at the size the optimization does.
 
     Returns a :class:`LinearEncoder` with the affine ``(C, 4)`` map; the map without the constant
     is kept as ``encoder.matrix_no_constant`` and both are saved. See notebooks/02_approximate_encoder.ipynb.
@@ -437,7 +442,9 @@ def fit_linear_encoder(
         views = sample_views(n_views, generator=generator)
     n_views = len(views)
     renderer = renderer if renderer is not None else Renderer(resolution=resolution)
-    v = torch.as_tensor(_normalized(vertices), dtype=torch.float32, device=device)
+    if frame not in FRAMES:
+        raise ConfigError(f"frame must be one of {FRAMES}, got {frame!r}")
+    v = torch.as_tensor(_normalized(vertices, frame), dtype=torch.float32, device=device)
     f = torch.as_tensor(faces, dtype=torch.long, device=device)
 
     affine = NormalEquations()
@@ -472,6 +479,7 @@ def fit_linear_encoder(
         "rank": fit.rank,
         "num_pixels": fit.num_samples,
         "renderer": _renderer_info(renderer),
+        "frame": frame,
     }
     return LinearEncoder(fit.matrix, metadata, matrix_no_constant=fit_lin.matrix)
 

@@ -269,8 +269,8 @@ def sample_views(
     Each of ``distance``, ``elevation``, ``azimuth`` is a constant or a ``(low, high)`` range
     sampled uniformly, in this order, from ``generator`` (the same generator state gives the same
     views on any device). ``distance`` is in the units of the vertices rendered; with ``extent``
-    (the mesh's bounding-box diagonal) it is multiplied by it, as the official code does
-    (``5 * extent``). See notebooks/00_quickstart.ipynb.
+    (e.g. the mesh's bounding-box diagonal) it is multiplied by it (a kit option: the official
+    code's distance is a fixed 5). See notebooks/00_quickstart.ipynb.
     """
     if n < 0:
         raise ConfigError(f"number of views must be >= 0, got {n}")
