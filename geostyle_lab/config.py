@@ -369,7 +369,17 @@ class SymmetryConfig:
     """Reflective symmetry (DESIGN.md §6): detection of the planes and which are kept."""
 
     mode: Choice("auto", "on", "off") = "auto"
-    """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``."""
+    """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``. The paper calls
+    symmetry optional and 8 of the 10 official example configs leave it off, so the ``paper`` and
+    ``official`` presets have ``off`` (ask for it with ``--symmetry auto``); the kit default and the
+    ``cpu`` preset detect it (``auto``)."""
+    symmetry_rule: Choice("tolerant", "paper", "official") = "tolerant"
+    """Which detection rule decides whether a plane is a symmetry (``geometry.symmetry.MODES``):
+    ``tolerant`` (kit default, ``cpu``: refined planes, robust to 0.5 % vertex noise), ``paper``
+    (``paper`` preset: every vertex's mirror distance below τ1, their mean below τ2; the paper gives
+    no values, the kit's are 0.01 and 0.005 of the diagonal) or ``official`` (``official`` preset:
+    the PCA planes through the centroid as they are, pairs closer than 0.001 × the largest side,
+    accepted with at least V/10 pairs whose mean error is below 0.001 × the largest side)."""
     max_symmetry_planes: IntIn(0, 100) = 3
     """At most this many detected planes are used (best first): each adds mirrored partners to
     the auxiliary mesh, and near-spherical shapes have many (kit)."""
@@ -715,10 +725,12 @@ def paper_config() -> StylizeConfig:
 
     Against the field defaults (the kit's): the SDS loss at the official scale
     (``sds_reduction="batch_mean"``), the official auxiliary SDS weight (λ1 = 1), the official
-    framing (largest side 2, camera at a fixed 5).
+    framing (largest side 2, camera at a fixed 5), symmetry off unless asked for, with the
+    paper's detection rule when it is.
     """
     return StylizeConfig(
         weights=LossWeights(lambda_aux_sds=1.0),
+        symmetry=SymmetryConfig(mode="off", symmetry_rule="paper"),
         guidance=GuidanceConfig(sds_reduction="batch_mean"),
         render=RenderConfig(frame="largest_side"),
     )
@@ -726,12 +738,14 @@ def paper_config() -> StylizeConfig:
 
 def official_config() -> StylizeConfig:
     """The ``official`` preset: the authors' code (``changwoonchoi/GeoStyle``) where it and the paper
-    differ: the official schedule (Jacobians every iteration for 3600, cage window 1000), on top of
+    differ: the official schedule (Jacobians every iteration for 3600, cage window 1000) and the
+    official symmetry-detection rule (symmetry still off unless asked for), on top of
     :func:`paper_config`'s official values where the paper is silent."""
     cfg = paper_config()
     return dataclasses.replace(
         cfg,
         schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
+        symmetry=SymmetryConfig(mode="off", symmetry_rule="official"),
     )
 
 

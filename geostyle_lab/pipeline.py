@@ -337,7 +337,8 @@ class Stylizer:
     def _detect_symmetry(self):
         if self.cfg.symmetry.mode == "off":
             return []
-        planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.symmetry.max_symmetry_planes)
+        planes = detect_symmetry(self.mesh.vertices, mode=self.cfg.symmetry.symmetry_rule,
+                                 max_planes=self.cfg.symmetry.max_symmetry_planes)
         sym = self.cfg.symmetry
         if sym.mode == "auto" and sym.symmetry_reference_iou is not None and planes:
             planes = self._planes_the_references_keep(planes)
@@ -616,7 +617,7 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 
 #: Config keys added after checkpoints were first written, with their defaults: left out of the
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
-ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal"}
+ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal", "symmetry_rule": "tolerant"}
 
 
 def _sha256(*parts: bytes) -> str:

@@ -78,3 +78,61 @@ def test_aux_radius_is_in_normalized_units_in_the_official_frame():
         cfg = StylizeConfig().override({"frame": frame, "symmetry": "off", "aux_samples": 8})
         st = Stylizer(cfg, cube, guidance=None)
         assert st.aux.radius == pytest.approx(0.03)
+
+
+# --- symmetry rule ------------------------------------------------------------------------------
+def _official_rule_naive(v, pair_tol, plane_tol):
+    """The official rule written out with a dense distance matrix (test reference only)."""
+    side = float((v.max(0) - v.min(0)).max())
+    c = v.mean(0)
+    _, vecs = np.linalg.eigh(np.cov((v - c).T))
+    out = []
+    for n in vecs.T:
+        r = v - 2.0 * ((v - c) @ n)[:, None] * n
+        d = np.linalg.norm(r[:, None] - v[None], axis=-1)
+        j, dmin = d.argmin(1), d.min(1)
+        ok = (dmin < pair_tol * side) & (j != np.arange(len(v)))
+        pairs = {tuple(sorted(p)) for p in zip(np.nonzero(ok)[0].tolist(), j[ok].tolist())}
+        if len(pairs) >= len(v) // 10 and ok.any() and dmin[ok].mean() < plane_tol * side:
+            out.append((n if n[np.argmax(np.abs(n))] > 0 else -n, sorted(pairs)))
+    return out
+
+
+@pytest.mark.parametrize("shift", [0.0, 0.004, 0.03])
+def test_official_symmetry_rule_matches_its_naive_statement(shift):
+    from geostyle_lab.geometry.symmetry import detect_symmetry
+
+    rng = np.random.default_rng(0)
+    half = rng.uniform(0.1, 1.0, (40, 3)) * [1.0, 2.0, 3.0]
+    v = np.concatenate([half, half * [-1.0, 1.0, 1.0]])
+    v[:10, 1] += shift * 6.0  # the first ten pairs off by `shift` of the largest side (about 6)
+    for pair_tol, plane_tol in ((0.001, 0.001), (0.01, 0.001), (0.01, 0.01)):
+        ours = detect_symmetry(v, mode="official", pair_tol=pair_tol, max_mean_tol=plane_tol)
+        ref = _official_rule_naive(v, pair_tol, plane_tol)
+        assert len(ours) == len(ref)
+        for plane, (normal, pairs) in zip(ours, ref):
+            np.testing.assert_allclose(plane.normal, normal, atol=1e-12)
+            assert plane.pairs.tolist() == [list(p) for p in pairs]
+    found = detect_symmetry(v, mode="official")
+    if shift == 0.0:  # exact mirror halves: the x plane with all 40 pairs, the only plane
+        assert len(found) == 1 and abs(found[0].normal[0]) == pytest.approx(1.0, abs=1e-9)
+        assert found[0].pairs.tolist() == [[i, i + 40] for i in range(40)]
+    else:  # the moved pairs tilt the PCA axes and move the centroid: the official rule gives up
+        assert found == []
+
+
+def test_stylize_uses_the_configured_symmetry_rule():
+    """A cube with one vertex nudged by 0.5 % of its side: the kit's tolerant rule still finds its
+    planes, the official rule (0.001 of the side, planes through the moved centroid) finds fewer."""
+    cube = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    cube = cube.subdivide().subdivide()
+    v = np.asarray(cube.vertices).copy()
+    v[0] += 0.005
+    mesh = Mesh(vertices=v, faces=np.asarray(cube.faces, dtype=np.int64))
+    counts = {}
+    for rule in ("tolerant", "official"):
+        cfg = StylizeConfig().override({"symmetry": "auto", "symmetry_rule": rule, "aux_samples": 8})
+        counts[rule] = len(Stylizer(cfg, mesh, guidance=None).planes)
+    assert counts["tolerant"] == 3 and counts["official"] < 3
+    off = StylizeConfig().override({"symmetry": "off", "symmetry_rule": "official"})
+    assert Stylizer(off, mesh, guidance=None).planes == []

@@ -136,7 +136,9 @@ def test_official_and_paper_rules_on_exact_shapes():
     # the paper's rule demands that EVERY vertex pairs: one stray vertex rejects the plane
     stray = np.concatenate([v, (centre + 0.4 * diag * (truth[0] + truth[1]))[None]])
     assert detect_symmetry(stray, mode="paper") == []
-    assert len(detect_symmetry(stray, mode="official")) == 2
+    # the official rule tries the PCA planes through the centroid as they are: the stray vertex
+    # moves the centroid off the planes and the pairs' errors past 0.001 of the largest side
+    assert detect_symmetry(stray, mode="official") == []
 
 
 def test_pairs_convention():

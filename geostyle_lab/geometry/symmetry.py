@@ -66,8 +66,11 @@ MODES: dict[str, dict[str, float | None]] = {
     # kit default: robust to noise of 0.5 % of the extent (mean mirror distance ~ 2.3 sigma,
     # largest ~ 4.6 sigma), every vertex must have a mirror partner within 0.035
     "tolerant": {"pair_tol": 0.02, "min_pair_fraction": 0.9, "max_tol": 0.035, "max_mean_tol": 0.015},
-    # official code: pair threshold 0.001 * extent, accept when >= 10 % of the vertices pair
-    "official": {"pair_tol": 0.001, "min_pair_fraction": 0.1, "max_tol": None, "max_mean_tol": None},
+    # official code (its own procedure, :func:`_official_planes`): the three PCA planes through the
+    # centroid, no refinement; tolerances relative to the LARGEST SIDE of the bounding box: a
+    # pair is a vertex and its nearest neighbour's mirror within 0.001 (self-pairs dropped); accept
+    # when the distinct pairs number at least V // 10 and their mean error is below 0.001
+    "official": {"pair_tol": 0.001, "min_pair_fraction": 0.1, "max_tol": None, "max_mean_tol": 0.001},
     # paper: every mirror distance < tau1 and sum < tau2 (values not stated in the paper)
     "paper": {"pair_tol": 0.01, "min_pair_fraction": 1.0, "max_tol": 0.01, "max_mean_tol": 0.005},
 }
@@ -384,6 +387,13 @@ def detect_symmetry(
     """
     if mode not in MODES:
         raise ConfigError(f"symmetry mode must be one of {sorted(MODES)}, got {mode!r}")
+    if mode == "official":
+        rule = MODES["official"]
+        planes = _official_planes(_as_vertices(vertices), rule["pair_tol"] if pair_tol is None else pair_tol,
+                                  rule["max_mean_tol"] if max_mean_tol is None else max_mean_tol,
+                                  rule["min_pair_fraction"] if min_pair_fraction is None else min_pair_fraction,
+                                  workers)
+        return planes if max_planes is None else planes[:max_planes]
     rule = dict(MODES[mode])
     for key, value in (("pair_tol", pair_tol), ("min_pair_fraction", min_pair_fraction),
                        ("max_mean_tol", max_mean_tol), ("max_tol", max_tol)):
@@ -460,6 +470,47 @@ def detect_symmetry(
     planes = _suppress_duplicates(planes, key=lambda p: p.normal)
     planes.sort(key=lambda p: (-p.score, p.mean_distance))
     return planes if max_planes is None else planes[:max_planes]
+
+
+def _official_planes(v: np.ndarray, pair_tol: float, plane_tol: float, min_pair_fraction: float,
+                     workers: int = -1) -> list[SymmetryPlane]:
+    """The official code's symmetry rule on ``v: (V, 3)``, with a KD-tree (O(V) memory) instead
+    of its V×V distance matrix.
+
+    Candidates: the three principal axes of the vertices (covariance eigenvectors), each a plane
+    through the centroid, tried as they are. For each, every vertex is mirrored and matched to its
+    nearest vertex; a match within ``pair_tol`` × the largest bounding-box side that is not the
+    vertex itself is a pair. The plane is accepted when the distinct unordered pairs number at
+    least ``min_pair_fraction`` × V (official: ``V // 10``) and the mean distance of the matches is
+    below ``plane_tol`` × the largest side. Planes in the order of the axes (smallest variance
+    first, as ``eigh`` returns them); ``score`` is the fraction of vertices in a pair.
+    """
+    if not pair_tol > 0 or not plane_tol > 0:
+        raise ConfigError(f"pair_tol and max_mean_tol must be > 0, got {pair_tol}, {plane_tol}")
+    n = len(v)
+    extent = v.max(0) - v.min(0)
+    side, diag = float(extent.max()), float(np.linalg.norm(extent))
+    if side == 0.0 or n < 2:
+        return []
+    centroid = v.mean(axis=0)
+    _, vecs = np.linalg.eigh(np.cov((v - centroid).T))
+    matcher = _MirrorMatcher(v, workers)
+    planes = []
+    for axis in vecs.T:
+        dist, idx = matcher.query(v, axis, centroid)
+        own = np.arange(n)
+        ok = (dist < pair_tol * side) & (idx != own)
+        pairs = _unordered_pairs(own[ok], idx[ok], n)
+        if len(pairs) < int(min_pair_fraction * n) or not ok.any():
+            continue
+        if not float(dist[ok].mean()) < plane_tol * side:
+            continue
+        planes.append(SymmetryPlane(
+            normal=_canonical_sign(axis), point=centroid, pairs=pairs,
+            score=float(np.isin(own, pairs).mean()), mean_distance=float(dist.mean()) / diag,
+            max_distance=float(dist.max()) / diag,
+        ))
+    return planes
 
 
 def mirrored_view_pairs(azimuth, elevation, normal, max_angle: float = 3.0) -> list[tuple[int, int]]:
