@@ -409,6 +409,11 @@ class GuidanceConfig:
     """``approx``: fitted 4×4 map on the 128² render (paper: crucial); ``vae``: the real encoder."""
     encoder_views: IntIn(1, 10**6) = 500
     """Views used to fit the approximate encoder (paper: 500)."""
+    encoder_view_sampling: Choice("kit", "official") = "kit"
+    """Where the encoder's fitting views are drawn: ``kit`` (default, ``cpu``: the optimization's
+    ranges, elevation U[10°, 30°], azimuth U[0°, 360°)) or ``official`` (``paper`` and ``official``
+    presets: the official code's elevation 30° × Beta(1, 5), azimuth U[0°, 361°); the paper says
+    only "random viewpoints")."""
     prompt: Text = "A TOK style sculpture"
     """SDS prompt (official)."""
     text_condition: Text | None = None
@@ -726,12 +731,12 @@ def paper_config() -> StylizeConfig:
     Against the field defaults (the kit's): the SDS loss at the official scale
     (``sds_reduction="batch_mean"``), the official auxiliary SDS weight (λ1 = 1), the official
     framing (largest side 2, camera at a fixed 5), symmetry off unless asked for, with the
-    paper's detection rule when it is.
+    paper's detection rule when it is, the encoder fitted on the official view distribution.
     """
     return StylizeConfig(
         weights=LossWeights(lambda_aux_sds=1.0),
         symmetry=SymmetryConfig(mode="off", symmetry_rule="paper"),
-        guidance=GuidanceConfig(sds_reduction="batch_mean"),
+        guidance=GuidanceConfig(sds_reduction="batch_mean", encoder_view_sampling="official"),
         render=RenderConfig(frame="largest_side"),
     )
 

@@ -78,6 +78,7 @@ __all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_
 GUIDANCE_FIELDS = (
     *(f"guidance.{k}" for k in (
         "backend", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
+        "encoder_view_sampling",
         "prompt", "text_condition", "cfg_scale", "cfg_form",
         "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
         "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
@@ -131,6 +132,7 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
                     generator=torch.Generator().manual_seed(cfg.run.seed),
                     device=cfg.run.device,
                     frame=cfg.render.frame,
+                    view_distribution=cfg.guidance.encoder_view_sampling,
                 )
         return SDXLGuidance(
             components,
@@ -617,7 +619,8 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 
 #: Config keys added after checkpoints were first written, with their defaults: left out of the
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
-ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal", "symmetry_rule": "tolerant"}
+ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal", "symmetry_rule": "tolerant",
+                "encoder_view_sampling": "kit"}
 
 
 def _sha256(*parts: bytes) -> str:

@@ -136,3 +136,27 @@ def test_stylize_uses_the_configured_symmetry_rule():
     assert counts["tolerant"] == 3 and counts["official"] < 3
     off = StylizeConfig().override({"symmetry": "off", "symmetry_rule": "official"})
     assert Stylizer(off, mesh, guidance=None).planes == []
+
+
+# --- encoder fit views --------------------------------------------------------------------------
+def test_official_encoder_views_distribution():
+    from scipy import stats
+
+    from geostyle_lab.render import encoder_fit_views
+
+    views = encoder_fit_views(4000, torch.Generator().manual_seed(0), distribution="official",
+                              dtype=torch.float64)
+    el, az = views.elevation.numpy(), views.azimuth.numpy()
+    assert el.min() >= 0.0 and el.max() < 30.0 and az.min() >= 0.0 and az.max() < 361.0
+    # elevation / 30 is Beta(1, 5): mean 1/6, and a KS test against its CDF 1 - (1 - x)^5
+    assert el.mean() / 30.0 == pytest.approx(1.0 / 6.0, abs=0.01)
+    assert stats.kstest(el / 30.0, stats.beta(1, 5).cdf).pvalue > 1e-3
+    assert stats.kstest(az / 361.0, "uniform").pvalue > 1e-3
+    assert torch.all(views.distance == 5.0) and torch.all(views.fov == 30.0)
+    again = encoder_fit_views(4000, torch.Generator().manual_seed(0), distribution="official",
+                              dtype=torch.float64)
+    assert torch.equal(again.elevation, views.elevation)
+    kit = encoder_fit_views(500, torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert kit.elevation.min() >= 10.0 and kit.elevation.max() <= 30.0
+    with pytest.raises(ConfigError, match="distribution"):
+        encoder_fit_views(3, distribution="beta")

@@ -35,6 +35,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("--views", type=int, default=500, help="random views to fit on (paper: 500)")
     p.add_argument("--res", type=int, default=1024, help="render resolution fed to the VAE (paper: 1024)")
+    p.add_argument("--view-distribution", choices=("kit", "official"), default="kit",
+                   help="fitting views: kit (elevation U[10, 30], the optimization's) or official "
+                        "(elevation 30 Beta(1, 5), azimuth U[0, 361))")
+    p.add_argument("--frame", choices=("diagonal", "largest_side"), default="diagonal",
+                   help="normalization the mesh is rendered in (the run's render.frame; "
+                        "paper/official presets: largest_side)")
     p.add_argument("--batch-size", type=int, default=4, help="views per VAE call (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the views and VAE samples (default 0)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
@@ -66,6 +72,8 @@ def run(args) -> int:
         batch_size=args.batch_size,
         generator=torch.Generator().manual_seed(args.seed),
         progress=True,
+        frame=args.frame,
+        view_distribution=args.view_distribution,
     )
     encoder.save(out, extra={"mesh_file": str(Path(args.mesh).resolve()), "seed": args.seed})
     r2 = ", ".join(f"{x:.3f}" for x in encoder.metadata["r2"])

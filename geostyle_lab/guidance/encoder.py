@@ -39,7 +39,7 @@ from geostyle_lab.geometry.io import load_mesh
 from geostyle_lab.geometry.mesh import FRAMES
 from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.sdxl_models import SDXLComponents, model_config_hash, resolve_model_folder
-from geostyle_lab.render import Renderer, sample_views
+from geostyle_lab.render import Renderer, encoder_fit_views
 
 __all__ = [
     "LinearEncoder",
@@ -407,6 +407,7 @@ def fit_linear_encoder(
     device: torch.device | str | None = None,
     progress: bool = False,
     frame: str = "diagonal",
+    view_distribution: str = "kit",
 ) -> LinearEncoder:
     """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
 
@@ -414,7 +415,9 @@ def fit_linear_encoder(
         mesh: :class:`geostyle_lab.geometry.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
             rendered in normalized coordinates (normalized here).
         vae: an ``AutoencoderKL``, :class:`SDXLComponents`, or a model folder.
-        n_views: random views (``sample_views``: elevation U[10°, 30°], azimuth U[0°, 360°)).
+        n_views: random views, drawn by :func:`~geostyle_lab.render.encoder_fit_views` from
+            ``view_distribution``: ``kit`` (elevation U[10°, 30°], azimuth U[0°, 360°), the
+            optimization's ranges) or ``official`` (elevation 30° Beta(1, 5), azimuth U[0°, 361°)).
         renderer: a :class:`geostyle_lab.render.Renderer` (default: ``Renderer(resolution=resolution)``).
         generator: source of the views and of the VAE posterior samples.
         batch_size: views per VAE call.
@@ -431,6 +434,7 @@ def fit_linear_encoder(
     Returns a :class:`LinearEncoder` with the affine ``(C, 4)`` map; the map without the constant
     is kept as ``encoder.matrix_no_constant`` and both are saved. See notebooks/02_approximate_encoder.ipynb.
     """
+    explicit_views = views
     if views is None and n_views < 1:
         raise ConfigError(f"n_views must be >= 1, got {n_views}")
     if batch_size < 1:
@@ -439,7 +443,7 @@ def fit_linear_encoder(
     vae_module, owner = _as_vae(vae)
     device = torch.device(device) if device is not None else next(vae_module.parameters()).device
     if views is None:
-        views = sample_views(n_views, generator=generator)
+        views = encoder_fit_views(n_views, generator=generator, distribution=view_distribution)
     n_views = len(views)
     renderer = renderer if renderer is not None else Renderer(resolution=resolution)
     if frame not in FRAMES:
@@ -480,6 +484,7 @@ def fit_linear_encoder(
         "num_pixels": fit.num_samples,
         "renderer": _renderer_info(renderer),
         "frame": frame,
+        "view_distribution": view_distribution if explicit_views is None else "given",
     }
     return LinearEncoder(fit.matrix, metadata, matrix_no_constant=fit_lin.matrix)
 

@@ -7,7 +7,7 @@
 See notebooks/00_quickstart.ipynb.
 """
 
-from geostyle_lab.render.cameras import Views, look_at, sample_views, turntable_views
+from geostyle_lab.render.cameras import Views, encoder_fit_views, look_at, sample_views, turntable_views
 from geostyle_lab.render.rasterizer import Fragments, rasterize
 from geostyle_lab.render.renderer import Renderer
 from geostyle_lab.render.shading import ClayMaterial, Light, vertex_normals
@@ -20,6 +20,7 @@ __all__ = [
     "Views",
     "look_at",
     "rasterize",
+    "encoder_fit_views",
     "sample_views",
     "turntable_views",
     "vertex_normals",

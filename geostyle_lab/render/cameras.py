@@ -283,6 +283,40 @@ def sample_views(
     return Views.from_angles(az, el, dist, torch.full((n,), float(fov)), device=device, dtype=dtype)
 
 
+#: View distributions of the approximate encoder's fit (:func:`encoder_fit_views`).
+ENCODER_VIEW_DISTRIBUTIONS = ("kit", "official")
+
+
+def encoder_fit_views(
+    n: int,
+    generator: torch.Generator | None = None,
+    distribution: str = "kit",
+    fov: float = 30.0,
+    distance: float = 5.0,
+    dtype: torch.dtype | None = None,
+) -> Views:
+    """``n`` views for fitting the approximate encoder, at ``distance`` with ``fov``.
+
+    ``kit``: the optimization's own ranges (:func:`sample_views`: elevation U[10°, 30°], azimuth
+    U[0°, 360°)). ``official``: the official code's fitting views, elevation 30° × Beta(1, 5)
+    (mostly near the horizon, mean 5°) and azimuth U[0°, 361°). The paper says "random viewpoints".
+    Beta(1, 5) is drawn by inversion, ``1 − (1 − u)^(1/5)`` with u ~ U[0, 1) from ``generator``
+    (azimuths first, then elevations), so the views are reproducible.
+    """
+    if distribution not in ENCODER_VIEW_DISTRIBUTIONS:
+        raise ConfigError(f"encoder view distribution must be one of {ENCODER_VIEW_DISTRIBUTIONS}, "
+                          f"got {distribution!r}")
+    if distribution == "kit":
+        return sample_views(n, generator=generator, fov=fov, distance=distance, dtype=dtype)
+    if n < 0:
+        raise ConfigError(f"number of views must be >= 0, got {n}")
+    az = _uniform(n, (0.0, 361.0), generator, "azimuth")
+    u = _uniform(n, (0.0, 1.0), generator, "elevation")
+    el = 30.0 * (1.0 - (1.0 - u) ** 0.2)
+    dtype = dtype or torch.get_default_dtype()
+    return Views.from_angles(az, el, torch.full((n,), float(distance)), torch.full((n,), float(fov)), dtype=dtype)
+
+
 def turntable_views(
     n: int,
     elevation: float = 20.0,
