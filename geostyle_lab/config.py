@@ -547,6 +547,59 @@ class RunConfig:
     """Free-form notes saved with the result (kit)."""
 
 
+@section
+class StyleTrainingConfig:
+    """The DreamBooth LoRA recipe of ``geostyle train-style`` (style extraction, before any run;
+    not a section of :class:`StylizeConfig`). :func:`training_recipe` names the two recipes.
+
+    The paper states rank 16, lr 1e-4, 800 steps, the prompt and no prior preservation, and nothing
+    else: resolution, crops, flips and text-encoder training are the kit's (``kit`` recipe) or the
+    official ``train.sh``'s (``official`` recipe) choices, not the paper's.
+    """
+
+    steps: IntIn(1, 10**7) = 800
+    """Optimizer steps (paper: 800)."""
+    rank: IntIn(1, 1024) = 16
+    """LoRA rank, ``lora_alpha = rank`` (paper: 16)."""
+    lr: Positive = 1e-4
+    """AdamW learning rate of the UNet LoRA (paper: 1e-4)."""
+    weight_decay: NonNegative = 1e-4
+    """AdamW weight decay of the UNet LoRA (official script's default: 1e-4)."""
+    resolution: IntIn(8, 4096) = 1024
+    """Training image size (kit: 1024, SDXL's native size; official ``train.sh``: 512)."""
+    center_crop: bool = True
+    """Centre crop after resizing the shorter side (kit); False: random crop (official)."""
+    random_flip: bool = True
+    """Horizontal flips with p = 0.5 (kit); the official script has none."""
+    train_text_encoder: bool = False
+    """LoRA on both CLIP text encoders too (official: yes; kit: no)."""
+    text_encoder_lr: Positive | None = None
+    """AdamW learning rate of the text-encoder LoRA (official: 5e-6; None: ``lr``)."""
+    text_encoder_weight_decay: NonNegative | None = None
+    """AdamW weight decay of the text-encoder LoRA (official: 1e-3; None: ``weight_decay``)."""
+
+    def kwargs(self) -> dict[str, typing.Any]:
+        """Keyword arguments of :func:`geostyle_lab.guidance.lora.train_style_lora`."""
+        return dataclasses.asdict(self)
+
+
+#: The DreamBooth recipes of ``geostyle train-style --recipe``.
+TRAINING_RECIPES = ("kit", "official")
+
+
+def training_recipe(name: str) -> StyleTrainingConfig:
+    """``kit`` (default: 1024 px, centre crop, random flips, UNet LoRA only) or ``official`` (the
+    official ``train.sh``: 512 px, random crop, no flips, LoRA on both text encoders too with
+    lr 5e-6 and weight decay 1e-3). Both: rank 16, lr 1e-4, 800 steps, as the paper."""
+    if name == "kit":
+        return StyleTrainingConfig()
+    if name == "official":
+        return StyleTrainingConfig(resolution=512, center_crop=False, random_flip=False,
+                                   train_text_encoder=True, text_encoder_lr=5e-6,
+                                   text_encoder_weight_decay=1e-3)
+    raise ConfigError(f"unknown training recipe {name!r}: expected one of {', '.join(TRAINING_RECIPES)}")
+
+
 #: The sections of :class:`StylizeConfig`, by attribute name.
 SECTIONS: dict[str, type] = {
     "schedule": ScheduleConfig,

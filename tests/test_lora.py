@@ -202,3 +202,58 @@ def test_lora_that_does_not_fit_is_refused(trained, tiny_sdxl_dir, tmp_path):
             SDXLGuidance(c, lora=tmp_path / f"{name}.safetensors", encoder="vae")
     # failed loads leave nothing behind: the good LoRA still loads into the same components
     assert SDXLGuidance(c, lora=result.path, encoder="vae").lora_layers > 0
+
+
+def test_training_recipes():
+    """``kit`` is train_style_lora's defaults; ``official`` is the authors' train.sh."""
+    import inspect
+
+    from geostyle_lab.config import training_recipe
+
+    defaults = {k: p.default for k, p in inspect.signature(train_style_lora).parameters.items()}
+    kit = training_recipe("kit").kwargs()
+    assert all(defaults[k] == v for k, v in kit.items())
+    official = training_recipe("official")
+    assert (official.resolution, official.center_crop, official.random_flip) == (512, False, False)
+    assert official.train_text_encoder and official.text_encoder_lr == 5e-6
+    assert official.text_encoder_weight_decay == 1e-3 and official.weight_decay == 1e-4
+    assert (official.steps, official.rank, official.lr) == (800, 16, 1e-4)
+    with pytest.raises(ConfigError, match="recipe"):
+        training_recipe("paper")
+
+
+def test_official_recipe_steps_the_text_encoders_at_their_own_rate(tiny_sdxl_dir, tmp_path):
+    """One AdamW step from a zero LoRA ``up`` matrix moves each entry by exactly lr (Adam's first
+    step is lr · g / (|g| + eps); weight decay of a zero weight is 0): 1e-4 in the UNet, 5e-6 in
+    both text encoders with the official recipe."""
+    import dataclasses
+
+    from geostyle_lab.config import training_recipe
+
+    recipe = dataclasses.replace(training_recipe("official"), steps=1, rank=2, resolution=32)
+    result = train_style_lora(style_images(2, 32, 32), tiny_sdxl_dir, **recipe.kwargs(), device="cpu")
+    ups = {prefix: max(float(v.abs().max()) for k, v in result.state_dict.items()
+                       if k.startswith(prefix + ".") and k.endswith("up.weight"))
+           for prefix in ("unet", "text_encoder", "text_encoder_2")}
+    assert ups["unet"] == pytest.approx(1e-4, rel=1e-3)
+    assert ups["text_encoder"] == pytest.approx(5e-6, rel=1e-3)
+    assert ups["text_encoder_2"] == pytest.approx(5e-6, rel=1e-3)
+
+
+def test_cli_official_recipe(tiny_sdxl_dir, tmp_path):
+    import json
+
+    images = tmp_path / "images"
+    images.mkdir()
+    from PIL import Image
+
+    for i in range(2):
+        Image.fromarray((torch.rand(36, 30, 3, generator=gen(i)) * 255).byte().numpy()).save(images / f"{i}.png")
+    rc = main(["train-style", "--model", str(tiny_sdxl_dir), "--images", str(images), "--out",
+               str(tmp_path / "o"), "--recipe", "official", "--steps", "1", "--rank", "2",
+               "--resolution", "32", "--device", "cpu"])
+    assert rc == 0
+    config = json.loads((tmp_path / "o" / "train_config.json").read_text())
+    assert config["resolution"] == 32 and config["train_text_encoder"] is True
+    assert config["center_crop"] is False and config["random_flip"] is False
+    assert config["text_encoder_lr"] == 5e-6 and config["text_encoder_weight_decay"] == 1e-3

@@ -226,6 +226,9 @@ def train_style_lora(
     overwrite: bool = False,
     progress: bool = False,
     max_grad_norm: float = 1.0,
+    weight_decay: float = 1e-4,
+    text_encoder_lr: float | None = None,
+    text_encoder_weight_decay: float | None = None,
 ) -> StyleLoRA:
     """DreamBooth LoRA on SDXL from style ``images`` (no prior preservation). See the module docstring.
 
@@ -238,7 +241,10 @@ def train_style_lora(
         prompt: instance prompt (paper: "A photo of TOK sculpture").
         resolution: training resolution (SDXL: 1024; the tiny model: 32 or 64).
         batch_size: images per step.
-        train_text_encoder: also train LoRA on both text encoders.
+        train_text_encoder: also train LoRA on both text encoders (the official ``train.sh`` does).
+        weight_decay: AdamW weight decay of the UNet LoRA (diffusers' default 1e-4).
+        text_encoder_lr, text_encoder_weight_decay: the text encoders' AdamW group (None: ``lr``
+            and ``weight_decay``, one group; official ``train.sh``: 5e-6 and 1e-3).
         mixed_precision: None (fp32), "fp16" or "bf16": frozen weights in that dtype, LoRA in fp32,
             autocast (CUDA only; fp16 uses a gradient scaler).
         gradient_checkpointing: trade compute for memory in the UNet (and text encoders).
@@ -254,8 +260,10 @@ def train_style_lora(
     if rank < 1 or steps < 1 or batch_size < 1 or resolution < 8:
         raise ConfigError(f"need rank, steps, batch_size >= 1 and resolution >= 8, got {rank}, {steps}, "
                           f"{batch_size}, {resolution}")  # fmt: skip
-    if not lr > 0:
-        raise ConfigError(f"lr must be positive, got {lr}")
+    if not lr > 0 or (text_encoder_lr is not None and not text_encoder_lr > 0):
+        raise ConfigError(f"lr and text_encoder_lr must be positive, got {lr}, {text_encoder_lr}")
+    if weight_decay < 0 or (text_encoder_weight_decay is not None and text_encoder_weight_decay < 0):
+        raise ConfigError(f"weight decays must be >= 0, got {weight_decay}, {text_encoder_weight_decay}")
     if mixed_precision not in (None, "no", "fp16", "bf16"):
         raise ConfigError(f"mixed_precision must be None, 'fp16' or 'bf16', got {mixed_precision!r}")
     mixed_precision = None if mixed_precision == "no" else mixed_precision
@@ -307,13 +315,25 @@ def train_style_lora(
     trained = [unet, *text_encoders] if train_text_encoder else [unet]
     was_checkpointing = getattr(unet, "is_gradient_checkpointing", False)
     try:
-        params = []
+        params, groups = [], []
         for module in trained:
+            own = []
             for name, p in module.named_parameters():
                 if "lora_" in name and ADAPTER in name:
                     p.data = p.data.float()
                     p.requires_grad_(True)
-                    params.append(p)
+                    own.append(p)
+            params.extend(own)
+            if module is unet:
+                groups.append({"params": own, "lr": lr, "weight_decay": weight_decay})
+            else:
+                groups.append({"params": own,
+                               "lr": lr if text_encoder_lr is None else text_encoder_lr,
+                               "weight_decay": weight_decay if text_encoder_weight_decay is None
+                               else text_encoder_weight_decay})
+        # one group when every LoRA shares the UNet's settings (the kit default)
+        if all(g["lr"] == lr and g["weight_decay"] == weight_decay for g in groups):
+            groups = [{"params": params, "lr": lr, "weight_decay": weight_decay}]
         if gradient_checkpointing:
             unet.enable_gradient_checkpointing()
             if train_text_encoder:
@@ -326,12 +346,14 @@ def train_style_lora(
         num_t = alphas_cumprod.shape[0]
         generator = torch.Generator().manual_seed(seed)
         prepared = [prepare_image(p, resolution) for p in pictures]
-        optimizer = torch.optim.AdamW(params, lr=lr, betas=(0.9, 0.999), weight_decay=1e-4, eps=1e-8)
+        optimizer = torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.999), weight_decay=weight_decay, eps=1e-8)
         scaler = torch.amp.GradScaler("cuda") if autocast_dtype == torch.float16 else None
         config = dict(
             prompt=prompt, rank=rank, steps=steps, lr=lr, resolution=resolution, batch_size=batch_size,
             train_text_encoder=train_text_encoder, mixed_precision=mixed_precision,
             gradient_checkpointing=gradient_checkpointing, center_crop=center_crop, random_flip=random_flip,
+            weight_decay=weight_decay, text_encoder_lr=text_encoder_lr,
+            text_encoder_weight_decay=text_encoder_weight_decay,
             seed=seed, num_images=len(pictures), model=str(components.folder),
             model_config_hash=components.config_hash, prediction_type=prediction_type,
         )  # fmt: skip
