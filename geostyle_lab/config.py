@@ -337,7 +337,12 @@ class CageConfig:
     ``glued`` (kit: the surface whose per-face Jacobians are the linear maps of the part cages,
     integrated by the Poisson solve, so parts stay attached; solid, like the references)."""
     aux_samples: IntIn(1, 10**7) = 256
-    """Farthest-point samples of the auxiliary mesh (kit; the official count varies)."""
+    """Farthest-point samples of the auxiliary mesh (kit; the paper gives no count). Unused when
+    ``aux_sampling_ratio`` is set."""
+    aux_sampling_ratio: Fraction | None = None
+    """Sphere count as a fraction of the vertex count, ``int(ratio × V)`` (the official code's
+    ``aux_sampling_ratio``, 0.05–1.0 in its example configs; the ``official`` preset takes 0.5,
+    its bunny's). None: ``aux_samples`` (kit default, ``paper`` and ``cpu``)."""
     aux_radius: Positive = 0.03
     """Icosphere radius in units of the normalized source's half bounding-box diagonal (official:
     0.03 in its ``largest_side`` frame; with ``frame=largest_side`` the kit takes the radius in
@@ -345,8 +350,22 @@ class CageConfig:
     aux_subdivisions: IntIn(0, 6) = 0
     """Icosphere subdivisions (official: 0)."""
     cage_refit: bool = False
-    """Official code: every iteration refits the OBBs and takes one Adam step on fresh cage
-    parameters. ``False`` (kit default) keeps one set of cage parameters for the whole stage."""
+    """Kit variant: every coarse iteration commits the cages' motion to the sphere centres, refits
+    the boxes on the current mesh and starts fresh cage parameters and optimizer. Not the official
+    code's stage (its spheres keep their own motion, its boxes keep the kit's parametrization):
+    that is ``cage_stage="official"``. ``False`` (default) keeps one set of cage parameters."""
+    cage_stage: Choice("kit", "official") = "kit"
+    """How the coarse stage moves the parts. ``kit`` (default; ``paper`` and ``cpu`` presets): the
+    paper's reading, one :class:`~geostyle_lab.geometry.cage.Cages` transform per part for the
+    whole stage, the cage loss comparing each vertex's source and target cage coordinates.
+    ``official`` (``official`` preset): the authors' code (:mod:`geostyle_lab.geometry.obb_refit`):
+    every iteration the part boxes are refitted on the current mesh (PCA, axes matched to the
+    previous ones), the sphere centres re-derived from the current mesh's sampled vertices
+    (trilinear in the refitted box), one step (``cage_optimizer``, ``lr_cage``: official Adam,
+    1e-4) taken on fresh box parameters (centre, per-axis size, 6D rotation), and the cage loss
+    compares the mesh's weights in the stepped boxes with those in the refitted ones. Needs
+    ``aux_render="spheres"``, ``cage_loss_kind="trilinear"``, no ``root_cage`` or ``cage_refit``;
+    ``per_axis_scale``, ``cage_rotation`` and ``cage_bounds`` do not apply."""
     per_axis_scale: bool = False
     """Cage scale per box axis instead of one scalar (paper: scalar)."""
     cage_rotation: Choice("6d", "axis_angle") = "6d"
@@ -797,13 +816,15 @@ def paper_config() -> StylizeConfig:
 def official_config() -> StylizeConfig:
     """The ``official`` preset: the authors' code (``changwoonchoi/GeoStyle``) where it and the paper
     differ: the official schedule (Jacobians every iteration for 3600, cage window 1000) and the
-    official symmetry-detection rule (symmetry still off unless asked for), on top of
+    official symmetry-detection rule (symmetry still off unless asked for) and the official coarse
+    stage (``cage_stage="official"``, spheres for half the vertices), on top of
     :func:`paper_config`'s official values where the paper is silent."""
     cfg = paper_config()
     return dataclasses.replace(
         cfg,
         schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
         symmetry=SymmetryConfig(mode="off", symmetry_rule="official"),
+        cages=CageConfig(cage_stage="official", aux_sampling_ratio=0.5),
     )
 
 

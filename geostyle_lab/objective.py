@@ -145,7 +145,9 @@ def mesh_terms(st, views, iteration: int) -> tuple[dict[str, torch.Tensor], dict
     if st.pairs is not None and cfg.weights.lambda_sym > 0:
         terms["sym"] = symmetry_loss(verts, st.pairs)["sym"]
     if cage_weight(cfg, iteration) > 0:
-        if cfg.cages.cage_loss_kind == "jacobian":
+        if cfg.cages.cage_stage == "official" and st.refit_boxes is not None:
+            terms["cage"] = st.official_cage_term(verts)
+        elif cfg.cages.cage_loss_kind == "jacobian":
             terms["cage"] = cage_jacobian_loss(st.field.effective_jacobians(), cage_jacobians(st))
         else:
             terms["cage"] = cage_loss(verts, st.vertex_labels_tensor, st.cages, detach_cage=True)

@@ -46,6 +46,7 @@ from geostyle_lab.geometry.deform import JacobianField, OffsetField
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh, Normalization, normalize
+from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes, refit_cage_loss
 from geostyle_lab.geometry.parts import (
     face_to_vertex_labels,
     load_part_labels,
@@ -276,7 +277,7 @@ class Stylizer:
         self.aux = build_aux_mesh(
             verts_n,
             self.vertex_labels,
-            num_samples=min(cfg.cages.aux_samples, mesh.num_vertices),
+            num_samples=self._aux_count(),
             # build_aux_mesh scales the radius by the half-diagonal (1 in the diagonal frame); the
             # official radius is in normalized units of its largest_side frame
             radius=cfg.cages.aux_radius / (0.5 * self._diagonal()),
@@ -309,6 +310,15 @@ class Stylizer:
         self.opt_jacobians = make_optimizer(
             cfg.optim.optimizer, self.field.parameters(), cfg.optim.lr_jacobians
         )
+        # the official coarse stage (cage_stage="official"): boxes refitted every iteration
+        self.refit_boxes: RefitBoxes | None = None
+        self._refit_axes: torch.Tensor | None = None
+        if cfg.cages.cage_stage == "official":
+            c = cfg.cages
+            if c.aux_render != "spheres" or c.cage_loss_kind != "trilinear" or c.root_cage or c.cage_refit:
+                raise ConfigError("cage_stage=official is the official sphere render and trilinear cage "
+                                  "loss: it needs aux_render=spheres, cage_loss_kind=trilinear, "
+                                  "root_cage=false and cage_refit=false")
         self.opt_cage = self._cage_optimizer()
         self._clips = {"cage": SpikeClip(cfg.optim.spike_clip), "jacobian": SpikeClip(cfg.optim.spike_clip)}
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
@@ -318,6 +328,12 @@ class Stylizer:
         self.skipped = 0
         self._cfg_distance = cfg.render.distance * (self._diagonal() if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
+
+    def _aux_count(self) -> int:
+        """Spheres of the auxiliary mesh: ``aux_samples``, or ``int(aux_sampling_ratio × V)``."""
+        v = self.mesh.num_vertices
+        ratio = self.cfg.cages.aux_sampling_ratio
+        return min(self.cfg.cages.aux_samples, v) if ratio is None else min(max(int(v * ratio), 1), v)
 
     def _diagonal(self) -> float:
         """Bounding-box diagonal of the normalized source: 2 in the ``diagonal`` frame."""
@@ -412,7 +428,12 @@ class Stylizer:
         return self.field.vertices()
 
     def aux_centres(self) -> torch.Tensor:
-        """Current sphere centres ``(S, 3)`` moved by the cages."""
+        """Current sphere centres ``(S, 3)`` moved by the cages (``cage_stage="official"``, once
+        refitted: the sampled vertices' weights in the refitted boxes times the boxes' corners now)."""
+        if self.refit_boxes is not None:
+            idx = self.aux.indices
+            corners = self.refit_boxes.corners()[self.vertex_labels_tensor[idx]]  # (S, 8, 3)
+            return torch.einsum("sk,skc->sc", self._w_base[idx], corners)
         return self.cages.transform_points(
             self.aux.centres_tensor(self.device), self.aux.labels_tensor(self.device)
         )
@@ -452,7 +473,9 @@ class Stylizer:
         t0 = time.perf_counter()
         self.guidance.blur = cfg.blur(self.iteration)
         if coarse:
-            if cfg.cages.cage_refit:
+            if cfg.cages.cage_stage == "official":
+                self._refit_official()
+            elif cfg.cages.cage_refit:
                 self._refit_cages()
             weights = objective.aux_weights(cfg)
             for _ in range(accum):
@@ -462,7 +485,7 @@ class Stylizer:
                 for name, value in terms.items():
                     losses.add(name, value)
                 (loss_aux / accum).backward()
-            self._finite_step(loss_aux, list(self.cages.parameters()), self.opt_cage, "cage")
+            self._finite_step(loss_aux, self._cage_parameters(), self.opt_cage, "cage")
 
         weights = objective.mesh_weights(cfg, self.iteration)
         for _ in range(accum):
@@ -508,9 +531,34 @@ class Stylizer:
             self.cages.add_root()
         self.opt_cage = self._cage_optimizer()
 
+    def _refit_official(self) -> None:
+        """The official coarse iteration's start: boxes refitted on the current mesh (axes matched
+        to the last ones), every vertex's weights in its part's box (``_w_base``), fresh box
+        parameters and optimizer (:mod:`geostyle_lab.geometry.obb_refit`)."""
+        with torch.no_grad():
+            verts = self.field.vertices().detach()
+        labels = self.vertex_labels_tensor
+        center, axes, size, self._refit_fitted = refit_boxes(verts, labels, self.cages.num_parts,
+                                                             self._refit_axes)
+        self._refit_axes = axes
+        self._w_base = box_weights(verts, center[labels], axes[labels], size[labels]).detach()
+        self.refit_boxes = RefitBoxes(center, axes, size)
+        self.opt_cage = self._cage_optimizer()
+
+    def official_cage_term(self, verts: torch.Tensor) -> torch.Tensor:
+        """The official cage loss of ``verts (V, 3)``: their weights in the stepped boxes (boxes
+        detached) against their weights in this iteration's refitted boxes."""
+        center, axes, size = (t.detach() for t in self.refit_boxes.frames())
+        labels = self.vertex_labels_tensor
+        weights = box_weights(verts, center[labels], axes[labels], size[labels])
+        return refit_cage_loss(weights, self._w_base, labels, self._refit_fitted)
+
+    def _cage_parameters(self) -> list[torch.nn.Parameter]:
+        return list((self.refit_boxes if self.refit_boxes is not None else self.cages).parameters())
+
     def _cage_optimizer(self) -> torch.optim.Optimizer:
         """A fresh optimizer of the cage parameters (made again when the cages are refitted)."""
-        return make_optimizer(self.cfg.optim.cage_optimizer, self.cages.parameters(), self.cfg.optim.lr_cage)
+        return make_optimizer(self.cfg.optim.cage_optimizer, self._cage_parameters(), self.cfg.optim.lr_cage)
 
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:
@@ -551,6 +599,7 @@ class Stylizer:
             "aux_centres": self.aux.centres_tensor(torch.device("cpu")).clone(),
             "opt_jacobians": self.opt_jacobians.state_dict(),
             "opt_cage": self.opt_cage.state_dict(),
+            "refit_axes": None if self._refit_axes is None else self._refit_axes.cpu().clone(),
             "generator": self.generator.get_state(),
             "view_generator": self.view_generator.get_state(),
             "history": self.history,
@@ -582,8 +631,11 @@ class Stylizer:
         self.aux.set_centres(state["aux_centres"])
         self.cages.load_state_dict(state["cages"])
         self.opt_jacobians.load_state_dict(state["opt_jacobians"])
-        self.opt_cage = self._cage_optimizer()
-        self.opt_cage.load_state_dict(state["opt_cage"])
+        if state.get("refit_axes") is not None:  # the official stage refits from these next
+            self._refit_axes = state["refit_axes"].to(self.device)
+        else:
+            self.opt_cage = self._cage_optimizer()
+            self.opt_cage.load_state_dict(state["opt_cage"])
         self.generator.set_state(state["generator"])
         self.view_generator.set_state(state["view_generator"])
         self.history = list(state["history"])
@@ -620,6 +672,7 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 #: Config keys added after checkpoints were first written, with their defaults: left out of the
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
 ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal", "symmetry_rule": "tolerant",
+                "aux_sampling_ratio": None, "cage_stage": "kit",
                 "encoder_view_sampling": "kit"}
 
 

@@ -160,3 +160,158 @@ def test_official_encoder_views_distribution():
     assert kit.elevation.min() >= 10.0 and kit.elevation.max() <= 30.0
     with pytest.raises(ConfigError, match="distribution"):
         encoder_fit_views(3, distribution="beta")
+
+
+# --- the official coarse stage ------------------------------------------------------------------
+def _naive_weights(p, c, axes, size):
+    """Trilinear weights written out per corner (test reference): k = 4 b_x + 2 b_y + b_z."""
+    u = (np.asarray(p) - c) @ axes / size + 0.5
+    return np.array([[np.prod([ui[a] if (k >> (2 - a)) & 1 else 1 - ui[a] for a in range(3)])
+                      for k in range(8)] for ui in u])
+
+
+def test_box_weights_identities():
+    from geostyle_lab.geometry.obb_refit import box_corners, box_weights, rotation_from_6d
+
+    g = torch.Generator().manual_seed(0)
+    axes = rotation_from_6d(torch.randn(6, generator=g, dtype=torch.float64))
+    assert torch.allclose(axes @ axes.T, torch.eye(3, dtype=torch.float64)) and torch.det(axes) > 0
+    assert torch.allclose(rotation_from_6d(axes[:2].reshape(6)), axes)  # its first two rows give it back
+    center, size = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64), torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+    p = torch.randn(20, 3, generator=g, dtype=torch.float64)
+    w = box_weights(p, center, axes, size)
+    torch.testing.assert_close(w.sum(-1), torch.ones(20, dtype=torch.float64))
+    torch.testing.assert_close(w @ box_corners(center, axes, size), p)  # reproduces points, in or out
+    np.testing.assert_allclose(w.numpy(), _naive_weights(p.numpy(), center.numpy(), axes.numpy(), size.numpy()))
+    assert torch.autograd.gradcheck(lambda x: box_weights(x, center, axes, size), (p[:4].clone().requires_grad_(),))
+
+
+def test_pca_box_matches_previous_axes():
+    from geostyle_lab.geometry.obb_refit import pca_box
+
+    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-0.5, 0.5) for z in (-0.25, 0.25)],
+                           dtype=torch.float64) + torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64)
+    c, axes, size = pca_box(corners)  # unmatched: smallest variance first (z, y, x), right-handed
+    assert torch.det(axes) > 0 and torch.allclose(axes.abs(), torch.eye(3, dtype=torch.float64).flip(1))
+    torch.testing.assert_close(size, torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64))
+    c, axes, size = pca_box(corners, previous_axes=torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(axes, torch.eye(3, dtype=torch.float64))
+    torch.testing.assert_close(c, torch.tensor([1.0, 2.0, 3.0], dtype=torch.float64))
+    torch.testing.assert_close(size, torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64))
+    # a previous frame with flipped, permuted axes is followed
+    prev = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+    _, axes, size = pca_box(corners, previous_axes=prev)
+    torch.testing.assert_close(axes, prev)
+    torch.testing.assert_close(size, torch.tensor([1.0, 2.0, 0.5], dtype=torch.float64))
+
+
+def test_one_official_coarse_iteration_by_hand():
+    """One iteration of the official coarse stage on one box-shaped part, computed by hand.
+
+    Part: the 8 corners of a 2 × 1 × 0.5 box centred at c = (1, 2, 3), plus four samples inside it
+    placed so that the covariance stays diagonal. The refit (axes matched to the identity) is that
+    box; at the fresh parameters the spheres sit at the samples. The auxiliary loss is
+    Σ_s α_s x_s (α = 1, 2, 3, 4), so with box coordinates u_s its gradient is (Σ α, 0, 0) on the
+    centre, (Σ α_s (u_s,x − ½), 0, 0) on the size and (0, q_y, q_z, 0, 0, 0) on the 6D rotation,
+    q = Σ α_s (u_s − ½) ∘ size (the first row r1 = e_x, its derivative projects q off e_x). Adam's
+    first step moves every entry with a non-zero gradient by exactly lr against its sign.
+    """
+    from geostyle_lab.geometry.obb_refit import SIZE_EPS, RefitBoxes, box_weights, refit_boxes, refit_cage_loss
+
+    dt = torch.float64
+    c0 = torch.tensor([1.0, 2.0, 3.0], dtype=dt)
+    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-0.5, 0.5) for z in (-0.25, 0.25)], dtype=dt)
+    samples = torch.tensor([[0.5, y, z] for y in (-0.25, 0.25) for z in (-0.1, 0.1)], dtype=dt)
+    verts = torch.cat([corners, samples]) + c0
+    labels = torch.zeros(12, dtype=torch.long)
+    center, axes, size, fitted = refit_boxes(verts, labels, 1, previous_axes=torch.eye(3, dtype=dt)[None])
+    torch.testing.assert_close(center[0], c0)
+    torch.testing.assert_close(axes[0], torch.eye(3, dtype=dt))
+    torch.testing.assert_close(size[0], torch.tensor([2.0, 1.0, 0.5], dtype=dt))
+    w_base = box_weights(verts, center[labels], axes[labels], size[labels])
+    boxes = RefitBoxes(center, axes, size)
+    idx = torch.arange(8, 12)
+    spheres = torch.einsum("sk,skc->sc", w_base[idx], boxes.corners()[labels[idx]])
+    torch.testing.assert_close(spheres, verts[idx])  # fresh parameters: the spheres are the samples
+    lr = 1e-4
+    opt = torch.optim.Adam(boxes.parameters(), lr=lr)
+    alpha = torch.tensor([1.0, 2.0, 3.0, 4.0], dtype=dt)
+    (alpha * spheres[:, 0]).sum().backward()
+    u = samples / size[0] + 0.5  # box coordinates of the samples (centre c0, axes I)
+    q = (alpha[:, None] * (u - 0.5) * size[0]).sum(0)  # = Σ α_s (sample offset)
+    torch.testing.assert_close(q, torch.tensor([5.0, 1.0, 0.2], dtype=dt))
+    torch.testing.assert_close(boxes.center.grad[0], torch.tensor([10.0, 0.0, 0.0], dtype=dt))
+    torch.testing.assert_close(boxes.size.grad[0], torch.tensor([2.5, 0.0, 0.0], dtype=dt))  # Σ α · ¼
+    torch.testing.assert_close(boxes.rot6d.grad[0], torch.tensor([0.0, 1.0, 0.2, 0.0, 0.0, 0.0], dtype=dt))
+    opt.step()
+    eps = SIZE_EPS  # the refit raises each box's upper extent by it (official: 1e-8)
+    torch.testing.assert_close(boxes.center.detach()[0], c0 + torch.tensor([eps / 2 - lr, eps / 2, eps / 2], dtype=dt),
+                               rtol=0, atol=1e-10)  # Adam eps 1e-8: lr·eps/|g| short
+    torch.testing.assert_close(boxes.size.detach()[0], torch.tensor([2.0 - lr, 1.0, 0.5], dtype=dt) + eps,
+                               rtol=0, atol=1e-10)  # Adam eps 1e-8: lr·eps/|g| short
+    torch.testing.assert_close(boxes.rot6d.detach()[0], torch.tensor([1.0, -lr, -lr, 0.0, 1.0, 0.0], dtype=dt),
+                               rtol=0, atol=1e-10)  # Adam eps 1e-8: lr·eps/|g| short
+    # the cage loss of the (unchanged) mesh in the stepped box, against the weights written out
+    c1, a1, s1 = (t.detach() for t in boxes.frames())
+    r1 = np.array([1.0, -lr, -lr]) / math.sqrt(1.0 + 2.0 * lr**2)
+    r2 = np.array([0.0, 1.0, 0.0]) - r1[1] * r1
+    r2 /= np.linalg.norm(r2)
+    rows = np.stack([r1, r2, np.cross(r1, r2)])
+    np.testing.assert_allclose(a1[0].numpy(), rows, atol=1e-15)
+    v = verts.clone().requires_grad_(True)
+    loss = refit_cage_loss(box_weights(v, c1[labels], a1[labels], s1[labels]), w_base, labels, fitted)
+    naive_new = _naive_weights(verts.numpy(), c0.numpy() + [eps / 2 - lr, eps / 2, eps / 2], rows,
+                               np.array([2.0 - lr, 1.0, 0.5]) + eps)
+    naive_base = _naive_weights(verts.numpy(), c0.numpy() + eps / 2, np.eye(3), np.array([2.0, 1.0, 0.5]) + eps)
+    assert float(loss.detach()) == pytest.approx(((naive_new - naive_base) ** 2).sum() / 12, rel=1e-9)
+    assert float(loss.detach()) > 0
+    loss.backward()
+    assert torch.isfinite(v.grad).all() and float(v.grad.abs().sum()) > 0
+    assert boxes.center.grad is not None  # (from the aux step only: the cage loss reads detached boxes)
+
+
+class _MeanGuidance(torch.nn.Module):
+    """A stand-in prior: its "SDS" is the mean of the render (differentiable, no weights)."""
+
+    blur = 0.0
+
+    def forward(self, images, views=None, generator=None):
+        return {"sds": images.mean()}
+
+
+def test_stylizer_runs_the_official_coarse_iteration():
+    """Each coarse iteration of ``cage_stage="official"``: boxes refitted on the current mesh with
+    axes matched to the last ones, spheres at the current sampled vertices, one step of a fresh
+    Adam (lr_cage) on fresh parameters, which moves no entry by more than lr."""
+    from geostyle_lab.config import preset
+    from geostyle_lab.geometry.obb_refit import RefitBoxes, refit_boxes
+
+    s = trimesh.creation.icosphere(subdivisions=2)
+    v = np.asarray(s.vertices) * [1.0, 0.6, 0.8]
+    mesh = Mesh(vertices=v, faces=np.asarray(s.faces, dtype=np.int64))
+    labels = (v[s.faces].mean(1)[:, 0] > 0).astype(np.int64)
+    cfg = preset("official").override({"iters": 3, "cage_iters": 2, "resolution": 24, "views_per_iter": 1,
+                                       "aux_sampling_ratio": 0.1, "checkpoint_every": 0,
+                                       "preview_every": 0, "lr_jacobians": 0.05})
+    st = Stylizer(cfg, mesh, _MeanGuidance(), face_labels=labels)
+    assert st.aux.num_samples == int(0.1 * len(v))
+    lr, prev = cfg.optim.lr_cage, None
+    for it in range(3):
+        verts = st.field.vertices().detach()
+        record = st.step()
+        if it == 2:  # after the cage window: no refit, no cage term
+            assert record["stage"] == "fine" and "cage" not in record
+            break
+        center, axes, size, _ = refit_boxes(verts, st.vertex_labels_tensor, st.cages.num_parts, prev)
+        torch.testing.assert_close(st._refit_axes, axes)
+        prev = axes
+        fresh = RefitBoxes(center, axes, size)
+        idx = st.aux.indices
+        spheres = torch.einsum("sk,skc->sc", st._w_base[idx], fresh.corners()[st.vertex_labels_tensor[idx]])
+        torch.testing.assert_close(spheres, verts[idx], atol=1e-5, rtol=0)
+        moved = torch.cat([(a.detach() - b.detach()).reshape(-1) for a, b in
+                           zip(st.refit_boxes.parameters(), fresh.parameters())]).abs()
+        assert float(moved.max()) <= lr * (1 + 1e-3) and float(moved.max()) >= lr * 0.99
+        assert all(state["step"] == 1 for state in st.opt_cage.state.values())
+        assert record["cage"] >= 0.0 and math.isfinite(record["cage"])
+    assert not np.allclose(st.field.vertices().detach().numpy(), v * st.normalization.scale)
