@@ -425,9 +425,15 @@ class GuidanceConfig:
     encoder: Text | None = None
     """Fitted linear encoder file from ``geostyle fit-encoder`` (fitted on the fly when unset)."""
     encoder_mode: Choice("approx", "vae") = "approx"
-    """``approx``: fitted 4×4 map on the 128² render (paper: crucial); ``vae``: the real encoder."""
+    """``approx``: the fitted 4×4 map on the render brought to 128² (paper: crucial); ``vae``: the
+    real encoder on the render, the paper's ablation when the render is 1024² (``resolution=1024``,
+    as the ``paper`` and ``official`` presets; a smaller render is upsampled, with a warning)."""
     encoder_views: IntIn(1, 10**6) = 500
     """Views used to fit the approximate encoder (paper: 500)."""
+    encoder_resize: Choice("area", "bilinear_aa") = "area"
+    """How the approximate encoder brings the render to the latent size (128² for SDXL): ``area``
+    (kit default: block mean) or ``bilinear_aa`` (``paper`` and ``official`` presets: the official
+    code's antialiased bilinear resize of its 1024² renders). Used when fitting and applying."""
     encoder_view_sampling: Choice("kit", "official") = "kit"
     """Where the encoder's fitting views are drawn: ``kit`` (default, ``cpu``: the optimization's
     ranges, elevation U[10°, 30°], azimuth U[0°, 360°)) or ``official`` (``paper`` and ``official``
@@ -486,8 +492,10 @@ class RenderConfig:
     """The soft renderer and the cameras of the optimization (DESIGN.md §8)."""
 
     resolution: IntIn(8, 4096) = 128
-    """Render resolution of the optimization (paper: 1024 rendered, 128² for the latent path;
-    kit: renders 128² directly)."""
+    """Render resolution of the optimization. ``paper`` and ``official`` presets: 1024 (the official
+    code's ``train_res``; the paper does not say), brought to 128² for the approximate encoder
+    (``encoder_resize``) and fed whole to the VAE in the ``vae`` ablation. Kit default 128 (the
+    latent size: the approximate path needs no more), ``cpu`` 64."""
     fov: Annotated[Real, Field(gt=0.0, lt=180.0)] = 30.0
     """Field of view in degrees (paper: 30)."""
     frame: Choice("diagonal", "largest_side") = "diagonal"
@@ -803,13 +811,15 @@ def paper_config() -> StylizeConfig:
     Against the field defaults (the kit's): the SDS loss at the official scale
     (``sds_reduction="batch_mean"``), the official auxiliary SDS weight (λ1 = 1), the official
     framing (largest side 2, camera at a fixed 5), symmetry off unless asked for, with the
-    paper's detection rule when it is, the encoder fitted on the official view distribution.
+    paper's detection rule when it is, the encoder fitted on the official view distribution,
+    1024² renders resized to 128² by antialiased bilinear for the approximate encoder.
     """
     return StylizeConfig(
         weights=LossWeights(lambda_aux_sds=1.0),
         symmetry=SymmetryConfig(mode="off", symmetry_rule="paper"),
-        guidance=GuidanceConfig(sds_reduction="batch_mean", encoder_view_sampling="official"),
-        render=RenderConfig(frame="largest_side"),
+        guidance=GuidanceConfig(sds_reduction="batch_mean", encoder_view_sampling="official",
+                                encoder_resize="bilinear_aa"),
+        render=RenderConfig(frame="largest_side", resolution=1024),
     )
 
 

@@ -79,7 +79,7 @@ __all__ = ["StylizeConfig", "Stylizer", "StylizeResult", "bounding_box", "build_
 GUIDANCE_FIELDS = (
     *(f"guidance.{k}" for k in (
         "backend", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
-        "encoder_view_sampling",
+        "encoder_view_sampling", "encoder_resize",
         "prompt", "text_condition", "cfg_scale", "cfg_form",
         "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
         "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
@@ -134,7 +134,9 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
                     device=cfg.run.device,
                     frame=cfg.render.frame,
                     view_distribution=cfg.guidance.encoder_view_sampling,
+                    resize=cfg.guidance.encoder_resize,
                 )
+            encoder.resize = cfg.guidance.encoder_resize
         return SDXLGuidance(
             components,
             lora=cfg.guidance.lora,
@@ -673,7 +675,7 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
 ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal", "symmetry_rule": "tolerant",
                 "aux_sampling_ratio": None, "cage_stage": "kit",
-                "encoder_view_sampling": "kit"}
+                "encoder_view_sampling": "kit", "encoder_resize": "area"}
 
 
 def _sha256(*parts: bytes) -> str:

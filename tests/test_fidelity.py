@@ -315,3 +315,57 @@ def test_stylizer_runs_the_official_coarse_iteration():
         assert all(state["step"] == 1 for state in st.opt_cage.state.values())
         assert record["cage"] >= 0.0 and math.isfinite(record["cage"])
     assert not np.allclose(st.field.vertices().detach().numpy(), v * st.normalization.scale)
+
+
+# --- rendering for the SDXL presets -------------------------------------------------------------
+def test_official_resize_is_antialiased_bilinear():
+    import torch.nn.functional as F
+
+    from geostyle_lab.guidance.encoder import LinearEncoder, downsample
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 3, 64, 64, generator=g, dtype=torch.float64)
+    aa = downsample(x, 8, "bilinear_aa")
+    torch.testing.assert_close(aa, F.interpolate(x, size=(8, 8), mode="bilinear", antialias=True,
+                                                 align_corners=False))
+    area = downsample(x, 8)
+    torch.testing.assert_close(area, x.reshape(2, 3, 8, 8, 8, 8).mean((3, 5)))  # block means
+    assert not torch.allclose(aa, area)
+    const = torch.full((1, 3, 64, 64), 0.3, dtype=torch.float64)
+    for f in ("area", "bilinear_aa"):
+        torch.testing.assert_close(downsample(const, 16, f), torch.full((1, 3, 16, 16), 0.3, dtype=torch.float64))
+    with pytest.raises(ConfigError, match="resize"):
+        downsample(x, 8, "nearest")
+    # the encoder applies the filter it was fitted with
+    enc = LinearEncoder(torch.eye(4)[:, :4], metadata={"resize": "bilinear_aa"})
+    torch.testing.assert_close(enc(x.float(), latent_size=8)[:, :3], aa.float())
+
+
+def _small_mesh():
+    s = trimesh.creation.icosphere(subdivisions=1)
+    v = np.asarray(s.vertices) * [1.0, 0.6, 0.8]
+    labels = (v[s.faces].mean(1)[:, 0] > 0).astype(np.int64)
+    return Mesh(vertices=v, faces=np.asarray(s.faces, dtype=np.int64)), labels
+
+
+@pytest.mark.parametrize("name", ["paper", "official"])
+def test_sdxl_path_runs_with_each_preset(name, tiny_sdxl_dir):
+    """The whole SDXL path (encoder fitted on the fly, LoRA-free UNet, SDS, cage and mesh steps)
+    on the tiny SDXL-shaped model with the preset's every setting except the lengths: 2
+    iterations (1 coarse, 1 fine), 2 views, 2 encoder views, and 64² renders instead of 1024²
+    (the soft rasterizer at 1024² is minutes per step on this CPU)."""
+    from geostyle_lab.config import preset
+    from geostyle_lab.pipeline import stylize
+
+    base = preset(name)
+    key = "coarse_iters" if base.schedule.kind == "paper" else "cage_iters"
+    cfg = base.override({"iters": 2, key: 1, "views_per_iter": 2, "encoder_views": 2, "resolution": 64,
+                         "model": str(tiny_sdxl_dir), "checkpoint_every": 0, "preview_every": 0,
+                         "turntable_frames": 1})
+    mesh, labels = _small_mesh()
+    result = stylize(cfg, mesh, face_labels=labels, progress=False)
+    stages = [r["stage"] for r in result.history]
+    assert stages == ["coarse", "fine"]
+    assert all(math.isfinite(r["sds"]) and math.isfinite(r["aux_sds"]) for r in result.history[:1])
+    assert result.metrics["faces_identical"] and result.metrics["skipped_steps"] == 0
+    assert not np.allclose(result.mesh.vertices, mesh.vertices)

@@ -55,16 +55,25 @@ __all__ = [
 FORMAT_VERSION = "1"
 
 
-def downsample(images: torch.Tensor, size: int | tuple[int, int]) -> torch.Tensor:
-    """Antialiased resize of ``images (B, C, H, W)`` to ``size``: area mean when shrinking, else bilinear.
+#: Filters of :func:`downsample`: ``area`` (kit) and ``bilinear_aa`` (the official code's).
+RESIZE_FILTERS = ("area", "bilinear_aa")
 
-    The same filter is used when fitting and when applying the map, so the fit sees the pixels the
-    optimization feeds it. For integer factors "area" is the exact mean over each block.
+
+def downsample(images: torch.Tensor, size: int | tuple[int, int], filter: str = "area") -> torch.Tensor:
+    """Antialiased resize of ``images (B, C, H, W)`` to ``size``.
+
+    Shrinking: ``filter="area"`` (kit default) is the mean over each block (exact for integer
+    factors); ``"bilinear_aa"`` is antialiased bilinear (the official code's resize of its 1024²
+    renders to 128²: a triangle filter as wide as the factor). Enlarging: bilinear. The same filter
+    is used when fitting and when applying the map, so the fit sees the pixels the optimization
+    feeds it.
     """
+    if filter not in RESIZE_FILTERS:
+        raise ConfigError(f"resize filter must be one of {RESIZE_FILTERS}, got {filter!r}")
     size = (size, size) if isinstance(size, int) else tuple(size)
     if tuple(images.shape[-2:]) == size:
         return images
-    if images.shape[-2] >= size[0] and images.shape[-1] >= size[1]:
+    if images.shape[-2] >= size[0] and images.shape[-1] >= size[1] and filter == "area":
         return F.interpolate(images, size=size, mode="area")
     return F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
 
@@ -271,6 +280,8 @@ class LinearEncoder(nn.Module):
         #: the companion fit without the constant column (C, 3), saved alongside; None if unknown
         self.register_buffer("matrix_no_constant", matrix_no_constant)
         self.metadata: dict = dict(metadata or {})
+        #: the filter that brings a render to the latent size (:func:`downsample`), as fitted
+        self.resize: str = str(self.metadata.get("resize", "area"))
 
     @property
     def latent_channels(self) -> int:
@@ -285,7 +296,7 @@ class LinearEncoder(nn.Module):
         if images.dim() != 4 or images.shape[1] != 3:
             raise ShapeError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
         if latent_size is not None:
-            images = downsample(images, latent_size)
+            images = downsample(images, latent_size, self.resize)
         a = self.matrix.to(images.dtype)
         z = torch.einsum("cj,bjhw->bchw", a[:, :3], images)
         if self.has_constant:
@@ -408,6 +419,7 @@ def fit_linear_encoder(
     progress: bool = False,
     frame: str = "diagonal",
     view_distribution: str = "kit",
+    resize: str = "area",
 ) -> LinearEncoder:
     """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
 
@@ -428,6 +440,8 @@ def fit_linear_encoder(
         views: explicit :class:`Views` instead of random ones (``n_views`` is then ignored).
         device: where to render and encode (default: the VAE's device).
         progress: show a tqdm progress bar.
+        resize: the filter from the render to the latent size (:func:`downsample`: ``area`` or the
+            official ``bilinear_aa``); recorded, and used by the encoder when it is applied.
         frame: the normalization the mesh is rendered in (``cfg.render.frame``: ``diagonal`` or
             ``largest_side``), so that the fit sees the object at the size the optimization does.
 
@@ -462,8 +476,8 @@ def fit_linear_encoder(
                 rgb = F.interpolate(rgb, size=(resolution, resolution), mode="bilinear", align_corners=False)
             z = encode_latents(vae_module, rgb, generator=generator)
         fit_size = tuple(z.shape[-2:]) if latent_size is None else (latent_size, latent_size)
-        z = downsample(z, fit_size)
-        pix = downsample(rgb, fit_size)
+        z = downsample(z, fit_size, resize)
+        pix = downsample(rgb, fit_size, resize)
         affine.update(pix.permute(0, 2, 3, 1).reshape(-1, 3), z.permute(0, 2, 3, 1).reshape(-1, z.shape[1]))
         bar.update(len(batch))
     bar.close()
@@ -484,6 +498,7 @@ def fit_linear_encoder(
         "num_pixels": fit.num_samples,
         "renderer": _renderer_info(renderer),
         "frame": frame,
+        "resize": resize,
         "view_distribution": view_distribution if explicit_views is None else "given",
     }
     return LinearEncoder(fit.matrix, metadata, matrix_no_constant=fit_lin.matrix)

@@ -27,6 +27,7 @@ See notebooks/01_style_extraction.ipynb (LoRA and SDS), 02_approximate_encoder.i
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import torch
@@ -240,6 +241,11 @@ class SDXLGuidance(Guidance):
             return self.linear_encoder(images.float(), latent_size=self.latent_size)
         vae = self.components.vae
         x = images
+        if x.shape[-1] < self.vae_resolution and not getattr(self, "_warned_upsample", False):
+            warnings.warn(f"encoder 'vae' on a {x.shape[-1]}² render upsampled to {self.vae_resolution}²: "
+                          f"not the paper's VAE ablation (render at resolution={self.vae_resolution})",
+                          stacklevel=2)
+            self._warned_upsample = True
         if x.shape[-2:] != (self.vae_resolution, self.vae_resolution):
             x = F.interpolate(x, size=(self.vae_resolution,) * 2, mode="bilinear", align_corners=False)
         x = (2.0 * x - 1.0).to(vae.dtype)
