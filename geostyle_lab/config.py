@@ -229,7 +229,7 @@ _SOURCE: contextvars.ContextVar[str] = contextvars.ContextVar("config_source", d
 
 @section
 class ScheduleConfig:
-    """The iteration schedule (DESIGN.md §7): how long each stage runs and how many views each step
+    """The iteration schedule (docs/method.md §8): how long each stage runs and how many views each step
     renders."""
 
     kind: Choice("paper", "official") = "paper"
@@ -263,7 +263,7 @@ class ScheduleConfig:
 
 @section
 class LossWeights:
-    """The weights of the loss terms, λ1–λ6 of the paper (DESIGN.md §7; the terms themselves are in
+    """The weights of the loss terms, λ1–λ6 of the paper (docs/method.md §8; the terms themselves are in
     :mod:`geostyle_lab.objective`)."""
 
     lambda_aux_sds: NonNegative = 10.0
@@ -323,7 +323,7 @@ class OptimConfig:
 
 @section
 class CageConfig:
-    """Parts, the auxiliary mesh and the per-part cages of the coarse stage (DESIGN.md §5, §6, §9)."""
+    """Parts, the auxiliary mesh and the per-part cages of the coarse stage (docs/method.md §6, §7, §10)."""
 
     parts: Text | None = None
     """Per-face part labels (.npy, PartField's format)."""
@@ -385,7 +385,7 @@ class CageConfig:
 
 @section
 class SymmetryConfig:
-    """Reflective symmetry (DESIGN.md §6): detection of the planes and which are kept."""
+    """Reflective symmetry (docs/method.md §7): detection of the planes and which are kept."""
 
     mode: Choice("auto", "on", "off") = "auto"
     """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``. The paper calls
@@ -411,7 +411,7 @@ class SymmetryConfig:
 
 @section
 class GuidanceConfig:
-    """Score distillation and its backends (DESIGN.md §3 and "Guidance backends"): SDXL with a style
+    """Score distillation and its backends (docs/method.md §4 and §11): SDXL with a style
     LoRA, or the offline reference prior."""
 
     backend: Choice("auto", "sdxl", "reference") = "auto"
@@ -489,7 +489,7 @@ class GuidanceConfig:
 
 @section
 class RenderConfig:
-    """The soft renderer and the cameras of the optimization (DESIGN.md §8)."""
+    """The soft renderer and the cameras of the optimization (docs/method.md §9)."""
 
     resolution: IntIn(8, 4096) = 128
     """Render resolution of the optimization. ``paper`` and ``official`` presets: 1024 (the official
@@ -668,7 +668,7 @@ def short_key(path: str) -> str:
 
 @section
 class StylizeConfig:
-    """Every hyperparameter of a GeoStyle run (DESIGN.md §3–§9), in typed sections.
+    """Every hyperparameter of a GeoStyle run (docs/method.md §4–§10), in typed sections.
 
     Each section validates itself when made; so does a changed copy (:meth:`override`).
     """
@@ -853,7 +853,7 @@ def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 
     Miniature: 260 iterations instead of 3600 (coarse 150, fine 110), renders at 128² (the latent
-    size) with the posterior at 64², per-axis cage scales (the prototype in DESIGN.md showed the
+    size) with the posterior at 64², per-axis cage scales (a prototype run showed the
     coarse stage needs them with this prior), learning rates 2.5× (Jacobians) and 200× (cages) the
     official ones to make up for the short schedule, a stronger Jacobian regularizer (0.2) and
     symmetry weight (10) to keep the short, noisy run smooth, a closer camera (distance 3.5 instead of 5)

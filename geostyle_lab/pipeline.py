@@ -1,4 +1,4 @@
-"""The coarse-to-fine stylization loop (DESIGN.md §7) and its outputs.
+"""The coarse-to-fine stylization loop (docs/method.md §8) and its outputs.
 
 :class:`Stylizer` holds the state of one run — the Jacobian field, the auxiliary sphere mesh and
 its part cages, the optimizers, the random generator — and advances it one iteration at a time

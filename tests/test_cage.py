@@ -1,4 +1,4 @@
-"""Coarse level (DESIGN.md §5, §7): farthest point sampling, the auxiliary sphere mesh, oriented
+"""Coarse level (docs/method.md §6, §8): farthest point sampling, the auxiliary sphere mesh, oriented
 boxes, trilinear cage coefficients, per-part cage transforms, the cage loss and its schedules."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Reflective symmetry: plane detection (DESIGN.md §6) and the symmetry losses L_mid, L_dir."""
+"""Reflective symmetry: plane detection (docs/method.md §7) and the symmetry losses L_mid, L_dir."""
 
 from __future__ import annotations
 
@@ -199,7 +199,7 @@ def test_detect_bad_input():
 
 
 def reference_loss(v: np.ndarray, pairs: np.ndarray) -> tuple[float, float]:
-    """Naive DESIGN.md §6: plane of the midpoints by SVD, then the two means."""
+    """Naive docs/method.md §7: plane of the midpoints by SVD, then the two means."""
     mid = (v[pairs[:, 0]] + v[pairs[:, 1]]) / 2
     centred = mid - mid.mean(0)
     n = np.linalg.svd(centred)[2][-1]

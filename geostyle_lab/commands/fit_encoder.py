@@ -3,7 +3,7 @@
     geostyle fit-encoder --model PATH --mesh MESH --out FILE [--views 500] [--res 1024] [--device cuda]
 
 Renders random views of the mesh, encodes them with the model's real VAE and solves least squares
-for the map (DESIGN.md §2). The file records the mesh and model it was fitted for; the stylize
+for the map (docs/method.md §3). The file records the mesh and model it was fitted for; the stylize
 pipeline refuses it for another mesh or model. See notebooks/02_approximate_encoder.ipynb.
 """
 

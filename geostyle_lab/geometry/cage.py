@@ -1,4 +1,4 @@
-"""Coarse level: auxiliary sphere mesh, oriented-box cages and the cage loss (DESIGN.md §5, §7).
+"""Coarse level: auxiliary sphere mesh, oriented-box cages and the cage loss (docs/method.md §6, §8).
 
 The pieces, each a small function or class:
 
@@ -12,7 +12,7 @@ The pieces, each a small function or class:
   c_l, and the part's box moves with it (:meth:`CageTransform.transform_boxes`).
 - :func:`trilinear_coordinates` gives the 8 cage coefficients of points w.r.t. a box's corners.
 - :class:`Cages` bundles the source boxes, the source coefficients of every vertex and the
-  transform; :func:`cage_loss` is DESIGN.md §5::
+  transform; :func:`cage_loss` is docs/method.md §6::
 
       L_cage = (1/L) sum_l (1/|C_l|) sum_{v_i in C_l} || W_i^aux - W_i^tgt ||^2
 
@@ -251,7 +251,7 @@ def build_aux_mesh(vertices, vertex_labels=None, num_samples: int | None = None,
     """Auxiliary sphere mesh of ``vertices: (V, 3)`` with ``vertex_labels: (V,)`` (None: one part).
 
     Samples ``num_samples`` vertices (or ``ratio`` V; neither: min(V, 1000), a kit default — the
-    paper and DESIGN.md give no count) by :func:`farthest_point_sampling` from a start drawn with
+    paper gives no count) by :func:`farthest_point_sampling` from a start drawn with
     ``seed``. With mirror ``planes`` (SymmetryPlane objects, ``(normal, point)`` tuples, or bare
     normals meaning planes through the origin) every sample's mirror image is snapped to its
     nearest vertex and added (repeated over the planes, so the set is closed under them), duplicates
@@ -823,7 +823,7 @@ def _trilinear_sq_distance(u: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
 
 
 def cage_loss(vertices: torch.Tensor, parts, cages: Cages, *, detach_cage: bool = True) -> torch.Tensor:
-    """Cage loss of DESIGN.md §5 for the deformed ``vertices: (V, 3)`` with part labels ``parts: (V,)``.
+    """Cage loss of docs/method.md §6 for the deformed ``vertices: (V, 3)`` with part labels ``parts: (V,)``.
 
     ``L = (1/L) sum_l (1/|C_l|) sum_{i in C_l} ||W_i^aux - W_i^tgt||^2`` with W^aux =
     ``cages.source_coefficients`` and W^tgt the trilinear coordinates of the deformed vertex in its

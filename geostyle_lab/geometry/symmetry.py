@@ -1,4 +1,4 @@
-"""Reflective symmetry: plane detection and the symmetry losses (DESIGN.md §6).
+"""Reflective symmetry: plane detection and the symmetry losses (docs/method.md §7).
 
 Detection (:func:`detect_symmetry`) looks for mirror planes of a vertex set. Candidate normals are
 the principal axes of the vertices (for an exactly symmetric point set every mirror normal is an
@@ -634,7 +634,7 @@ def _is_pair_sequence(pairs) -> bool:
 
 
 def symmetry_loss(vertices: torch.Tensor, pairs) -> dict[str, torch.Tensor]:
-    """Symmetry losses of DESIGN.md §6 for ``vertices: (V, 3)`` and mirror ``pairs: (P, 2)``.
+    """Symmetry losses of docs/method.md §7 for ``vertices: (V, 3)`` and mirror ``pairs: (P, 2)``.
 
     ``pairs`` may also be a sequence of (P_k, 2) arrays, one per plane: the terms are then summed
     over the planes. Returns ``{"mid", "dir", "sym"}`` scalars with ``sym = mid + dir``:

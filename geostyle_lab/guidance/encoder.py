@@ -1,6 +1,6 @@
 """The approximate VAE encoder: a per-pixel affine map from RGB to SDXL latents.
 
-The paper (DESIGN.md §2) replaces SDXL's VAE encoder during optimization by a 4×4 matrix ``A``
+The paper (docs/method.md §3) replaces SDXL's VAE encoder during optimization by a 4×4 matrix ``A``
 fitted by least squares on renders of the source mesh::
 
     z[c, y, x] ≈ Σ_j A[c, j] · [r, g, b, 1][j]        (render downsampled to the latent size)

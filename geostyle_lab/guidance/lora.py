@@ -1,4 +1,4 @@
-"""Style extraction: DreamBooth LoRA training on SDXL (DESIGN.md §1).
+"""Style extraction: DreamBooth LoRA training on SDXL (docs/method.md §2).
 
 The paper fine-tunes rank-16 LoRA adapters on the SDXL UNet with the DreamBooth objective on the
 reference images, prompt "A photo of TOK sculpture", no prior-preservation loss, lr 1e-4, 800

@@ -17,7 +17,7 @@ Public API (small and stable; the SDXL backend imports it)::
     add_noise(z, eps, t, alphas_cumprod) -> z_t                      z, eps: (B, C, H, W)
     sds_from_noise_pred(z, eps, eps_hat, t, alphas_cumprod, cfg) -> (loss, grad)
 
-The recipe (DESIGN.md §3, official GeoStyle code)::
+The recipe (docs/method.md §4, official GeoStyle code)::
 
     t ~ U{t_lo, ..., t_hi},  eps ~ N(0, I),  z_t = sqrt(abar_t) z + sqrt(1 - abar_t) eps
     eps_hat = backend(z_t, t)                         (no gradient through the backend)

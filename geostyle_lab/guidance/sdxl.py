@@ -8,7 +8,7 @@ Hugging Face cache (always ``local_files_only=True``; nothing is downloaded), lo
     model/                 (e.g. a snapshot of stabilityai/stable-diffusion-xl-base-1.0)
       unet/ vae/ text_encoder/ text_encoder_2/ tokenizer/ tokenizer_2/ scheduler/
 
-One SDS step (DESIGN.md §3, official GeoStyle code)::
+One SDS step (docs/method.md §4, official GeoStyle code)::
 
     z      = E(images)                         "approx": A·[r,g,b,1] on the 128² render (LinearEncoder)
                                                 "vae":    the real VAE on the render upsampled to 1024²

@@ -6,7 +6,7 @@
   step, autograd backward = a second solve); ``poisson_solve`` for a one-off solve.
 - ``jacobian_field``: ``JacobianField``, the nn.Module that owns the Jacobians.
 
-See notebooks/03_jacobian_deformer.ipynb and DESIGN.md §4.
+See notebooks/03_jacobian_deformer.ipynb and docs/method.md §5.
 """
 
 from geostyle_lab.geometry.deform.jacobian_field import JacobianField

@@ -1,4 +1,4 @@
-"""Neural Jacobian Fields: per-face Jacobians as parameters, vertices by a Poisson solve (DESIGN.md §4).
+"""Neural Jacobian Fields: per-face Jacobians as parameters, vertices by a Poisson solve (docs/method.md §5).
 
 :class:`JacobianField` owns one 3×3 Jacobian per face, initialised to the identity. Its
 :meth:`~JacobianField.vertices` integrates them with the prefactored :class:`PoissonSolver` on the
@@ -27,7 +27,7 @@ class JacobianField(nn.Module):
         mesh: a ``geostyle_lab.geometry.mesh.Mesh`` (anything with ``.vertices (V, 3)`` and ``.faces
             (F, 3)``) or a ``(vertices, faces)`` tuple of numpy arrays or torch tensors.
         face_mask: optional ``(F,)`` bool; only these faces deform (localized deformation,
-            DESIGN.md §9). The others use the identity whatever their parameter holds, so their
+            docs/method.md §10). The others use the identity whatever their parameter holds, so their
             gradient is exactly zero, and every vertex of theirs is pinned in the Poisson solve
             (bitwise at its source position, seam duplicates included): the unselected parts do
             not move at all, and the selected faces deform with the shared boundary held.
@@ -131,7 +131,7 @@ class JacobianField(nn.Module):
         return self.vertices()
 
     def regularization(self, reduction: str = "face") -> torch.Tensor:
-        """``mean_f ‖J_f - I‖²_F`` (TextDeformer's L_reg, DESIGN.md §4), scalar.
+        """``mean_f ‖J_f - I‖²_F`` (TextDeformer's L_reg, docs/method.md §5), scalar.
 
         Args:
             reduction: ``"face"`` (default): the squared Frobenius norm, averaged over faces.

@@ -1,6 +1,6 @@
 """Discrete differential operators on a triangle mesh: per-face gradient, face-area mass, Laplacian.
 
-All operators are built in float64 with numpy/scipy (DESIGN.md §4):
+All operators are built in float64 with numpy/scipy (docs/method.md §5):
 
 - ``G = grad_operator(V, F)``: (3F, V). Row ``3 f + a`` is the derivative along world axis ``a``
   of a piecewise-linear function on face ``f``, so ``(G @ phi).reshape(F, 3)`` is the per-face
@@ -88,7 +88,7 @@ def mass_matrix(vertices, faces, eps: float = DEGENERATE_EPS) -> sp.dia_matrix:
     """Face-area mass ``M``: diagonal ``(3F, 3F)`` float64, ``M[3f + a, 3f + a] = area_f``.
 
     Degenerate faces get weight 0. ``‖G phi - J‖²_M = Σ_f area_f ‖∇_f phi - J_f‖²`` is the
-    Poisson energy of DESIGN.md §4.
+    Poisson energy of docs/method.md §5.
     """
     v, f = as_mesh_arrays(vertices, faces)
     return _mass(np.where(_degenerate(v, f, eps), 0.0, _areas(v, f)))

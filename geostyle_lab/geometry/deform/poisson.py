@@ -1,4 +1,4 @@
-"""Prefactored Poisson solve from per-face Jacobians to vertices, differentiable (DESIGN.md §4).
+"""Prefactored Poisson solve from per-face Jacobians to vertices, differentiable (docs/method.md §5).
 
 The deformation ``phi: (W, 3)`` of a welded mesh is the least-squares integration of per-face
 Jacobians ``J: (F, 3, 3)`` (``J[f, d, a] = ∂phi_d/∂x_a``, so ``phi = A x`` has ``J_f = A``)::
