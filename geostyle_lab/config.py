@@ -35,10 +35,17 @@ short names are the sections' kinds: ``schedule`` (= ``schedule.kind``), ``guida
 
 Presets (:func:`preset`):
 
-- ``paper`` (default): the paper's schedule — a coarse stage of N1 = 1800 iterations with the cage
-  loss weight decaying linearly to 1 %, then a fine stage to N2 = 3600.
+- ``paper``: the paper's method — a coarse stage of N1 = 1800 iterations with the cage loss weight
+  decaying linearly to 1 %, then a fine stage to N2 = 3600 — with the official code's values
+  wherever the paper states none (SDS scale, λ1, framing, renders, encoder fit; :func:`paper_config`).
 - ``official``: the authors' code — Jacobians updated every iteration for 3600 iterations, the cage
-  loss and the auxiliary (cage) steps only during the first 1000, overlapping with the fine updates.
+  loss and the auxiliary (cage) steps only during the first 1000, overlapping with the fine updates,
+  its coarse stage (boxes refitted every iteration) and its symmetry rule (:func:`official_config`).
+
+The field defaults (``StylizeConfig()``, ``geostyle stylize`` without ``--preset``) are the kit's:
+the ``paper`` schedule and weights, but the kit's SDS scale, λ1 = 10, diagonal framing, 128²
+renders and detected symmetry. docs/fidelity.md (from :mod:`geostyle_lab.fidelity`) lists every
+mechanic and its value in each preset.
 - ``cpu``: the offline reference prior on a CPU in a few minutes (``geostyle demo``), chosen on
   the quality benchmark (benchmarks/bench_quality.py); its departures from the paper are listed in
   :func:`cpu_config`.
@@ -452,7 +459,8 @@ class GuidanceConfig:
     t_max: Annotated[Real, Field(gt=0.0, le=1.0)] = 0.98
     """Highest diffusion time as a fraction of 1000 (official: t = 980)."""
     weighting: Choice("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m") = "1-alpha_bar"
-    """SDS weight w(t): ``1-alpha_bar`` (paper), ``uniform``, ``sqrt_alpha_bar_1m``."""
+    """SDS weight w(t): ``1-alpha_bar`` (official code; the paper writes w_t), ``uniform``,
+    ``sqrt_alpha_bar_1m``."""
     grad_clamp: Positive | None = 2.0
     """Clamp of the SDS gradient (official: ±2)."""
     sds_reduction: Choice("mean", "sum", "batch_mean") = "mean"

@@ -421,7 +421,7 @@ def fit_linear_encoder(
     view_distribution: str = "kit",
     resize: str = "area",
 ) -> LinearEncoder:
-    """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
+    """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views; official code: 1024² renders → 128²).
 
     Args:
         mesh: :class:`geostyle_lab.geometry.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
@@ -433,7 +433,7 @@ def fit_linear_encoder(
         renderer: a :class:`geostyle_lab.render.Renderer` (default: ``Renderer(resolution=resolution)``).
         generator: source of the views and of the VAE posterior samples.
         batch_size: views per VAE call.
-        resolution: render size fed to the VAE (paper: 1024; the tiny model: e.g. 64).
+        resolution: render size fed to the VAE (official code: 1024; the tiny model: e.g. 64).
         latent_size: fit resolution; None = the VAE's latent size (resolution / 8).
         model: the model folder / components the VAE belongs to (recorded in the metadata and used
             to identify the fit; default: ``vae`` itself).

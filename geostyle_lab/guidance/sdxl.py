@@ -100,8 +100,8 @@ class SDXLGuidance(Guidance):
         sds: :class:`SDSConfig` (t range, weighting, clamp, reduction).
         device, dtype: default CUDA + fp16 when available, else CPU + fp32 (ignored for loaded
             components).
-        latent_size: latent resolution of the "approx" path (paper: 128).
-        vae_resolution: render size fed to the real VAE in "vae" mode (paper: 1024; latents are 1/8).
+        latent_size: latent resolution of the "approx" path (official code: 128).
+        vae_resolution: render size fed to the real VAE in "vae" mode (official code: 1024; latents are 1/8).
         time_ids: SDXL micro-conditioning (official code: (1024, 1024, 0, 0, 1024, 1024)).
         vae_gradient_checkpointing: checkpoint the VAE encoder in "vae" mode (less memory, slower;
             set on the shared VAE module).
