@@ -1,4 +1,5 @@
-"""Evaluation of a stylization (the paper's App. C and the kit's own measures): style agreement, content kept, mesh quality.
+"""Evaluation of a stylization (the paper's App. C, and the kit's own measures): style agreement,
+content kept, mesh quality.
 
 All geometric metrics compare a *result* with its *source*, which share faces (the method keeps
 topology and vertex order), and are computed in the source's normalized frame so that distances

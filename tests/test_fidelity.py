@@ -58,7 +58,8 @@ def test_unit_cube_fills_the_official_share_of_the_frame(frame, half_side):
     if frame == "largest_side":
         assert width / res == pytest.approx(0.933, abs=1e-3)
     # the renderer agrees: the silhouette's middle row covers that many pixels (±1 at the edges)
-    out = Renderer(resolution=res, sigma=0.0)(v.float(), torch.as_tensor(st.mesh.faces), views.to(dtype=torch.float32))
+    faces = torch.as_tensor(st.mesh.faces)
+    out = Renderer(resolution=res, sigma=0.0)(v.float(), faces, views.to(dtype=torch.float32))
     alpha = out["alpha"][0].squeeze()
     covered = float((alpha[res // 2] > 0.5).sum())
     assert abs(covered - expected) <= 1.5
@@ -177,13 +178,16 @@ def test_box_weights_identities():
     axes = rotation_from_6d(torch.randn(6, generator=g, dtype=torch.float64))
     assert torch.allclose(axes @ axes.T, torch.eye(3, dtype=torch.float64)) and torch.det(axes) > 0
     assert torch.allclose(rotation_from_6d(axes[:2].reshape(6)), axes)  # its first two rows give it back
-    center, size = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64), torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
+    center = torch.tensor([0.3, -0.2, 1.0], dtype=torch.float64)
+    size = torch.tensor([2.0, 1.0, 0.5], dtype=torch.float64)
     p = torch.randn(20, 3, generator=g, dtype=torch.float64)
     w = box_weights(p, center, axes, size)
     torch.testing.assert_close(w.sum(-1), torch.ones(20, dtype=torch.float64))
     torch.testing.assert_close(w @ box_corners(center, axes, size), p)  # reproduces points, in or out
-    np.testing.assert_allclose(w.numpy(), _naive_weights(p.numpy(), center.numpy(), axes.numpy(), size.numpy()))
-    assert torch.autograd.gradcheck(lambda x: box_weights(x, center, axes, size), (p[:4].clone().requires_grad_(),))
+    naive = _naive_weights(p.numpy(), center.numpy(), axes.numpy(), size.numpy())
+    np.testing.assert_allclose(w.numpy(), naive)
+    x0 = p[:4].clone().requires_grad_()
+    assert torch.autograd.gradcheck(lambda x: box_weights(x, center, axes, size), (x0,))
 
 
 def test_pca_box_matches_previous_axes():
@@ -216,11 +220,18 @@ def test_one_official_coarse_iteration_by_hand():
     q = Σ α_s (u_s − ½) ∘ size (the first row r1 = e_x, its derivative projects q off e_x). Adam's
     first step moves every entry with a non-zero gradient by exactly lr against its sign.
     """
-    from geostyle_lab.geometry.obb_refit import SIZE_EPS, RefitBoxes, box_weights, refit_boxes, refit_cage_loss
+    from geostyle_lab.geometry.obb_refit import (
+        SIZE_EPS,
+        RefitBoxes,
+        box_weights,
+        refit_boxes,
+        refit_cage_loss,
+    )
 
     dt = torch.float64
     c0 = torch.tensor([1.0, 2.0, 3.0], dtype=dt)
-    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-0.5, 0.5) for z in (-0.25, 0.25)], dtype=dt)
+    corners = torch.tensor([[x, y, z] for x in (-1.0, 1.0) for y in (-0.5, 0.5) for z in (-0.25, 0.25)],
+                           dtype=dt)
     samples = torch.tensor([[0.5, y, z] for y in (-0.25, 0.25) for z in (-0.1, 0.1)], dtype=dt)
     verts = torch.cat([corners, samples]) + c0
     labels = torch.zeros(12, dtype=torch.long)
@@ -245,11 +256,13 @@ def test_one_official_coarse_iteration_by_hand():
     torch.testing.assert_close(boxes.rot6d.grad[0], torch.tensor([0.0, 1.0, 0.2, 0.0, 0.0, 0.0], dtype=dt))
     opt.step()
     eps = SIZE_EPS  # the refit raises each box's upper extent by it (official: 1e-8)
-    torch.testing.assert_close(boxes.center.detach()[0], c0 + torch.tensor([eps / 2 - lr, eps / 2, eps / 2], dtype=dt),
+    moved_centre = c0 + torch.tensor([eps / 2 - lr, eps / 2, eps / 2], dtype=dt)
+    torch.testing.assert_close(boxes.center.detach()[0], moved_centre,
                                rtol=0, atol=1e-10)  # Adam eps 1e-8: lr·eps/|g| short
     torch.testing.assert_close(boxes.size.detach()[0], torch.tensor([2.0 - lr, 1.0, 0.5], dtype=dt) + eps,
                                rtol=0, atol=1e-10)  # Adam eps 1e-8: lr·eps/|g| short
-    torch.testing.assert_close(boxes.rot6d.detach()[0], torch.tensor([1.0, -lr, -lr, 0.0, 1.0, 0.0], dtype=dt),
+    stepped_6d = torch.tensor([1.0, -lr, -lr, 0.0, 1.0, 0.0], dtype=dt)
+    torch.testing.assert_close(boxes.rot6d.detach()[0], stepped_6d,
                                rtol=0, atol=1e-10)  # Adam eps 1e-8: lr·eps/|g| short
     # the cage loss of the (unchanged) mesh in the stepped box, against the weights written out
     c1, a1, s1 = (t.detach() for t in boxes.frames())
@@ -262,7 +275,8 @@ def test_one_official_coarse_iteration_by_hand():
     loss = refit_cage_loss(box_weights(v, c1[labels], a1[labels], s1[labels]), w_base, labels, fitted)
     naive_new = _naive_weights(verts.numpy(), c0.numpy() + [eps / 2 - lr, eps / 2, eps / 2], rows,
                                np.array([2.0 - lr, 1.0, 0.5]) + eps)
-    naive_base = _naive_weights(verts.numpy(), c0.numpy() + eps / 2, np.eye(3), np.array([2.0, 1.0, 0.5]) + eps)
+    naive_base = _naive_weights(verts.numpy(), c0.numpy() + eps / 2, np.eye(3),
+                                np.array([2.0, 1.0, 0.5]) + eps)
     assert float(loss.detach()) == pytest.approx(((naive_new - naive_base) ** 2).sum() / 12, rel=1e-9)
     assert float(loss.detach()) > 0
     loss.backward()
@@ -333,7 +347,8 @@ def test_official_resize_is_antialiased_bilinear():
     assert not torch.allclose(aa, area)
     const = torch.full((1, 3, 64, 64), 0.3, dtype=torch.float64)
     for f in ("area", "bilinear_aa"):
-        torch.testing.assert_close(downsample(const, 16, f), torch.full((1, 3, 16, 16), 0.3, dtype=torch.float64))
+        expected = torch.full((1, 3, 16, 16), 0.3, dtype=torch.float64)
+        torch.testing.assert_close(downsample(const, 16, f), expected)
     with pytest.raises(ConfigError, match="resize"):
         downsample(x, 8, "nearest")
     # the encoder applies the filter it was fitted with

@@ -248,7 +248,8 @@ def test_cli_official_recipe(tiny_sdxl_dir, tmp_path):
     from PIL import Image
 
     for i in range(2):
-        Image.fromarray((torch.rand(36, 30, 3, generator=gen(i)) * 255).byte().numpy()).save(images / f"{i}.png")
+        pixels = (torch.rand(36, 30, 3, generator=gen(i)) * 255).byte().numpy()
+        Image.fromarray(pixels).save(images / f"{i}.png")
     rc = main(["train-style", "--model", str(tiny_sdxl_dir), "--images", str(images), "--out",
                str(tmp_path / "o"), "--recipe", "official", "--steps", "1", "--rank", "2",
                "--resolution", "32", "--device", "cpu"])

@@ -34,7 +34,8 @@ def register(subparsers) -> None:
         "--out", required=True, help="output .safetensors file (refused when it exists unless --overwrite)"
     )
     p.add_argument("--views", type=int, default=500, help="random views to fit on (paper: 500)")
-    p.add_argument("--res", type=int, default=1024, help="render resolution fed to the VAE (official code: 1024)")
+    p.add_argument("--res", type=int, default=1024,
+                   help="render resolution fed to the VAE (official code: 1024)")
     p.add_argument("--view-distribution", choices=("kit", "official"), default="kit",
                    help="fitting views: kit (elevation U[10, 30], the optimization's) or official "
                         "(elevation 30 Beta(1, 5), azimuth U[0, 361))")

@@ -86,5 +86,6 @@ def run(args) -> int:
         overwrite=args.overwrite,
         progress=True,
     )
-    print(f"wrote {result.path} ({recipe.steps} steps, rank {recipe.rank}, final loss {result.losses[-1]:.4f})")
+    print(f"wrote {result.path} ({recipe.steps} steps, rank {recipe.rank}, "
+          f"final loss {result.losses[-1]:.4f})")
     return 0

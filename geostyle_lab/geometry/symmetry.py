@@ -389,10 +389,9 @@ def detect_symmetry(
         raise ConfigError(f"symmetry mode must be one of {sorted(MODES)}, got {mode!r}")
     if mode == "official":
         rule = MODES["official"]
-        planes = _official_planes(_as_vertices(vertices), rule["pair_tol"] if pair_tol is None else pair_tol,
-                                  rule["max_mean_tol"] if max_mean_tol is None else max_mean_tol,
-                                  rule["min_pair_fraction"] if min_pair_fraction is None else min_pair_fraction,
-                                  workers)
+        given = {"pair_tol": pair_tol, "max_mean_tol": max_mean_tol, "min_pair_fraction": min_pair_fraction}
+        tol, mean_tol, fraction = (rule[k] if v is None else v for k, v in given.items())
+        planes = _official_planes(_as_vertices(vertices), tol, mean_tol, fraction, workers)
         return planes if max_planes is None else planes[:max_planes]
     rule = dict(MODES[mode])
     for key, value in (("pair_tol", pair_tol), ("min_pair_fraction", min_pair_fraction),

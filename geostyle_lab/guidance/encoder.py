@@ -421,7 +421,8 @@ def fit_linear_encoder(
     view_distribution: str = "kit",
     resize: str = "area",
 ) -> LinearEncoder:
-    """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views; official code: 1024² renders → 128²).
+    """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views; official
+    code: 1024² renders → 128²).
 
     Args:
         mesh: :class:`geostyle_lab.geometry.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;

@@ -314,7 +314,8 @@ def encoder_fit_views(
     u = _uniform(n, (0.0, 1.0), generator, "elevation")
     el = 30.0 * (1.0 - (1.0 - u) ** 0.2)
     dtype = dtype or torch.get_default_dtype()
-    return Views.from_angles(az, el, torch.full((n,), float(distance)), torch.full((n,), float(fov)), dtype=dtype)
+    dist, fovs = torch.full((n,), float(distance)), torch.full((n,), float(fov))
+    return Views.from_angles(az, el, dist, fovs, dtype=dtype)
 
 
 def turntable_views(
