@@ -333,7 +333,16 @@ class CageConfig:
     """Parts, the auxiliary mesh and the per-part cages of the coarse stage (docs/method.md §6, §7, §10)."""
 
     parts: Text | None = None
-    """Per-face part labels (.npy, PartField's format)."""
+    """Per-face part labels (.npy, PartField's format). With ``preprocess=official`` a file may
+    count the user's faces or, as the official code's files do, the cleaned mesh's."""
+    preprocess: Choice("none", "official") = "none"
+    """What is done to the source mesh first: ``none`` (kit default, ``paper`` and ``cpu``: the
+    user's mesh as it is, every component kept) or ``official`` (``official`` preset: the
+    official code's clean-up, :mod:`geostyle_lab.geometry.preprocess`: coincident vertices merged,
+    unused ones dropped, connected components under 80 % of the mesh's diagonal deleted). The
+    result keeps the user's vertex and face order: removed vertices stay where they were. The
+    paper says nothing; the ``paper`` preset keeps the mesh (deleting a user's parts is not a
+    default the kit takes)."""
     num_parts: IntIn(1, 10**6) = 1
     """Parts of the built-in segmentation when ``parts`` is unset (1 = the whole mesh is one part)."""
     local_parts: PartIds | None = None
@@ -842,7 +851,7 @@ def official_config() -> StylizeConfig:
         cfg,
         schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
         symmetry=SymmetryConfig(mode="off", symmetry_rule="official"),
-        cages=CageConfig(cage_stage="official", aux_sampling_ratio=0.5),
+        cages=CageConfig(cage_stage="official", aux_sampling_ratio=0.5, preprocess="official"),
     )
 
 

@@ -40,7 +40,7 @@ from tqdm.auto import tqdm
 
 from geostyle_lab import objective, viz
 from geostyle_lab.config import RenderConfig, StylizeConfig
-from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
+from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError, ShapeError, write_guard
 from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
 from geostyle_lab.geometry.deform import JacobianField, OffsetField
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
@@ -53,6 +53,7 @@ from geostyle_lab.geometry.parts import (
     local_part_mask,
     segment_parts,
 )
+from geostyle_lab.geometry.preprocess import official_cleanup
 from geostyle_lab.geometry.symmetry import detect_symmetry, reference_mirror_agreement
 from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
 from geostyle_lab.guidance.reference import ReferenceGuidance
@@ -238,6 +239,21 @@ class Stylizer:
         self.device = torch.device(cfg.run.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch sees no CUDA device")
+        # the official clean-up (preprocess=official): the run works on the cleaned mesh and
+        # result_mesh() maps it back to the user's
+        self.user_mesh, self.cleanup = mesh, None
+        if cfg.cages.preprocess == "official":
+            self.cleanup = official_cleanup(mesh)
+            mesh = self.cleanup.mesh
+            if self.cleanup.changed:
+                warnings.warn(
+                    f"preprocess=official: {self.user_mesh.num_faces - mesh.num_faces} of "
+                    f"{self.user_mesh.num_faces} faces and {self.user_mesh.num_vertices - mesh.num_vertices} "
+                    f"of {self.user_mesh.num_vertices} vertices removed (duplicates, unused vertices, "
+                    "components under 80 % of the diagonal); they keep their places in the result",
+                    stacklevel=2)
+            if face_labels is not None:
+                face_labels = self.cleanup.face_labels(face_labels, source="face_labels")
         self.source = mesh
         verts_n, self.normalization = normalize(mesh.vertices, frame=cfg.render.frame)
         self.mesh = mesh.with_vertices(verts_n)
@@ -248,7 +264,7 @@ class Stylizer:
         part_ids = None  # the user's id of each part when labels were renumbered
         if face_labels is None:
             if cfg.cages.parts:
-                face_labels, part_ids = load_part_labels(cfg.cages.parts, self.mesh, return_ids=True)
+                face_labels, part_ids = self._load_parts(cfg.cages.parts)
             elif cfg.cages.num_parts > 1:
                 face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
             else:
@@ -330,6 +346,25 @@ class Stylizer:
         self.skipped = 0
         self._cfg_distance = cfg.render.distance * (self._diagonal() if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
+
+    def _load_parts(self, path) -> tuple[np.ndarray, np.ndarray]:
+        """Part labels of the run's mesh from ``path``; with the official clean-up, a file that
+        counts the user's faces (or vertices) is mapped to the cleaned faces, and one that counts
+        the cleaned faces (as the official code's PartField files do) is taken as it is."""
+        if self.cleanup is None:
+            return load_part_labels(path, self.mesh, return_ids=True)
+        try:
+            labels, ids = load_part_labels(path, self.user_mesh, return_ids=True)
+        except PartsError as exc:
+            if "match neither" not in str(exc):
+                raise
+            labels, ids = load_part_labels(path, self.mesh, return_ids=True)
+            if self.cleanup.changed:
+                warnings.warn(f"{path}: {len(labels)} labels count the faces left by the official "
+                              "clean-up (preprocess=official), as the official code's files do; "
+                              "used as they are", stacklevel=3)
+            return labels, ids
+        return self.cleanup.face_labels(labels, source=str(path)), ids
 
     def _aux_count(self) -> int:
         """Spheres of the auxiliary mesh: ``aux_samples``, or ``int(aux_sampling_ratio × V)``."""
@@ -575,8 +610,12 @@ class Stylizer:
             return (self.framed(v) if self.cfg.render.render_normalized else v).cpu().numpy()
 
     def result_mesh(self) -> Mesh:
-        """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale)."""
-        mesh = self.source.with_vertices(self.result_vertices())
+        """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale). With
+        the official clean-up, the user's mesh: cleaned vertices moved, removed ones in place."""
+        if self.cleanup is not None:
+            mesh = self.cleanup.restore(self.user_mesh, self.result_vertices())
+        else:
+            mesh = self.source.with_vertices(self.result_vertices())
         mesh.normals = None
         mesh.face_normals = None
         return mesh
@@ -675,7 +714,8 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
 ADDED_FIELDS = {"normal_floor": 0.0, "frame": "diagonal", "symmetry_rule": "tolerant",
                 "aux_sampling_ratio": None, "cage_stage": "kit",
-                "encoder_view_sampling": "kit", "encoder_resize": "area"}
+                "encoder_view_sampling": "kit", "encoder_resize": "area",
+                "preprocess": "none"}
 
 
 def _sha256(*parts: bytes) -> str:
@@ -994,8 +1034,9 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, out_dir, overwrite
     if references is None and g.style and (g.backend == "reference" or not g.model):
         references = load_references(g.style)
     if guidance is None:
-        verts_n, _ = normalize(mesh.vertices, frame=cfg.render.frame)
-        guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
+        run_mesh = official_cleanup(mesh).mesh if cfg.cages.preprocess == "official" else mesh
+        verts_n, _ = normalize(run_mesh.vertices, frame=cfg.render.frame)
+        guidance = build_guidance(cfg, run_mesh.with_vertices(verts_n), references)
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
     ckpt_dir = out / "checkpoints" if out is not None else None
     if resume and ckpt_dir is not None:

@@ -384,3 +384,92 @@ def test_sdxl_path_runs_with_each_preset(name, tiny_sdxl_dir):
     assert all(math.isfinite(r["sds"]) and math.isfinite(r["aux_sds"]) for r in result.history[:1])
     assert result.metrics["faces_identical"] and result.metrics["skipped_steps"] == 0
     assert not np.allclose(result.mesh.vertices, mesh.vertices)
+
+
+# --- the official clean-up ----------------------------------------------------------------------
+def _messy_mesh():
+    """An ellipsoid (642 vertices) whose vertex 5 is split in two coincident copies, plus a small
+    tetrahedron inside it (a component well under 80 % of the diagonal; the diagonal is the whole
+    mesh's, so a far one would make the ellipsoid itself "small") and an unused vertex."""
+    s = trimesh.creation.icosphere(subdivisions=3)
+    v = np.asarray(s.vertices) * [1.0, 0.6, 0.8]
+    f = np.asarray(s.faces, dtype=np.int64).copy()
+    n = len(v)
+    v = np.concatenate([v, v[5:6]])  # vertex n: a copy of 5, used by the faces of 5 at odd rows
+    odd = np.nonzero((f == 5).any(1))[0][1::2]
+    f[odd] = np.where(f[odd] == 5, n, f[odd])
+    tet = np.array([[0.2, 0, 0], [0.3, 0, 0], [0.2, 0.1, 0], [0.2, 0, 0.1]])
+    tet_faces = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]]) + len(v)
+    v = np.concatenate([v, tet, [[0.0, 5.0, 0.0]]])  # the last vertex is unused
+    f = np.concatenate([f, tet_faces])
+    return Mesh(vertices=v, faces=f), n, len(s.faces)
+
+
+def test_official_cleanup_by_hand():
+    from geostyle_lab.geometry.preprocess import official_cleanup
+
+    mesh, n, nf = _messy_mesh()
+    c = official_cleanup(mesh)
+    assert c.changed and c.mesh.num_vertices == n and c.mesh.num_faces == nf
+    np.testing.assert_array_equal(c.face_index, np.arange(nf))  # the tetrahedron's 4 faces go
+    np.testing.assert_array_equal(c.vertex_index, np.arange(n))
+    assert c.vertex_of[n] == c.vertex_of[5] == 5  # the copy is merged into its first occurrence
+    assert (c.vertex_of[n + 1:] == -1).all()  # tetrahedron and unused vertex dropped
+    s = trimesh.creation.icosphere(subdivisions=3)
+    np.testing.assert_array_equal(c.mesh.faces, np.asarray(s.faces))  # faces as before the split
+    # the result in the user's layout: cleaned vertices moved, the others where they were
+    moved = c.mesh.vertices * 2.0
+    out = c.restore(mesh, moved)
+    assert out.num_vertices == mesh.num_vertices and np.array_equal(out.faces, mesh.faces)
+    np.testing.assert_allclose(out.vertices[:n], moved)
+    np.testing.assert_allclose(out.vertices[n], moved[5])
+    np.testing.assert_allclose(out.vertices[n + 1:], mesh.vertices[n + 1:])
+    # labels of the user's faces or of the cleaned ones
+    labels = np.arange(mesh.num_faces)
+    np.testing.assert_array_equal(c.face_labels(labels), np.arange(nf))
+    np.testing.assert_array_equal(c.face_labels(np.arange(nf)[::-1]), np.arange(nf)[::-1])
+    from geostyle_lab.errors import PartsError
+
+    with pytest.raises(PartsError, match="clean-up"):
+        c.face_labels(np.arange(7))
+
+
+def test_official_cleanup_measures_components_against_the_whole_mesh():
+    from geostyle_lab.geometry.preprocess import official_cleanup
+
+    a = trimesh.creation.icosphere(subdivisions=1)
+    v = np.concatenate([a.vertices, np.asarray(a.vertices) * 0.9 + [2.5, 0, 0]])
+    f = np.concatenate([a.faces, np.asarray(a.faces) + len(a.vertices)])
+    # the spheres' diagonals, 2√3 ≈ 3.46 and 3.12, against 80 % of the whole mesh's, 0.8 · 5.25
+    # = 4.2: both are "small" and nothing would be left; at 0.5 both stay, at 0.63 only the first
+    whole = float(np.linalg.norm(v.max(0) - v.min(0)))
+    assert whole == pytest.approx(math.sqrt(4.4**2 + 8.0), rel=1e-6)
+    from geostyle_lab.errors import MeshError
+
+    with pytest.raises(MeshError, match="no faces"):
+        official_cleanup(Mesh(vertices=v, faces=f))
+    assert official_cleanup(Mesh(vertices=v, faces=f), 0.5).mesh.num_faces == 2 * len(a.faces)
+    first = official_cleanup(Mesh(vertices=v, faces=f), 0.63)
+    np.testing.assert_array_equal(first.face_index, np.arange(len(a.faces)))
+
+
+def test_stylize_with_the_official_cleanup(tmp_path):
+    from geostyle_lab.geometry.preprocess import official_cleanup
+    from geostyle_lab.pipeline import stylize
+
+    mesh, n, nf = _messy_mesh()
+    labels_cleaned = (official_cleanup(mesh).mesh.vertices[np.asarray(
+        trimesh.creation.icosphere(subdivisions=3).faces)].mean(1)[:, 0] > 0).astype(np.int64)
+    path = tmp_path / "parts.npy"
+    np.save(path, labels_cleaned)  # counts the cleaned faces, as the official PartField files do
+    cfg = StylizeConfig().override({"preprocess": "official", "parts": str(path), "iters": 2,
+                                    "coarse_iters": 1, "resolution": 24, "views_per_iter": 1,
+                                    "aux_samples": 16, "symmetry": "off", "checkpoint_every": 0,
+                                    "preview_every": 0, "turntable_frames": 1, "lr_jacobians": 0.05})
+    with pytest.warns(UserWarning, match="clean-up"):
+        result = stylize(cfg, mesh, guidance=_MeanGuidance(), progress=False)
+    out = result.mesh
+    assert out.num_vertices == mesh.num_vertices and np.array_equal(out.faces, mesh.faces)
+    np.testing.assert_allclose(out.vertices[n + 1:], mesh.vertices[n + 1:])  # removed: in place
+    np.testing.assert_allclose(out.vertices[n], out.vertices[5])  # the merged copy moved with it
+    assert not np.allclose(out.vertices[:n], mesh.vertices[:n])
