@@ -229,7 +229,8 @@ class Stylizer:
         guidance: a guidance backend (see :mod:`geostyle_lab.guidance`), e.g. from
             :func:`build_guidance`.
         face_labels: ``(F,)`` part label per face; None uses ``cfg.cages.parts`` (a .npy file), or the
-            built-in segmentation into ``cfg.cages.num_parts`` parts (one part when 1).
+            built-in segmentation into ``cfg.cages.num_parts`` parts (one part when 1). With
+            ``cfg.cages.preprocess="official"`` the labels may also count the cleaned mesh's faces.
         references: the loaded references: the silhouette metrics, the reference cameras of
             ``view_sampling="references"`` and the symmetry check of ``symmetry_reference_iou``.
     """

@@ -72,7 +72,7 @@ INVALID: dict[str, list] = {
     "t_max": [0.0, 1.5, NAN, 0.01],  # 0.01 <= t_min (0.02)
     "weighting": ["linear"],
     "grad_clamp": [0.0, -2.0, NAN, INF],
-    "sds_reduction": ["max"],
+    "sds_reduction": ["max", "batch"],
     "style": [""],
     "reference_space": ["clip"],
     "reference_resolution": [0, 2, -64, 10**5],
@@ -100,6 +100,13 @@ INVALID: dict[str, list] = {
     "preview_every": [-100],
     "turntable_frames": [0, -1],
     "extra": ["notes", [1, 2]],
+    "frame": ["unit", 2],
+    "symmetry_rule": ["strict"],
+    "encoder_view_sampling": ["beta"],
+    "encoder_resize": ["nearest"],
+    "cage_stage": ["refit"],
+    "aux_sampling_ratio": [0.0, -0.5, 1.5, NAN],
+    "preprocess": ["pymeshlab"],
 }
 
 
