@@ -123,6 +123,11 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
         if cfg.guidance.encoder_mode == "approx":
             if cfg.guidance.encoder:
                 encoder = LinearEncoder.load(cfg.guidance.encoder, mesh=mesh, model=cfg.guidance.model)
+                fitted = {"frame": encoder.metadata.get("frame", "diagonal"), "resize": encoder.resize}
+                wanted = {"frame": cfg.render.frame, "resize": cfg.guidance.encoder_resize}
+                if fitted != wanted:
+                    warnings.warn(f"{cfg.guidance.encoder}: fitted with {fitted}, this run uses {wanted} "
+                                  "(geostyle fit-encoder --frame/--resize)", stacklevel=2)
             else:
                 if mesh is None:
                     raise ConfigError("fitting the approximate encoder needs the mesh")

@@ -473,3 +473,33 @@ def test_stylize_with_the_official_cleanup(tmp_path):
     np.testing.assert_allclose(out.vertices[n + 1:], mesh.vertices[n + 1:])  # removed: in place
     np.testing.assert_allclose(out.vertices[n], out.vertices[5])  # the merged copy moved with it
     assert not np.allclose(out.vertices[:n], mesh.vertices[:n])
+
+
+def test_fit_encoder_cli_records_the_presets_fit_and_stylize_checks_it(tiny_sdxl_dir, tmp_path):
+    import warnings
+
+    from geostyle_lab.cli import main
+    from geostyle_lab.config import preset
+    from geostyle_lab.geometry.io import save_mesh
+    from geostyle_lab.guidance.encoder import LinearEncoder
+    from geostyle_lab.pipeline import build_guidance
+
+    mesh, _ = _small_mesh()
+    save_mesh(tmp_path / "m.obj", mesh)
+    out = tmp_path / "enc.safetensors"
+    rc = main(["fit-encoder", "--model", str(tiny_sdxl_dir), "--mesh", str(tmp_path / "m.obj"),
+               "--out", str(out), "--views", "2", "--res", "64", "--device", "cpu", "--frame", "largest_side",
+               "--view-distribution", "official", "--resize", "bilinear_aa"])
+    assert rc == 0
+    enc = LinearEncoder.load(out)
+    assert enc.metadata["frame"] == "largest_side" and enc.metadata["view_distribution"] == "official"
+    assert enc.resize == "bilinear_aa"
+    verts, _ = normalize(mesh.vertices, frame="largest_side")
+    cfg = preset("paper").override({"model": str(tiny_sdxl_dir), "encoder": str(out)})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        build_guidance(cfg, mesh.with_vertices(verts))  # the presets' fit: no warning
+    kit = StylizeConfig().override({"model": str(tiny_sdxl_dir), "encoder": str(out)})
+    with pytest.warns(UserWarning, match="fitted with"):
+        guidance = build_guidance(kit, mesh.with_vertices(normalize(mesh.vertices)[0]))
+    assert guidance.linear_encoder.resize == "area"  # the run's setting is applied

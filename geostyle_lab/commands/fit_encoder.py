@@ -42,6 +42,8 @@ def register(subparsers) -> None:
     p.add_argument("--frame", choices=("diagonal", "largest_side"), default="diagonal",
                    help="normalization the mesh is rendered in (the run's render.frame; "
                         "paper/official presets: largest_side)")
+    p.add_argument("--resize", choices=("area", "bilinear_aa"), default="area",
+                   help="render -> latent size filter (the run's encoder_resize; presets: bilinear_aa)")
     p.add_argument("--batch-size", type=int, default=4, help="views per VAE call (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the views and VAE samples (default 0)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when available, else cpu)")
@@ -75,6 +77,7 @@ def run(args) -> int:
         progress=True,
         frame=args.frame,
         view_distribution=args.view_distribution,
+        resize=args.resize,
     )
     encoder.save(out, extra={"mesh_file": str(Path(args.mesh).resolve()), "seed": args.seed})
     r2 = ", ".join(f"{x:.3f}" for x in encoder.metadata["r2"])
