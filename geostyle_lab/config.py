@@ -35,10 +35,17 @@ short names are the sections' kinds: ``schedule`` (= ``schedule.kind``), ``guida
 
 Presets (:func:`preset`):
 
-- ``paper`` (default): the paper's schedule — a coarse stage of N1 = 1800 iterations with the cage
-  loss weight decaying linearly to 1 %, then a fine stage to N2 = 3600.
+- ``paper``: the paper's method — a coarse stage of N1 = 1800 iterations with the cage loss weight
+  decaying linearly to 1 %, then a fine stage to N2 = 3600 — with the official code's values
+  wherever the paper states none (SDS scale, λ1, framing, renders, encoder fit; :func:`paper_config`).
 - ``official``: the authors' code — Jacobians updated every iteration for 3600 iterations, the cage
-  loss and the auxiliary (cage) steps only during the first 1000, overlapping with the fine updates.
+  loss and the auxiliary (cage) steps only during the first 1000, overlapping with the fine updates,
+  its coarse stage (boxes refitted every iteration) and its symmetry rule (:func:`official_config`).
+
+The field defaults (``StylizeConfig()``, ``geostyle stylize`` without ``--preset``) are the kit's:
+the ``paper`` schedule and weights, but the kit's SDS scale, λ1 = 10, diagonal framing, 128²
+renders and detected symmetry. docs/fidelity.md (from :mod:`geostyle_lab.fidelity`) lists every
+mechanic and its value in each preset.
 - ``cpu``: the offline reference prior on a CPU in a few minutes (``geostyle demo``), chosen on
   the quality benchmark (benchmarks/bench_quality.py); its departures from the paper are listed in
   :func:`cpu_config`.
@@ -242,7 +249,7 @@ _SOURCE: contextvars.ContextVar[str] = contextvars.ContextVar("config_source", d
 
 @section
 class ScheduleConfig:
-    """The iteration schedule (DESIGN.md §7): how long each stage runs and how many views each step
+    """The iteration schedule (docs/method.md §8): how long each stage runs and how many views each step
     renders."""
 
     kind: Choice("paper", "official") = "paper"
@@ -276,18 +283,19 @@ class ScheduleConfig:
 
 @section
 class LossWeights:
-    """The weights of the loss terms, λ1–λ6 of the paper (DESIGN.md §7; the terms themselves are in
+    """The weights of the loss terms, λ1–λ6 of the paper (docs/method.md §8; the terms themselves are in
     :mod:`geostyle_lab.objective`)."""
 
     lambda_aux_sds: NonNegative = 10.0
-    """λ1, SDS on the auxiliary (sphere) render (official: the SDS weight 10)."""
+    """λ1, SDS on the auxiliary (sphere) render. Kit default (and ``cpu`` preset) 10; the official
+    configs' ``aux_sds_weight`` is 1 (``paper`` and ``official`` presets; the paper gives no value)."""
     lambda_aux_sym: NonNegative = 1.0
     """λ2, symmetry of the sphere centres (paper: not stated; kit: 1)."""
     lambda_attach: NonNegative = 0.0
     """λ_attach, keeps adjacent part cages attached where their parts meet (kit; the paper has no
     such term, so 0 in the ``paper`` and ``official`` presets)."""
     lambda_sds: NonNegative = 10.0
-    """λ3, SDS on the mesh render (official: SDS weight 10 with mean reduction)."""
+    """λ3, SDS on the mesh render (official: 10, with the ``batch_mean`` reduction)."""
     lambda_sds_coarse: NonNegative | None = None
     """λ3 during the coarse stage (kit; None = ``lambda_sds``, as the paper)."""
     lambda_reg: NonNegative = 0.001
@@ -300,8 +308,9 @@ class LossWeights:
     lambda_cage: NonNegative = 1000.0
     """λ6, cage loss weight at the start (official: 1000–2000)."""
     cage_decay: Choice("linear", "constant") = "linear"
-    """λ6(t): ``linear`` = λ6 (1 − 0.99 t / N) (paper), ``constant`` = λ6 until the end of the
-    cage window, then 0 (one official variant)."""
+    """λ6(t): ``linear`` = λ6 (1 − 0.99 t / N) (paper; the official code decays the same way, over
+    N − 1), ``constant`` = λ6 until the end of the cage window, then 0 (a kit ablation: neither the
+    paper nor the official code has it)."""
 
 
 @section
@@ -334,10 +343,19 @@ class OptimConfig:
 
 @section
 class CageConfig:
-    """Parts, the auxiliary mesh and the per-part cages of the coarse stage (DESIGN.md §5, §6, §9)."""
+    """Parts, the auxiliary mesh and the per-part cages of the coarse stage (docs/method.md §6, §7, §10)."""
 
     parts: Text | None = None
-    """Per-face part labels (.npy, PartField's format)."""
+    """Per-face part labels (.npy, PartField's format). With ``preprocess=official`` a file may
+    count the user's faces or, as the official code's files do, the cleaned mesh's."""
+    preprocess: Choice("none", "official") = "none"
+    """What is done to the source mesh first: ``none`` (kit default, ``paper`` and ``cpu``: the
+    user's mesh as it is, every component kept) or ``official`` (``official`` preset: the
+    official code's clean-up, :mod:`geostyle_lab.geometry.preprocess`: coincident vertices merged,
+    unused ones dropped, connected components under 80 % of the mesh's diagonal deleted). The
+    result keeps the user's vertex and face order: removed vertices stay where they were. The
+    paper says nothing; the ``paper`` preset keeps the mesh (deleting a user's parts is not a
+    default the kit takes)."""
     num_parts: PartCount = "auto"
     """Parts of the built-in segmentation when ``parts`` is unset: ``auto`` (kit default; a mesh
     of several connected components is cut along them, a connected one into the count its
@@ -351,14 +369,35 @@ class CageConfig:
     ``glued`` (kit: the surface whose per-face Jacobians are the linear maps of the part cages,
     integrated by the Poisson solve, so parts stay attached; solid, like the references)."""
     aux_samples: IntIn(1, 10**7) = 256
-    """Farthest-point samples of the auxiliary mesh (kit; the official count varies)."""
+    """Farthest-point samples of the auxiliary mesh (kit; the paper gives no count). Unused when
+    ``aux_sampling_ratio`` is set."""
+    aux_sampling_ratio: Fraction | None = None
+    """Sphere count as a fraction of the vertex count, ``int(ratio × V)`` (the official code's
+    ``aux_sampling_ratio``, 0.05–1.0 in its example configs; the ``official`` preset takes 0.5,
+    its bunny's). None: ``aux_samples`` (kit default, ``paper`` and ``cpu``)."""
     aux_radius: Positive = 0.03
-    """Icosphere radius relative to the normalized mesh (official: 0.03)."""
+    """Icosphere radius in units of the normalized source's half bounding-box diagonal (official:
+    0.03 in its ``largest_side`` frame; with ``frame=largest_side`` the kit takes the radius in
+    normalized units, as the official code, so the spheres do not grow with the frame)."""
     aux_subdivisions: IntIn(0, 6) = 0
     """Icosphere subdivisions (official: 0)."""
     cage_refit: bool = False
-    """Official code: every iteration refits the OBBs and takes one Adam step on fresh cage
-    parameters. ``False`` (kit default) keeps one set of cage parameters for the whole stage."""
+    """Kit variant: every coarse iteration commits the cages' motion to the sphere centres, refits
+    the boxes on the current mesh and starts fresh cage parameters and optimizer. Not the official
+    code's stage (its spheres keep their own motion, its boxes keep the kit's parametrization):
+    that is ``cage_stage="official"``. ``False`` (default) keeps one set of cage parameters."""
+    cage_stage: Choice("kit", "official") = "kit"
+    """How the coarse stage moves the parts. ``kit`` (default; ``paper`` and ``cpu`` presets): the
+    paper's reading, one :class:`~geostyle_lab.geometry.cage.Cages` transform per part for the
+    whole stage, the cage loss comparing each vertex's source and target cage coordinates.
+    ``official`` (``official`` preset): the authors' code (:mod:`geostyle_lab.geometry.obb_refit`):
+    every iteration the part boxes are refitted on the current mesh (PCA, axes matched to the
+    previous ones), the sphere centres re-derived from the current mesh's sampled vertices
+    (trilinear in the refitted box), one step (``cage_optimizer``, ``lr_cage``: official Adam,
+    1e-4) taken on fresh box parameters (centre, per-axis size, 6D rotation), and the cage loss
+    compares the mesh's weights in the stepped boxes with those in the refitted ones. Needs
+    ``aux_render="spheres"``, ``cage_loss_kind="trilinear"``, no ``root_cage`` or ``cage_refit``;
+    ``per_axis_scale``, ``cage_rotation`` and ``cage_bounds`` do not apply."""
     per_axis_scale: bool = False
     """Cage scale per box axis instead of one scalar (paper: scalar)."""
     cage_rotation: Choice("6d", "axis_angle") = "6d"
@@ -383,10 +422,20 @@ class CageConfig:
 
 @section
 class SymmetryConfig:
-    """Reflective symmetry (DESIGN.md §6): detection of the planes and which are kept."""
+    """Reflective symmetry (docs/method.md §7): detection of the planes and which are kept."""
 
     mode: Choice("auto", "on", "off") = "auto"
-    """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``."""
+    """``auto`` (detect), ``on`` (detect, error when none is found) or ``off``. The paper calls
+    symmetry optional and 8 of the 10 official example configs leave it off, so the ``paper`` and
+    ``official`` presets have ``off`` (ask for it with ``--symmetry auto``); the kit default and the
+    ``cpu`` preset detect it (``auto``)."""
+    symmetry_rule: Choice("tolerant", "paper", "official") = "tolerant"
+    """Which detection rule decides whether a plane is a symmetry (``geometry.symmetry.MODES``):
+    ``tolerant`` (kit default, ``cpu``: refined planes, robust to 0.5 % vertex noise), ``paper``
+    (``paper`` preset: every vertex's mirror distance below τ1, their mean below τ2; the paper gives
+    no values, the kit's are 0.01 and 0.005 of the diagonal) or ``official`` (``official`` preset:
+    the PCA planes through the centroid as they are, pairs closer than 0.001 × the largest side,
+    accepted with at least V/10 pairs whose mean error is below 0.001 × the largest side)."""
     max_symmetry_planes: IntIn(0, 100) = 3
     """At most this many detected planes are used (best first): each adds mirrored partners to
     the auxiliary mesh, and near-spherical shapes have many (kit)."""
@@ -399,7 +448,7 @@ class SymmetryConfig:
 
 @section
 class GuidanceConfig:
-    """Score distillation and its backends (DESIGN.md §3 and "Guidance backends"): SDXL with a style
+    """Score distillation and its backends (docs/method.md §4 and §11): SDXL with a style
     LoRA, or the offline reference prior."""
 
     backend: Choice("auto", "sdxl", "reference") = "auto"
@@ -413,9 +462,20 @@ class GuidanceConfig:
     encoder: Text | None = None
     """Fitted linear encoder file from ``geostyle fit-encoder`` (fitted on the fly when unset)."""
     encoder_mode: Choice("approx", "vae") = "approx"
-    """``approx``: fitted 4×4 map on the 128² render (paper: crucial); ``vae``: the real encoder."""
+    """``approx``: the fitted 4×4 map on the render brought to 128² (paper: crucial); ``vae``: the
+    real encoder on the render, the paper's ablation when the render is 1024² (``resolution=1024``,
+    as the ``paper`` and ``official`` presets; a smaller render is upsampled, with a warning)."""
     encoder_views: IntIn(1, 10**6) = 500
     """Views used to fit the approximate encoder (paper: 500)."""
+    encoder_resize: Choice("area", "bilinear_aa") = "area"
+    """How the approximate encoder brings the render to the latent size (128² for SDXL): ``area``
+    (kit default: block mean) or ``bilinear_aa`` (``paper`` and ``official`` presets: the official
+    code's antialiased bilinear resize of its 1024² renders). Used when fitting and applying."""
+    encoder_view_sampling: Choice("kit", "official") = "kit"
+    """Where the encoder's fitting views are drawn: ``kit`` (default, ``cpu``: the optimization's
+    ranges, elevation U[10°, 30°], azimuth U[0°, 360°)) or ``official`` (``paper`` and ``official``
+    presets: the official code's elevation 30° × Beta(1, 5), azimuth U[0°, 361°); the paper says
+    only "random viewpoints")."""
     prompt: Text = "A TOK style sculpture"
     """SDS prompt (official)."""
     text_condition: Text | None = None
@@ -429,11 +489,15 @@ class GuidanceConfig:
     t_max: Annotated[Real, Field(gt=0.0, le=1.0)] = 0.98
     """Highest diffusion time as a fraction of 1000 (official: t = 980)."""
     weighting: Choice("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m") = "1-alpha_bar"
-    """SDS weight w(t): ``1-alpha_bar`` (paper), ``uniform``, ``sqrt_alpha_bar_1m``."""
+    """SDS weight w(t): ``1-alpha_bar`` (official code; the paper writes w_t), ``uniform``,
+    ``sqrt_alpha_bar_1m``."""
     grad_clamp: Positive | None = 2.0
     """Clamp of the SDS gradient (official: ±2)."""
-    sds_reduction: Choice("mean", "sum") = "mean"
-    """Reduction of the detached-target MSE (official: mean)."""
+    sds_reduction: Choice("mean", "sum", "batch_mean") = "mean"
+    """Reduction of the detached-target MSE: ``batch_mean`` is the official code's
+    ``(0.5 / B) · mse_mean`` over the B views of a step (``paper`` and ``official`` presets; the
+    paper states no scale); ``mean`` (kit default, the ``cpu`` preset) is B times larger, so the same
+    λ3 weighs the SDS term B× (4× at 4 views) against the other terms."""
     sds_blur: BlurRange = (0.0, 0.0)
     """Std of the Gaussian blur of the SDS gradient, as a fraction of the image side, at the first
     and at the last iteration (linear in between; kit, coarse to fine). A blurred gradient reaches
@@ -463,17 +527,27 @@ class GuidanceConfig:
 
 @section
 class RenderConfig:
-    """The soft renderer and the cameras of the optimization (DESIGN.md §8)."""
+    """The soft renderer and the cameras of the optimization (docs/method.md §9)."""
 
     resolution: IntIn(8, 4096) = 128
-    """Render resolution of the optimization (paper: 1024 rendered, 128² for the latent path;
-    kit: renders 128² directly)."""
+    """Render resolution of the optimization. ``paper`` and ``official`` presets: 1024 (the official
+    code's ``train_res``; the paper does not say), brought to 128² for the approximate encoder
+    (``encoder_resize``) and fed whole to the VAE in the ``vae`` ablation. Kit default 128 (the
+    latent size: the approximate path needs no more), ``cpu`` 64."""
     fov: Annotated[Real, Field(gt=0.0, lt=180.0)] = 30.0
     """Field of view in degrees (paper: 30)."""
+    frame: Choice("diagonal", "largest_side") = "diagonal"
+    """How the source is normalized before anything is rendered: bounding-box centre at the origin
+    and ``diagonal`` 2 (kit default, the ``cpu`` preset) or ``largest_side`` 2 (the official code,
+    nvdiffrec's ``unit_size``; ``paper`` and ``official`` presets, the paper does not say). At the
+    same camera the object covers up to √3× more of the image in the ``largest_side`` frame
+    (a cube: 1.73×, the bundled table: about 1.35×)."""
     distance: Positive = 5.0
-    """Camera distance (paper: 5; official: 5 × bbox extent, see ``distance_relative``)."""
+    """Camera distance in normalized units (paper: 5; the official code: a fixed 5)."""
     distance_relative: bool = False
-    """Multiply ``distance`` by the normalized mesh's bbox extent (official code)."""
+    """Multiply ``distance`` by the normalized source's bounding-box diagonal (kit: 2 in the
+    ``diagonal`` frame, 2 to 2√3 in the ``largest_side`` frame). Not the official code: its
+    ``adapt_dist`` sets attributes its camera never reads, so its distance stays 5."""
     elevation: DegreeRange(-90.0, 90.0) = (10.0, 30.0)
     """Elevation range in degrees (paper: U[10, 30])."""
     azimuth: DegreeRange(-720.0, 720.0) = (0.0, 360.0)
@@ -538,6 +612,59 @@ class RunConfig:
     """Free-form notes saved with the result (kit)."""
 
 
+@section
+class StyleTrainingConfig:
+    """The DreamBooth LoRA recipe of ``geostyle train-style`` (style extraction, before any run;
+    not a section of :class:`StylizeConfig`). :func:`training_recipe` names the two recipes.
+
+    The paper states rank 16, lr 1e-4, 800 steps, the prompt and no prior preservation, and nothing
+    else: resolution, crops, flips and text-encoder training are the kit's (``kit`` recipe) or the
+    official ``train.sh``'s (``official`` recipe) choices, not the paper's.
+    """
+
+    steps: IntIn(1, 10**7) = 800
+    """Optimizer steps (paper: 800)."""
+    rank: IntIn(1, 1024) = 16
+    """LoRA rank, ``lora_alpha = rank`` (paper: 16)."""
+    lr: Positive = 1e-4
+    """AdamW learning rate of the UNet LoRA (paper: 1e-4)."""
+    weight_decay: NonNegative = 1e-4
+    """AdamW weight decay of the UNet LoRA (official script's default: 1e-4)."""
+    resolution: IntIn(8, 4096) = 1024
+    """Training image size (kit: 1024, SDXL's native size; official ``train.sh``: 512)."""
+    center_crop: bool = True
+    """Centre crop after resizing the shorter side (kit); False: random crop (official)."""
+    random_flip: bool = True
+    """Horizontal flips with p = 0.5 (kit); the official script has none."""
+    train_text_encoder: bool = False
+    """LoRA on both CLIP text encoders too (official: yes; kit: no)."""
+    text_encoder_lr: Positive | None = None
+    """AdamW learning rate of the text-encoder LoRA (official: 5e-6; None: ``lr``)."""
+    text_encoder_weight_decay: NonNegative | None = None
+    """AdamW weight decay of the text-encoder LoRA (official: 1e-3; None: ``weight_decay``)."""
+
+    def kwargs(self) -> dict[str, typing.Any]:
+        """Keyword arguments of :func:`geostyle_lab.guidance.lora.train_style_lora`."""
+        return dataclasses.asdict(self)
+
+
+#: The DreamBooth recipes of ``geostyle train-style --recipe``.
+TRAINING_RECIPES = ("kit", "official")
+
+
+def training_recipe(name: str) -> StyleTrainingConfig:
+    """``kit`` (default: 1024 px, centre crop, random flips, UNet LoRA only) or ``official`` (the
+    official ``train.sh``: 512 px, random crop, no flips, LoRA on both text encoders too with
+    lr 5e-6 and weight decay 1e-3). Both: rank 16, lr 1e-4, 800 steps, as the paper."""
+    if name == "kit":
+        return StyleTrainingConfig()
+    if name == "official":
+        return StyleTrainingConfig(resolution=512, center_crop=False, random_flip=False,
+                                   train_text_encoder=True, text_encoder_lr=5e-6,
+                                   text_encoder_weight_decay=1e-3)
+    raise ConfigError(f"unknown training recipe {name!r}: expected one of {', '.join(TRAINING_RECIPES)}")
+
+
 #: The sections of :class:`StylizeConfig`, by attribute name.
 SECTIONS: dict[str, type] = {
     "schedule": ScheduleConfig,
@@ -579,7 +706,7 @@ def short_key(path: str) -> str:
 
 @section
 class StylizeConfig:
-    """Every hyperparameter of a GeoStyle run (DESIGN.md §3–§9), in typed sections.
+    """Every hyperparameter of a GeoStyle run (docs/method.md §4–§10), in typed sections.
 
     Each section validates itself when made; so does a changed copy (:meth:`override`).
     """
@@ -719,15 +846,48 @@ def parse_overrides(items: typing.Sequence[str], *, source: str = "--set") -> di
 def preset(name: str) -> StylizeConfig:
     """The named preset: ``paper``, ``official``, ``demo`` or ``cpu``."""
     if name == "paper":
-        return StylizeConfig()
+        return paper_config()
     if name == "official":
-        return StylizeConfig(schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
-                             weights=LossWeights(cage_decay="linear"))
+        return official_config()
     if name == "demo":
         return demo_config()
     if name == "cpu":
         return cpu_config()
     raise ConfigError(f"unknown preset {name!r}: expected one of {', '.join(PRESETS)}")
+
+
+def paper_config() -> StylizeConfig:
+    """The ``paper`` preset: the paper's method, with the official code's values where the paper
+    states none. Each choice is a row of :data:`geostyle_lab.fidelity.MECHANICS` (docs/fidelity.md).
+
+    Against the field defaults (the kit's): the SDS loss at the official scale
+    (``sds_reduction="batch_mean"``), the official auxiliary SDS weight (λ1 = 1), the official
+    framing (largest side 2, camera at a fixed 5), symmetry off unless asked for, with the
+    paper's detection rule when it is, the encoder fitted on the official view distribution,
+    1024² renders resized to 128² by antialiased bilinear for the approximate encoder.
+    """
+    return StylizeConfig(
+        weights=LossWeights(lambda_aux_sds=1.0),
+        symmetry=SymmetryConfig(mode="off", symmetry_rule="paper"),
+        guidance=GuidanceConfig(sds_reduction="batch_mean", encoder_view_sampling="official",
+                                encoder_resize="bilinear_aa"),
+        render=RenderConfig(frame="largest_side", resolution=1024),
+    )
+
+
+def official_config() -> StylizeConfig:
+    """The ``official`` preset: the authors' code (``changwoonchoi/GeoStyle``) where it and the paper
+    differ: the official schedule (Jacobians every iteration for 3600, cage window 1000) and the
+    official symmetry-detection rule (symmetry still off unless asked for) and the official coarse
+    stage (``cage_stage="official"``, spheres for half the vertices), on top of
+    :func:`paper_config`'s official values where the paper is silent."""
+    cfg = paper_config()
+    return dataclasses.replace(
+        cfg,
+        schedule=ScheduleConfig(kind="official", iters=3600, cage_iters=1000),
+        symmetry=SymmetryConfig(mode="off", symmetry_rule="official"),
+        cages=CageConfig(cage_stage="official", aux_sampling_ratio=0.5, preprocess="official"),
+    )
 
 
 def fit_schedule(cfg: StylizeConfig, coarse_fraction: float = 0.5) -> StylizeConfig:
@@ -761,7 +921,7 @@ def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 
     Miniature: 260 iterations instead of 3600 (coarse 150, fine 110), renders at 128² (the latent
-    size) with the posterior at 64², per-axis cage scales (the prototype in DESIGN.md showed the
+    size) with the posterior at 64², per-axis cage scales (a prototype run showed the
     coarse stage needs them with this prior), learning rates 2.5× (Jacobians) and 200× (cages) the
     official ones to make up for the short schedule, a stronger Jacobian regularizer (0.2) and
     symmetry weight (10) to keep the short, noisy run smooth, a closer camera (distance 3.5 instead of 5)

@@ -1,4 +1,4 @@
-"""The coarse-to-fine stylization loop (DESIGN.md §7) and its outputs.
+"""The coarse-to-fine stylization loop (docs/method.md §8) and its outputs.
 
 :class:`Stylizer` holds the state of one run — the Jacobian field, the auxiliary sphere mesh and
 its part cages, the optimizers, the random generator — and advances it one iteration at a time
@@ -41,12 +41,21 @@ from tqdm.auto import tqdm
 
 from geostyle_lab import objective, viz
 from geostyle_lab.config import RenderConfig, StylizeConfig
-from geostyle_lab.errors import ConfigError, GeoStyleError, OutputError, ShapeError, describe_write_error, write_guard
+from geostyle_lab.errors import (
+    ConfigError,
+    GeoStyleError,
+    OutputError,
+    PartsError,
+    ShapeError,
+    describe_write_error,
+    write_guard,
+)
 from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
 from geostyle_lab.geometry.deform import JacobianField, OffsetField
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh, Normalization, normalize
+from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes, refit_cage_loss
 from geostyle_lab.geometry.parts import (
     auto_parts,
     face_to_vertex_labels,
@@ -55,6 +64,7 @@ from geostyle_lab.geometry.parts import (
     save_parts_png,
     segment_parts,
 )
+from geostyle_lab.geometry.preprocess import official_cleanup
 from geostyle_lab.geometry.symmetry import detect_symmetry, reference_mirror_agreement
 from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
 from geostyle_lab.guidance.reference import ReferenceGuidance
@@ -81,11 +91,12 @@ __all__ = ["OutputLock", "StylizeConfig", "Stylizer", "StylizeResult", "bounding
 GUIDANCE_FIELDS = (
     *(f"guidance.{k}" for k in (
         "backend", "model", "lora", "lora_scale", "encoder", "encoder_mode", "encoder_views",
+        "encoder_view_sampling", "encoder_resize",
         "prompt", "text_condition", "cfg_scale", "cfg_form",
         "t_min", "t_max", "weighting", "grad_clamp", "sds_reduction",
         "style", "reference_space", "reference_resolution", "reference_augment", "view_window",
     )),
-    "render.background", "run.seed", "run.device",
+    "render.background", "render.frame", "run.seed", "run.device",
 )  # fmt: skip
 
 
@@ -123,6 +134,11 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
         if cfg.guidance.encoder_mode == "approx":
             if cfg.guidance.encoder:
                 encoder = LinearEncoder.load(cfg.guidance.encoder, mesh=mesh, model=cfg.guidance.model)
+                fitted = {"frame": encoder.metadata.get("frame", "diagonal"), "resize": encoder.resize}
+                wanted = {"frame": cfg.render.frame, "resize": cfg.guidance.encoder_resize}
+                if fitted != wanted:
+                    warnings.warn(f"{cfg.guidance.encoder}: fitted with {fitted}, this run uses {wanted} "
+                                  "(geostyle fit-encoder --frame/--resize)", stacklevel=2)
             else:
                 if mesh is None:
                     raise ConfigError("fitting the approximate encoder needs the mesh")
@@ -133,7 +149,11 @@ def build_guidance(cfg: StylizeConfig, mesh: Mesh | None = None, references=None
                     model=cfg.guidance.model,
                     generator=torch.Generator().manual_seed(cfg.run.seed),
                     device=cfg.run.device,
+                    frame=cfg.render.frame,
+                    view_distribution=cfg.guidance.encoder_view_sampling,
+                    resize=cfg.guidance.encoder_resize,
                 )
+            encoder.resize = cfg.guidance.encoder_resize
         return SDXLGuidance(
             components,
             lora=cfg.guidance.lora,
@@ -225,7 +245,8 @@ class Stylizer:
         guidance: a guidance backend (see :mod:`geostyle_lab.guidance`), e.g. from
             :func:`build_guidance`.
         face_labels: ``(F,)`` part label per face; None uses ``cfg.cages.parts`` (a .npy file), or the
-            built-in segmentation into ``cfg.cages.num_parts`` parts (one part when 1).
+            built-in segmentation into ``cfg.cages.num_parts`` parts (one part when 1). With
+            ``cfg.cages.preprocess="official"`` the labels may also count the cleaned mesh's faces.
         references: the loaded references: the silhouette metrics, the reference cameras of
             ``view_sampling="references"`` and the symmetry check of ``symmetry_reference_iou``.
     """
@@ -235,17 +256,32 @@ class Stylizer:
         self.device = torch.device(cfg.run.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch sees no CUDA device")
+        # the official clean-up (preprocess=official): the run works on the cleaned mesh and
+        # result_mesh() maps it back to the user's
+        self.user_mesh, self.cleanup = mesh, None
+        if cfg.cages.preprocess == "official":
+            self.cleanup = official_cleanup(mesh)
+            mesh = self.cleanup.mesh
+            if self.cleanup.changed:
+                warnings.warn(
+                    f"preprocess=official: {self.user_mesh.num_faces - mesh.num_faces} of "
+                    f"{self.user_mesh.num_faces} faces and {self.user_mesh.num_vertices - mesh.num_vertices} "
+                    f"of {self.user_mesh.num_vertices} vertices removed (duplicates, unused vertices, "
+                    "components under 80 % of the diagonal); they keep their places in the result",
+                    stacklevel=2)
+            if face_labels is not None:
+                face_labels = self.cleanup.face_labels(face_labels, source="face_labels")
         self.source = mesh
         # vertices no face uses take no part in the run and stay where they are (result_vertices)
         used = np.unique(mesh.faces)
         self._used = None if len(used) == mesh.num_vertices else used
         if self._used is None:
-            verts_n, self.normalization = normalize(mesh.vertices)
+            verts_n, self.normalization = normalize(mesh.vertices, frame=cfg.render.frame)
             self.mesh = mesh.with_vertices(verts_n)
         else:
             remap = np.full(mesh.num_vertices, -1, dtype=np.int64)
             remap[used] = np.arange(len(used))
-            verts_n, self.normalization = normalize(mesh.vertices[used])
+            verts_n, self.normalization = normalize(mesh.vertices[used], frame=cfg.render.frame)
             self.mesh = Mesh(vertices=verts_n, faces=remap[mesh.faces])
         self.references = references
         self.guidance = guidance
@@ -254,9 +290,8 @@ class Stylizer:
         part_ids = None  # the user's id of each part when labels were renumbered
         self.parts_note = "part labels given"
         if face_labels is None:
-            if cfg.cages.parts:  # per-vertex labels count the source's vertices, unused ones included
-                labelled = self.mesh if self._used is None else Mesh(vertices=mesh.vertices, faces=mesh.faces)
-                face_labels, part_ids = load_part_labels(cfg.cages.parts, labelled, return_ids=True)
+            if cfg.cages.parts:
+                face_labels, part_ids = self._load_parts(cfg.cages.parts)
                 self.parts_note = f"part labels from {cfg.cages.parts}"
             elif cfg.cages.num_parts == "auto":
                 chosen = auto_parts(self.mesh, seed=cfg.run.seed)
@@ -298,8 +333,10 @@ class Stylizer:
         self.aux = build_aux_mesh(
             verts_n,
             self.vertex_labels,
-            num_samples=min(cfg.cages.aux_samples, self.mesh.num_vertices),
-            radius=cfg.cages.aux_radius,
+            num_samples=self._aux_count(),
+            # build_aux_mesh scales the radius by the half-diagonal (1 in the diagonal frame); the
+            # official radius is in normalized units of its largest_side frame
+            radius=cfg.cages.aux_radius / (0.5 * self._diagonal()),
             subdivisions=cfg.cages.aux_subdivisions,
             planes=planes,
             seed=cfg.run.seed,
@@ -329,6 +366,15 @@ class Stylizer:
         self.opt_jacobians = make_optimizer(
             cfg.optim.optimizer, self.field.parameters(), cfg.optim.lr_jacobians
         )
+        # the official coarse stage (cage_stage="official"): boxes refitted every iteration
+        self.refit_boxes: RefitBoxes | None = None
+        self._refit_axes: torch.Tensor | None = None
+        if cfg.cages.cage_stage == "official":
+            c = cfg.cages
+            if c.aux_render != "spheres" or c.cage_loss_kind != "trilinear" or c.root_cage or c.cage_refit:
+                raise ConfigError("cage_stage=official is the official sphere render and trilinear cage "
+                                  "loss: it needs aux_render=spheres, cage_loss_kind=trilinear, "
+                                  "root_cage=false and cage_refit=false")
         self.opt_cage = self._cage_optimizer()
         self._clips = {"cage": SpikeClip(cfg.optim.spike_clip), "jacobian": SpikeClip(cfg.optim.spike_clip)}
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
@@ -337,8 +383,41 @@ class Stylizer:
         self.history: list[dict] = []
         self.skipped = 0  # optimizer steps skipped (cage and Jacobian steps)
         self.skipped_mesh = 0  # of them, Jacobian steps: the mesh did not move in that iteration
-        self._cfg_distance = cfg.render.distance * (2.0 if cfg.render.distance_relative else 1.0)
+        self._cfg_distance = cfg.render.distance * (self._diagonal() if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
+
+    def _load_parts(self, path) -> tuple[np.ndarray, np.ndarray]:
+        """Part labels of the run's mesh from ``path``; with the official clean-up, a file that
+        counts the user's faces (or vertices) is mapped to the cleaned faces, and one that counts
+        the cleaned faces (as the official code's PartField files do) is taken as it is."""
+        if self.cleanup is None:  # per-vertex labels count the source's vertices, unused ones included
+            labelled = self.mesh if self._used is None else Mesh(vertices=self.source.vertices,
+                                                                  faces=self.source.faces)
+            return load_part_labels(path, labelled, return_ids=True)
+        try:
+            labels, ids = load_part_labels(path, self.user_mesh, return_ids=True)
+        except PartsError as exc:
+            if "match neither" not in str(exc):
+                raise
+            labels, ids = load_part_labels(path, self.mesh, return_ids=True)
+            if self.cleanup.changed:
+                warnings.warn(f"{path}: {len(labels)} labels count the faces left by the official "
+                              "clean-up (preprocess=official), as the official code's files do; "
+                              "used as they are", stacklevel=3)
+            return labels, ids
+        return self.cleanup.face_labels(labels, source=str(path)), ids
+
+    def _aux_count(self) -> int:
+        """Spheres of the auxiliary mesh: ``aux_samples``, or ``int(aux_sampling_ratio × V)``."""
+        v = self.mesh.num_vertices
+        ratio = self.cfg.cages.aux_sampling_ratio
+        return min(self.cfg.cages.aux_samples, v) if ratio is None else min(max(int(v * ratio), 1), v)
+
+    def _diagonal(self) -> float:
+        """Bounding-box diagonal of the normalized source: 2 in the ``diagonal`` frame."""
+        if self.cfg.render.frame == "diagonal":
+            return 2.0
+        return _diagonal(self.mesh.vertices)
 
     def _views_of_references(self):
         if self.cfg.render.view_sampling != "references":
@@ -354,7 +433,8 @@ class Stylizer:
     def _detect_symmetry(self):
         if self.cfg.symmetry.mode == "off":
             return []
-        planes = detect_symmetry(self.mesh.vertices, max_planes=self.cfg.symmetry.max_symmetry_planes)
+        planes = detect_symmetry(self.mesh.vertices, mode=self.cfg.symmetry.symmetry_rule,
+                                 max_planes=self.cfg.symmetry.max_symmetry_planes)
         sym = self.cfg.symmetry
         if sym.mode == "auto" and sym.symmetry_reference_iou is not None and planes:
             planes = self._planes_the_references_keep(planes)
@@ -443,7 +523,12 @@ class Stylizer:
             return self.cages.transform_points(self._anchor_base, self.vertex_labels_tensor)
 
     def aux_centres(self) -> torch.Tensor:
-        """Current sphere centres ``(S, 3)`` moved by the cages."""
+        """Current sphere centres ``(S, 3)`` moved by the cages (``cage_stage="official"``, once
+        refitted: the sampled vertices' weights in the refitted boxes times the boxes' corners now)."""
+        if self.refit_boxes is not None:
+            idx = self.aux.indices
+            corners = self.refit_boxes.corners()[self.vertex_labels_tensor[idx]]  # (S, 8, 3)
+            return torch.einsum("sk,skc->sc", self._w_base[idx], corners)
         return self.cages.transform_points(
             self.aux.centres_tensor(self.device), self.aux.labels_tensor(self.device)
         )
@@ -487,7 +572,9 @@ class Stylizer:
         t0 = time.perf_counter()
         self.guidance.blur = cfg.blur(self.iteration)
         if coarse:
-            if cfg.cages.cage_refit:
+            if cfg.cages.cage_stage == "official":
+                self._refit_official()
+            elif cfg.cages.cage_refit:
                 self._refit_cages()
             weights = objective.aux_weights(cfg)
             for _ in range(accum):
@@ -497,7 +584,7 @@ class Stylizer:
                 for name, value in terms.items():
                     losses.add(name, value)
                 (loss_aux / accum).backward()
-            self._finite_step(loss_aux, list(self.cages.parameters()), self.opt_cage, "cage")
+            self._finite_step(loss_aux, self._cage_parameters(), self.opt_cage, "cage")
 
         weights = objective.mesh_weights(cfg, self.iteration)
         for _ in range(accum):
@@ -544,9 +631,34 @@ class Stylizer:
             self.cages.add_root()
         self.opt_cage = self._cage_optimizer()
 
+    def _refit_official(self) -> None:
+        """The official coarse iteration's start: boxes refitted on the current mesh (axes matched
+        to the last ones), every vertex's weights in its part's box (``_w_base``), fresh box
+        parameters and optimizer (:mod:`geostyle_lab.geometry.obb_refit`)."""
+        with torch.no_grad():
+            verts = self.field.vertices().detach()
+        labels = self.vertex_labels_tensor
+        center, axes, size, self._refit_fitted = refit_boxes(verts, labels, self.cages.num_parts,
+                                                             self._refit_axes)
+        self._refit_axes = axes
+        self._w_base = box_weights(verts, center[labels], axes[labels], size[labels]).detach()
+        self.refit_boxes = RefitBoxes(center, axes, size)
+        self.opt_cage = self._cage_optimizer()
+
+    def official_cage_term(self, verts: torch.Tensor) -> torch.Tensor:
+        """The official cage loss of ``verts (V, 3)``: their weights in the stepped boxes (boxes
+        detached) against their weights in this iteration's refitted boxes."""
+        center, axes, size = (t.detach() for t in self.refit_boxes.frames())
+        labels = self.vertex_labels_tensor
+        weights = box_weights(verts, center[labels], axes[labels], size[labels])
+        return refit_cage_loss(weights, self._w_base, labels, self._refit_fitted)
+
+    def _cage_parameters(self) -> list[torch.nn.Parameter]:
+        return list((self.refit_boxes if self.refit_boxes is not None else self.cages).parameters())
+
     def _cage_optimizer(self) -> torch.optim.Optimizer:
         """A fresh optimizer of the cage parameters (made again when the cages are refitted)."""
-        return make_optimizer(self.cfg.optim.cage_optimizer, self.cages.parameters(), self.cfg.optim.lr_cage)
+        return make_optimizer(self.cfg.optim.cage_optimizer, self._cage_parameters(), self.cfg.optim.lr_cage)
 
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:
@@ -573,8 +685,12 @@ class Stylizer:
             return (self.framed(v) if self.reframes else v).cpu().numpy()
 
     def result_mesh(self) -> Mesh:
-        """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale)."""
-        mesh = self.source.with_vertices(self.result_vertices())
+        """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale). With
+        the official clean-up, the user's mesh: cleaned vertices moved, removed ones in place."""
+        if self.cleanup is not None:
+            mesh = self.cleanup.restore(self.user_mesh, self.result_vertices())
+        else:
+            mesh = self.source.with_vertices(self.result_vertices())
         mesh.normals = None
         mesh.face_normals = None
         return mesh
@@ -599,6 +715,7 @@ class Stylizer:
             "aux_centres": self.aux.centres_tensor(torch.device("cpu")).clone(),
             "opt_jacobians": self.opt_jacobians.state_dict(),
             "opt_cage": self.opt_cage.state_dict(),
+            "refit_axes": None if self._refit_axes is None else self._refit_axes.cpu().clone(),
             "generator": self.generator.get_state(),
             "view_generator": self.view_generator.get_state(),
             "history": self.history,
@@ -631,8 +748,11 @@ class Stylizer:
         self.aux.set_centres(state["aux_centres"])
         self.cages.load_state_dict(state["cages"])
         self.opt_jacobians.load_state_dict(state["opt_jacobians"])
-        self.opt_cage = self._cage_optimizer()
-        self.opt_cage.load_state_dict(state["opt_cage"])
+        if state.get("refit_axes") is not None:  # the official stage refits from these next
+            self._refit_axes = state["refit_axes"].to(self.device)
+        else:
+            self.opt_cage = self._cage_optimizer()
+            self.opt_cage.load_state_dict(state["opt_cage"])
         self.generator.set_state(state["generator"])
         self.view_generator.set_state(state["view_generator"])
         self.history = list(state["history"])
@@ -669,7 +789,9 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 
 #: Config keys added after checkpoints were first written, with their defaults: left out of the
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
-ADDED_FIELDS = {"normal_floor": 0.0, "component_contact": 0.02}
+ADDED_FIELDS = {"normal_floor": 0.0, "component_contact": 0.02, "frame": "diagonal",
+                "symmetry_rule": "tolerant", "aux_sampling_ratio": None, "cage_stage": "kit",
+                "encoder_view_sampling": "kit", "encoder_resize": "area", "preprocess": "none"}
 
 
 def _sha256(*parts: bytes) -> str:
@@ -1147,8 +1269,9 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
     if references is None and g.style and (g.backend == "reference" or not g.model):
         references = load_references(g.style)
     if guidance is None:
-        verts_n, _ = normalize(mesh.vertices)
-        guidance = build_guidance(cfg, mesh.with_vertices(verts_n), references)
+        run_mesh = official_cleanup(mesh).mesh if cfg.cages.preprocess == "official" else mesh
+        verts_n, _ = normalize(run_mesh.vertices, frame=cfg.render.frame)
+        guidance = build_guidance(cfg, run_mesh.with_vertices(verts_n), references)
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
     if progress:
         tqdm.write(st.parts_note, file=sys.stderr)
@@ -1314,6 +1437,12 @@ def _copy_material(source: Mesh, out: Path) -> None:
             shutil.copy2(mtl, target)
 
 
-def normalization_of(mesh: Mesh) -> Normalization:
-    """The normalization the pipeline applies to ``mesh``."""
-    return normalize(mesh.vertices)[1]
+def normalization_of(mesh: Mesh, frame: str = "diagonal") -> Normalization:
+    """The normalization the pipeline applies to ``mesh`` (``cfg.render.frame``)."""
+    return normalize(mesh.vertices, frame=frame)[1]
+
+
+def _diagonal(vertices: np.ndarray) -> float:
+    """Bounding-box diagonal of ``vertices (V, 3)``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))

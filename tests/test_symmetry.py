@@ -1,4 +1,4 @@
-"""Reflective symmetry: plane detection (DESIGN.md §6) and the symmetry losses L_mid, L_dir."""
+"""Reflective symmetry: plane detection (docs/method.md §7) and the symmetry losses L_mid, L_dir."""
 
 from __future__ import annotations
 
@@ -136,7 +136,9 @@ def test_official_and_paper_rules_on_exact_shapes():
     # the paper's rule demands that EVERY vertex pairs: one stray vertex rejects the plane
     stray = np.concatenate([v, (centre + 0.4 * diag * (truth[0] + truth[1]))[None]])
     assert detect_symmetry(stray, mode="paper") == []
-    assert len(detect_symmetry(stray, mode="official")) == 2
+    # the official rule tries the PCA planes through the centroid as they are: the stray vertex
+    # moves the centroid off the planes and the pairs' errors past 0.001 of the largest side
+    assert detect_symmetry(stray, mode="official") == []
 
 
 def test_pairs_convention():
@@ -197,7 +199,7 @@ def test_detect_bad_input():
 
 
 def reference_loss(v: np.ndarray, pairs: np.ndarray) -> tuple[float, float]:
-    """Naive DESIGN.md §6: plane of the midpoints by SVD, then the two means."""
+    """Naive docs/method.md §7: plane of the midpoints by SVD, then the two means."""
     mid = (v[pairs[:, 0]] + v[pairs[:, 1]]) / 2
     centred = mid - mid.mean(0)
     n = np.linalg.svd(centred)[2][-1]

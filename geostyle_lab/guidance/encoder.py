@@ -1,6 +1,6 @@
 """The approximate VAE encoder: a per-pixel affine map from RGB to SDXL latents.
 
-The paper (DESIGN.md §2) replaces SDXL's VAE encoder during optimization by a 4×4 matrix ``A``
+The paper (docs/method.md §3) replaces SDXL's VAE encoder during optimization by a 4×4 matrix ``A``
 fitted by least squares on renders of the source mesh::
 
     z[c, y, x] ≈ Σ_j A[c, j] · [r, g, b, 1][j]        (render downsampled to the latent size)
@@ -36,9 +36,10 @@ from tqdm.auto import tqdm
 
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.geometry.io import load_mesh
+from geostyle_lab.geometry.mesh import FRAMES
 from geostyle_lab.guidance import hf
 from geostyle_lab.guidance.sdxl_models import SDXLComponents, model_config_hash, resolve_model_folder
-from geostyle_lab.render import Renderer, sample_views
+from geostyle_lab.render import Renderer, encoder_fit_views
 
 __all__ = [
     "LinearEncoder",
@@ -54,16 +55,25 @@ __all__ = [
 FORMAT_VERSION = "1"
 
 
-def downsample(images: torch.Tensor, size: int | tuple[int, int]) -> torch.Tensor:
-    """Antialiased resize of ``images (B, C, H, W)`` to ``size``: area mean when shrinking, else bilinear.
+#: Filters of :func:`downsample`: ``area`` (kit) and ``bilinear_aa`` (the official code's).
+RESIZE_FILTERS = ("area", "bilinear_aa")
 
-    The same filter is used when fitting and when applying the map, so the fit sees the pixels the
-    optimization feeds it. For integer factors "area" is the exact mean over each block.
+
+def downsample(images: torch.Tensor, size: int | tuple[int, int], filter: str = "area") -> torch.Tensor:
+    """Antialiased resize of ``images (B, C, H, W)`` to ``size``.
+
+    Shrinking: ``filter="area"`` (kit default) is the mean over each block (exact for integer
+    factors); ``"bilinear_aa"`` is antialiased bilinear (the official code's resize of its 1024²
+    renders to 128²: a triangle filter as wide as the factor). Enlarging: bilinear. The same filter
+    is used when fitting and when applying the map, so the fit sees the pixels the optimization
+    feeds it.
     """
+    if filter not in RESIZE_FILTERS:
+        raise ConfigError(f"resize filter must be one of {RESIZE_FILTERS}, got {filter!r}")
     size = (size, size) if isinstance(size, int) else tuple(size)
     if tuple(images.shape[-2:]) == size:
         return images
-    if images.shape[-2] >= size[0] and images.shape[-1] >= size[1]:
+    if images.shape[-2] >= size[0] and images.shape[-1] >= size[1] and filter == "area":
         return F.interpolate(images, size=size, mode="area")
     return F.interpolate(images, size=size, mode="bilinear", align_corners=False, antialias=True)
 
@@ -168,11 +178,12 @@ def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
     return vertices, faces
 
 
-def _normalized(vertices: np.ndarray) -> np.ndarray:
-    """Bbox centre at the origin, bbox diagonal 2 (the kit's normalized coordinates)."""
+def _normalized(vertices: np.ndarray, frame: str = "diagonal") -> np.ndarray:
+    """Bbox centre at the origin, bbox diagonal (``frame="largest_side"``: largest side) 2, the
+    normalized coordinates of :func:`geostyle_lab.geometry.mesh.normalize`."""
     lo, hi = vertices.min(0), vertices.max(0)
-    diag = float(np.linalg.norm(hi - lo))
-    return (vertices - (lo + hi) / 2) * (2.0 / diag if diag > 0 else 1.0)
+    size = float(np.linalg.norm(hi - lo)) if frame == "diagonal" else float((hi - lo).max())
+    return (vertices - (lo + hi) / 2) * (2.0 / size if size > 0 else 1.0)
 
 
 def mesh_fingerprint(mesh) -> str:
@@ -269,6 +280,8 @@ class LinearEncoder(nn.Module):
         #: the companion fit without the constant column (C, 3), saved alongside; None if unknown
         self.register_buffer("matrix_no_constant", matrix_no_constant)
         self.metadata: dict = dict(metadata or {})
+        #: the filter that brings a render to the latent size (:func:`downsample`), as fitted
+        self.resize: str = str(self.metadata.get("resize", "area"))
 
     @property
     def latent_channels(self) -> int:
@@ -283,7 +296,7 @@ class LinearEncoder(nn.Module):
         if images.dim() != 4 or images.shape[1] != 3:
             raise ShapeError(f"images must be (B, 3, H, W), got {tuple(images.shape)}")
         if latent_size is not None:
-            images = downsample(images, latent_size)
+            images = downsample(images, latent_size, self.resize)
         a = self.matrix.to(images.dtype)
         z = torch.einsum("cj,bjhw->bchw", a[:, :3], images)
         if self.has_constant:
@@ -404,28 +417,39 @@ def fit_linear_encoder(
     views=None,
     device: torch.device | str | None = None,
     progress: bool = False,
+    frame: str = "diagonal",
+    view_distribution: str = "kit",
+    resize: str = "area",
 ) -> LinearEncoder:
-    """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views, 1024² → 128²).
+    """Fit the approximate encoder of ``mesh`` against the real VAE (paper: 500 views; official
+    code: 1024² renders → 128²).
 
     Args:
         mesh: :class:`geostyle_lab.geometry.mesh.Mesh`, a mesh file, or ``(vertices (V, 3), faces (F, 3))``;
             rendered in normalized coordinates (normalized here).
         vae: an ``AutoencoderKL``, :class:`SDXLComponents`, or a model folder.
-        n_views: random views (``sample_views``: elevation U[10°, 30°], azimuth U[0°, 360°)).
+        n_views: random views, drawn by :func:`~geostyle_lab.render.encoder_fit_views` from
+            ``view_distribution``: ``kit`` (elevation U[10°, 30°], azimuth U[0°, 360°), the
+            optimization's ranges) or ``official`` (elevation 30° Beta(1, 5), azimuth U[0°, 361°)).
         renderer: a :class:`geostyle_lab.render.Renderer` (default: ``Renderer(resolution=resolution)``).
         generator: source of the views and of the VAE posterior samples.
         batch_size: views per VAE call.
-        resolution: render size fed to the VAE (paper: 1024; the tiny model: e.g. 64).
+        resolution: render size fed to the VAE (official code: 1024; the tiny model: e.g. 64).
         latent_size: fit resolution; None = the VAE's latent size (resolution / 8).
         model: the model folder / components the VAE belongs to (recorded in the metadata and used
             to identify the fit; default: ``vae`` itself).
         views: explicit :class:`Views` instead of random ones (``n_views`` is then ignored).
         device: where to render and encode (default: the VAE's device).
         progress: show a tqdm progress bar.
+        resize: the filter from the render to the latent size (:func:`downsample`: ``area`` or the
+            official ``bilinear_aa``); recorded, and used by the encoder when it is applied.
+        frame: the normalization the mesh is rendered in (``cfg.render.frame``: ``diagonal`` or
+            ``largest_side``), so that the fit sees the object at the size the optimization does.
 
     Returns a :class:`LinearEncoder` with the affine ``(C, 4)`` map; the map without the constant
     is kept as ``encoder.matrix_no_constant`` and both are saved. See notebooks/02_approximate_encoder.ipynb.
     """
+    explicit_views = views
     if views is None and n_views < 1:
         raise ConfigError(f"n_views must be >= 1, got {n_views}")
     if batch_size < 1:
@@ -434,10 +458,12 @@ def fit_linear_encoder(
     vae_module, owner = _as_vae(vae)
     device = torch.device(device) if device is not None else next(vae_module.parameters()).device
     if views is None:
-        views = sample_views(n_views, generator=generator)
+        views = encoder_fit_views(n_views, generator=generator, distribution=view_distribution)
     n_views = len(views)
     renderer = renderer if renderer is not None else Renderer(resolution=resolution)
-    v = torch.as_tensor(_normalized(vertices), dtype=torch.float32, device=device)
+    if frame not in FRAMES:
+        raise ConfigError(f"frame must be one of {FRAMES}, got {frame!r}")
+    v = torch.as_tensor(_normalized(vertices, frame), dtype=torch.float32, device=device)
     f = torch.as_tensor(faces, dtype=torch.long, device=device)
 
     affine = NormalEquations()
@@ -451,8 +477,8 @@ def fit_linear_encoder(
                 rgb = F.interpolate(rgb, size=(resolution, resolution), mode="bilinear", align_corners=False)
             z = encode_latents(vae_module, rgb, generator=generator)
         fit_size = tuple(z.shape[-2:]) if latent_size is None else (latent_size, latent_size)
-        z = downsample(z, fit_size)
-        pix = downsample(rgb, fit_size)
+        z = downsample(z, fit_size, resize)
+        pix = downsample(rgb, fit_size, resize)
         affine.update(pix.permute(0, 2, 3, 1).reshape(-1, 3), z.permute(0, 2, 3, 1).reshape(-1, z.shape[1]))
         bar.update(len(batch))
     bar.close()
@@ -472,6 +498,9 @@ def fit_linear_encoder(
         "rank": fit.rank,
         "num_pixels": fit.num_samples,
         "renderer": _renderer_info(renderer),
+        "frame": frame,
+        "resize": resize,
+        "view_distribution": view_distribution if explicit_views is None else "given",
     }
     return LinearEncoder(fit.matrix, metadata, matrix_no_constant=fit_lin.matrix)
 

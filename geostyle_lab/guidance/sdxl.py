@@ -8,7 +8,7 @@ Hugging Face cache (always ``local_files_only=True``; nothing is downloaded), lo
     model/                 (e.g. a snapshot of stabilityai/stable-diffusion-xl-base-1.0)
       unet/ vae/ text_encoder/ text_encoder_2/ tokenizer/ tokenizer_2/ scheduler/
 
-One SDS step (DESIGN.md §3, official GeoStyle code)::
+One SDS step (docs/method.md §4, official GeoStyle code)::
 
     z      = E(images)                         "approx": A·[r,g,b,1] on the 128² render (LinearEncoder)
                                                 "vae":    the real VAE on the render upsampled to 1024²
@@ -27,6 +27,7 @@ See notebooks/01_style_extraction.ipynb (LoRA and SDS), 02_approximate_encoder.i
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import torch
@@ -99,8 +100,8 @@ class SDXLGuidance(Guidance):
         sds: :class:`SDSConfig` (t range, weighting, clamp, reduction).
         device, dtype: default CUDA + fp16 when available, else CPU + fp32 (ignored for loaded
             components).
-        latent_size: latent resolution of the "approx" path (paper: 128).
-        vae_resolution: render size fed to the real VAE in "vae" mode (paper: 1024; latents are 1/8).
+        latent_size: latent resolution of the "approx" path (official code: 128).
+        vae_resolution: render size fed to the real VAE in "vae" mode (official code: 1024; latents are 1/8).
         time_ids: SDXL micro-conditioning (official code: (1024, 1024, 0, 0, 1024, 1024)).
         vae_gradient_checkpointing: checkpoint the VAE encoder in "vae" mode (less memory, slower;
             set on the shared VAE module).
@@ -240,6 +241,11 @@ class SDXLGuidance(Guidance):
             return self.linear_encoder(images.float(), latent_size=self.latent_size)
         vae = self.components.vae
         x = images
+        if x.shape[-1] < self.vae_resolution and not getattr(self, "_warned_upsample", False):
+            warnings.warn(f"encoder 'vae' on a {x.shape[-1]}² render upsampled to {self.vae_resolution}²: "
+                          f"not the paper's VAE ablation (render at resolution={self.vae_resolution})",
+                          stacklevel=2)
+            self._warned_upsample = True
         if x.shape[-2:] != (self.vae_resolution, self.vae_resolution):
             x = F.interpolate(x, size=(self.vae_resolution,) * 2, mode="bilinear", align_corners=False)
         x = (2.0 * x - 1.0).to(vae.dtype)

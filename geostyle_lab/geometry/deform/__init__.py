@@ -8,7 +8,7 @@
   null space), toward its cages, touching components kept touching.
 - ``jacobian_field``: ``JacobianField``, the nn.Module that owns the Jacobians.
 
-See notebooks/03_jacobian_deformer.ipynb and DESIGN.md §4.
+See notebooks/03_jacobian_deformer.ipynb and docs/method.md §5.
 """
 
 from geostyle_lab.geometry.deform.components import ComponentMotion, contact_pairs
