@@ -31,10 +31,12 @@
 # **Detection.** Candidate normals are the principal axes of the vertices (and their
 # bisectors); each plane is refined by a mirrored ICP. A plane is accepted when the mirror
 # distances pass thresholds relative to the bounding-box diagonal: every distance
-# $< \tau_1$ and their mean $< \tau_2$ (`mode="paper"`), the official code's rule
-# (`"official"`: pair threshold $0.001$, ≥ 10 % of the vertices paired) or the kit's
-# noise-tolerant default. A k-d tree pairs the vertices in $O(V \log V)$ memory-light time
-# (the official code builds a $V\times V$ matrix). Nothing is miniature here.
+# $< \tau_1$ and their mean $< \tau_2$ (`mode="paper"`) or the kit's noise-tolerant default.
+# The official code's rule (`"official"`) takes the three PCA planes through the centroid as
+# they are, pairs vertices closer than $0.001$ × the largest side and accepts a plane with at
+# least $V/10$ pairs whose mean error is below $0.001$ × the largest side. A k-d tree pairs the
+# vertices in $O(V \log V)$ memory-light time (the official code builds a $V\times V$ matrix).
+# `stylize` uses the rule of `symmetry_rule`. Nothing is miniature here.
 
 # %% [markdown]
 # ## 0. Setup
@@ -79,9 +81,10 @@ panel
 
 # %% [markdown]
 # The same detection for each rule and bump, without touching the panel. The strict `paper`
-# rule (every distance below $\tau_1 = 0.01$) rejects the bumped quadruped; the tolerant rule
-# still accepts it. Loosen the official rule's $\tau_1$ from 0.001 to 0.02 and it accepts
-# spurious planes (last line; try it in the panel).
+# rule (every distance below $\tau_1 = 0.01$) and the official rule (its PCA plane, not
+# refined, through a centroid the bump has moved) reject the bumped quadruped; the tolerant
+# rule still accepts it. Loosening the official rule's pair threshold from 0.001 to 0.02 does
+# not bring the plane back: its mean-error test still holds it to 0.001 (last line).
 
 # %%
 # NBVAL_CHECK_OUTPUT
@@ -89,8 +92,8 @@ quad = samples["quadruped"]
 for bump in (0.0, 0.05, 0.1):
     found = {mode: gw.planes_found(quad, bump, mode) for mode in ("tolerant", "official", "paper")}
     print(f"bump {bump}: planes found per rule {found}")
-print("official rule with tau_1 = 0.02 accepts spurious planes:",
-      gw.planes_found(quad, 0.0, "official", pair_tol=0.02) > 1)
+print("official rule with a 0.02 pair threshold, bump 0.05:",
+      gw.planes_found(quad, 0.05, "official", pair_tol=0.02))
 
 # %% [markdown]
 # ## 3. The losses
