@@ -942,49 +942,26 @@ def demo_config() -> StylizeConfig:
 def cpu_config() -> StylizeConfig:
     """The offline reference prior on a 2-core CPU: the ``cpu`` preset, used by ``geostyle demo``.
 
-    The paper's two stages, with what the quality benchmark (benchmarks/bench_quality.py, see
-    BENCHMARKS.md) showed a short noisy run needs. Departures from the paper, each a named option:
+    The paper's two stages in 600 iterations (300 coarse, 300 fine), with the departures a short,
+    noisy run needs; each is a named option, off in ``paper`` and ``official``, and chosen on the
+    quality benchmark (BENCHMARKS.md, Quality):
 
-    - the coarse stage renders the *glued* cage surface (``aux_render="glued"``: each face takes the
-      linear map of its part's cage and the Poisson solve integrates them, so parts stay attached)
-      instead of the sparse sphere cloud, and pulls the mesh with the Jacobian-space cage loss
-      (``cage_loss_kind="jacobian"``);
-    - bounded cage transforms (``cage_bounds``: scales in [1/3, 3], rotations ±10° per axis-angle
-      entry, translations ±0.3) with per-axis scales;
-    - renders are re-framed to the mesh's bounding box (``render_normalized``), as the references'
-      meshes were, so no stage has to express a global move or scale, and the re-framing is
-      differentiated through (``frame_gradient``), so the loss has no gradient along them, with
-      the frame's gradient shared by the vertices near each extreme (``frame_softness=0.05``),
-      not given to whichever of four tied table legs float rounding puts first;
-    - gradient spikes removed at their source and clipped: the shading normal of a pixel whose
-      blended normals nearly cancel is floored in length (``normal_floor=0.05``) instead of
-      normalized, which bounds its derivative (unit normals made the cage gradient spike up to a
-      thousandfold; Adam's second moment then shrank every later step as much and the cages froze
-      where they were, a different place for every seed and thread count), and what remains is
-      clipped (``spike_clip=3``: a step's gradient norm at most 3x the median of the last 50;
-      BENCHMARKS.md, Quality);
-    - a narrow noise range (``t_min=0.4, t_max=0.6``): with one reference per view window the
-      noise level only rescales the step;
-    - the source's symmetry planes are kept only where the references are mirror-symmetric
-      too (``symmetry_reference_iou=0.9``);
-    - cage scales bounded to [1/3, 3] (a leg that must grow 1.9x stays clear of the bound,
-      where tanh saturates), a cage learning rate of 0.015 over 300 coarse iterations (half the
-      step, more of them: the table's seeds then agree);
-    - views drawn among the references' own cameras (``view_sampling="references"``), references
-      without augmentation, and a blurred SDS gradient, coarse to fine (``sds_blur``), so that
-      a part whose target is far away still gets a pull;
-    - no mesh SDS during the coarse stage (``lambda_sds_coarse=0``: the mesh follows its cages),
-      and no fine stage (``iters == coarse_iters``): on the benchmark, 60 fine iterations (even
-      with the gradients smoothed over the face graph, ``jacobian_smoothing``, and ``uniform_adam``
-      steps, "Large Steps", Nicolet et al. 2021, both kept on for a fine stage added with
-      ``--set iters=...``) took the table from 0.23 to 0.65 of the source's Chamfer distance to the
-      target and bent its legs before the spike clip; with it they neither harm nor help much
-      (0.056 -> 0.054; BENCHMARKS.md, Quality);
-    - 64² renders (the posterior's size), a 3.5 camera distance, a black background and 0.5 px
-      soft edges, as the ``demo`` preset.
+    - coarse stage: the *glued* cage surface is rendered (``aux_render="glued"``) and the mesh
+      follows it through the Jacobian-space cage loss (``cage_loss_kind="jacobian"``); bounded
+      per-axis cage transforms (``cage_bounds``); no mesh SDS (``lambda_sds_coarse=0``);
+    - fine stage: the Jacobians under SDS, their gradient smoothed over the face graph
+      (``jacobian_smoothing``) and ``uniform_adam`` steps ("Large Steps", Nicolet et al. 2021);
+    - renders re-framed to the mesh's bounding box, differentiated through, the frame's
+      gradient shared near each extreme (``render_normalized``, ``frame_gradient``,
+      ``frame_softness``);
+    - gradient spikes removed at their source (``normal_floor``) and clipped (``spike_clip``);
+    - a narrow noise range (``t_min``, ``t_max``), a blurred SDS gradient (``sds_blur``), views among
+      the references' own cameras (``view_sampling="references"``), no reference augmentation;
+    - symmetry planes kept only where the references agree (``symmetry_reference_iou``);
+    - 64² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
-        schedule=ScheduleConfig(kind="paper", iters=300, coarse_iters=300, views_per_iter=4),
+        schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),
         weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=10.0, lambda_reg=0.001, lambda_sym=10.0),
         optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.005, optimizer="uniform_adam",
                           jacobian_smoothing=10.0, spike_clip=3.0),

@@ -82,7 +82,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     # schedule
     _row("schedule", "coarse N1, then fine", "Jacobians every iteration, cage window overlapping",
          "schedule.kind", "paper", "official", "paper"),
-    _row("iterations N2", "3600", "3600 (`epochs`)", "schedule.iters", 3600, 3600, 300),
+    _row("iterations N2", "3600", "3600 (`epochs`)", "schedule.iters", 3600, 3600, 600),
     _row("coarse stage N1", "1800", "—", "schedule.coarse_iters", 1800, 1800, 300),
     _row("cage window", "—", "1000 (`cage_loss_epoch`; 1500 in 2 configs)", "schedule.cage_iters",
          1000, 1000, 1000),
@@ -100,6 +100,12 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("mesh clean-up", NOT_STATED, "coincident and unused vertices removed, components under 80 % "
          "of the diagonal deleted (labels count the cleaned faces)", "cages.preprocess",
          "none", "official", "none"),
+    # parts
+    _row("parts without a label file", "PartField", "PartField (a label file per mesh)", "cages.num_parts",
+         "auto", "auto", "auto"),
+    _row("connected components' position", NOT_STATED,
+         "one pinned vertex (the solve fails on several components)", "cages.component_contact",
+         0.02, 0.02, 0.02),
     # auxiliary mesh and cages
     _row("coarse stage", "one SDS step on the sphere render per iteration, cages per part",
          "boxes refitted on the current mesh every iteration, fresh parameters, one Adam step",
