@@ -57,6 +57,7 @@ from geostyle_lab.config import (
     StylizeConfig,
     configure,
     key_path,
+    load_user_yaml,
     parse_overrides,
     preset,
     short_key,
@@ -153,7 +154,7 @@ def load_manifest(path: str | Path) -> Manifest:
     if not path.is_file():
         raise ConfigError(f"{path}: manifest file not found")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = load_user_yaml(path.read_text(encoding="utf-8"), str(path))
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a text (UTF-8) YAML manifest") from None
     except OSError as exc:

@@ -102,6 +102,61 @@ def _word(value):
     return value
 
 
+#: How deeply a YAML config or manifest may nest (its own layout needs 3 levels; more is refused).
+MAX_YAML_DEPTH = 32
+
+
+class _UserYamlLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` for files a user gives: no aliases (an alias bomb expands to billions of
+    nodes once walked), no nesting deeper than :data:`MAX_YAML_DEPTH`, no key given twice in one
+    mapping (YAML keeps the last one silently). Each refusal is a :class:`ConfigError`."""
+
+    source = "config"
+
+    def __init__(self, stream):
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise ConfigError(f"{self.source}: line {mark.line + 1}: YAML aliases (*name) are not supported "
+                              "here; write the value out")
+        self._depth += 1
+        try:
+            if self._depth > MAX_YAML_DEPTH:
+                mark = self.peek_event().start_mark
+                raise ConfigError(f"{self.source}: line {mark.line + 1}: nested more than {MAX_YAML_DEPTH} "
+                                  "levels deep")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+    def construct_mapping(self, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            try:
+                duplicate = key in seen
+                seen.add(key)
+            except TypeError:  # an unhashable key: refused by the caller's own checks
+                continue
+            if duplicate:
+                raise ConfigError(f"{self.source}: line {key_node.start_mark.line + 1}: key {key!r} is given "
+                                  "twice in one mapping")
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_user_yaml(text: str, source: str):
+    """Parse the YAML ``text`` of a user's file named ``source`` with :class:`_UserYamlLoader`;
+    ``yaml.YAMLError`` for malformed YAML, :class:`ConfigError` for what the loader refuses."""
+    loader = type("Loader", (_UserYamlLoader,), {"source": source})
+    try:
+        return yaml.load(text, Loader=loader)  # noqa: S506 - a SafeLoader subclass
+    except RecursionError:
+        raise ConfigError(f"{source}: nested too deeply") from None
+
+
 def _sequence(value):
     """``"(0, 40)"`` and ``"0, 40"`` (a ``--set`` value YAML leaves a string) as a list."""
     if isinstance(value, str):
@@ -634,11 +689,22 @@ class StylizeConfig:
         elif base is None:
             base = cls()
         flat: dict[str, typing.Any] = {}
+        given: dict[str, str] = {}  # section.field -> how the mapping spelled it
         for key, value in data.items():
-            if key in SECTIONS and isinstance(value, dict):
-                flat.update({f"{key}.{k}": v for k, v in value.items()})
-            else:
-                flat[str(key)] = value
+            if key in SECTIONS and value is None:
+                continue  # an empty section (``cages:`` with nothing under it)
+            items = ({f"{key}.{k}": v for k, v in value.items()} if key in SECTIONS and isinstance(value, dict)
+                     else {str(key): value})
+            for name, v in items.items():
+                try:
+                    path = key_path(name, source=source)
+                except ConfigError:
+                    path = name  # refused with its own message by override below
+                if path in given:
+                    raise ConfigError(f"{source}: {path} is given twice (as {given[path]} and as {name}); "
+                                      "keep one")
+                given[path] = name
+                flat[name] = v
         return base.override(flat, source=source)
 
     @classmethod
@@ -649,7 +715,7 @@ class StylizeConfig:
         if not path.is_file():
             raise ConfigError(f"{path}: config file not found")
         try:
-            data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+            data = load_user_yaml(path.read_text(encoding="utf-8"), str(path)) or {}
         except UnicodeDecodeError:
             raise ConfigError(f"{path}: not a text (UTF-8) YAML file") from None
         except OSError as exc:
@@ -689,7 +755,7 @@ def parse_overrides(items: typing.Sequence[str], *, source: str = "--set") -> di
             raise ConfigError(f"{source} {item!r}: expected key=value")
         key, raw = item.split("=", 1)
         try:
-            parsed[key.strip()] = yaml.safe_load(raw) if raw.strip() else None
+            parsed[key.strip()] = load_user_yaml(raw, f"{source} {key.strip()}") if raw.strip() else None
         except yaml.YAMLError:
             parsed[key.strip()] = raw
     return parsed

@@ -441,6 +441,12 @@ class Stylizer:
         self._clips[name](params)
         opt.step()
         opt.zero_grad(set_to_none=True)
+        if not all(bool(torch.isfinite(p).all()) for p in params):
+            lr = "lr_jacobians" if name == "jacobian" else "lr_cage"
+            raise GeoStyleError(
+                f"iteration {self.iteration}: the {name} step made its parameters non-finite (the "
+                f"optimization diverged); lower {lr} (now {getattr(self.cfg.optim, lr):g}) or the loss weights"
+            )
         return True
 
     def _count_skip(self, name: str, what: str) -> None:
@@ -1156,7 +1162,13 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
                 if guard.pending:
                     raise KeyboardInterrupt
                 in_step = True
-                record = st.step()  # an interrupt inside leaves a half-done state: never saved
+                try:
+                    record = st.step()  # an interrupt inside leaves a half-done state: never saved
+                except torch.linalg.LinAlgError as exc:  # e.g. eigh of exploded vertices
+                    raise GeoStyleError(
+                        f"iteration {st.iteration}: the optimization diverged ({str(exc).splitlines()[0]}); "
+                        "lower the learning rates (lr_jacobians, lr_cage) or the loss weights"
+                    ) from None
                 in_step = False
                 for cb in callbacks:
                     cb(st, record)

@@ -426,3 +426,54 @@ def test_an_image_over_the_pixel_limit_is_one_line(tmp_path, monkeypatch, capsys
                  "--iters", "2", *SMALL])
     line = one_error_line(capsys.readouterr().err, "stylize")
     assert code == 2 and "big.png: image too large" in line
+
+
+# --- inputs that gave tracebacks --------------------------------------------------------------------------
+def test_a_single_triangle_renders_and_stylizes(style_dir, tmp_path, capsys):
+    tri = tmp_path / "tri.obj"
+    tri.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["render", str(tri), "--out", str(tmp_path / "r"), "--views", "2", "--res", "16",
+                     "--no-progress"]) == 0
+        assert main(["stylize", "--mesh", str(tri), "--style", str(style_dir), "--out", str(tmp_path / "s"),
+                     "--iters", "2", *SMALL]) == 0
+    assert "Traceback" not in capsys.readouterr().err
+    out = load_mesh(tmp_path / "s" / "stylized.obj")
+    assert out.num_faces == 1 and np.isfinite(out.vertices).all()
+
+
+def test_an_exploding_learning_rate_is_one_line(style_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        code = main(["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out),
+                     "--iters", "3", "--set", "lr_jacobians=1e308", *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and "diverged" in line and "lr_jacobians" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["deep", "aliases", "duplicate", "flat_and_section"])
+def test_hostile_yaml_configs_are_one_line(kind, style_dir, tmp_path, capsys):
+    path = tmp_path / f"{kind}.yaml"
+    path.write_text({
+        "deep": "run: {extra: {a: " + "[" * 5000 + "]" * 5000 + "}}\n",
+        "aliases": "run:\n  extra:\n    a: &a [x, x, x, x, x, x, x, x, x, x]\n    b: &b [*a, *a, *a, *a, *a]\n"
+                   "    c: [*b, *b, *b, *b, *b]\n",
+        "duplicate": "weights:\n  lambda_sym: 3\n  lambda_sym: 5\n",
+        "flat_and_section": "lambda_sym: 3\nweights: {lambda_sym: 5}\n",
+    }[kind])
+    expected = {"deep": "nested more than", "aliases": "aliases", "duplicate": "'lambda_sym' is given twice",
+                "flat_and_section": "weights.lambda_sym is given twice"}[kind]
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out),
+                 "--config", str(path), *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and f"{kind}.yaml" in line and expected in line, line
+    assert not out.exists()
+
+
+def test_an_empty_section_in_a_config_is_no_section(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("cages:\nweights: {lambda_sym: 3}\n")
+    assert StylizeConfig.from_yaml(path) == StylizeConfig().override({"lambda_sym": 3})

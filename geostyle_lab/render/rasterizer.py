@@ -368,7 +368,7 @@ class _Search:
         self.device = screen.device
         cols = screen.permute(2, 0, 1).reshape(3, -1)  # (uvz, B*V)
         offset = torch.arange(self.nb, device=self.device)[:, None] * screen.shape[1]
-        vidx = (faces.T.contiguous()[:, None, :] + offset).view(-1)  # (3*B*F,) corner, view, face
+        vidx = (faces.T.contiguous()[:, None, :] + offset).reshape(-1)  # (3*B*F,) corner, view, face
         self.x, self.y, self.z = (cols[i].index_select(0, vidx).view(3, -1) for i in range(3))
         (x0, x1, x2), (y0, y1, y2) = self.x.unbind(0), self.y.unbind(0)
         self.xmin = torch.minimum(torch.minimum(x0, x1), x2)
