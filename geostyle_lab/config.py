@@ -712,8 +712,10 @@ class StylizeConfig:
                   base_name: str | None = None) -> StylizeConfig:
         """The config of a YAML file, on top of ``base`` (see :meth:`from_dict`)."""
         path = Path(path)
-        if not path.is_file():
+        if not path.exists():
             raise ConfigError(f"{path}: config file not found")
+        if path.is_dir():
+            raise ConfigError(f"{path}: is a folder, not a config file")
         try:
             data = load_user_yaml(path.read_text(encoding="utf-8"), str(path)) or {}
         except UnicodeDecodeError:

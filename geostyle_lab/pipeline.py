@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -744,11 +745,14 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         with write_guard(path):
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            try:
+                with open(tmp, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)
+            except OSError as exc:  # name the file being written, not its temporary twin
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -922,6 +926,17 @@ class _OutputFolder:
         except BaseException:
             self.lock.release()
             raise
+        self._remove_stale_temporaries()
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files of atomic writes a killed run left (``.NAME.tmpPID``): with the lock
+        held no other run writes here, so each is stale."""
+        for folder in (self.out, self.out / "checkpoints"):
+            if folder.is_dir():
+                for path in folder.glob(".*.tmp[0-9]*"):
+                    if path.is_file() and re.fullmatch(r"\..+\.tmp\d+", path.name):
+                        with contextlib.suppress(OSError):
+                            path.unlink()
 
     def move_aside(self) -> None:
         """Move the previous run's outputs into ``.previous`` (renames within the folder). A
@@ -1139,6 +1154,11 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
         if found is not None:
             state, path = found
             done = int(state["iteration"])
+            saved = state.get("identity") if isinstance(state.get("identity"), dict) else {}
+            mine = run_identity(cfg, st.source, st.face_labels)
+            if done > cfg.schedule.iters and (saved.get("mesh_hash"), saved.get("seed")) != (
+                    mine["mesh_hash"], mine["seed"]):
+                check_identity(state, mine, source=str(path))  # another run: say so, not "more --iters"
             if done > cfg.schedule.iters:
                 raise ConfigError(
                     f"{path}: checkpoint is at iteration {done}, past iters={cfg.schedule.iters}; "

@@ -477,3 +477,91 @@ def test_an_empty_section_in_a_config_is_no_section(tmp_path):
     path = tmp_path / "c.yaml"
     path.write_text("cages:\nweights: {lambda_sym: 3}\n")
     assert StylizeConfig.from_yaml(path) == StylizeConfig().override({"lambda_sym": 3})
+
+
+# --- minor items ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [["--set", "iters=abc"], ["--ref-views", "0"], ["--source", "nosuch"]])
+def test_a_failed_demo_start_leaves_no_folder(bad, tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--no-progress", *bad]) == 2
+    one_error_line(capsys.readouterr().err, "demo")
+    assert not out.exists()
+
+
+def test_temporary_files_of_a_killed_write_are_removed_by_the_next_run(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    stale = [out / "checkpoints" / ".ckpt_000002.pt.tmp99999", out / ".config.yaml.tmp12345"]
+    for path in stale:
+        path.write_bytes(b"half a file")
+    (out / "checkpoints" / "notes.tmp1").write_text("not ours")  # no leading dot: not a temporary of ours
+    stylize(cfg, seamed_sphere(), guidance=guidance, out_dir=out, resume=True, progress=False)
+    assert not any(path.exists() for path in stale)
+    assert (out / "checkpoints" / "notes.tmp1").read_text() == "not ours"
+
+
+def test_a_failed_atomic_write_names_the_file_not_its_temporary(tmp_path, monkeypatch):
+    import errno as errno_module
+
+    from geostyle_lab.errors import OutputError
+    from geostyle_lab.pipeline import _atomic_write_bytes
+
+    real_open = open
+
+    def full_open(path, *args, **kwargs):
+        if ".tmp" in str(path):
+            raise OSError(errno_module.ENOSPC, "No space left on device", str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", full_open)
+    with pytest.raises(OutputError) as caught:
+        _atomic_write_bytes(tmp_path / "config.yaml", b"x")
+    assert str(caught.value).startswith(f"{tmp_path / 'config.yaml'}: cannot write (disk full")
+    assert ".tmp" not in str(caught.value)
+
+
+@pytest.mark.parametrize("entry, expected", [
+    ({"distance": 0}, "distance must be positive"),
+    ({"fov": 200}, "fov must lie in (0, 180)"),
+    ({"elevation": 95}, "elevation must lie in [-90, 90]"),
+    ({"file": "../outside.png"}, "names a file outside the style folder"),
+])
+def test_views_json_entries_are_checked_naming_the_file(entry, expected, tmp_path):
+    from geostyle_lab.guidance.references_io import load_references
+
+    refs = render_references(load_sample("table").mesh, n_views=2, resolution=16, out_dir=tmp_path / "style")
+    assert len(refs) == 2
+    Image.open(tmp_path / "style" / "view_000.png").save(tmp_path / "outside.png")
+    views = json.loads((tmp_path / "style" / "views.json").read_text())
+    views["views"][1].update(entry)
+    if "file" in entry:
+        (tmp_path / "style" / "view_001.png").unlink()
+    (tmp_path / "style" / "views.json").write_text(json.dumps(views))
+    with pytest.raises(GeoStyleError) as caught:
+        load_references(tmp_path / "style")
+    assert "views.json: entry 1" in str(caught.value) and expected in str(caught.value)
+
+
+def test_another_meshs_checkpoint_past_iters_is_another_run(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    stylize(cfg, seamed_sphere(), guidance=guidance, out_dir=out, progress=False)
+    other = seamed_sphere(8, 12)
+    with pytest.raises(GeoStyleError, match="belongs to another run") as caught:
+        stylize(cfg.override({"iters": 2}), other, guidance=guidance, out_dir=out, resume=True, progress=False)
+    assert "--iters" not in str(caught.value).split(";")[0]
+
+
+def test_config_that_is_a_folder_or_dev_null(tmp_path):
+    with pytest.raises(GeoStyleError, match="is a folder, not a config file"):
+        StylizeConfig.from_yaml(tmp_path)
+    assert StylizeConfig.from_yaml("/dev/null") == StylizeConfig()
+
+
+def test_batch_dry_run_checks_that_the_meshes_exist(style_dir, tmp_path, capsys):
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(f"base: {{style: {style_dir}}}\njobs:\n  - {{mesh: sample:table}}\n  - {{mesh: nowhere.obj}}\n")
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["batch", str(manifest), "--out", str(tmp_path / "b"), "--dry-run"]) == 0
+    missing = [str(w.message) for w in caught if "does not exist" in str(w.message)]
+    assert len(missing) == 1 and "nowhere.obj does not exist" in missing[0]

@@ -9,6 +9,9 @@ See docs/batch.md.
 
 from __future__ import annotations
 
+import warnings
+from pathlib import Path
+
 from geostyle_lab.batch import _check_sort, dry_run_table, load_manifest, run_batch
 from geostyle_lab.commands import COMMANDS
 
@@ -40,6 +43,11 @@ def run(args) -> int:
         _check_sort(args.sort)
     if args.dry_run:
         print(dry_run_table(manifest))
+        missing = [(job, job.mesh_path) for job in manifest.jobs
+                   if job.mesh_path != job.mesh or not job.mesh.startswith("sample:")]
+        missing = [(job, path) for job, path in missing if not Path(path).is_file()]
+        for job, path in missing:  # the run would record these jobs as failed
+            warnings.warn(f"{args.manifest}: job {job.id}: mesh {path} does not exist", stacklevel=2)
         return 0
     result = run_batch(
         manifest,

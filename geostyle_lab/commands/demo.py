@@ -6,7 +6,9 @@ views, and the view-conditioned reference prior guides the paper's coarse-to-fin
 
 from __future__ import annotations
 
+import shutil
 import time
+from pathlib import Path
 
 import torch
 
@@ -43,12 +45,24 @@ def run(args) -> int:
     if args.threads < 1:
 
         raise ConfigError(f"--threads must be >= 1, got {args.threads}")
+    if args.ref_views < 1:
+        raise ConfigError(f"--ref-views must be >= 1, got {args.ref_views}")
     torch.set_num_threads(args.threads)
     t0 = time.time()
-    out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
-    cfg = build_config(args, base=cpu_config())
+    cfg = build_config(args, base=cpu_config())  # every input checked before the folder is made
     source = load_sample(args.source)
     style = load_sample(args.style_sample)
+    created = not Path(args.out).exists()
+    out = prepare_output_dir(args.out, overwrite=args.overwrite, resume=args.resume)
+    try:
+        return _demo(args, cfg, source, style, out, t0)
+    except BaseException:
+        if created and not any((out / "checkpoints").glob("*.pt")):  # nothing worth keeping
+            shutil.rmtree(out, ignore_errors=True)
+        raise
+
+
+def _demo(args, cfg, source, style, out: Path, t0: float) -> int:
     style_dir = out / "style"
     if not (style_dir / "views.json").is_file():
         render_references(

@@ -239,6 +239,15 @@ def _parse_views(path: Path, folder: Path) -> tuple[list[str], dict[str, list[fl
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value):
                 raise GuidanceError(f"{path}: malformed views.json (entry {i} '{e['file']}': bad {key!r})")
             cols[key].append(float(value))
+        where = f"{path}: entry {i} '{e['file']}'"
+        if not -90.0 <= cols["elevation"][-1] <= 90.0:
+            raise GuidanceError(f"{where}: elevation must lie in [-90, 90] degrees, got {cols['elevation'][-1]:g}")
+        if not cols["distance"][-1] > 0:
+            raise GuidanceError(f"{where}: distance must be positive, got {cols['distance'][-1]:g}")
+        if not 0.0 < cols["fov"][-1] < 180.0:
+            raise GuidanceError(f"{where}: fov must lie in (0, 180) degrees, got {cols['fov'][-1]:g}")
+        if not (folder / e["file"]).resolve().is_relative_to(folder.resolve()):
+            raise GuidanceError(f"{where}: names a file outside the style folder")
         if not (folder / e["file"]).is_file():
             raise GuidanceError(f"{path}: entry {i} names missing file '{e['file']}'")
         if e["file"] in files:
