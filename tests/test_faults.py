@@ -601,6 +601,37 @@ def test_sigterm_saves_like_ctrl_c_and_resume_gives_the_straight_run(cfg, mesh, 
     np.testing.assert_array_equal(resumed.mesh.vertices, straight)
 
 
+def test_sigterm_to_a_cli_run_at_a_random_step_then_resume_gives_the_straight_run(mesh, style_dir, tmp_path):
+    from geostyle_lab.geometry.io import save_mesh
+
+    save_mesh(tmp_path / "m.obj", mesh)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def cli(out, *extra):
+        return [sys.executable, "-m", "geostyle_lab.cli", "stylize", "--mesh", str(tmp_path / "m.obj"),
+                "--style", str(style_dir), "--out", str(out), "--iters", "8", "--set", "checkpoint_every=0",
+                "--set", "preview_every=1", *SMALL, *extra]
+
+    straight_run = subprocess.run(cli(tmp_path / "straight"), env=env, capture_output=True, text=True, timeout=600)
+    assert straight_run.returncode == 0, straight_run.stderr
+    step = random.Random(int.from_bytes(os.urandom(4), "little")).randrange(1, 7)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(cli(out), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    preview = out / "previews" / f"iter_{step:06d}.png"
+    for _ in range(60000):
+        if preview.exists() or proc.poll() is not None:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 130 and "SIGTERM: stopping after this iteration" in err, (step, err)
+    done = json.loads((out / "metrics.json").read_text())["iterations"]
+    assert done >= step and checkpoint_iteration(out / "checkpoints" / "latest.pt") == done
+    resumed = subprocess.run(cli(out, "--resume"), env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (out / "stylized.obj").read_bytes() == (tmp_path / "straight" / "stylized.obj").read_bytes(), step
+
+
 # --- a crafted checkpoint --------------------------------------------------------------------------------
 class WritesAFile:
     """Unpickling this object creates the file ``path`` (what a hostile checkpoint could do)."""
