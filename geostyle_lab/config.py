@@ -683,8 +683,8 @@ class StylizeConfig:
         if "preset" in data:
             named = data.pop("preset")
             if base_name is not None and named != base_name:
-                raise ConfigError(f"{source}: preset: {named!r} conflicts with the preset {base_name!r} given "
-                                  "beside it; name one preset")
+                raise ConfigError(f"{source}: preset: {named!r} conflicts with the preset {base_name!r} "
+                                  "given beside it; name one preset")
             base = preset(named)
         elif base is None:
             base = cls()
@@ -693,8 +693,8 @@ class StylizeConfig:
         for key, value in data.items():
             if key in SECTIONS and value is None:
                 continue  # an empty section (``cages:`` with nothing under it)
-            items = ({f"{key}.{k}": v for k, v in value.items()} if key in SECTIONS and isinstance(value, dict)
-                     else {str(key): value})
+            nested = key in SECTIONS and isinstance(value, dict)
+            items = {f"{key}.{k}": v for k, v in value.items()} if nested else {str(key): value}
             for name, v in items.items():
                 try:
                     path = key_path(name, source=source)

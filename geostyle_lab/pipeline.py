@@ -42,7 +42,14 @@ from tqdm.auto import tqdm
 
 from geostyle_lab import objective, viz
 from geostyle_lab.config import RenderConfig, StylizeConfig
-from geostyle_lab.errors import ConfigError, GeoStyleError, OutputError, ShapeError, describe_write_error, write_guard
+from geostyle_lab.errors import (
+    ConfigError,
+    GeoStyleError,
+    OutputError,
+    ShapeError,
+    describe_write_error,
+    write_guard,
+)
 from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
 from geostyle_lab.geometry.deform import JacobianField, OffsetField
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
@@ -446,7 +453,8 @@ class Stylizer:
             lr = "lr_jacobians" if name == "jacobian" else "lr_cage"
             raise GeoStyleError(
                 f"iteration {self.iteration}: the {name} step made its parameters non-finite (the "
-                f"optimization diverged); lower {lr} (now {getattr(self.cfg.optim, lr):g}) or the loss weights"
+                f"optimization diverged); lower {lr} (now {getattr(self.cfg.optim, lr):g}) or the loss "
+                "weights"
             )
         return True
 
@@ -842,7 +850,8 @@ class OutputLock:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             except OSError as exc:
-                raise OutputError(describe_write_error(OSError(exc.errno, exc.strerror), self.folder)) from None
+                bare = OSError(exc.errno, exc.strerror)  # named as the folder, not its lock file
+                raise OutputError(describe_write_error(bare, self.folder)) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -850,7 +859,8 @@ class OutputLock:
                 os.close(fd)
                 who = f"pid {other}" if other else "another process"
                 raise OutputError(
-                    f"{self.folder}: in use by another run ({who}); wait for it to finish or choose another --out"
+                    f"{self.folder}: in use by another run ({who}); wait for it to finish or choose "
+                    "another --out"
                 ) from None
             except OSError:  # a file system without locks: run unlocked, as before
                 os.close(fd)
@@ -1108,9 +1118,10 @@ def stylize(
     Ctrl-C aborts at once, without saving a half-done iteration. The outputs are written into a
     staging folder and moved into place together, so an aborted write leaves the previous
     outputs. ``resume`` continues from the newest readable checkpoint of the same run (same
-    mesh, seed and trajectory settings, else :class:`ConfigError`); ``overwrite`` clears the
-    previous run's outputs. A run whose every optimizer step was skipped (non-finite losses)
-    raises :class:`GeoStyleError`. Write failures raise :class:`~geostyle_lab.errors.OutputError`.
+    mesh, seed and trajectory settings, else :class:`ConfigError`); ``overwrite`` replaces the
+    previous run's outputs (see below). A run whose every Jacobian step was skipped (non-finite
+    losses), or that diverges, raises :class:`GeoStyleError`. Write failures raise
+    :class:`~geostyle_lab.errors.OutputError`.
 
     The output folder is locked for the run (:class:`OutputLock`): a second run into it fails at
     once. ``overwrite`` touches nothing before the inputs (mesh, style, parts, checkpoint) are

@@ -1,10 +1,10 @@
 """Real broken and odd mesh files that nobody here wrote: Debian's ``assimp-testmodels`` corpus
 (invalid files, UTF-16 text, point clouds, lines, concave polygons, binary and ASCII variants).
 
-Every file goes through ``info`` and ``render``, and one file of each folder (every invalid one) through a 2-iteration
-``stylize``: each gives a valid result or one error line with exit code 2, never a traceback.
-Skipped with a message when the corpus is not installed (``apt-get install assimp-testmodels``;
-``.ci/run`` tries it).
+Every file goes through ``info`` and ``render``, and one file of each folder (every invalid one)
+through a 2-iteration ``stylize``: each gives a valid result or one error line with exit code 2,
+never a traceback. Skipped with a message when the corpus is not installed
+(``apt-get install assimp-testmodels``; ``.ci/run`` tries it).
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from geostyle_lab.guidance.references_io import render_references
 
 CORPUS = Path(os.environ.get("GEOSTYLE_CORPUS", "/usr/share/assimp/models"))  # where Debian puts it
 SUFFIXES = (".obj", ".ply", ".off", ".stl", ".glb", ".gltf")
-FILES = sorted(p for p in CORPUS.rglob("*") if p.suffix.lower() in SUFFIXES and p.is_file()) if CORPUS.is_dir() else []
+FILES = (sorted(p for p in CORPUS.rglob("*") if p.suffix.lower() in SUFFIXES and p.is_file())
+         if CORPUS.is_dir() else [])
 
 pytestmark = [
     pytest.mark.usefixtures("one_torch_thread"),
@@ -52,7 +53,8 @@ def _id(path: Path) -> str:
 
 def run_cli(argv: list[str]) -> tuple[int, str]:
     err = io.StringIO()
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(err), warnings.catch_warnings():
+    quiet = contextlib.redirect_stdout(io.StringIO())
+    with quiet, contextlib.redirect_stderr(err), warnings.catch_warnings():
         warnings.simplefilter("ignore")
         code = main(argv)
     return code, err.getvalue()
@@ -79,7 +81,8 @@ def style_dir(tmp_path_factory):
 def test_info_and_render(path, tmp_path):
     if result_or_one_line(*run_cli(["info", str(path)]), "info"):
         out = tmp_path / "render"
-        code, err = run_cli(["render", str(path), "--out", str(out), "--views", "1", "--res", "16", "--no-progress"])
+        code, err = run_cli(["render", str(path), "--out", str(out), "--views", "1", "--res", "16",
+                             "--no-progress"])
         if result_or_one_line(code, err, "render"):
             assert (out / "view_000.png").is_file()
 
@@ -88,8 +91,9 @@ def test_info_and_render(path, tmp_path):
 @pytest.mark.parametrize("path", _selection(), ids=_id)
 def test_two_iterations_of_stylize(path, style_dir, tmp_path):
     out = tmp_path / "run"
-    code, err = run_cli(["stylize", "--mesh", str(path), "--style", str(style_dir), "--out", str(out), "--iters", "2",
-                         "--set", "resolution=16", "--set", "reference_resolution=16", "--set", "views_per_iter=1",
+    code, err = run_cli(["stylize", "--mesh", str(path), "--style", str(style_dir), "--out", str(out),
+                         "--iters", "2", "--set", "resolution=16", "--set", "reference_resolution=16",
+                         "--set", "views_per_iter=1",
                          "--set", "aux_samples=8", "--set", "turntable_frames=1", "--no-progress"])
     if result_or_one_line(code, err, "stylize"):
         with warnings.catch_warnings():

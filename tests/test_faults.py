@@ -492,7 +492,8 @@ def test_overwrite_with_a_bad_input_changes_nothing(bad, style_dir, tmp_path, ca
         argv = [*base, "--overwrite", "--parts", str(tmp_path / "p6.npy")]
     capsys.readouterr()
     assert main(argv) == 2
-    assert ("style_typo" if bad == "style" else "p6.npy") in one_error_line(capsys.readouterr().err, "stylize")
+    named = "style_typo" if bad == "style" else "p6.npy"
+    assert named in one_error_line(capsys.readouterr().err, "stylize")
     assert snapshot(out) == before
 
 
@@ -523,8 +524,9 @@ def test_a_second_run_on_a_folder_in_use_fails_at_once(cfg, mesh, style_dir, tmp
     (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
     save_mesh(tmp_path / "m.obj", mesh)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    first = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "cfg.yaml"), str(tmp_path / "m.obj"),
-                              str(out), str(marker), str(go)], env=env, stderr=subprocess.PIPE, text=True)
+    argv = [sys.executable, "-c", HOLDER, str(tmp_path / "cfg.yaml"), str(tmp_path / "m.obj"), str(out),
+            str(marker), str(go)]
+    first = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True)
     try:
         for _ in range(60000):  # the first run is past its first iteration, holding the folder
             if marker.exists() or first.poll() is not None:
@@ -532,8 +534,8 @@ def test_a_second_run_on_a_folder_in_use_fails_at_once(cfg, mesh, style_dir, tmp
             time.sleep(0.01)
         assert marker.exists(), first.stderr.read() if first.poll() is not None else "first run never started"
         for extra in ([], ["--overwrite"], ["--resume"]):
-            code = main(["stylize", "--mesh", str(tmp_path / "m.obj"), "--style", str(style_dir), "--out", str(out),
-                         "--seed", "1", "--iters", "8", *SMALL, *extra])
+            code = main(["stylize", "--mesh", str(tmp_path / "m.obj"), "--style", str(style_dir),
+                         "--out", str(out), "--seed", "1", "--iters", "8", *SMALL, *extra])
             line = one_error_line(capsys.readouterr().err, "stylize")
             assert code == 2 and f"pid {first.pid}" in line and "in use" in line, line
     finally:
@@ -612,7 +614,8 @@ def test_sigterm_to_a_cli_run_at_a_random_step_then_resume_gives_the_straight_ru
                 "--style", str(style_dir), "--out", str(out), "--iters", "8", "--set", "checkpoint_every=0",
                 "--set", "preview_every=1", *SMALL, *extra]
 
-    straight_run = subprocess.run(cli(tmp_path / "straight"), env=env, capture_output=True, text=True, timeout=600)
+    straight_run = subprocess.run(cli(tmp_path / "straight"), env=env, capture_output=True, text=True,
+                                  timeout=600)
     assert straight_run.returncode == 0, straight_run.stderr
     step = random.Random(int.from_bytes(os.urandom(4), "little")).randrange(1, 7)
     out = tmp_path / "run"

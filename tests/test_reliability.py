@@ -410,8 +410,8 @@ def test_an_empty_reference_is_refused_naming_the_file(kind, style_dir, tmp_path
              "transparent": Image.new("RGBA", (64, 64), (200, 10, 10, 0))}[kind]
     image.save(folder / "a.png")
     out = tmp_path / "run"
-    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(out), "--iters", "2",
-                 *SMALL])
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(out),
+                 "--iters", "2", *SMALL])
     line = one_error_line(capsys.readouterr().err, "stylize")
     assert code == 2 and "a.png: the reference shows no shape" in line
     assert not out.exists()
@@ -458,8 +458,8 @@ def test_hostile_yaml_configs_are_one_line(kind, style_dir, tmp_path, capsys):
     path = tmp_path / f"{kind}.yaml"
     path.write_text({
         "deep": "run: {extra: {a: " + "[" * 5000 + "]" * 5000 + "}}\n",
-        "aliases": "run:\n  extra:\n    a: &a [x, x, x, x, x, x, x, x, x, x]\n    b: &b [*a, *a, *a, *a, *a]\n"
-                   "    c: [*b, *b, *b, *b, *b]\n",
+        "aliases": "run:\n  extra:\n    a: &a [x, x, x, x, x, x, x, x, x, x]\n"
+                   "    b: &b [*a, *a, *a, *a, *a]\n    c: [*b, *b, *b, *b, *b]\n",
         "duplicate": "weights:\n  lambda_sym: 3\n  lambda_sym: 5\n",
         "flat_and_section": "lambda_sym: 3\nweights: {lambda_sym: 5}\n",
     }[kind])
@@ -479,7 +479,7 @@ def test_an_empty_section_in_a_config_is_no_section(tmp_path):
     assert StylizeConfig.from_yaml(path) == StylizeConfig().override({"lambda_sym": 3})
 
 
-# --- minor items ----------------------------------------------------------------------------------------------
+# --- minor items ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("bad", [["--set", "iters=abc"], ["--ref-views", "0"], ["--source", "nosuch"]])
 def test_a_failed_demo_start_leaves_no_folder(bad, tmp_path, capsys):
     out = tmp_path / "demo"
@@ -547,7 +547,8 @@ def test_another_meshs_checkpoint_past_iters_is_another_run(cfg, guidance, tmp_p
     stylize(cfg, seamed_sphere(), guidance=guidance, out_dir=out, progress=False)
     other = seamed_sphere(8, 12)
     with pytest.raises(GeoStyleError, match="belongs to another run") as caught:
-        stylize(cfg.override({"iters": 2}), other, guidance=guidance, out_dir=out, resume=True, progress=False)
+        stylize(cfg.override({"iters": 2}), other, guidance=guidance, out_dir=out, resume=True,
+                progress=False)
     assert "--iters" not in str(caught.value).split(";")[0]
 
 
@@ -559,7 +560,8 @@ def test_config_that_is_a_folder_or_dev_null(tmp_path):
 
 def test_batch_dry_run_checks_that_the_meshes_exist(style_dir, tmp_path, capsys):
     manifest = tmp_path / "m.yaml"
-    manifest.write_text(f"base: {{style: {style_dir}}}\njobs:\n  - {{mesh: sample:table}}\n  - {{mesh: nowhere.obj}}\n")
+    manifest.write_text(f"base: {{style: {style_dir}}}\n"
+                        "jobs:\n  - {mesh: sample:table}\n  - {mesh: nowhere.obj}\n")
     with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         assert main(["batch", str(manifest), "--out", str(tmp_path / "b"), "--dry-run"]) == 0

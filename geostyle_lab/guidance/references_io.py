@@ -241,7 +241,8 @@ def _parse_views(path: Path, folder: Path) -> tuple[list[str], dict[str, list[fl
             cols[key].append(float(value))
         where = f"{path}: entry {i} '{e['file']}'"
         if not -90.0 <= cols["elevation"][-1] <= 90.0:
-            raise GuidanceError(f"{where}: elevation must lie in [-90, 90] degrees, got {cols['elevation'][-1]:g}")
+            raise GuidanceError(f"{where}: elevation must lie in [-90, 90] degrees, "
+                                f"got {cols['elevation'][-1]:g}")
         if not cols["distance"][-1] > 0:
             raise GuidanceError(f"{where}: distance must be positive, got {cols['distance'][-1]:g}")
         if not 0.0 < cols["fov"][-1] < 180.0:

@@ -151,9 +151,9 @@ def save_mesh(path: str | os.PathLike, mesh: Mesh, overwrite: bool = True) -> Pa
       the identical float64; ``vt``/``vn`` with per-corner ``f v/vt/vn`` indices; ``mtllib`` and
       ``usemtl`` lines kept (the .mtl file itself is not copied).
     - ``.ply`` (binary, float64 positions, float32 normals and UVs) and ``.glb`` (trimesh, float32
-      positions): per-vertex attributes only, 8-bit colours. Seamed UVs or normals split vertices (:func:`split_seams`) with a
-      :class:`GeoStyleWarning`; the vertex order then differs from the source. Materials are not
-      written.
+      positions): per-vertex attributes only, 8-bit colours. Seamed UVs or normals split vertices
+      (:func:`split_seams`) with a :class:`GeoStyleWarning`; the vertex order then differs from the
+      source. Materials are not written.
     - ``.off``: text, ``repr`` floats, per-vertex attributes (split like PLY).
     - ``.stl``: a float32 triangle soup; connectivity, UVs, normals and colours are lost.
 

@@ -264,7 +264,8 @@ def _ply_bytes(mesh: Mesh, path: Path) -> bytes:
         columns += [(name, "<f4", split.uvs[:, k]) for k, name in enumerate("st")]
     if split.vertex_colors is not None:
         c = np.round(np.clip(split.vertex_colors, 0.0, 1.0) * 255.0).astype(np.uint8)
-        columns += [(name, "u1", c[:, k]) for k, name in enumerate(("red", "green", "blue", "alpha")[: c.shape[1]])]
+        names = ("red", "green", "blue", "alpha")[: c.shape[1]]
+        columns += [(name, "u1", c[:, k]) for k, name in enumerate(names)]
     vertex = np.empty(len(split.vertices), dtype=[(name, dt) for name, dt, _ in columns])
     for name, _, values in columns:
         vertex[name] = values
