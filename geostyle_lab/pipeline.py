@@ -25,6 +25,7 @@ import io
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import sys
@@ -547,6 +548,13 @@ class Stylizer:
         self._clips[name](params)
         opt.step()
         opt.zero_grad(set_to_none=True)
+        if not all(bool(torch.isfinite(p).all()) for p in params):
+            lr = "lr_jacobians" if name == "jacobian" else "lr_cage"
+            raise GeoStyleError(
+                f"iteration {self.iteration}: the {name} step made its parameters non-finite (the "
+                f"optimization diverged); lower {lr} (now {getattr(self.cfg.optim, lr):g}) or the loss "
+                "weights"
+            )
         return True
 
     def _count_skip(self, name: str, what: str) -> None:
@@ -883,11 +891,14 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     try:
         with write_guard(path):
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
+            try:
+                with open(tmp, "wb") as f:
+                    f.write(data)
+                    f.flush()
+                    os.fsync(f.fileno())
+                os.replace(tmp, path)
+            except OSError as exc:  # name the file being written, not its temporary twin
+                raise OSError(exc.errno, exc.strerror, str(path)) from None
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -977,7 +988,8 @@ class OutputLock:
             try:
                 fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
             except OSError as exc:
-                raise OutputError(describe_write_error(OSError(exc.errno, exc.strerror), self.folder)) from None
+                bare = OSError(exc.errno, exc.strerror)  # named as the folder, not its lock file
+                raise OutputError(describe_write_error(bare, self.folder)) from None
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -985,7 +997,8 @@ class OutputLock:
                 os.close(fd)
                 who = f"pid {other}" if other else "another process"
                 raise OutputError(
-                    f"{self.folder}: in use by another run ({who}); wait for it to finish or choose another --out"
+                    f"{self.folder}: in use by another run ({who}); wait for it to finish or choose "
+                    "another --out"
                 ) from None
             except OSError:  # a file system without locks: run unlocked, as before
                 os.close(fd)
@@ -1061,6 +1074,17 @@ class _OutputFolder:
         except BaseException:
             self.lock.release()
             raise
+        self._remove_stale_temporaries()
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files of atomic writes a killed run left (``.NAME.tmpPID``): with the lock
+        held no other run writes here, so each is stale."""
+        for folder in (self.out, self.out / "checkpoints"):
+            if folder.is_dir():
+                for path in folder.glob(".*.tmp[0-9]*"):
+                    if path.is_file() and re.fullmatch(r"\..+\.tmp\d+", path.name):
+                        with contextlib.suppress(OSError):
+                            path.unlink()
 
     def move_aside(self) -> None:
         """Move the previous run's outputs into ``.previous`` (renames within the folder). A
@@ -1232,9 +1256,10 @@ def stylize(
     Ctrl-C aborts at once, without saving a half-done iteration. The outputs are written into a
     staging folder and moved into place together, so an aborted write leaves the previous
     outputs. ``resume`` continues from the newest readable checkpoint of the same run (same
-    mesh, seed and trajectory settings, else :class:`ConfigError`); ``overwrite`` clears the
-    previous run's outputs. A run whose every optimizer step was skipped (non-finite losses)
-    raises :class:`GeoStyleError`. Write failures raise :class:`~geostyle_lab.errors.OutputError`.
+    mesh, seed and trajectory settings, else :class:`ConfigError`); ``overwrite`` replaces the
+    previous run's outputs (see below). A run whose every Jacobian step was skipped (non-finite
+    losses), or that diverges, raises :class:`GeoStyleError`. Write failures raise
+    :class:`~geostyle_lab.errors.OutputError`.
 
     The output folder is locked for the run (:class:`OutputLock`): a second run into it fails at
     once. ``overwrite`` touches nothing before the inputs (mesh, style, parts, checkpoint) are
@@ -1281,6 +1306,11 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
         if found is not None:
             state, path = found
             done = int(state["iteration"])
+            saved = state.get("identity") if isinstance(state.get("identity"), dict) else {}
+            mine = run_identity(cfg, st.source, st.face_labels)
+            if done > cfg.schedule.iters and (saved.get("mesh_hash"), saved.get("seed")) != (
+                    mine["mesh_hash"], mine["seed"]):
+                check_identity(state, mine, source=str(path))  # another run: say so, not "more --iters"
             if done > cfg.schedule.iters:
                 raise ConfigError(
                     f"{path}: checkpoint is at iteration {done}, past iters={cfg.schedule.iters}; "
@@ -1304,7 +1334,13 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
                 if guard.pending:
                     raise KeyboardInterrupt
                 in_step = True
-                record = st.step()  # an interrupt inside leaves a half-done state: never saved
+                try:
+                    record = st.step()  # an interrupt inside leaves a half-done state: never saved
+                except torch.linalg.LinAlgError as exc:  # e.g. eigh of exploded vertices
+                    raise GeoStyleError(
+                        f"iteration {st.iteration}: the optimization diverged ({str(exc).splitlines()[0]}); "
+                        "lower the learning rates (lr_jacobians, lr_cage) or the loss weights"
+                    ) from None
                 in_step = False
                 for cb in callbacks:
                     cb(st, record)

@@ -492,7 +492,8 @@ def test_overwrite_with_a_bad_input_changes_nothing(bad, style_dir, tmp_path, ca
         argv = [*base, "--overwrite", "--parts", str(tmp_path / "p6.npy")]
     capsys.readouterr()
     assert main(argv) == 2
-    assert ("style_typo" if bad == "style" else "p6.npy") in one_error_line(capsys.readouterr().err, "stylize")
+    named = "style_typo" if bad == "style" else "p6.npy"
+    assert named in one_error_line(capsys.readouterr().err, "stylize")
     assert snapshot(out) == before
 
 
@@ -523,8 +524,9 @@ def test_a_second_run_on_a_folder_in_use_fails_at_once(cfg, mesh, style_dir, tmp
     (tmp_path / "cfg.yaml").write_text(cfg.to_yaml())
     save_mesh(tmp_path / "m.obj", mesh)
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    first = subprocess.Popen([sys.executable, "-c", HOLDER, str(tmp_path / "cfg.yaml"), str(tmp_path / "m.obj"),
-                              str(out), str(marker), str(go)], env=env, stderr=subprocess.PIPE, text=True)
+    argv = [sys.executable, "-c", HOLDER, str(tmp_path / "cfg.yaml"), str(tmp_path / "m.obj"), str(out),
+            str(marker), str(go)]
+    first = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True)
     try:
         for _ in range(60000):  # the first run is past its first iteration, holding the folder
             if marker.exists() or first.poll() is not None:
@@ -532,8 +534,8 @@ def test_a_second_run_on_a_folder_in_use_fails_at_once(cfg, mesh, style_dir, tmp
             time.sleep(0.01)
         assert marker.exists(), first.stderr.read() if first.poll() is not None else "first run never started"
         for extra in ([], ["--overwrite"], ["--resume"]):
-            code = main(["stylize", "--mesh", str(tmp_path / "m.obj"), "--style", str(style_dir), "--out", str(out),
-                         "--seed", "1", "--iters", "8", *SMALL, *extra])
+            code = main(["stylize", "--mesh", str(tmp_path / "m.obj"), "--style", str(style_dir),
+                         "--out", str(out), "--seed", "1", "--iters", "8", *SMALL, *extra])
             line = one_error_line(capsys.readouterr().err, "stylize")
             assert code == 2 and f"pid {first.pid}" in line and "in use" in line, line
     finally:
@@ -599,6 +601,38 @@ def test_sigterm_saves_like_ctrl_c_and_resume_gives_the_straight_run(cfg, mesh, 
     assert json.loads((out / "metrics.json").read_text())["iterations"] == 3
     resumed = run(cfg_long, mesh, guidance, out, resume=True)
     np.testing.assert_array_equal(resumed.mesh.vertices, straight)
+
+
+def test_sigterm_to_a_cli_run_at_a_random_step_then_resume_gives_the_straight_run(mesh, style_dir, tmp_path):
+    from geostyle_lab.geometry.io import save_mesh
+
+    save_mesh(tmp_path / "m.obj", mesh)
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+    def cli(out, *extra):
+        return [sys.executable, "-m", "geostyle_lab.cli", "stylize", "--mesh", str(tmp_path / "m.obj"),
+                "--style", str(style_dir), "--out", str(out), "--iters", "8", "--set", "checkpoint_every=0",
+                "--set", "preview_every=1", *SMALL, *extra]
+
+    straight_run = subprocess.run(cli(tmp_path / "straight"), env=env, capture_output=True, text=True,
+                                  timeout=600)
+    assert straight_run.returncode == 0, straight_run.stderr
+    step = random.Random(int.from_bytes(os.urandom(4), "little")).randrange(1, 7)
+    out = tmp_path / "run"
+    proc = subprocess.Popen(cli(out), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    preview = out / "previews" / f"iter_{step:06d}.png"
+    for _ in range(60000):
+        if preview.exists() or proc.poll() is not None:
+            break
+        time.sleep(0.01)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=600)
+    assert proc.returncode == 130 and "SIGTERM: stopping after this iteration" in err, (step, err)
+    done = json.loads((out / "metrics.json").read_text())["iterations"]
+    assert done >= step and checkpoint_iteration(out / "checkpoints" / "latest.pt") == done
+    resumed = subprocess.run(cli(out, "--resume"), env=env, capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert (out / "stylized.obj").read_bytes() == (tmp_path / "straight" / "stylized.obj").read_bytes(), step
 
 
 # --- a crafted checkpoint --------------------------------------------------------------------------------

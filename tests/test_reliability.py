@@ -410,8 +410,8 @@ def test_an_empty_reference_is_refused_naming_the_file(kind, style_dir, tmp_path
              "transparent": Image.new("RGBA", (64, 64), (200, 10, 10, 0))}[kind]
     image.save(folder / "a.png")
     out = tmp_path / "run"
-    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(out), "--iters", "2",
-                 *SMALL])
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(folder), "--out", str(out),
+                 "--iters", "2", *SMALL])
     line = one_error_line(capsys.readouterr().err, "stylize")
     assert code == 2 and "a.png: the reference shows no shape" in line
     assert not out.exists()
@@ -426,3 +426,144 @@ def test_an_image_over_the_pixel_limit_is_one_line(tmp_path, monkeypatch, capsys
                  "--iters", "2", *SMALL])
     line = one_error_line(capsys.readouterr().err, "stylize")
     assert code == 2 and "big.png: image too large" in line
+
+
+# --- inputs that gave tracebacks --------------------------------------------------------------------------
+def test_a_single_triangle_renders_and_stylizes(style_dir, tmp_path, capsys):
+    tri = tmp_path / "tri.obj"
+    tri.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert main(["render", str(tri), "--out", str(tmp_path / "r"), "--views", "2", "--res", "16",
+                     "--no-progress"]) == 0
+        assert main(["stylize", "--mesh", str(tri), "--style", str(style_dir), "--out", str(tmp_path / "s"),
+                     "--iters", "2", *SMALL]) == 0
+    assert "Traceback" not in capsys.readouterr().err
+    out = load_mesh(tmp_path / "s" / "stylized.obj")
+    assert out.num_faces == 1 and np.isfinite(out.vertices).all()
+
+
+def test_an_exploding_learning_rate_is_one_line(style_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        code = main(["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out),
+                     "--iters", "3", "--set", "lr_jacobians=1e308", *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and "diverged" in line and "lr_jacobians" in line
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("kind", ["deep", "aliases", "duplicate", "flat_and_section"])
+def test_hostile_yaml_configs_are_one_line(kind, style_dir, tmp_path, capsys):
+    path = tmp_path / f"{kind}.yaml"
+    path.write_text({
+        "deep": "run: {extra: {a: " + "[" * 5000 + "]" * 5000 + "}}\n",
+        "aliases": "run:\n  extra:\n    a: &a [x, x, x, x, x, x, x, x, x, x]\n"
+                   "    b: &b [*a, *a, *a, *a, *a]\n    c: [*b, *b, *b, *b, *b]\n",
+        "duplicate": "weights:\n  lambda_sym: 3\n  lambda_sym: 5\n",
+        "flat_and_section": "lambda_sym: 3\nweights: {lambda_sym: 5}\n",
+    }[kind])
+    expected = {"deep": "nested more than", "aliases": "aliases", "duplicate": "'lambda_sym' is given twice",
+                "flat_and_section": "weights.lambda_sym is given twice"}[kind]
+    out = tmp_path / "run"
+    code = main(["stylize", "--mesh", "sample:table", "--style", str(style_dir), "--out", str(out),
+                 "--config", str(path), *SMALL])
+    line = one_error_line(capsys.readouterr().err, "stylize")
+    assert code == 2 and f"{kind}.yaml" in line and expected in line, line
+    assert not out.exists()
+
+
+def test_an_empty_section_in_a_config_is_no_section(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("cages:\nweights: {lambda_sym: 3}\n")
+    assert StylizeConfig.from_yaml(path) == StylizeConfig().override({"lambda_sym": 3})
+
+
+# --- minor items ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("bad", [["--set", "iters=abc"], ["--ref-views", "0"], ["--source", "nosuch"]])
+def test_a_failed_demo_start_leaves_no_folder(bad, tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--no-progress", *bad]) == 2
+    one_error_line(capsys.readouterr().err, "demo")
+    assert not out.exists()
+
+
+def test_temporary_files_of_a_killed_write_are_removed_by_the_next_run(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    (out / "checkpoints").mkdir(parents=True)
+    stale = [out / "checkpoints" / ".ckpt_000002.pt.tmp99999", out / ".config.yaml.tmp12345"]
+    for path in stale:
+        path.write_bytes(b"half a file")
+    (out / "checkpoints" / "notes.tmp1").write_text("not ours")  # no leading dot: not a temporary of ours
+    stylize(cfg, seamed_sphere(), guidance=guidance, out_dir=out, resume=True, progress=False)
+    assert not any(path.exists() for path in stale)
+    assert (out / "checkpoints" / "notes.tmp1").read_text() == "not ours"
+
+
+def test_a_failed_atomic_write_names_the_file_not_its_temporary(tmp_path, monkeypatch):
+    import errno as errno_module
+
+    from geostyle_lab.errors import OutputError
+    from geostyle_lab.pipeline import _atomic_write_bytes
+
+    real_open = open
+
+    def full_open(path, *args, **kwargs):
+        if ".tmp" in str(path):
+            raise OSError(errno_module.ENOSPC, "No space left on device", str(path))
+        return real_open(path, *args, **kwargs)
+
+    monkeypatch.setattr("builtins.open", full_open)
+    with pytest.raises(OutputError) as caught:
+        _atomic_write_bytes(tmp_path / "config.yaml", b"x")
+    assert str(caught.value).startswith(f"{tmp_path / 'config.yaml'}: cannot write (disk full")
+    assert ".tmp" not in str(caught.value)
+
+
+@pytest.mark.parametrize("entry, expected", [
+    ({"distance": 0}, "distance must be positive"),
+    ({"fov": 200}, "fov must lie in (0, 180)"),
+    ({"elevation": 95}, "elevation must lie in [-90, 90]"),
+    ({"file": "../outside.png"}, "names a file outside the style folder"),
+])
+def test_views_json_entries_are_checked_naming_the_file(entry, expected, tmp_path):
+    from geostyle_lab.guidance.references_io import load_references
+
+    refs = render_references(load_sample("table").mesh, n_views=2, resolution=16, out_dir=tmp_path / "style")
+    assert len(refs) == 2
+    Image.open(tmp_path / "style" / "view_000.png").save(tmp_path / "outside.png")
+    views = json.loads((tmp_path / "style" / "views.json").read_text())
+    views["views"][1].update(entry)
+    if "file" in entry:
+        (tmp_path / "style" / "view_001.png").unlink()
+    (tmp_path / "style" / "views.json").write_text(json.dumps(views))
+    with pytest.raises(GeoStyleError) as caught:
+        load_references(tmp_path / "style")
+    assert "views.json: entry 1" in str(caught.value) and expected in str(caught.value)
+
+
+def test_another_meshs_checkpoint_past_iters_is_another_run(cfg, guidance, tmp_path):
+    out = tmp_path / "run"
+    stylize(cfg, seamed_sphere(), guidance=guidance, out_dir=out, progress=False)
+    other = seamed_sphere(8, 12)
+    with pytest.raises(GeoStyleError, match="belongs to another run") as caught:
+        stylize(cfg.override({"iters": 2}), other, guidance=guidance, out_dir=out, resume=True,
+                progress=False)
+    assert "--iters" not in str(caught.value).split(";")[0]
+
+
+def test_config_that_is_a_folder_or_dev_null(tmp_path):
+    with pytest.raises(GeoStyleError, match="is a folder, not a config file"):
+        StylizeConfig.from_yaml(tmp_path)
+    assert StylizeConfig.from_yaml("/dev/null") == StylizeConfig()
+
+
+def test_batch_dry_run_checks_that_the_meshes_exist(style_dir, tmp_path, capsys):
+    manifest = tmp_path / "m.yaml"
+    manifest.write_text(f"base: {{style: {style_dir}}}\n"
+                        "jobs:\n  - {mesh: sample:table}\n  - {mesh: nowhere.obj}\n")
+    with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        assert main(["batch", str(manifest), "--out", str(tmp_path / "b"), "--dry-run"]) == 0
+    missing = [str(w.message) for w in caught if "does not exist" in str(w.message)]
+    assert len(missing) == 1 and "nowhere.obj does not exist" in missing[0]
