@@ -191,3 +191,30 @@ def test_components_near_but_not_within_tol_have_no_contacts():
     v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((1.3, 0, 0), (1, 1, 1))])
     vertex, corners, w = contact_pairs(v, f, labels, tol=0.1)
     assert len(vertex) == 0 and corners.shape == (0, 3) and w.shape == (0, 3)
+
+
+def test_stylizer_moves_each_component_after_its_cage():
+    """In a run (cpu preset, automatic parts: one per box), a cage's translation moves its box's
+    vertices by exactly that translation; the other box, touching nothing, stays. Pinned
+    components (component_contact=None) cannot follow."""
+    from geostyle_lab.config import preset
+    from geostyle_lab.geometry.mesh import Mesh
+    from geostyle_lab.guidance.oracle import OracleGuidance
+    from geostyle_lab.pipeline import Stylizer
+
+    v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((3, 0, 0), (1, 1, 1))])
+    mesh = Mesh(vertices=v, faces=f)
+    shift = torch.tensor([0.1, -0.05, 0.02])
+    for contact, moves in ((0.02, True), (None, False)):
+        cfg = preset("cpu").override({"symmetry": "off", "component_contact": contact})
+        st = Stylizer(cfg, mesh, OracleGuidance(v, f))
+        assert st.cages.num_parts == 2 and "2 connected components" in st.parts_note
+        part = int(st.vertex_labels[labels == 1][0])
+        with torch.no_grad():
+            bound = cfg.cages.cage_bounds[2]
+            st.cages.transform.translation[part] = torch.atanh(shift / bound)
+        moved = st.vertices().detach().double() - st.source_vertices.double()
+        one, zero = moved[torch.as_tensor(labels == 1)], moved[torch.as_tensor(labels == 0)]
+        assert torch.allclose(zero, torch.zeros_like(zero), atol=1e-5)
+        expected = shift.double().expand_as(one) if moves else torch.zeros_like(one)
+        assert torch.allclose(one, expected, atol=1e-5)
