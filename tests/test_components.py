@@ -218,3 +218,18 @@ def test_stylizer_moves_each_component_after_its_cage():
         assert torch.allclose(zero, torch.zeros_like(zero), atol=1e-5)
         expected = shift.double().expand_as(one) if moves else torch.zeros_like(one)
         assert torch.allclose(one, expected, atol=1e-5)
+
+
+def test_vertex_contacts_when_triangle_candidates_would_be_too_many(monkeypatch):
+    """Past MAX_CANDIDATES (meshes of long slivers) contacts join vertices only: each is a
+    vertex of another component, closer than tol, given as a one-hot corner of one of its faces."""
+    import geostyle_lab.geometry.deform.components as components
+
+    v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((1.02, 0, 0), (1, 1, 1)), ((5, 0, 0), (1, 1, 1))])
+    monkeypatch.setattr(components, "MAX_CANDIDATES", 0)
+    vertex, corners, w = contact_pairs(v, f, labels, tol=0.1)
+    assert len(vertex) == 8  # the 4 facing corners of each of the two touching boxes
+    assert np.allclose(w.sum(1), 1) and set(np.unique(w)) <= {0.0, 1.0}
+    other = np.einsum("pk,pkd->pd", w, v[corners])
+    assert np.allclose(np.linalg.norm(v[vertex] - other, axis=1), 0.02)
+    assert (labels[vertex] != labels[corners[:, 0]]).all()

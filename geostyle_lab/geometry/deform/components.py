@@ -36,6 +36,10 @@ from geostyle_lab.errors import ConfigError, ShapeError
 
 __all__ = ["ComponentMotion", "closest_on_triangles", "contact_pairs"]
 
+#: Above this many (vertex, nearby triangle) candidates (meshes of long slivers), contacts are
+#: found between vertices only.
+MAX_CANDIDATES = 5_000_000
+
 #: Weight μ of the anchors against the contacts (contacts dominate: touching parts stay touching).
 ANCHOR_WEIGHT = 1e-2
 
@@ -86,11 +90,28 @@ def contact_pairs(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, t
         return empty
     tri = v[f]  # (F, 3, 3)
     centre = tri.mean(1)
-    reach = float(np.linalg.norm(tri - centre[:, None], axis=2).max()) + tol
+    radius = np.linalg.norm(tri - centre[:, None], axis=2).max(1)  # (F,) circumscribing radius
     face_label = labels[f[:, 0]]
-    hits = cKDTree(centre).query_ball_point(v, reach)
-    rows = np.repeat(np.arange(len(v)), [len(h) for h in hits])
-    cand = np.fromiter((j for h in hits for j in h), np.int64, count=len(rows))
+    # the vertices near each triangle (within its own radius + tol of its centre): a large
+    # triangle does not widen every other triangle's search
+    tree = cKDTree(v)
+    counts = tree.query_ball_point(centre, radius + tol, return_length=True)
+    if counts.sum() > MAX_CANDIDATES:  # long slivers everywhere: vertex-to-vertex contacts only
+        pairs = tree.query_pairs(float(tol), output_type="ndarray")
+        pairs = pairs[labels[pairs[:, 0]] != labels[pairs[:, 1]]]
+        pairs = np.concatenate([pairs, pairs[:, ::-1]])  # both ways, as the triangle search
+        first_face = np.full(len(v), -1, np.int64)
+        first_face[f[::-1].reshape(-1)] = np.repeat(np.arange(len(f))[::-1], 3)
+        pairs = pairs[first_face[pairs[:, 1]] >= 0]
+        rows, cand = pairs[:, 0], first_face[pairs[:, 1]]
+        # the contact point is the other vertex itself: its corner of that face
+        bary = (f[cand] == pairs[:, 1:2]).astype(np.float64)
+        point = v[pairs[:, 1]]
+        dist = np.linalg.norm(v[rows] - point, axis=1)
+        return _closest_per_pair(rows, cand, bary, dist, labels, face_label, f, max_per_pair)
+    hits = tree.query_ball_point(centre, radius + tol)
+    cand = np.repeat(np.arange(len(f)), counts)
+    rows = np.fromiter((i for h in hits for i in h), np.int64, count=len(cand))
     keep = face_label[cand] != labels[rows]
     rows, cand = rows[keep], cand[keep]
     if not len(rows):
@@ -102,13 +123,19 @@ def contact_pairs(vertices: np.ndarray, faces: np.ndarray, labels: np.ndarray, t
     rows, cand, bary, dist = rows[near], cand[near], bary[near], dist[near]
     if not len(rows):
         return empty
-    # the closest triangle per (vertex, other component)
+    return _closest_per_pair(rows, cand, bary, dist, labels, face_label, f, max_per_pair)
+
+
+def _closest_per_pair(rows, cand, bary, dist, labels, face_label, f, max_per_pair):
+    """The closest triangle per (vertex, other component), then at most ``max_per_pair`` contacts
+    per ordered component pair, the closest first."""
+    if not len(rows):
+        return np.zeros(0, np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 3))
     key = rows * (labels.max() + 1) + face_label[cand]
     order = np.lexsort((cand, dist, key))
     first = np.r_[True, np.diff(key[order]) != 0]
     sel = order[first]
     rows, cand, bary, dist = rows[sel], cand[sel], bary[sel], dist[sel]
-    # at most max_per_pair per ordered component pair, the closest first
     pair_key = labels[rows] * (labels.max() + 1) + face_label[cand]
     order = np.lexsort((rows, dist, pair_key))
     pk = pair_key[order]
