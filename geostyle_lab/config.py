@@ -295,10 +295,19 @@ class LossWeights:
 class OptimConfig:
     """What the mesh step optimizes and how both steps take their steps (optimizers, learning rates)."""
 
-    deformer: Choice("jacobians", "offsets") = "jacobians"
+    deformer: Choice("jacobians", "offsets", "paparazzi", "n3mr", "text2mesh", "textdeformer",
+                     "meshup") = "jacobians"
     """What the mesh step optimizes: ``jacobians`` (the method: per-face Jacobians and the Poisson
     solve) or ``offsets`` (baseline: per-vertex offsets, ``lambda_reg`` weighting a Laplacian
-    penalty ``mean ‖L d‖²`` instead of ``‖J − I‖²``; ``deform.OffsetField``)."""
+    penalty ``mean ‖L d‖²`` instead of ``‖J − I‖²``; ``deform.OffsetField``), or one of the
+    paper's baselines (``deform.DEFORMERS``; each with its own regularizer under ``lambda_reg``):
+    ``paparazzi`` (displacements, filtered every step, ``displacement_filter``), ``n3mr`` (offsets,
+    Laplacian + flatten), ``text2mesh`` (Fourier-feature MLP, displacement along the normal),
+    ``textdeformer`` (the Jacobian field; the baseline also sets ``coarse_iters=0``,
+    ``symmetry=off``), ``meshup`` (Jacobians, regularizer weighted by the ``local_parts`` region)."""
+    displacement_filter: NonNegative = 1.0
+    """λ of the ``paparazzi`` deformer's filter ``d <- (I + λ L)⁻¹ d`` after every step (kit; the
+    other deformers ignore it)."""
     optimizer: Choice("adam", "uniform_adam") = "adam"
     """Optimizer of the Jacobians: ``adam`` (paper, official) or ``uniform_adam`` (one second
     moment per tensor, "Large Steps", Nicolet et al. 2021; kit)."""

@@ -42,7 +42,7 @@ from geostyle_lab import objective, viz
 from geostyle_lab.config import RenderConfig, StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, ShapeError, write_guard
 from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
-from geostyle_lab.geometry.deform import JacobianField, OffsetField
+from geostyle_lab.geometry.deform import make_deformer
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh, Normalization, normalize
@@ -263,8 +263,8 @@ class Stylizer:
         if cfg.cages.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
             face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.cages.local_parts, part_ids))
 
-        field_class = OffsetField if cfg.optim.deformer == "offsets" else JacobianField
-        self.field = field_class(self.mesh, face_mask=face_mask, device=self.device)
+        self.field = make_deformer(cfg.optim.deformer, self.mesh, face_mask=face_mask, device=self.device,
+                                   seed=cfg.run.seed, filter_strength=cfg.optim.displacement_filter)
         self.faces = torch.as_tensor(mesh.faces, dtype=torch.long, device=self.device)
         self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
 
@@ -465,7 +465,10 @@ class Stylizer:
         params = getattr(self.field, "jacobians", None)  # the offsets baseline has none
         if params is not None and params.grad is not None and self.smoother.strength > 0:
             params.grad = self.smoother(params.grad)
-        self._finite_step(loss, list(self.field.parameters()), self.opt_jacobians, "jacobian")
+        if self._finite_step(loss, list(self.field.parameters()), self.opt_jacobians, "jacobian"):
+            after = getattr(self.field, "after_step", None)  # a baseline's per-step filter
+            if after is not None:
+                after()
         losses.add("lambda_cage", weights["cage"])
         losses.add("seconds", time.perf_counter() - t0)
         record = {"iteration": self.iteration, "stage": "coarse" if coarse else "fine", **losses.values}

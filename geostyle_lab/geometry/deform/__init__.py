@@ -5,12 +5,20 @@
 - ``poisson``: ``PoissonSolver`` (one pin per connected component, Cholesky factor reused every
   step, autograd backward = a second solve); ``poisson_solve`` for a one-off solve.
 - ``jacobian_field``: ``JacobianField``, the nn.Module that owns the Jacobians.
+- ``deformers``: ``DEFORMERS`` and ``make_deformer``, the method and the baselines by name
+  (``offset_field``, ``paparazzi``, ``n3mr``, ``text2mesh``, ``meshup``; ``vertex_ops`` their
+  shared operators).
 
 See notebooks/03_jacobian_deformer.ipynb and DESIGN.md §4.
 """
 
+from geostyle_lab.geometry.deform.deformers import DEFORMERS, make_deformer
 from geostyle_lab.geometry.deform.jacobian_field import JacobianField
+from geostyle_lab.geometry.deform.meshup import MeshUpField
+from geostyle_lab.geometry.deform.n3mr import N3MRField
 from geostyle_lab.geometry.deform.offset_field import OffsetField
+from geostyle_lab.geometry.deform.paparazzi import PaparazziField
+from geostyle_lab.geometry.deform.text2mesh import Text2MeshField
 from geostyle_lab.geometry.deform.operators import (
     DEGENERATE_EPS,
     Operators,
@@ -34,7 +42,13 @@ from geostyle_lab.geometry.deform.poisson import (
 )
 
 __all__ = [
+    "DEFORMERS",
+    "MeshUpField",
+    "N3MRField",
     "OffsetField",
+    "PaparazziField",
+    "Text2MeshField",
+    "make_deformer",
     "BACKENDS",
     "DEGENERATE_EPS",
     "JacobianField",

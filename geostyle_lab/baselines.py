@@ -1,0 +1,40 @@
+"""The methods of the paper's comparison as configurations of one pipeline (DESIGN.md §10).
+
+Each baseline is the kit's pipeline with the baseline's deformer (``geostyle_lab.geometry.deform.
+DEFORMERS``: its parameterization and its regularizer) and the same guidance, renderer, views,
+optimizer and iterations as GeoStyle, so that the comparison isolates the representation. None of
+the baselines has part cages or symmetry terms (``coarse_iters=0``, ``symmetry=off``).
+
+:data:`METHODS` maps a method to its overrides of a base config (the ``cpu`` preset by default,
+:func:`method_config`). The learning rates and regularization weights of the baselines are the
+values the comparison benchmark's sweep picked on the developers' pairs
+(``benchmarks/bench_comparison.py --sweep``); ``lambda_reg`` is each deformer's own regularizer.
+"""
+
+from __future__ import annotations
+
+from geostyle_lab.config import StylizeConfig, preset
+from geostyle_lab.errors import ConfigError
+
+__all__ = ["METHODS", "method_config"]
+
+_NO_PARTS = {"coarse_iters": 0, "symmetry": "off"}
+
+#: method -> overrides of the base config (GeoStyle: none).
+METHODS: dict[str, dict] = {
+    "geostyle": {},
+    "paparazzi": {**_NO_PARTS, "deformer": "paparazzi", "lambda_reg": 0.0, "displacement_filter": 1.0},
+    "n3mr": {**_NO_PARTS, "deformer": "n3mr", "lambda_reg": 1.0},
+    "text2mesh": {**_NO_PARTS, "deformer": "text2mesh", "lambda_reg": 0.0, "lr_jacobians": 5e-4},
+    "textdeformer": {**_NO_PARTS, "deformer": "textdeformer"},
+    "meshup": {**_NO_PARTS, "deformer": "meshup"},
+}
+
+
+def method_config(name: str, base: StylizeConfig | None = None, **overrides) -> StylizeConfig:
+    """``base`` (default: the ``cpu`` preset) with the overrides of method ``name``, then
+    ``overrides`` (short keys, as ``--set``)."""
+    if name not in METHODS:
+        raise ConfigError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+    cfg = (preset("cpu") if base is None else base).override(METHODS[name])
+    return cfg.override(overrides) if overrides else cfg
