@@ -21,8 +21,9 @@ are relative to its extent (the bounding-box diagonal, 2 after normalization).
   folds and crumpling raise it; compare it with the target's.
 - :func:`evaluate` — all of the above as the dict written to ``metrics.json``.
 
-FID/KID need Inception weights, which cannot be downloaded here: :func:`evaluate` records
-``fid: null`` with the reason. See notebooks/07_ablations.ipynb.
+FID/KID need renders and an Inception network: :func:`evaluate` records ``fid: null`` with the
+reason, and :mod:`geostyle_lab.evaluation` (``geostyle eval --fid --inception PATH``) computes
+them with :mod:`geostyle_lab.fid`. See notebooks/07_ablations.ipynb.
 """
 
 from __future__ import annotations
@@ -338,5 +339,5 @@ def evaluate(
     else:
         out["silhouette_iou_source"] = out["silhouette_iou_result"] = None
     out["fid"] = None
-    out["fid_note"] = "FID/KID need Inception weights, which are not available offline"
+    out["fid_note"] = "FID/KID need an Inception network: geostyle eval --fid --inception PATH"
     return out
