@@ -7,8 +7,10 @@ the baselines has part cages or symmetry terms (``coarse_iters=0``, ``symmetry=o
 
 :data:`METHODS` maps a method to its overrides of a base config (the ``cpu`` preset by default,
 :func:`method_config`). The learning rates and regularization weights of the baselines are the
-values the comparison benchmark's sweep picked on the developers' pairs
-(``benchmarks/bench_comparison.py --sweep``); ``lambda_reg`` is each deformer's own regularizer.
+values a sweep picked on a developers' pair (benchmarks/results/comparison_sweep.md; the full
+sweep is ``benchmarks/bench_comparison.py --sweep``): the lowest Chamfer ratio to the target among
+the settings that keep the roughness within 1.5x the target's. ``lambda_reg`` weights each
+deformer's own regularizer.
 """
 
 from __future__ import annotations
@@ -19,12 +21,17 @@ from geostyle_lab.errors import ConfigError
 __all__ = ["METHODS", "method_config"]
 
 _NO_PARTS = {"coarse_iters": 0, "symmetry": "off"}
+#: The vertex-space baselines step with per-entry Adam, as their papers do: the preset's
+#: ``uniform_adam`` (one second moment per tensor) lets the few silhouette vertices, whose gradient
+#: is largest, set every vertex's step, and free offsets then hardly move at all.
+_VERTEX_STEPS = {"optimizer": "adam"}
 
 #: method -> overrides of the base config (GeoStyle: none).
 METHODS: dict[str, dict] = {
     "geostyle": {},
-    "paparazzi": {**_NO_PARTS, "deformer": "paparazzi", "lambda_reg": 0.0, "displacement_filter": 1.0},
-    "n3mr": {**_NO_PARTS, "deformer": "n3mr", "lambda_reg": 1.0},
+    "paparazzi": {**_NO_PARTS, **_VERTEX_STEPS, "deformer": "paparazzi", "lambda_reg": 0.0,
+                  "lr_jacobians": 0.005, "displacement_filter": 50.0},
+    "n3mr": {**_NO_PARTS, **_VERTEX_STEPS, "deformer": "n3mr", "lr_jacobians": 0.002, "lambda_reg": 1e4},
     "text2mesh": {**_NO_PARTS, "deformer": "text2mesh", "lambda_reg": 0.0, "lr_jacobians": 5e-4},
     "textdeformer": {**_NO_PARTS, "deformer": "textdeformer"},
     "meshup": {**_NO_PARTS, "deformer": "meshup"},
