@@ -47,7 +47,9 @@ RESULTS = Path(__file__).resolve().parent / "results"
 
 #: method -> the settings the fairness sweep tries (overrides of the method's own).
 SWEEP: dict[str, list[dict]] = {
-    "paparazzi": [{"lr_jacobians": lr, "displacement_filter": w} for lr in (0.002, 0.005, 0.01) for w in (0.3, 1.0, 3.0)],
+    "paparazzi": [
+        {"lr_jacobians": lr, "displacement_filter": w} for lr in (0.002, 0.005, 0.01) for w in (0.3, 1.0, 3.0)
+    ],
     "n3mr": [{"lr_jacobians": lr, "lambda_reg": w} for lr in (0.002, 0.005, 0.01) for w in (0.1, 1.0, 10.0)],
     "text2mesh": [{"lr_jacobians": lr} for lr in (1e-4, 5e-4, 2e-3)],
     "textdeformer": [{"lr_jacobians": lr, "lambda_reg": w} for lr in (0.002, 0.005) for w in (0.001, 0.01)],
@@ -58,7 +60,9 @@ SWEEP: dict[str, list[dict]] = {
 def _images(vertices, faces, resolution=96):
     from geostyle_lab.viz import turntable_images
 
-    return np.concatenate(list(turntable_images(vertices, faces, frames=8, resolution=resolution)[:3]), axis=1)
+    return np.concatenate(
+        list(turntable_images(vertices, faces, frames=8, resolution=resolution)[:3]), axis=1
+    )
 
 
 def _label(img: np.ndarray, text: str) -> np.ndarray:
@@ -91,17 +95,23 @@ def summarize(runs: list[dict], methods: list[str]) -> list[dict]:
         if not rs:
             continue
         ratios = [r["chamfer_ratio"] for r in rs]
-        per_pair = {p: statistics.median(r["chamfer_ratio"] for r in rs if r["pair"] == p)
-                    for p in dict.fromkeys(r["pair"] for r in rs)}
-        table.append({
-            "method": method, "runs": len(rs),
-            "chamfer_ratio_median": statistics.median(ratios), "chamfer_ratio_worst": max(ratios),
-            "inverted_max": max(r["inverted_faces"] for r in rs),
-            "roughness_ratio_median": statistics.median(r["roughness_ratio"] for r in rs),
-            "seconds_median": statistics.median(r["seconds"] for r in rs),
-            "moves": statistics.median(ratios) < 0.9,
-            "pairs": per_pair,
-        })
+        per_pair = {
+            p: statistics.median(r["chamfer_ratio"] for r in rs if r["pair"] == p)
+            for p in dict.fromkeys(r["pair"] for r in rs)
+        }
+        table.append(
+            {
+                "method": method,
+                "runs": len(rs),
+                "chamfer_ratio_median": statistics.median(ratios),
+                "chamfer_ratio_worst": max(ratios),
+                "inverted_max": max(r["inverted_faces"] for r in rs),
+                "roughness_ratio_median": statistics.median(r["roughness_ratio"] for r in rs),
+                "seconds_median": statistics.median(r["seconds"] for r in rs),
+                "moves": statistics.median(ratios) < 0.9,
+                "pairs": per_pair,
+            }
+        )
     return table
 
 
@@ -112,9 +122,15 @@ def markdown(table: list[dict], fid: dict) -> str:
         head += ["FID", "KID"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for t in table:
-        cells = [t["method"], f"{t['chamfer_ratio_median']:.2f}", f"{t['chamfer_ratio_worst']:.2f}",
-                 str(t["inverted_max"]), f"{t['roughness_ratio_median']:.2f}", f"{t['seconds_median']:.0f}",
-                 *(f"{t['pairs'][p]:.2f}" for p in pairs)]
+        cells = [
+            t["method"],
+            f"{t['chamfer_ratio_median']:.2f}",
+            f"{t['chamfer_ratio_worst']:.2f}",
+            str(t["inverted_max"]),
+            f"{t['roughness_ratio_median']:.2f}",
+            f"{t['seconds_median']:.0f}",
+            *(f"{t['pairs'][p]:.2f}" for p in pairs),
+        ]
         if fid:
             f = fid.get(t["method"], {})
             cells += [f"{f['fid']:.2f}" if f else "", f"{f['kid']:.4f}" if f else ""]
@@ -127,8 +143,13 @@ def markdown(table: list[dict], fid: dict) -> str:
 
 def _commit() -> str:
     try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).parent, check=False).stdout.strip()
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            cwd=Path(__file__).parent,
+            check=False,
+        ).stdout.strip()
     except OSError:
         return ""
 
@@ -150,11 +171,15 @@ def sweep(args, pairs, seeds) -> int:
                     _, m = run_pair(name, cfg)
                     ratios.append(m["chamfer_ratio"])
                     rows.append({"method": method, "setting": setting, "pair": name, "seed": seed, **m})
-            print(f"{method:12s} {json.dumps(setting):48s} ratio median {statistics.median(ratios):.3f}",
-                  flush=True)
+            print(
+                f"{method:12s} {json.dumps(setting):48s} ratio median {statistics.median(ratios):.3f}",
+                flush=True,
+            )
     out = args.out.with_name("comparison_sweep.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"date": date.today().isoformat(), "commit": _commit(), "runs": rows}, indent=1))
+    out.write_text(
+        json.dumps({"date": date.today().isoformat(), "commit": _commit(), "runs": rows}, indent=1)
+    )
     print(f"wrote {out}")
     return 0
 
@@ -165,7 +190,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--pairs", default=",".join(list_pairs()))
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--preset", default="cpu")
-    parser.add_argument("--set", nargs="*", default=[], help="key=value overrides for every method (e.g. iters=20)")
+    parser.add_argument(
+        "--set", nargs="*", default=[], help="key=value overrides for every method (e.g. iters=20)"
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--inception", help="FID weights file (or 'random-init'): adds FID/KID over 16 views")
     parser.add_argument("--views", type=int, default=16, help="renders per result for FID")
@@ -197,10 +224,15 @@ def main(argv: list[str] | None = None) -> int:
                 cfg = _config(method, args, seed)
                 verts, m = run_pair(name, cfg)
                 runs.append({"method": method, "pair": name, "seed": seed, **m})
-                print(f"{method:12s} {name:15s} seed {seed}: chamfer x{m['chamfer_ratio']:.2f} "
-                      f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} {m['seconds']:.0f}s", flush=True)
+                print(
+                    f"{method:12s} {name:15s} seed {seed}: chamfer x{m['chamfer_ratio']:.2f} "
+                    f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} {m['seconds']:.0f}s",
+                    flush=True,
+                )
                 if seed == seeds[0]:
-                    tiles.append(_label(_images(verts, pair.source.faces), f"{method} x{m['chamfer_ratio']:.2f}"))
+                    tiles.append(
+                        _label(_images(verts, pair.source.faces), f"{method} x{m['chamfer_ratio']:.2f}")
+                    )
                 if net is not None:
                     renders[method].append(protocol_renders(verts, pair.source.faces, views=args.views))
         tiles.append(_label(_images(pair.target.vertices, pair.target.faces), "target"))
@@ -208,22 +240,36 @@ def main(argv: list[str] | None = None) -> int:
     fid = {}
     if net is not None:
         cfg = preset(args.preset)
-        style = torch.cat([on_background(references_for(p, 8, float(cfg.render.distance),
-                                                        float(cfg.render.fov)).images) for p in pairs])
+        style = torch.cat(
+            [
+                on_background(references_for(p, 8, float(cfg.render.distance), float(cfg.render.fov)).images)
+                for p in pairs
+            ]
+        )
         for method in methods:
-            fid[method] = image_distances(torch.cat(renders[method]), style, net,
-                                          generator=torch.Generator().manual_seed(0))
+            fid[method] = image_distances(
+                torch.cat(renders[method]), style, net, generator=torch.Generator().manual_seed(0)
+            )
     table = summarize(runs, methods)
     text = markdown(table, fid)
     print(text)
-    meta = {"date": date.today().isoformat(), "commit": _commit(),
-            "machine": f"{platform.machine()}, {args.threads} thread(s)", "torch": torch.__version__,
-            "preset": args.preset, "overrides": args.set, "seeds": seeds, "seconds": time.time() - t_all}
+    meta = {
+        "date": date.today().isoformat(),
+        "commit": _commit(),
+        "machine": f"{platform.machine()}, {args.threads} thread(s)",
+        "torch": torch.__version__,
+        "preset": args.preset,
+        "overrides": args.set,
+        "seeds": seeds,
+        "seconds": time.time() - t_all,
+    }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({**meta, "table": table, "fid": fid, "runs": runs}, indent=1))
     md = args.out.with_suffix(".md")
-    md.write_text(f"Comparison ({meta['date']}, commit {meta['commit']}, {meta['machine']}, preset "
-                  f"{args.preset}, seeds {seeds}, overrides {args.set})\n\n{text}\n")
+    md.write_text(
+        f"Comparison ({meta['date']}, commit {meta['commit']}, {meta['machine']}, preset "
+        f"{args.preset}, seeds {seeds}, overrides {args.set})\n\n{text}\n"
+    )
     png = gallery(rows, args.out.with_name(args.out.stem + "_gallery.png"))
     print(f"wrote {args.out}, {md} and {png}")
     return 0

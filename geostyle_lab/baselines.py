@@ -29,8 +29,14 @@ _VERTEX_STEPS = {"optimizer": "adam"}
 #: method -> overrides of the base config (GeoStyle: none).
 METHODS: dict[str, dict] = {
     "geostyle": {},
-    "paparazzi": {**_NO_PARTS, **_VERTEX_STEPS, "deformer": "paparazzi", "lambda_reg": 0.0,
-                  "lr_jacobians": 0.005, "displacement_filter": 50.0},
+    "paparazzi": {
+        **_NO_PARTS,
+        **_VERTEX_STEPS,
+        "deformer": "paparazzi",
+        "lambda_reg": 0.0,
+        "lr_jacobians": 0.005,
+        "displacement_filter": 50.0,
+    },
     "n3mr": {**_NO_PARTS, **_VERTEX_STEPS, "deformer": "n3mr", "lr_jacobians": 0.002, "lambda_reg": 1e4},
     "text2mesh": {**_NO_PARTS, "deformer": "text2mesh", "lambda_reg": 0.0, "lr_jacobians": 5e-4},
     "textdeformer": {**_NO_PARTS, "deformer": "textdeformer"},

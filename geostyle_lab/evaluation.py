@@ -49,7 +49,12 @@ def on_background(images: torch.Tensor, background=(1.0, 1.0, 1.0)) -> torch.Ten
 
 
 def protocol_renders(
-    vertices, faces, *, views: int = PROTOCOL_VIEWS, resolution: int = 256, elevation: float = 20.0,
+    vertices,
+    faces,
+    *,
+    views: int = PROTOCOL_VIEWS,
+    resolution: int = 256,
+    elevation: float = 20.0,
     background=(1.0, 1.0, 1.0),
 ) -> torch.Tensor:
     """``(views, 3, resolution, resolution)`` renders of the mesh ``vertices (V, 3)``, ``faces (F, 3)``
@@ -79,8 +84,9 @@ def image_distances(
     """
     fx = image_features(net, images)
     fy = image_features(net, style)
-    kid = kernel_inception_distance(fx, fy, subsets=kid_subsets, subset_size=kid_subset_size,
-                                    generator=generator)
+    kid = kernel_inception_distance(
+        fx, fy, subsets=kid_subsets, subset_size=kid_subset_size, generator=generator
+    )
     return {
         "fid": feature_frechet_distance(fx, fy),
         "kid": kid["mean"],
@@ -104,10 +110,14 @@ def geometric_metrics(source, result, references=None, target=None) -> dict[str,
     out["roughness_result"] = roughness(result.vertices, result.faces)
     if target is not None:
         out["chamfer_to_target_source"] = chamfer_to_target(
-            source.vertices, source.faces, target.vertices, target.faces)
+            source.vertices, source.faces, target.vertices, target.faces
+        )
         out["chamfer_to_target"] = chamfer_to_target(
-            result.vertices, result.faces, target.vertices, target.faces)
-        out["chamfer_to_target_ratio"] = out["chamfer_to_target"] / max(out["chamfer_to_target_source"], 1e-12)
+            result.vertices, result.faces, target.vertices, target.faces
+        )
+        out["chamfer_to_target_ratio"] = out["chamfer_to_target"] / max(
+            out["chamfer_to_target_source"], 1e-12
+        )
         out["roughness_target"] = roughness(target.vertices, target.faces)
         out["roughness_ratio"] = out["roughness_result"] / max(out["roughness_target"], 1e-12)
     return out
@@ -131,7 +141,9 @@ def evaluate_protocol(
     (composited on white, as the renders). Without a network ``fid`` stays None with the reason."""
     out = geometric_metrics(source, result, references, target)
     if inception is None:
-        out["fid_note"] = "FID/KID not computed: give --fid --inception PATH (the weights are never downloaded)"
+        out["fid_note"] = (
+            "FID/KID not computed: give --fid --inception PATH (the weights are never downloaded)"
+        )
         return out
     if references is None:
         out["fid_note"] = "FID/KID not computed: no style images (--style)"
@@ -139,7 +151,15 @@ def evaluate_protocol(
     renders = protocol_renders(result.vertices, result.faces, views=views, resolution=resolution)
     style = on_background(torch.as_tensor(references.images).float())
     out.pop("fid_note", None)
-    out.update(image_distances(renders, style, inception, kid_subsets=kid_subsets,
-                               kid_subset_size=kid_subset_size, generator=generator))
+    out.update(
+        image_distances(
+            renders,
+            style,
+            inception,
+            kid_subsets=kid_subsets,
+            kid_subset_size=kid_subset_size,
+            generator=generator,
+        )
+    )
     out["fid_views"] = views
     return out

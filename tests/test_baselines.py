@@ -12,6 +12,7 @@ import trimesh
 from torch.func import functional_call
 
 from geostyle_lab.baselines import METHODS, method_config
+from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.geometry.deform import (
     DEFORMERS,
@@ -23,6 +24,7 @@ from geostyle_lab.geometry.deform import (
     make_deformer,
 )
 from geostyle_lab.geometry.deform.vertex_ops import interior_edge_faces, uniform_laplacian, vertex_normals
+from geostyle_lab.quality import load_pair, run_pair
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -43,8 +45,11 @@ def _naive_vertex_normals(v, f):
 
 def _gradcheck(field, name: str, value: torch.Tensor) -> bool:
     return torch.autograd.gradcheck(
-        lambda p: functional_call(field, {name: p}, ()), (value.clone().requires_grad_(True),),
-        eps=1e-6, atol=1e-6)
+        lambda p: functional_call(field, {name: p}, ()),
+        (value.clone().requires_grad_(True),),
+        eps=1e-6,
+        atol=1e-6,
+    )
 
 
 # --- shared operators ----------------------------------------------------------------------------
@@ -64,7 +69,9 @@ def test_uniform_laplacian_and_interior_edges_match_loops():
     assert len(pairs) == 30  # an icosahedron's edges, each between two faces
     for a, b in pairs:
         assert len(set(f[a]) & set(f[b])) == 2
-    assert np.allclose(vertex_normals(torch.as_tensor(v), torch.as_tensor(f)).numpy(), _naive_vertex_normals(v, f))
+    assert np.allclose(
+        vertex_normals(torch.as_tensor(v), torch.as_tensor(f)).numpy(), _naive_vertex_normals(v, f)
+    )
     with pytest.raises(ShapeError):
         uniform_laplacian(np.zeros((2, 4), np.int64), 4)
 
@@ -126,8 +133,12 @@ def test_n3mr_reproduces_a_displacement_and_its_regularizer_matches_loops():
         n = np.cross(p[tri[1]] - p[tri[0]], p[tri[2]] - p[tri[0]])
         return n / np.linalg.norm(n)
 
-    flatten = np.mean([(unit_normal(x, f[a]) @ unit_normal(x, f[b]) - unit_normal(v, f[a]) @ unit_normal(v, f[b])) ** 2
-                       for a, b in interior_edge_faces(f)])
+    flatten = np.mean(
+        [
+            (unit_normal(x, f[a]) @ unit_normal(x, f[b]) - unit_normal(v, f[a]) @ unit_normal(v, f[b])) ** 2
+            for a, b in interior_edge_faces(f)
+        ]
+    )
     assert field.regularization().item() == pytest.approx(laplacian + 0.5 * flatten, rel=1e-10)
     assert field.regularization("entry").item() == pytest.approx((laplacian + 0.5 * flatten) / 3, rel=1e-10)
     assert _gradcheck(field, "offsets", torch.as_tensor(d))
@@ -137,7 +148,9 @@ def test_n3mr_reproduces_a_displacement_and_its_regularizer_matches_loops():
         field.offsets = p
         return field.regularization()
 
-    assert torch.autograd.gradcheck(regularizer, (torch.as_tensor(d).requires_grad_(True),), eps=1e-6, atol=1e-6)
+    assert torch.autograd.gradcheck(
+        regularizer, (torch.as_tensor(d).requires_grad_(True),), eps=1e-6, atol=1e-6
+    )
 
 
 def test_n3mr_regularizer_ignores_a_rigid_motion():
@@ -179,7 +192,9 @@ def test_text2mesh_map_passes_gradcheck_and_is_seeded():
     assert _gradcheck(field, "head.weight", field.head.weight.detach())
     assert _gradcheck(field, "mlp.0.weight", field.mlp[0].weight.detach())
     again, other = _t2m(v, f, seed=3), _t2m(v, f, seed=4)
-    assert torch.equal(again.frequencies, field.frequencies) and torch.equal(again.mlp[0].weight, field.mlp[0].weight)
+    assert torch.equal(again.frequencies, field.frequencies) and torch.equal(
+        again.mlp[0].weight, field.mlp[0].weight
+    )
     assert not torch.equal(other.frequencies, field.frequencies)
     # the displacement is along the source normal only
     step = field.vertices().detach() - torch.as_tensor(v)
@@ -207,35 +222,34 @@ def test_meshup_integrates_a_linear_map_and_weights_its_regularizer_by_the_roi()
     for fld in (plain, everywhere):
         with torch.no_grad():
             fld.jacobians.copy_(a.expand(len(f), 3, 3))
-    assert everywhere.regularization("entry").item() == pytest.approx(plain.regularization("entry").item(), rel=1e-12)
+    assert everywhere.regularization("entry").item() == pytest.approx(
+        plain.regularization("entry").item(), rel=1e-12
+    )
     assert _gradcheck(field, "jacobians", field.jacobians.detach()[:] + 0.0)
     with pytest.raises(ShapeError):
         MeshUpField((v, f), roi=np.ones(3, bool))
 
 
 # --- the pipeline --------------------------------------------------------------------------------
-def test_make_deformer_names_every_config_choice():
-    from geostyle_lab.config import OptimConfig
-    from typing import get_args
-
+def test_make_deformer_builds_every_config_choice():
     v, f = _sphere(0)
     for name in DEFORMERS:
+        assert StylizeConfig().override({"deformer": name}).optim.deformer == name
         field = make_deformer(name, (v, f))
-        assert field.vertices().shape == (len(v), 3)
+        assert torch.equal(field.vertices(), torch.as_tensor(v, dtype=torch.float32))
     with pytest.raises(ConfigError, match="unknown deformer"):
         make_deformer("nope", (v, f))
+    with pytest.raises(ConfigError, match="deformer"):
+        StylizeConfig().override({"deformer": "nope"})
     assert set(METHODS) - {"geostyle"} <= set(DEFORMERS)
-    assert OptimConfig().deformer in DEFORMERS and get_args is not None
+    with pytest.raises(ConfigError, match="unknown method"):
+        method_config("nope")
 
 
 @pytest.mark.parametrize("method", [m for m in METHODS if m != "geostyle"])
 def test_every_baseline_runs_in_the_pipeline_and_moves(method):
-    from geostyle_lab.quality import run_pair
-
     cfg = method_config(method, iters=4, resolution=32, reference_resolution=32, views_per_iter=2)
     assert cfg.schedule.coarse_iters == 0 and cfg.symmetry.mode == "off"
     verts, m = run_pair("legs_longer", cfg, ref_views=4)
     assert m["finite"] and m["faces_identical"]
-    from geostyle_lab.quality import load_pair
-
     assert np.abs(verts - load_pair("legs_longer").source.vertices).max() > 1e-4

@@ -76,8 +76,20 @@ def test_evaluate_protocol_without_a_network_says_why():
 
 
 def test_cli_eval_fid_on_a_random_init_inception(style_dir, capsys):
-    common = ["--style", str(style_dir), "--target", "sample:table_tall", "--fid", "--inception", "random-init",
-              "--views", str(VIEWS), "--resolution", "96", "--json"]
+    common = [
+        "--style",
+        str(style_dir),
+        "--target",
+        "sample:table_tall",
+        "--fid",
+        "--inception",
+        "random-init",
+        "--views",
+        str(VIEWS),
+        "--resolution",
+        "96",
+        "--json",
+    ]
     assert main(["eval", "--source", "sample:table", "--result", "sample:table", *common]) == 0
     source_vs_style = json.loads(capsys.readouterr().out)
     assert source_vs_style["inception"].startswith("random-init")
@@ -93,6 +105,19 @@ def test_cli_eval_fid_on_a_random_init_inception(style_dir, capsys):
 
 
 def test_cli_eval_fid_needs_local_weights(style_dir, capsys):
-    assert main(["eval", "--source", "sample:table", "--result", "sample:table", "--style", str(style_dir),
-                 "--fid"]) == 2
+    assert (
+        main(
+            [
+                "eval",
+                "--source",
+                "sample:table",
+                "--result",
+                "sample:table",
+                "--style",
+                str(style_dir),
+                "--fid",
+            ]
+        )
+        == 2
+    )
     assert "--inception" in capsys.readouterr().err

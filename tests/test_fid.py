@@ -47,7 +47,10 @@ def test_frechet_matches_the_closed_form_of_commuting_covariances():
     q = _rotation(d, g)
     a = torch.rand(d, generator=g, dtype=torch.float64) * 3
     b = torch.rand(d, generator=g, dtype=torch.float64) * 3
-    mu1, mu2 = torch.randn(d, generator=g, dtype=torch.float64), torch.randn(d, generator=g, dtype=torch.float64)
+    mu1, mu2 = (
+        torch.randn(d, generator=g, dtype=torch.float64),
+        torch.randn(d, generator=g, dtype=torch.float64),
+    )
     expected = float((mu1 - mu2).square().sum() + (a.sqrt() - b.sqrt()).square().sum())
     got = frechet_distance(mu1, q @ torch.diag(a) @ q.T, mu2, q @ torch.diag(b) @ q.T)
     assert got == pytest.approx(expected, rel=1e-10)
@@ -57,7 +60,10 @@ def test_frechet_matches_a_direct_sqrtm_of_the_product():
     g = torch.Generator().manual_seed(2)
     d = 5
     s1, s2 = _spd(d, g), _spd(d, g)
-    m1, m2 = torch.randn(d, generator=g, dtype=torch.float64), torch.randn(d, generator=g, dtype=torch.float64)
+    m1, m2 = (
+        torch.randn(d, generator=g, dtype=torch.float64),
+        torch.randn(d, generator=g, dtype=torch.float64),
+    )
     root = scipy.linalg.sqrtm(s1.numpy() @ s2.numpy()).real
     expected = float(np.sum((m1 - m2).numpy() ** 2) + np.trace(s1.numpy() + s2.numpy() - 2 * root))
     assert frechet_distance(m1, s1, m2, s2) == pytest.approx(expected, rel=1e-9)
@@ -105,7 +111,10 @@ def test_frechet_and_statistics_reject_bad_shapes():
 # --- KID ---------------------------------------------------------------------------------------
 def test_polynomial_mmd2_matches_naive_loops():
     g = torch.Generator().manual_seed(5)
-    x, y = torch.randn(6, 3, generator=g, dtype=torch.float64), torch.randn(5, 3, generator=g, dtype=torch.float64) + 1
+    x, y = (
+        torch.randn(6, 3, generator=g, dtype=torch.float64),
+        torch.randn(5, 3, generator=g, dtype=torch.float64) + 1,
+    )
     k = lambda a, b: (float(a @ b) / 3 + 1) ** 3  # noqa: E731
     m, n = len(x), len(y)
     xx = sum(k(x[i], x[j]) for i in range(m) for j in range(m) if i != j) / (m * (m - 1))
@@ -126,9 +135,15 @@ def test_kid_is_near_zero_for_one_distribution_and_positive_for_a_shift():
 
 def test_kid_subsets_come_from_the_generator():
     x = torch.randn(30, 4, generator=torch.Generator().manual_seed(7))
-    a = kernel_inception_distance(x, x + 0.1, subsets=5, subset_size=10, generator=torch.Generator().manual_seed(1))
-    b = kernel_inception_distance(x, x + 0.1, subsets=5, subset_size=10, generator=torch.Generator().manual_seed(1))
-    c = kernel_inception_distance(x, x + 0.1, subsets=5, subset_size=10, generator=torch.Generator().manual_seed(2))
+    a = kernel_inception_distance(
+        x, x + 0.1, subsets=5, subset_size=10, generator=torch.Generator().manual_seed(1)
+    )
+    b = kernel_inception_distance(
+        x, x + 0.1, subsets=5, subset_size=10, generator=torch.Generator().manual_seed(1)
+    )
+    c = kernel_inception_distance(
+        x, x + 0.1, subsets=5, subset_size=10, generator=torch.Generator().manual_seed(2)
+    )
     assert a == b and a["mean"] != c["mean"]
 
 

@@ -31,9 +31,14 @@ def register(subparsers) -> None:
     p.add_argument("--style", help="reference folder (views.json for view-matched silhouettes)")
     p.add_argument("--target", help="target mesh (or sample:NAME) for chamfer_to_target and roughness")
     p.add_argument("--fid", action="store_true", help="FID and KID of 16 renders against the style images")
-    p.add_argument("--inception", metavar="PATH",
-                   help="FID Inception weights (pt_inception-2015-12-05 .pth), or 'random-init' (tests only)")
-    p.add_argument("--views", type=int, default=PROTOCOL_VIEWS, help="renders of the result for FID (paper: 16)")
+    p.add_argument(
+        "--inception",
+        metavar="PATH",
+        help="FID Inception weights (pt_inception-2015-12-05 .pth), or 'random-init' (tests only)",
+    )
+    p.add_argument(
+        "--views", type=int, default=PROTOCOL_VIEWS, help="renders of the result for FID (paper: 16)"
+    )
     p.add_argument("--resolution", type=int, default=256, help="side of the renders for FID, in pixels")
     p.add_argument("--seed", type=int, default=0, help="seed of the KID subsets")
     p.add_argument("--json", action="store_true", help="print JSON")
@@ -58,9 +63,16 @@ def run(args) -> int:
     net = _inception(args)
     refs = load_references(args.style) if args.style else None
     tgt = load_source_mesh(args.target)[0] if args.target else None
-    metrics = evaluate_protocol(src, res, refs, target=tgt, inception=net, views=args.views,
-                                resolution=args.resolution,
-                                generator=torch.Generator().manual_seed(args.seed))
+    metrics = evaluate_protocol(
+        src,
+        res,
+        refs,
+        target=tgt,
+        inception=net,
+        views=args.views,
+        resolution=args.resolution,
+        generator=torch.Generator().manual_seed(args.seed),
+    )
     metrics = _json_safe(metrics)
     if args.json:
         print(json.dumps(metrics, indent=2))

@@ -40,8 +40,12 @@ def frechet_distance(
     round-off other implementations discard).
     """
     d = mu1.shape[-1]
-    for name, m, shape in (("mu1", mu1, (d,)), ("mu2", mu2, (d,)), ("sigma1", sigma1, (d, d)),
-                           ("sigma2", sigma2, (d, d))):
+    for name, m, shape in (
+        ("mu1", mu1, (d,)),
+        ("mu2", mu2, (d,)),
+        ("sigma1", sigma1, (d, d)),
+        ("sigma2", sigma2, (d, d)),
+    ):
         if tuple(m.shape) != shape:
             raise ShapeError(f"{name} must be {shape} (D = {d}), got {tuple(m.shape)}")
     mu1, mu2, sigma1, sigma2 = (t.double() for t in (mu1, mu2, sigma1, sigma2))

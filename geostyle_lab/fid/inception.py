@@ -52,12 +52,15 @@ class _BlockA(nn.Module):  # 35×35: 1×1 | 5×5 | two 3×3 | pool
         self.branch_pool = _Conv(cin, pool, 1)
 
     def forward(self, x):
-        return torch.cat([
-            self.branch1x1(x),
-            self.branch5x5_2(self.branch5x5_1(x)),
-            self.branch3x3dbl_3(self.branch3x3dbl_2(self.branch3x3dbl_1(x))),
-            self.branch_pool(_avg3(x)),
-        ], 1)
+        return torch.cat(
+            [
+                self.branch1x1(x),
+                self.branch5x5_2(self.branch5x5_1(x)),
+                self.branch3x3dbl_3(self.branch3x3dbl_2(self.branch3x3dbl_1(x))),
+                self.branch_pool(_avg3(x)),
+            ],
+            1,
+        )
 
 
 class _ReduceA(nn.Module):  # 35×35 -> 17×17
@@ -69,11 +72,14 @@ class _ReduceA(nn.Module):  # 35×35 -> 17×17
         self.branch3x3dbl_3 = _Conv(96, 96, 3, stride=2)
 
     def forward(self, x):
-        return torch.cat([
-            self.branch3x3(x),
-            self.branch3x3dbl_3(self.branch3x3dbl_2(self.branch3x3dbl_1(x))),
-            F.max_pool2d(x, 3, stride=2),
-        ], 1)
+        return torch.cat(
+            [
+                self.branch3x3(x),
+                self.branch3x3dbl_3(self.branch3x3dbl_2(self.branch3x3dbl_1(x))),
+                F.max_pool2d(x, 3, stride=2),
+            ],
+            1,
+        )
 
 
 class _BlockC(nn.Module):  # 17×17: factorized 7×7 convolutions
@@ -133,12 +139,17 @@ class _BlockE(nn.Module):  # 8×8: expanded filter banks; ``pool`` = "avg" (Mixe
         a = self.branch3x3_1(x)
         b = self.branch3x3dbl_2(self.branch3x3dbl_1(x))
         pooled = _avg3(x) if self.pool == "avg" else F.max_pool2d(x, 3, stride=1, padding=1)
-        return torch.cat([
-            self.branch1x1(x),
-            self.branch3x3_2a(a), self.branch3x3_2b(a),
-            self.branch3x3dbl_3a(b), self.branch3x3dbl_3b(b),
-            self.branch_pool(pooled),
-        ], 1)
+        return torch.cat(
+            [
+                self.branch1x1(x),
+                self.branch3x3_2a(a),
+                self.branch3x3_2b(a),
+                self.branch3x3dbl_3a(b),
+                self.branch3x3dbl_3b(b),
+                self.branch_pool(pooled),
+            ],
+            1,
+        )
 
 
 class InceptionFeatures(nn.Module):
@@ -182,8 +193,19 @@ class InceptionFeatures(nn.Module):
         x = F.max_pool2d(x, 3, stride=2)
         x = self.Conv2d_4a_3x3(self.Conv2d_3b_1x1(x))
         x = F.max_pool2d(x, 3, stride=2)
-        for name in ("Mixed_5b", "Mixed_5c", "Mixed_5d", "Mixed_6a", "Mixed_6b", "Mixed_6c",
-                     "Mixed_6d", "Mixed_6e", "Mixed_7a", "Mixed_7b", "Mixed_7c"):
+        for name in (
+            "Mixed_5b",
+            "Mixed_5c",
+            "Mixed_5d",
+            "Mixed_6a",
+            "Mixed_6b",
+            "Mixed_6c",
+            "Mixed_6d",
+            "Mixed_6e",
+            "Mixed_7a",
+            "Mixed_7b",
+            "Mixed_7c",
+        ):
             x = getattr(self, name)(x)
         return x.mean((2, 3)).float()  # (B, 2048): the global average pool
 
@@ -210,8 +232,10 @@ def load_inception(path, *, device=None) -> InceptionFeatures:
     if present, is ignored). Never downloads."""
     p = Path(path)
     if not p.is_file():
-        raise ConfigError(f"--inception {p}: no such weights file (FID weights are never downloaded; "
-                          "give the local pt_inception-2015-12-05 .pth file)")
+        raise ConfigError(
+            f"--inception {p}: no such weights file (FID weights are never downloaded; "
+            "give the local pt_inception-2015-12-05 .pth file)"
+        )
     state = torch.load(p, map_location="cpu", weights_only=True)
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
@@ -227,7 +251,8 @@ def load_inception(path, *, device=None) -> InceptionFeatures:
         raise ConfigError(
             f"{p}: not the FID Inception weights ({len(missing)} missing, e.g. {missing[:3]}; "
             f"{len(unexpected)} unexpected, e.g. {unexpected[:3]}; {len(wrong)} of another shape, "
-            f"e.g. {wrong[:3]})")
+            f"e.g. {wrong[:3]})"
+        )
     net.load_state_dict(state, strict=True)
     return net.to(device).eval() if device is not None else net.eval()
 
@@ -238,4 +263,4 @@ def image_features(net: InceptionFeatures, images: torch.Tensor, *, batch: int =
     if images.dim() != 4 or images.shape[1] != 3:
         raise ShapeError(f"images must be (N, 3, H, W) RGB, got {tuple(images.shape)}")
     net.eval()
-    return torch.cat([net(images[i:i + batch]) for i in range(0, len(images), batch)])
+    return torch.cat([net(images[i : i + batch]) for i in range(0, len(images), batch)])

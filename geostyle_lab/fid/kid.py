@@ -15,17 +15,20 @@ def polynomial_mmd2(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     estimate can be slightly negative). Scalar float64 tensor.
     """
     if x.dim() != 2 or y.dim() != 2 or x.shape[1] != y.shape[1] or min(len(x), len(y)) < 2:
-        raise ShapeError(f"x and y must be (m, D) and (n, D) with m, n >= 2, got {tuple(x.shape)} "
-                         f"and {tuple(y.shape)}")
+        raise ShapeError(
+            f"x and y must be (m, D) and (n, D) with m, n >= 2, got {tuple(x.shape)} and {tuple(y.shape)}"
+        )
     x, y = x.double(), y.double()
     d = x.shape[1]
     m, n = len(x), len(y)
     kxx = (x @ x.T / d + 1) ** 3
     kyy = (y @ y.T / d + 1) ** 3
     kxy = (x @ y.T / d + 1) ** 3
-    return ((kxx.sum() - kxx.diagonal().sum()) / (m * (m - 1))
-            + (kyy.sum() - kyy.diagonal().sum()) / (n * (n - 1))
-            - 2 * kxy.mean())
+    return (
+        (kxx.sum() - kxx.diagonal().sum()) / (m * (m - 1))
+        + (kyy.sum() - kyy.diagonal().sum()) / (n * (n - 1))
+        - 2 * kxy.mean()
+    )
 
 
 def kernel_inception_distance(

@@ -17,8 +17,6 @@ from geostyle_lab.geometry.deform.jacobian_field import JacobianField
 from geostyle_lab.geometry.deform.meshup import MeshUpField
 from geostyle_lab.geometry.deform.n3mr import N3MRField
 from geostyle_lab.geometry.deform.offset_field import OffsetField
-from geostyle_lab.geometry.deform.paparazzi import PaparazziField
-from geostyle_lab.geometry.deform.text2mesh import Text2MeshField
 from geostyle_lab.geometry.deform.operators import (
     DEGENERATE_EPS,
     Operators,
@@ -30,6 +28,7 @@ from geostyle_lab.geometry.deform.operators import (
     laplacian,
     mass_matrix,
 )
+from geostyle_lab.geometry.deform.paparazzi import PaparazziField
 from geostyle_lab.geometry.deform.poisson import (
     BACKENDS,
     PoissonSolver,
@@ -40,6 +39,7 @@ from geostyle_lab.geometry.deform.poisson import (
     poisson_solve,
     rhs_operator,
 )
+from geostyle_lab.geometry.deform.text2mesh import Text2MeshField
 
 __all__ = [
     "DEFORMERS",

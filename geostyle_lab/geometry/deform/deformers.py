@@ -39,8 +39,9 @@ DEFORMERS = {
 }
 
 
-def make_deformer(name: str, mesh, *, face_mask=None, device=None, seed: int = 0,
-                  filter_strength: float = 1.0, **kwargs):
+def make_deformer(
+    name: str, mesh, *, face_mask=None, device=None, seed: int = 0, filter_strength: float = 1.0, **kwargs
+):
     """The deformer ``name`` of ``mesh``. ``face_mask`` pins the other faces (MeshUp takes it as
     its soft region of interest instead); ``seed`` draws Text2Mesh's features and weights;
     ``filter_strength`` is Paparazzi's λ. Other ``kwargs`` go to every constructor."""

@@ -37,10 +37,18 @@ class N3MRField(OffsetField):
         s = self.solver
         dtype, device = self.eye.dtype, self.eye.device
         lap = uniform_laplacian(s.faces, s.num_vertices).tocoo()
-        self.register_buffer("umbrella", torch.sparse_coo_tensor(
-            np.stack([lap.row, lap.col]), lap.data, lap.shape, dtype=dtype, device=device,
-            check_invariants=True).coalesce(),
-            persistent=False)
+        self.register_buffer(
+            "umbrella",
+            torch.sparse_coo_tensor(
+                np.stack([lap.row, lap.col]),
+                lap.data,
+                lap.shape,
+                dtype=dtype,
+                device=device,
+                check_invariants=True,
+            ).coalesce(),
+            persistent=False,
+        )
         pairs = interior_edge_faces(s.faces)
         self.register_buffer("edge_faces", torch.as_tensor(pairs, device=device), persistent=False)
         with torch.no_grad():

@@ -32,15 +32,29 @@ class Text2MeshField(OffsetField):
         seed: the draw of ``B`` and of the initial weights (a generator of its own).
     """
 
-    def __init__(self, mesh, *, features: int = 256, sigma: float = 5.0, width: int = 256, depth: int = 4,
-                 scale: float = 0.2, seed: int = 0, **kwargs):
+    def __init__(
+        self,
+        mesh,
+        *,
+        features: int = 256,
+        sigma: float = 5.0,
+        width: int = 256,
+        depth: int = 4,
+        scale: float = 0.2,
+        seed: int = 0,
+        **kwargs,
+    ):
         super().__init__(mesh, **kwargs)
         del self.offsets  # the parameters are the MLP's
         dtype, device = self.eye.dtype, self.eye.device
         g = torch.Generator().manual_seed(int(seed))
         self.scale = float(scale)
-        self.register_buffer("frequencies", (torch.randn(features, 3, generator=g, dtype=torch.float64)
-                                             * sigma).to(dtype=dtype, device=device))
+        self.register_buffer(
+            "frequencies",
+            (torch.randn(features, 3, generator=g, dtype=torch.float64) * sigma).to(
+                dtype=dtype, device=device
+            ),
+        )
         dims = [3 + 2 * features] + [width] * depth
         layers: list[nn.Module] = []
         for a, b in zip(dims[:-1], dims[1:]):
@@ -51,7 +65,9 @@ class Text2MeshField(OffsetField):
             self.head.weight.zero_()
             self.head.bias.zero_()
         with torch.no_grad():
-            self.register_buffer("rest_normals", vertex_normals(self.rest, self.welded_faces), persistent=False)
+            self.register_buffer(
+                "rest_normals", vertex_normals(self.rest, self.welded_faces), persistent=False
+            )
 
     def encoding(self) -> torch.Tensor:
         """``γ(x0): (W, 3 + 2K)``."""
