@@ -38,7 +38,8 @@ METHODS: dict[str, dict] = {
         "displacement_filter": 50.0,
     },
     "n3mr": {**_NO_PARTS, **_VERTEX_STEPS, "deformer": "n3mr", "lr_jacobians": 0.002, "lambda_reg": 1e4},
-    "text2mesh": {**_NO_PARTS, "deformer": "text2mesh", "lambda_reg": 0.0, "lr_jacobians": 5e-4},
+    "text2mesh": {**_NO_PARTS, **_VERTEX_STEPS, "deformer": "text2mesh", "lambda_reg": 0.0,
+                  "lr_jacobians": 1e-4},
     "textdeformer": {**_NO_PARTS, "deformer": "textdeformer"},
     "meshup": {**_NO_PARTS, "deformer": "meshup"},
 }
