@@ -8,12 +8,13 @@
 A *method* (geostyle_lab/baselines.py) is the cpu preset with one deformer: ``geostyle`` (Jacobians,
 part cages, symmetry), ``paparazzi``, ``n3mr``, ``text2mesh``, ``textdeformer``, ``meshup`` (no cages, no
 symmetry, each with its own parameterization and regularizer), all driven by the same offline
-reference prior, views, optimizer and iterations. Per run, on the quality pairs
+reference prior, views and iterations (the vertex-space baselines step with Adam, see
+geostyle_lab/baselines.py). Per run, on the quality pairs
 (geostyle_lab/quality.py): Chamfer result->target over source->target, inverted faces, roughness
 relative to the target's, time. With ``--inception PATH`` the paper's protocol too: each result
 rendered from 16 views, the renders of all pairs pooled per method and compared with the pooled
-style images (the references) by FID and KID (``--inception random-init`` exercises the path on
-random weights; those numbers are not comparable with the paper's).
+style images (each pair's target on the same 16 views) by FID and KID (``--inception random-init``
+exercises the path on random weights; those numbers are not comparable with the paper's).
 
 ``--sweep``: the fairness sweep of each baseline's learning rate and regularization weight
 (:data:`SWEEP`), to be run on the developers' pairs, not on the pairs reported; it writes
@@ -40,8 +41,8 @@ import torch
 
 from geostyle_lab.baselines import METHODS, method_config
 from geostyle_lab.config import preset
-from geostyle_lab.evaluation import image_distances, on_background, protocol_renders
-from geostyle_lab.quality import list_pairs, load_pair, references_for, run_pair
+from geostyle_lab.evaluation import image_distances, protocol_renders
+from geostyle_lab.quality import list_pairs, load_pair, run_pair
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -239,11 +240,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append(tiles)
     fid = {}
     if net is not None:
-        cfg = preset(args.preset)
+        # the style images: each pair's target on the protocol's own turntable, so that renders
+        # and style images differ by shape only, not by camera distance or resolution
         style = torch.cat(
             [
-                on_background(references_for(p, 8, float(cfg.render.distance), float(cfg.render.fov)).images)
-                for p in pairs
+                protocol_renders(target.vertices, target.faces, views=args.views)
+                for target in (load_pair(p).target for p in pairs)
             ]
         )
         for method in methods:
