@@ -16,6 +16,14 @@ rendered from 16 views, the renders of all pairs pooled per method and compared 
 style images (each pair's target on the same 16 views) by FID and KID (``--inception random-init``
 exercises the path on random weights; those numbers are not comparable with the paper's).
 
+``--manifest DIR``: write the same runs as a ``geostyle batch`` manifest instead of running them
+(DIR/comparison.yaml, with each pair's source mesh, part labels and references beside it), so
+that they run on Ray across a cluster: ``geostyle batch DIR/comparison.yaml --out RUNS``; then
+``geostyle eval --target`` (and ``--fid``) scores each result. Caveat: batch fits every job's
+schedule with a coarse fraction of one half (``config.fit_schedule``), which turns the coarse-only
+``cpu`` preset into 150 coarse + 150 fine iterations, so GeoStyle's batch runs are not those of
+this script (the baselines, with no coarse stage, are).
+
 ``--sweep``: the fairness sweep of each baseline's learning rate and regularization weight
 (:data:`SWEEP`), to be run on the developers' pairs, not on the pairs reported; it writes
 comparison_sweep.json and prints one line per setting.
@@ -185,6 +193,48 @@ def sweep(args, pairs, seeds) -> int:
     return 0
 
 
+def write_manifest(
+    out: Path, methods: list[str], pairs: list[str], seeds: list[int], preset_name: str
+) -> Path:
+    """A ``geostyle batch`` manifest of every method x pair x seed, with the pairs' files beside it."""
+    import yaml
+
+    from geostyle_lab.geometry.io import save_mesh
+    from geostyle_lab.guidance.references_io import render_references
+
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = preset(preset_name)
+    jobs = []
+    for name in pairs:
+        pair = load_pair(name)
+        for sub in ("meshes", "parts", "targets"):
+            (out / sub).mkdir(exist_ok=True)
+        save_mesh(out / "meshes" / f"{name}.obj", pair.source)
+        save_mesh(out / "targets" / f"{name}.obj", pair.target)
+        np.save(out / "parts" / f"{name}.npy", np.asarray(pair.face_labels, dtype=np.int64))
+        render_references(
+            pair.target,
+            n_views=8,
+            out_dir=out / "refs" / name,
+            distance=float(cfg.render.distance),
+            fov=float(cfg.render.fov),
+            overwrite=True,
+        )
+        for method in methods:
+            for seed in seeds:
+                jobs.append(
+                    {
+                        "name": f"{method}-{name}-s{seed}",
+                        "mesh": f"meshes/{name}.obj",
+                        "style": f"refs/{name}",
+                        "overrides": {**METHODS[method], "seed": seed, "parts": f"parts/{name}.npy"},
+                    }
+                )
+    path = out / "comparison.yaml"
+    path.write_text(yaml.safe_dump({"base": {"preset": preset_name}, "jobs": jobs}, sort_keys=False))
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--methods", default=",".join(METHODS))
@@ -198,6 +248,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--inception", help="FID weights file (or 'random-init'): adds FID/KID over 16 views")
     parser.add_argument("--views", type=int, default=16, help="renders per result for FID")
     parser.add_argument("--sweep", action="store_true", help="the fairness sweep of the baselines' settings")
+    parser.add_argument(
+        "--manifest", type=Path, help="write a geostyle batch manifest of the runs to this folder"
+    )
     parser.add_argument("--out", type=Path, default=RESULTS / "comparison.json")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -209,6 +262,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"unknown methods {unknown}; known: {', '.join(METHODS)}")
     if args.sweep:
         return sweep(args, pairs, seeds)
+    if args.manifest:
+        print(f"wrote {write_manifest(args.manifest, methods, pairs, seeds, args.preset)}")
+        return 0
 
     net = None
     if args.inception:
