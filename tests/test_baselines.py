@@ -225,7 +225,7 @@ def test_meshup_integrates_a_linear_map_and_weights_its_regularizer_by_the_roi()
     assert everywhere.regularization("entry").item() == pytest.approx(
         plain.regularization("entry").item(), rel=1e-12
     )
-    assert _gradcheck(field, "jacobians", field.jacobians.detach()[:] + 0.0)
+    assert _gradcheck(field, "jacobians", field.jacobians.detach())
     with pytest.raises(ShapeError):
         MeshUpField((v, f), roi=np.ones(3, bool))
 
