@@ -201,7 +201,8 @@ def main(argv: list[str] | None = None) -> int:
                         trace.plot(f"{stem}_trace_{row}_{name}.png", f"{row} / {name} / seed {seed}")
                     runs.append({"row": row, "pair": name, "seed": seed, "threads": threads, **m})
                     print(f"{row:12s} {name:15s} seed {seed} thr {threads}: "
-                          f"chamfer x{m['chamfer_ratio']:.2f} (affine x{m['affine_ratio'] or float('nan'):.2f}, "
+                          f"chamfer x{m['chamfer_ratio']:.2f} "
+                          f"(affine x{m['affine_ratio'] or float('nan'):.2f}, "
                           f"{m['num_parts']} parts) "
                           f"inv {m['inverted_faces']} rough x{m['roughness_ratio']:.2f} "
                           f"iou {m['iou_source']:.2f}->{m['iou_result']:.2f} {m['seconds']:.0f}s", flush=True)

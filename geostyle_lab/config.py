@@ -1035,7 +1035,8 @@ def cpu_config() -> StylizeConfig:
     - a narrow noise range (``t_min``, ``t_max``), a blurred SDS gradient (``sds_blur``), views among
       the references' own cameras (``view_sampling="references"``), no reference augmentation;
     - symmetry planes kept only where the references agree (``symmetry_reference_iou``);
-    - 64² renders, camera distance 3.5, black background, 0.5 px soft edges.
+    - 128² renders and references (thin parts, legs and wires, need the pixels), camera distance
+      3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),
@@ -1045,9 +1046,9 @@ def cpu_config() -> StylizeConfig:
         cages=CageConfig(per_axis_scale=True, cage_rotation="axis_angle", cage_bounds=(3.0, 10.0, 0.3),
                          aux_render="glued", cage_loss_kind="jacobian", aux_samples=128, aux_radius=0.06),
         symmetry=SymmetryConfig(symmetry_reference_iou=0.9),
-        guidance=GuidanceConfig(reference_resolution=64, t_min=0.4, t_max=0.6, reference_augment=False,
+        guidance=GuidanceConfig(reference_resolution=128, t_min=0.4, t_max=0.6, reference_augment=False,
                                 sds_blur=(0.1, 0.02)),
-        render=RenderConfig(resolution=64, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
+        render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
                             render_normalized=True, frame_gradient=True, frame_softness=0.05,
                             normal_floor=0.05, view_sampling="references"),
         run=RunConfig(checkpoint_every=0, preview_every=0, turntable_frames=12),

@@ -67,7 +67,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("render → 128² for the encoder", NOT_STATED, "antialiased bilinear", "guidance.encoder_resize",
          "bilinear_aa", "bilinear_aa", "area"),
     # rendering and cameras
-    _row("render resolution", NOT_STATED, "1024² (`train_res`)", "render.resolution", 1024, 1024, 64),
+    _row("render resolution", NOT_STATED, "1024² (`train_res`)", "render.resolution", 1024, 1024, 128),
     _row("normalization", NOT_STATED, "largest bounding-box side 2 (nvdiffrec `unit_size`)", "render.frame",
          "largest_side", "largest_side", "diagonal"),
     _row("camera distance", "5", "5 (fixed: `adapt_dist` is never read)", "render.distance", 5.0, 5.0, 3.5),

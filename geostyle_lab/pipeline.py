@@ -802,7 +802,8 @@ NON_TRAJECTORY_FIELDS = ("iters", "checkpoint_every", "preview_every", "turntabl
 #: run identity while at the default, so a checkpoint from before the key existed still resumes.
 ADDED_FIELDS = {"normal_floor": 0.0, "component_contact": 0.02, "frame": "diagonal",
                 "symmetry_rule": "tolerant", "aux_sampling_ratio": None, "cage_stage": "kit",
-                "encoder_view_sampling": "kit", "encoder_resize": "area", "preprocess": "none"}
+                "encoder_view_sampling": "kit", "encoder_resize": "area", "preprocess": "none",
+                "displacement_filter": 1.0}
 
 
 def _sha256(*parts: bytes) -> str:

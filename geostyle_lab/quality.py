@@ -37,8 +37,8 @@ from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
 from geostyle_lab.pipeline import Stylizer, build_guidance, make_renderer
 
-__all__ = ["PAIRS", "REAL_MESHES", "REAL_PAIRS", "Pair", "affine_ceiling", "list_pairs", "load_pair", "measure",
-           "real_mesh_path", "run_pair"]
+__all__ = ["PAIRS", "REAL_MESHES", "REAL_PAIRS", "Pair", "affine_ceiling", "list_pairs", "load_pair",
+           "measure", "real_mesh_path", "run_pair"]
 
 
 @dataclass(eq=False)
