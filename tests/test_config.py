@@ -159,7 +159,8 @@ def test_config_yaml_written_before_sections_still_loads():
     # (the file predates normal_floor, which the cpu preset has now: unit normals then)
     expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
                                        "extra": {"note": "v0"}, "normal_floor": 0.0,
-                                           "num_parts": 1, "iters": 300})
+                                           "num_parts": 1, "iters": 300, "resolution": 64,
+                                           "reference_resolution": 64})
     assert cfg == expected
     flat, written = cfg.flat_dict(), yaml.safe_load(path.read_text())
     assert {k: flat[k] for k in written} == written

@@ -14,6 +14,7 @@ from pathlib import Path
 
 from geostyle_lab.batch import _check_sort, dry_run_table, load_manifest, run_batch
 from geostyle_lab.commands import COMMANDS
+from geostyle_lab.geometry.samples import sample_name
 
 
 def register(subparsers) -> None:
@@ -44,7 +45,7 @@ def run(args) -> int:
     if args.dry_run:
         print(dry_run_table(manifest))
         missing = [(job, job.mesh_path) for job in manifest.jobs
-                   if job.mesh_path != job.mesh or not job.mesh.startswith("sample:")]
+                   if job.mesh_path != job.mesh or sample_name(job.mesh) is None]
         missing = [(job, path) for job, path in missing if not Path(path).is_file()]
         for job, path in missing:  # the run would record these jobs as failed
             warnings.warn(f"{args.manifest}: job {job.id}: mesh {path} does not exist", stacklevel=2)

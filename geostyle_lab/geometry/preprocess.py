@@ -18,7 +18,7 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from geostyle_lab.errors import MeshError, PartsError
+from geostyle_lab.errors import MeshError, PartsError, ShapeError
 from geostyle_lab.geometry.mesh import Mesh
 
 __all__ = ["Cleanup", "official_cleanup"]
@@ -69,7 +69,7 @@ class Cleanup:
         vertices take their cleaned vertex's position, dropped ones keep the user's."""
         v = np.asarray(vertices, dtype=np.float64)
         if v.shape != (len(self.vertex_index), 3):
-            raise MeshError(f"vertices must be ({len(self.vertex_index)}, 3), got {v.shape}")
+            raise ShapeError(f"vertices must be ({len(self.vertex_index)}, 3), got {v.shape}")
         out = np.array(user.vertices, dtype=np.float64, copy=True)
         kept = self.vertex_of >= 0
         out[kept] = v[self.vertex_of[kept]]
