@@ -179,8 +179,7 @@ class JacobianField(nn.Module):
         s = self.solver
         return (
             f"vertices={self.num_vertices}, welded={s.num_vertices}, faces={self.num_faces}, "
-            f"components={s.num_components}, solver={s.backend!r}, center={self.center!r}, "
-            f"moving_components={self.motion is not None}"
+            f"components={s.num_components}, solver={s.backend!r}, center={self.center!r}"
         )
 
 
