@@ -1,6 +1,6 @@
 """Speed and memory of the coarse level: symmetry detection, the cage step, part segmentation.
 
-Targets (DESIGN.md's coarse level on a CPU):
+Targets (the coarse level of docs/method.md §6, on a CPU):
 
 - symmetry detection (:func:`geostyle_lab.geometry.symmetry.detect_symmetry`) of a 100k-vertex shape in
   <= 2 s and <= 1 GB peak memory (the official code's V x V distance matrix needs ~10 GB at 50k);

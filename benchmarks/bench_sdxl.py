@@ -1,6 +1,6 @@
 """Time and peak memory of one SDXL SDS step: approximate encoder vs the real VAE encoder.
 
-Setting (paper, DESIGN.md §3/§8): 4 views per step, classifier-free guidance (so one UNet call on a
+Setting (paper, docs/method.md §4 and §9): 4 views per step, classifier-free guidance (so one UNet call on a
 batch of 8 latents 4×128×128), UNet and text encoders in fp16, the VAE in fp32 (its config says
 ``force_upcast``, as diffusers assumes). One step = encode the renders, add noise, CFG noise
 prediction, SDS loss, backward to the renders (B, 3, 128, 128):

@@ -1,4 +1,4 @@
-"""The methods of the paper's comparison as configurations of one pipeline (DESIGN.md §10).
+"""The methods of the paper's comparison as configurations of one pipeline (docs/method.md §13).
 
 Each baseline is the kit's pipeline with the baseline's deformer (``geostyle_lab.geometry.deform.
 DEFORMERS``: its parameterization and its regularizer) and the same guidance, renderer, views,

@@ -1,4 +1,4 @@
-"""The paper's evaluation protocol (DESIGN.md §10): 16-view renders of each result against the
+"""The paper's evaluation protocol (docs/method.md §13): 16-view renders of each result against the
 style images, by FID and KID, beside the kit's geometric metrics.
 
 - :func:`protocol_renders` — a mesh rendered from the protocol's :data:`PROTOCOL_VIEWS` turntable

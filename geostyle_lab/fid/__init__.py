@@ -1,4 +1,4 @@
-"""FID and KID between two sets of images (the paper's evaluation, DESIGN.md §10).
+"""FID and KID between two sets of images (the paper's evaluation, docs/method.md §13).
 
 - ``frechet``: :func:`gaussian_statistics` (mean and covariance of features) and
   :func:`frechet_distance` between two Gaussians, ``‖μ₁ − μ₂‖² + tr(Σ₁ + Σ₂ − 2 (Σ₁^½ Σ₂ Σ₁^½)^½)``;
