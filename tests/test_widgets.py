@@ -279,7 +279,10 @@ def test_stored_notebooks_follow_the_rules():
         assert all(len(src.splitlines()) <= 20 for src in code), path.name
         assert re.findall(r"^## (\d+)\.", md, flags=re.M)[:2] == ["0", "1"], path.name
         assert "geostyle " in md, path.name  # the command for the full setting
-        assert "../docs/method.md" in md and "DESIGN.md" not in md, path.name
+        assert "../docs/method.md" in md, path.name
+        for ref in re.findall(r"[\w./-]+\.md", md):  # every document it cites is in the repository
+            target = (path.parent / ref) if ref.startswith(".") else (path.parent.parent / ref)
+            assert target.is_file() or (path.parent / ref).is_file(), f"{path.name} cites {ref}"
         assert "application/vnd.jupyter.widget-state+json" in nb["metadata"].get("widgets", {}), path.name
         assert path.stat().st_size < 2_000_000, path.name
         for c in cells:
