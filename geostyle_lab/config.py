@@ -1041,7 +1041,7 @@ def cpu_config() -> StylizeConfig:
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),
         weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=10.0, lambda_reg=0.001, lambda_sym=10.0),
-        optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.005, optimizer="uniform_adam",
+        optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.01, optimizer="uniform_adam",
                           jacobian_smoothing=10.0, spike_clip=3.0),
         cages=CageConfig(per_axis_scale=True, cage_rotation="axis_angle", cage_bounds=(3.0, 10.0, 0.3),
                          aux_render="glued", cage_loss_kind="jacobian", aux_samples=128, aux_radius=0.06),

@@ -96,7 +96,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("regularizer mean", "‖J − I‖² (no formula)", "over the 9F entries", "weights.reg_reduction",
          "entry", "entry", "entry"),
     _row("Jacobian learning rate", NOT_STATED, "Adam 0.002 (`lr`)", "optim.lr_jacobians",
-         0.002, 0.002, 0.005),
+         0.002, 0.002, 0.01),
     _row("mesh clean-up", NOT_STATED, "coincident and unused vertices removed, components under 80 % "
          "of the diagonal deleted (labels count the cleaned faces)", "cages.preprocess",
          "none", "official", "none"),
