@@ -28,7 +28,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest tests
-	$(BIN)/python -m pytest --nbval-lax notebooks -p no:cacheprovider
+	GEOSTYLE_NB_SIZE=ci $(BIN)/python -m pytest --nbval-lax notebooks -p no:cacheprovider
 	@if command -v chromium >/dev/null 2>&1 || [ -n "$$GEOSTYLE_CHROMIUM" ]; then \
 	    $(MAKE) --no-print-directory test-browser || { \
 	        echo "make test: the browser test failed once; running it again (a headless browser can time out on a loaded machine)"; \
@@ -40,6 +40,8 @@ test: $(STAMP)
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest tests
 
+# The notebooks' size: users get GEOSTYLE_NB_SIZE=cpu (the default, about a minute per run); CI
+# sets the miniature explicitly (GEOSTYLE_NB_SIZE=ci: nbval, the builder, the browser test).
 # rebuild the notebooks from notebooks/src/*.py: re-execute them (CI size) and store their outputs
 # and widget state in notebooks/*.ipynb, after a package change (to open them: make lab)
 notebooks: $(STAMP)
@@ -76,7 +78,7 @@ test-latest:
 	$(LATEST)/bin/python -m pip install -q --upgrade -e '.[all]'
 	$(LATEST)/bin/python -m pip freeze > $(LATEST)/versions.txt
 	-$(LATEST)/bin/python -m pytest tests -p no:cacheprovider
-	-$(LATEST)/bin/python -m pytest --nbval-lax notebooks -p no:cacheprovider
+	-GEOSTYLE_NB_SIZE=ci $(LATEST)/bin/python -m pytest --nbval-lax notebooks -p no:cacheprovider
 
 clean:
 	rm -rf $(VENV) .pytest_cache
@@ -93,5 +95,5 @@ lab: $(STAMP)
 # with the reason, without chromium. The last step of `make test` when chromium is installed (retried
 # once on failure), skipped there with a message when it is not; 4-12 minutes on 2 cores.
 test-browser: $(STAMP)
-	PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 timeout 2400 $(BIN)/python -m pytest tests_browser \
+	GEOSTYLE_NB_SIZE=ci PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 timeout 2400 $(BIN)/python -m pytest tests_browser \
 	    -p no:cacheprovider -v -rs --durations=0

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from geostyle_lab import widgets as gw
-from geostyle_lab.config import demo_config
+from geostyle_lab.config import cpu_config, demo_config
 from geostyle_lab.errors import ConfigError, ShapeError
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
@@ -21,8 +21,9 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 @pytest.mark.parametrize(
     ("env", "expected"),
     [
-        ({}, "ci"),
-        ({"GEOSTYLE_NB_SIZE": ""}, "ci"),
+        ({}, "cpu"),
+        ({"GEOSTYLE_NB_SIZE": ""}, "cpu"),
+        ({"GEOSTYLE_NB_SIZE": "cpu"}, "cpu"),
         ({"GEOSTYLE_NB_SIZE": "full"}, "full"),
         ({"GEOSTYLE_NB_SIZE": " CI "}, "ci"),
         ({"GEOSTYLE_NB_SIZE": "Full"}, "full"),
@@ -40,6 +41,10 @@ def test_notebook_size_rejects_unknown():
 def test_by_size_picks_and_reads_env(monkeypatch):
     assert gw.by_size(1, 2, "ci") == 1
     assert gw.by_size(1, 2, "full") == 2
+    assert gw.by_size(1, 2, "cpu") == 1  # the default size takes the CI value unless told
+    assert gw.by_size(1, 2, "cpu", cpu=3) == 3
+    monkeypatch.delenv("GEOSTYLE_NB_SIZE", raising=False)
+    assert gw.by_size(1, 2, cpu=3) == 3
     monkeypatch.setenv("GEOSTYLE_NB_SIZE", "full")
     assert gw.by_size(1, 2) == 2
     with pytest.raises(ConfigError):
@@ -48,9 +53,14 @@ def test_by_size_picks_and_reads_env(monkeypatch):
 
 def test_notebook_config_sizes(monkeypatch):
     monkeypatch.delenv("GEOSTYLE_SDXL_MODEL", raising=False)
-    ci, full = gw.notebook_config("ci"), gw.notebook_config("full")
-    assert ci.schedule.iters < full.schedule.iters == demo_config().schedule.iters
-    assert 0 < ci.schedule.coarse_iters < ci.schedule.iters
+    ci, cpu, full = gw.notebook_config("ci"), gw.notebook_config("cpu"), gw.notebook_config("full")
+    assert ci.schedule.iters < cpu.schedule.iters < full.schedule.iters == cpu_config().schedule.iters
+    for c in (ci, cpu):
+        assert 0 < c.schedule.coarse_iters < c.schedule.iters
+    # the default size is the cpu preset itself, cut shorter: every other setting is the preset's
+    assert cpu.override({"iters": 600, "coarse_iters": 300}).to_dict() == cpu_config().to_dict()
+    monkeypatch.delenv("GEOSTYLE_NB_SIZE", raising=False)
+    assert gw.notebook_config().schedule.iters == cpu.schedule.iters
     assert gw.notebook_config("ci", iters=5).schedule.iters == 5
     monkeypatch.setenv("GEOSTYLE_SDXL_MODEL", "/models/sdxl")
     sdxl = gw.notebook_config("full")

@@ -20,9 +20,11 @@ headless: set its widgets and call :meth:`Panel.run`::
 
 Environment variables
 ---------------------
-``GEOSTYLE_NB_SIZE`` = ``ci`` (default) | ``full``
-    Problem sizes of the notebooks (:func:`notebook_size`, :func:`by_size`): ``ci`` is the
-    miniature that runs on a 2-core CPU in CI; ``full`` is the paper's setting for a GPU.
+``GEOSTYLE_NB_SIZE`` = ``cpu`` (default) | ``ci`` | ``full``
+    Problem sizes of the notebooks (:func:`notebook_size`, :func:`by_size`): ``cpu`` is the real
+    method (the ``cpu`` preset) cut to about a minute per run on a 2-core CPU; ``ci`` is the
+    miniature CI runs (``make test``, ``make notebooks`` and the browser test set it; the stored
+    outputs are its); ``full`` is the whole preset, the paper's on SDXL for a GPU.
 ``GEOSTYLE_PYVISTA_BACKEND`` = ``canvas`` (default) | ``static`` | ``trame`` | ``server`` | ``client``
     | ``html`` | ``none``
     How :func:`show_mesh` displays 3D views (:func:`select_pyvista_backend`). ``canvas`` is the
@@ -71,7 +73,7 @@ from geostyle_lab.widgets.jacobians import (
     matrix_sliders,
 )
 from geostyle_lab.widgets.panels import Panel, Progress, png_bytes, slider, toggle
-from geostyle_lab.widgets.size import ENV_SIZE, SIZES, by_size, notebook_size, setup_notebook
+from geostyle_lab.widgets.size import DEFAULT_SIZE, ENV_SIZE, SIZES, by_size, notebook_size, setup_notebook
 from geostyle_lab.widgets.stylize import (
     ABLATION_KEYS,
     ABLATION_LABELS,
@@ -90,6 +92,7 @@ from geostyle_lab.widgets.stylize import (
     run_ablations,
     run_stylizer,
     stylize_panel,
+    target_measures,
 )
 from geostyle_lab.widgets.symmetry import asymmetric_bump, planes_found, symmetrize, symmetry_panel
 from geostyle_lab.widgets.views import (
@@ -123,6 +126,7 @@ __all__ = [
     "config_from_values",
     "configure_vtk_window",
     "DEFAULT_VTK_WINDOW",
+    "DEFAULT_SIZE",
     "demo_setup",
     "DemoSetup",
     "edge_change_by_part",
@@ -170,6 +174,7 @@ __all__ = [
     "SIZES",
     "slider",
     "stylize_panel",
+    "target_measures",
     "symmetrize",
     "symmetry_panel",
     "to_polydata",

@@ -10,7 +10,7 @@ import matplotlib
 import numpy as np
 import torch
 
-from geostyle_lab.objective import cage_weight
+import geostyle_lab as gl
 from geostyle_lab.viz import turntable_images
 
 
@@ -124,7 +124,7 @@ def plot_schedule(cfg, ax=None):
     if ax is None:
         _, ax = plt.subplots(figsize=(6, 2.4))
     its = np.arange(cfg.schedule.iters)
-    lam = np.array([cage_weight(cfg, int(i)) for i in its])
+    lam = np.array([gl.cage_weight(cfg, int(i)) for i in its])
     ax.plot(its, lam, lw=1.5, label=r"$\lambda_6(t)$ (cage)")
     end = cfg.schedule.cage_end
     if end > 0:

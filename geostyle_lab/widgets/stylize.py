@@ -12,11 +12,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from geostyle_lab import pipeline
-from geostyle_lab.config import demo_config, preset
+import geostyle_lab as gl
+from geostyle_lab.config import cpu_config, preset
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import load_references, render_references
-from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
+from geostyle_lab.metrics import chamfer_to_target, inverted_faces
 from geostyle_lab.viz import turntable_images
 from geostyle_lab.widgets.figures import _in_ipython, import_ipython, metrics_table, rounded
 from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
@@ -33,29 +33,39 @@ LAMBDAS = {
 """The six loss weights (docs/method.md §8): config field -> (label, slider min, slider max)."""
 
 
-def notebook_config(size: str | None = None, **overrides):
-    """The stylization config of the notebooks: a miniature of the demo in CI, the demo or SDXL in full.
+CPU_ITERS = {"iters": 200, "coarse_iters": 150}
+"""The default notebook size (``cpu``): the ``cpu`` preset cut from 600 iterations to 200 (150
+coarse), about a minute on one core for the 9,892-face table (the coarse stage does most of the
+shape change in the ``cpu`` preset; BENCHMARKS.md, Demo)."""
 
-    - ``ci``: :func:`geostyle_lab.config.demo_config` cut to 16 iterations (8 coarse), 2 views,
-      64² renders, the reference posterior at 32², 48 spheres — a few seconds per iteration on a
-      2-core CPU, enough to see the stages work, not to see a converged result.
+CI_OVERRIDES = {
+    "iters": 16,
+    "coarse_iters": 8,
+    "views_per_iter": 2,
+    "resolution": 64,
+    "reference_resolution": 32,
+    "aux_samples": 48,
+    "turntable_frames": 4,
+}
+"""The CI miniature: a few seconds per run, enough to exercise the stages, not to see a result."""
+
+
+def notebook_config(size: str | None = None, **overrides):
+    """The stylization config of the notebooks, by size (:func:`~geostyle_lab.widgets.notebook_size`).
+
+    - ``cpu`` (default): :func:`geostyle_lab.config.cpu_config` cut to :data:`CPU_ITERS` — the real
+      method with the offline reference prior, about a minute on a 2-core CPU;
+    - ``ci``: the same preset cut to :data:`CI_OVERRIDES` (16 iterations at 64²), what CI runs;
     - ``full``: the paper's preset with SDXL when ``GEOSTYLE_SDXL_MODEL`` names a model (and
-      ``GEOSTYLE_LORA`` a style LoRA; CUDA when available); else the full demo (160 iterations).
+      ``GEOSTYLE_LORA`` a style LoRA; CUDA when available); else the whole ``cpu`` preset (600
+      iterations, as ``geostyle demo``).
     """
 
     size = notebook_size() if size is None else size
     if size == "ci":
-        cfg = demo_config().override(
-            {
-                "iters": 16,
-                "coarse_iters": 8,
-                "views_per_iter": 2,
-                "resolution": 64,
-                "reference_resolution": 32,
-                "aux_samples": 48,
-                "turntable_frames": 4,
-            }
-        )
+        cfg = cpu_config().override(CI_OVERRIDES)
+    elif size == "cpu":
+        cfg = cpu_config().override(CPU_ITERS)
     elif os.environ.get("GEOSTYLE_SDXL_MODEL"):
         cfg = preset("paper").override(
             {
@@ -66,7 +76,7 @@ def notebook_config(size: str | None = None, **overrides):
             }
         )
     else:
-        cfg = demo_config()
+        cfg = cpu_config()
     return cfg.override(overrides) if overrides else cfg
 
 
@@ -85,33 +95,63 @@ class DemoSetup:
         from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
         encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
 
-        if all(cfg.get(k) == self.cfg.get(k) for k in GUIDANCE_FIELDS):
+        if all(cfg.get(k) == self.cfg.get(k) for k in gl.GUIDANCE_FIELDS):
             return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
         references = self.references
         if cfg.guidance.style != self.cfg.guidance.style and cfg.guidance.style:
             references = load_references(cfg.guidance.style)
-        guidance = build_guidance(cfg, self.source.mesh, references)
+        guidance = gl.build_guidance(cfg, self.source.mesh, references)
         return DemoSetup(self.source, self.style, references, cfg, guidance)
 
 
 def demo_setup(
     cfg=None,
     *,
-    source: str = "quadruped",
-    style: str = "quadruped_giraffe",
+    source: str = "table",
+    style: str = "table_tall",
     ref_views: int | None = None,
     ref_resolution: int = 128,
 ) -> DemoSetup:
-    """The offline demo: ``source`` stylized toward references rendered from the ``style`` sample.
+    """The offline demo (as ``geostyle demo``): ``source`` stylized toward references rendered
+    from the ``style`` sample, with the config's camera distance and field of view.
 
     The references carry their views, so the reference prior is view-conditioned
-    (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``).
+    (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``). The style sample is
+    also the known target of :func:`target_measures` (the kit's samples share their faces).
     """
 
     cfg = notebook_config() if cfg is None else cfg
     src, sty = load_sample(source), load_sample(style)
-    refs = render_references(sty.mesh, n_views=ref_views or 8, resolution=ref_resolution)
-    return DemoSetup(src, sty, refs, cfg, build_guidance(cfg, src.mesh, refs))
+    refs = render_references(
+        sty.mesh, n_views=ref_views or 8, resolution=ref_resolution,
+        distance=float(cfg.render.distance), fov=float(cfg.render.fov),
+    )
+    return DemoSetup(src, sty, refs, cfg, gl.build_guidance(cfg, src.mesh, refs))
+
+
+def target_measures(setup: DemoSetup, result: RunOutput) -> dict[str, float]:
+    """How close a run's result came to the known target (the style sample's mesh).
+
+    ``chamfer_source`` / ``chamfer_result``: Chamfer distance to the target of the source and of
+    the result (:func:`geostyle_lab.metrics.chamfer_to_target`, in units of the bounding-box
+    diagonal); ``chamfer_ratio``: their ratio (0 = the target reached, 1 = no closer than the
+    source); ``iou_source`` / ``iou_result``: silhouette IoU with the references and
+    ``inverted_faces`` (faces turned inside out), from the run's own metrics.
+    """
+    faces = np.asarray(setup.source.mesh.faces)
+    src = np.asarray(setup.source.mesh.vertices, dtype=np.float64)
+    res = np.asarray(result.vertices, dtype=np.float64)
+    tgt_v, tgt_f = np.asarray(setup.style.mesh.vertices), np.asarray(setup.style.mesh.faces)
+    m = result.metrics
+    out = {
+        "chamfer_source": chamfer_to_target(src, faces, tgt_v, tgt_f),
+        "chamfer_result": chamfer_to_target(res, faces, tgt_v, tgt_f),
+        "iou_source": float(m.get("silhouette_iou_source", float("nan"))),
+        "iou_result": float(m.get("silhouette_iou_result", float("nan"))),
+        "inverted_faces": int(m.get("inverted_faces", inverted_faces(src, res, faces))),
+    }
+    out["chamfer_ratio"] = out["chamfer_result"] / max(out["chamfer_source"], 1e-12)
+    return out
 
 
 @dataclass
@@ -179,7 +219,7 @@ def run_stylizer(
         if preview is not None and preview_every and st.iteration % preview_every == 0:
             preview(st)
 
-    result = pipeline.stylize(
+    result = gl.stylize(
         setup.cfg,
         setup.source.mesh,
         guidance=setup.guidance,
