@@ -431,3 +431,9 @@ def test_guidance_fields_cover_what_build_guidance_reads():
     assert "guidance.t_min" in read and "run.seed" in read  # the scan sees the reads
     read = (read - {"guidance.full_prompt"}) | {"guidance.prompt", "guidance.text_condition"}
     assert read <= set(pipeline.GUIDANCE_FIELDS), read - set(pipeline.GUIDANCE_FIELDS)
+
+
+def test_to_polydata_rejects_faces_past_the_vertices():
+    v = np.zeros((3, 3))
+    with pytest.raises(ShapeError, match="faces index vertices"):
+        gw.to_polydata(v, np.array([[0, 1, 3]]))

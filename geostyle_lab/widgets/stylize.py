@@ -17,10 +17,11 @@ from geostyle_lab.config import cpu_config, preset
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import load_references, render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces
-from geostyle_lab.viz import turntable_images
-from geostyle_lab.widgets.figures import _in_ipython, import_ipython, metrics_table, rounded
+from geostyle_lab.widgets.cages import box_lines
+from geostyle_lab.widgets.figures import _in_ipython, _numpy, import_ipython, metrics_table
 from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
 from geostyle_lab.widgets.size import notebook_size
+from geostyle_lab.widgets.views import MeshItem, show_mesh
 
 LAMBDAS = {
     "lambda_aux_sds": ("λ1 SDS (aux)", 0.1, 100.0),
@@ -117,7 +118,7 @@ def demo_setup(
 
     The references carry their views, so the reference prior is view-conditioned
     (docs/method.md §11). ``ref_views`` default: 8 (as ``geostyle demo``). The style sample is
-    also the known target of :func:`target_measures` (the kit's samples share their faces).
+    also the known target of :func:`target_measures` (its mesh has faces of its own).
     """
 
     cfg = notebook_config() if cfg is None else cfg
@@ -286,13 +287,35 @@ def config_from_values(base, values: Mapping[str, Any]):
     return base.override(changes, source="panel")
 
 
+def cage_picture(stylizer, vertices=None, *, window_size=(330, 280), title: str = "result") -> np.ndarray:
+    """Two views ``(H, W, 3)`` uint8: the source with its part cages as fitted (left) and the mesh
+    now (``vertices``, default the stylizer's current ones) inside the cages as the coarse stage
+    moved them (right; without a coarse stage they never move). Both in the run's normalized frame."""
+    st = stylizer
+    faces = np.asarray(st.mesh.faces)
+    labels = np.asarray(st.face_labels)
+    with torch.no_grad():
+        now = st.vertices() if vertices is None else vertices
+        fitted, moved = st.cages.boxes, st.cages.transformed_boxes()
+    n = int(st.cages.num_parts)
+    src = st.source_vertices.detach().cpu().numpy()
+    source = MeshItem(src, faces, scalars=labels, title="source + cages",
+                      lines=[(*box_lines(fitted[i]), "black") for i in range(n)])
+    result = MeshItem(_numpy(now, np.float64), faces, scalars=labels, title=title,
+                      lines=[(*box_lines(moved[i]), "black") for i in range(n)])
+    return show_mesh(source, result, window_size=window_size, display=False)
+
+
 def stylize_panel(
-    setup: DemoSetup, *, preview_every: int | None = None, frames: int = 4, resolution: int = 96
+    setup: DemoSetup, *, preview_every: int | None = None, window_size=(330, 280)
 ) -> Panel:
     """Sliders for λ1…λ6 and the iterations, cage / symmetry toggles, Run: the whole pipeline.
 
     Each run builds a fresh :class:`~geostyle_lab.pipeline.Stylizer` from
-    :func:`config_from_values` and shows a turntable preview every ``preview_every`` iterations.
+    :func:`config_from_values`; the picture (:func:`cage_picture`: the source in its fitted
+    cages, the mesh in the cages as moved) updates every ``preview_every`` iterations (default:
+    a quarter of the run) and at the end; the status line gives the Chamfer distance to the
+    known target (:func:`target_measures`) and the silhouette IoU.
     """
     cfg = setup.cfg
     sliders = {
@@ -307,11 +330,10 @@ def stylize_panel(
     }
     panel: Panel
 
-    def strip(vertices) -> np.ndarray:
-        return np.concatenate(
-            list(turntable_images(vertices, setup.source.mesh.faces, frames=frames, resolution=resolution)),
-            axis=1,
-        )
+    def picture(st, vertices=None) -> np.ndarray:
+        coarse = st.cfg.schedule.cage_end > 0
+        title = f"{'with' if coarse else 'without'} coarse stage, it. {st.iteration}"
+        return cage_picture(st, vertices, window_size=window_size, title=title)
 
     def action(values):
         run_setup = setup.with_config(config_from_values(cfg, values))
@@ -319,15 +341,18 @@ def stylize_panel(
         return run_stylizer(
             run_setup,
             progress=panel.progress,
-            preview=lambda st: panel.set_picture(strip(st.vertices().detach())),
+            preview=lambda st: panel.set_picture(picture(st)),
             preview_every=every,
         )
 
     def show(result: RunOutput) -> str:
-        m = result.metrics
+        m = target_measures(setup, result)
+        coarse = result.stylizer.cfg.schedule.cage_end
         return (
-            f"{len(result.history)} iterations; final losses {rounded(result.final(), 3)}; silhouette IoU "
-            f"{m.get('silhouette_iou_source', 0):.3f} -> {m.get('silhouette_iou_result', 0):.3f}"
+            f"{len(result.history)} iterations ({coarse} coarse); Chamfer to the target "
+            f"{m['chamfer_source']:.3f} -> {m['chamfer_result']:.3f} (ratio {m['chamfer_ratio']:.2f}); "
+            f"silhouette IoU {m['iou_source']:.3f} -> {m['iou_result']:.3f}; "
+            f"inverted faces {m['inverted_faces']}"
         )
 
     panel = Panel(
@@ -336,7 +361,7 @@ def stylize_panel(
         sliders=sliders,
         toggles=toggles,
         show=show,
-        picture=lambda r: strip(r.vertices),
+        picture=lambda r: picture(r.stylizer, r.vertices),
     )
     return panel
 

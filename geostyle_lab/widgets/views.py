@@ -108,6 +108,8 @@ def to_polydata(vertices, faces, scalars=None, name: str = "values"):
         raise ShapeError(f"vertices must be (V, 3), got {v.shape}")
     if f.ndim != 2 or f.shape[1] != 3:
         raise ShapeError(f"faces must be (F, 3) int64, got {f.shape}")
+    if len(f) and (f.min() < 0 or f.max() >= len(v)):  # VTK would read past the vertices and crash
+        raise ShapeError(f"faces index vertices 0..{len(v) - 1}, got indices {f.min()}..{f.max()}")
     cells = np.hstack([np.full((len(f), 1), 3, dtype=np.int64), f]).ravel()
     poly = pv.PolyData(v, cells)
     if scalars is not None:

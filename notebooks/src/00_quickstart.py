@@ -84,7 +84,8 @@ fig = gw.turntable_figure({"source": (setup.source.mesh.vertices, faces), "resul
 # is shown instead).
 
 # %%
-gw.show_mesh((setup.source.mesh.vertices, faces), (out.vertices, faces), (setup.style.mesh.vertices, faces),
+target = setup.style.mesh  # a mesh of its own (its own faces)
+gw.show_mesh((setup.source.mesh.vertices, faces), (out.vertices, faces), (target.vertices, target.faces),
              titles=("source", "result", "target"))
 
 # %% [markdown]
