@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from geostyle_lab import widgets as gw
 from geostyle_lab.config import cpu_config, demo_config
@@ -437,3 +438,37 @@ def test_to_polydata_rejects_faces_past_the_vertices():
     v = np.zeros((3, 3))
     with pytest.raises(ShapeError, match="faces index vertices"):
         gw.to_polydata(v, np.array([[0, 1, 3]]))
+
+
+# --- the benchmark's stored gallery (07) ---------------------------------------------------------
+def _fake_results(folder: Path, pairs, height: int = 4) -> None:
+    runs = [{"row": "cpu", "pair": p, "seed": s, "chamfer_ratio": 0.1 * k}
+            for k, p in enumerate(pairs) for s in (0, 1)]
+    (folder / "quality_x.json").write_text(json.dumps({"runs": runs}))
+    image = np.concatenate([np.full((height, 6, 3), 40 * k, np.uint8) for k in range(len(pairs))])
+    Image.fromarray(image).save(folder / "quality_gallery_x.png")
+
+
+def test_gallery_rows_crop_the_blocks_of_the_pairs(tmp_path):
+    _fake_results(tmp_path, ["a", "b", "c"])
+    every = gw.gallery_rows("_x", folder=tmp_path)
+    assert every.shape == (12, 6, 3)
+    rows = gw.gallery_rows("_x", pairs=["c", "a"], folder=tmp_path)
+    assert rows.shape == (8, 6, 3)  # the benchmark's order, not the order asked
+    assert rows[0, 0, 0] == 0 and rows[-1, 0, 0] == 80
+    assert [r["pair"] for r in gw.stored_runs("_x", ["b"], folder=tmp_path)] == ["b", "b"]
+
+
+def test_gallery_missing_is_none(tmp_path):
+    assert gw.gallery_rows("_none", folder=tmp_path) is None
+    assert gw.stored_runs("_none", folder=tmp_path) is None
+    _fake_results(tmp_path, ["a"])
+    assert gw.gallery_rows("_x", pairs=["zzz"], folder=tmp_path) is None
+
+
+def test_stored_gallery_matches_its_json():
+    rows = gw.gallery_rows()
+    if rows is None:
+        pytest.skip("benchmarks/results/ not there")
+    blocks = {(r["row"], r["pair"]) for r in gw.stored_runs()}
+    assert rows.shape[0] % len(blocks) == 0

@@ -7,7 +7,8 @@ The notebooks import this package as ``gw``; its modules, by concern:
 - :mod:`~geostyle_lab.widgets.figures`: matplotlib figures and rounded numbers for checked cells;
 - :mod:`~geostyle_lab.widgets.panels`: sliders, toggles, progress, :class:`Panel`;
 - :mod:`~geostyle_lab.widgets.jacobians` (03), :mod:`~geostyle_lab.widgets.cages` (04),
-  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08),
+  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08, 09),
+  :mod:`~geostyle_lab.widgets.gallery` (07: the quality benchmark's stored gallery and numbers),
   :mod:`~geostyle_lab.widgets.diffusion` (01, 02): the panels and helpers of those notebooks.
 
 The tutorial notebooks (``notebooks/``) keep their logic here, so that every cell is short and
@@ -65,6 +66,7 @@ from geostyle_lab.widgets.figures import (
     rounded,
     turntable_figure,
 )
+from geostyle_lab.widgets.gallery import RESULTS_DIR, gallery_rows, stored_runs
 from geostyle_lab.widgets.jacobians import (
     MATRIX_KEYS,
     JacobianEditor,
@@ -83,6 +85,7 @@ from geostyle_lab.widgets.stylize import (
     RunOutput,
     ablation_panel,
     ablation_table,
+    cage_picture,
     config_from_values,
     demo_setup,
     edge_change_by_part,
@@ -122,6 +125,7 @@ __all__ = [
     "box_lines",
     "by_size",
     "cage_panel",
+    "cage_picture",
     "CageEditor",
     "config_from_values",
     "configure_vtk_window",
@@ -134,6 +138,7 @@ __all__ = [
     "ENV_BACKEND",
     "ENV_SIZE",
     "ENV_VTK_WINDOW",
+    "gallery_rows",
     "image_grid_figure",
     "import_pyvista",
     "jacobian_panel",
@@ -162,6 +167,7 @@ __all__ = [
     "PYVISTA_BACKENDS",
     "quiet_hf_progress",
     "reference_tiles",
+    "RESULTS_DIR",
     "rotation_y",
     "rounded",
     "run_ablations",
@@ -173,6 +179,7 @@ __all__ = [
     "show_mesh",
     "SIZES",
     "slider",
+    "stored_runs",
     "stylize_panel",
     "target_measures",
     "symmetrize",

@@ -71,12 +71,13 @@ out = gw.run_stylizer(setup)
 # %% [markdown]
 # ## 3. Before and after
 #
-# Four turntable views of the source and of the result, with the style references below them:
+# Four turntable views of the source and of the result (each scaled to a unit bounding-box
+# diagonal, so a taller table looks narrower), with the style references below them:
 
 # %%
 faces = setup.source.mesh.faces
 fig = gw.turntable_figure({"source": (setup.source.mesh.vertices, faces), "result": (out.vertices, faces)},
-                          references=setup.references, resolution=96)
+                          references=setup.references, resolution=128)
 
 # %% [markdown]
 # The source, the result and the target the references were rendered from, in 3D: drag any

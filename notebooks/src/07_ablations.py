@@ -13,6 +13,10 @@
 # ---
 
 # %% [markdown]
+# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`, 12 iterations a run): run the
+# > notebook for the real runs (the default size, `cpu`: three runs of 80 iterations, about a minute
+# > and a half on 2 cores). The gallery pictures are the benchmark's own, at full size.
+#
 # # 07 · Ablations: cages, symmetry, and the encoder
 #
 # The paper ablates its components; the kit makes each one a switch:
@@ -20,14 +24,15 @@
 # - **no cage loss** — `cage=False`: no coarse stage ($N_1 = 0$), every iteration is a fine one;
 # - **no symmetry** — `symmetry="off"`: $\lambda_2 = \lambda_5 = 0$ in effect;
 # - **approximate encoder vs VAE** — `encoder_mode="vae"`: SDXL only (the offline prior works
-#   in pixel space and has no encoder), so that row is compared on the tiny model (§3).
+#   in pixel space and has no encoder), so that row is compared on the tiny model (§5).
 #
 # Metrics (`geostyle_lab.metrics.evaluate`): silhouette IoU with the style views (higher =
 # closer to the style), Chamfer distance to the source (content kept), normal consistency
 # (smoothness), mean Jacobian distortion, inverted faces. FID needs Inception weights and
 # is not computed offline ([docs/method.md](../docs/method.md) describes each component).
-# **What is miniature on CPU:** the reference prior and 12
-# iterations per run — differences between rows are small and not the paper's numbers.
+# **What differs on CPU:** the reference prior instead of SDXL, and short runs (80 iterations
+# at the default size, 12 in CI) — the live rows below are a sketch; the benchmark's gallery
+# (§1) is the `cpu` preset's whole run on every pair.
 
 # %% [markdown]
 # ## 0. Setup
@@ -35,16 +40,30 @@
 # %%
 from geostyle_lab import widgets as gw
 
-SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE: cpu (default), ci (the CI miniature) or full
 print("notebook size:", SIZE)
 
 # %% [markdown]
-# ## 1. The runs
+# ## 1. The benchmark's gallery
 #
-# Same seed, same views, one switch changed per row.
+# `benchmarks/bench_quality.py` (`make bench-quality`, about an hour) runs the whole `cpu` preset
+# on pairs whose target is known — a source mesh and a deformed copy the references are rendered
+# from — and stores a gallery in `benchmarks/results/`: per pair, three views of the source, of
+# the result (its label: seed, Chamfer ratio to the target `x…`, inverted faces `inv…`) and of the
+# target. These pictures are stored, not recomputed here (the benchmark refreshes them):
 
 # %%
-short = gw.by_size({"iters": 12, "coarse_iters": 6}, {})  # CI: 12 iterations per run
+rows = gw.gallery_rows()  # benchmarks/results/quality_gallery.png, the kit's own pairs
+fig = gw.image_grid_figure({"quality_gallery.png (cpu preset, seed 0)": rows}, size=9.0) if rows is not None else print("no stored gallery (benchmarks/results/ is not there)")
+
+# %% [markdown]
+# ## 2. The runs, live, on one pair
+#
+# The table → tall table pair of 00 (the gallery's first row), once per ablation: same seed,
+# same views, one switch changed per row.
+
+# %%
+short = gw.by_size({"iters": 12, "coarse_iters": 6}, {}, cpu={"iters": 80, "coarse_iters": 60})
 setup = gw.demo_setup(gw.notebook_config(**short))
 panel = gw.ablation_panel(setup)  # toggles: which rows to run; nothing runs before Run
 panel
@@ -58,7 +77,10 @@ panel
 runs = panel.run()
 
 # %%
+# NBVAL_IGNORE_OUTPUT
 print(gw.ablation_table(runs, sig=2))
+for name, r in runs.items():
+    print(f"{name}: Chamfer ratio to the tall table {gw.rounded(gw.target_measures(setup, r)['chamfer_ratio'], 2)}")
 
 # %% [markdown]
 # The digits of such a short run depend on the machine's float rounding; what the check below
@@ -71,7 +93,7 @@ for name, r in runs.items():
     print(f"{name}: faces identical {r.metrics['faces_identical']}, inverted faces {r.metrics['inverted_faces']}")
 
 # %% [markdown]
-# ## 2. Side by side
+# ## 3. Side by side
 
 # %%
 faces = setup.source.mesh.faces
@@ -79,7 +101,41 @@ rows = {"source": (setup.source.mesh.vertices, faces)} | {name: (r.vertices, fac
 fig = gw.turntable_figure(rows, references=setup.references, resolution=80)
 
 # %% [markdown]
-# ## 3. Approximate encoder vs VAE (tiny SDXL)
+# ## 4. A pair that needs a bend
+#
+# Cages move each part by an affine map; a bend is not one. The benchmark measures, for each
+# pair, the **affine ceiling**: the per-part affine map that best takes the source to the target
+# (a least-squares fit over the known correspondence, `geostyle_lab.quality.affine_ceiling`),
+# as a Chamfer ratio. Where the result beats it, the fine stage (the Jacobians) did what no cage
+# can. The cactus bent sideways is a public mesh, not bundled (`python benchmarks/fetch_meshes.py`
+# fetches it); its stored row from the benchmark on real meshes:
+
+# %%
+bent = gw.gallery_rows("_real_final", pairs=["cactus_bent"])  # benchmarks/results/quality_gallery_real_final.png
+fig = gw.image_grid_figure({"cactus_bent: source | result | target": bent}, size=9.0) if bent is not None else print("no stored gallery")
+
+# %%
+# NBVAL_CHECK_OUTPUT
+for r in gw.stored_runs("_real_final", pairs=["cactus_bent"]) or []:
+    print(f"{r['pair']} seed {r['seed']}: result Chamfer ratio {gw.rounded(r['chamfer_ratio'], 2)}, "
+          f"affine ceiling {gw.rounded(r['affine_ratio'], 2)}, inverted faces {r['inverted_faces']}")
+
+# %% [markdown]
+# With the mesh fetched, the ceiling is recomputed here (one affine map for the whole cactus, and
+# one per part of the automatic segmentation the run used would be lower still); without it the
+# cell says so and the notebook goes on:
+
+# %%
+from geostyle_lab import errors, quality
+
+try:
+    pair = quality.load_pair("cactus_bent")
+    print("affine ceiling, one part:", gw.rounded(quality.affine_ceiling(pair, [0] * len(pair.source.faces))["affine_ratio"], 2))
+except errors.ConfigError as exc:  # not fetched
+    print("skipped:", str(exc).split(";")[-1].strip())
+
+# %% [markdown]
+# ## 5. Approximate encoder vs VAE (tiny SDXL)
 #
 # The same SDS step on the same render through both encoders. The paper's observation is
 # that through the VAE encoder the gradient reaching the mesh is tiny and badly conditioned;
@@ -93,7 +149,7 @@ for name, step in steps.items():
     print(f"{name}: latents {step['latents']}, gradient reaches the mesh: {step['grad_norm'] > 0}")
 
 # %% [markdown]
-# ## 4. Full size on a GPU
+# ## 6. Full size on a GPU
 #
 # Each ablation is a config switch of `geostyle stylize`:
 #
