@@ -32,7 +32,5 @@ def __getattr__(name: str):
     if name in _LAZY:
         import importlib
 
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
+        return getattr(importlib.import_module(_LAZY[name]), name)  # not cached: follows the module
     raise AttributeError(f"module 'geostyle_lab' has no attribute {name!r}")

@@ -369,7 +369,8 @@ def test_run_stylizer_drives_pipeline_stylize_without_global_seed(tiny_setup, mo
         face_labels=tiny_setup.source.face_labels,
         progress=False,
     )
-    assert [h["sds"] for h in again.history] == [h["sds"] for h in out.history]
+    sds = [h.get("sds") for h in out.history]  # the cpu preset's coarse stage has no mesh SDS
+    assert any(v is not None for v in sds) and [h.get("sds") for h in again.history] == sds
 
 
 def test_run_stylizer_lets_the_kits_warnings_through(tiny_setup, monkeypatch):
@@ -385,7 +386,8 @@ def test_run_stylizer_lets_the_kits_warnings_through(tiny_setup, monkeypatch):
         return {**out, "sds": out["sds"] * float("nan")}
 
     monkeypatch.setattr(guidance, "forward", nan_forward)
-    bad = gw.DemoSetup(s.source, s.style, s.references, s.cfg, guidance)
+    fine_only = s.cfg.override({"coarse_iters": 0})  # every step an SDS step (the coarse one has none)
+    bad = gw.DemoSetup(s.source, s.style, s.references, fine_only, guidance)
     with pytest.warns(UserWarning, match="step skipped"), pytest.raises(GeoStyleError, match="non-finite"):
         gw.run_stylizer(bad, progress=False)
 
@@ -472,3 +474,64 @@ def test_stored_gallery_matches_its_json():
         pytest.skip("benchmarks/results/ not there")
     blocks = {(r["row"], r["pair"]) for r in gw.stored_runs()}
     assert rows.shape[0] % len(blocks) == 0
+
+
+# --- targets, cages, your own mesh (00, 06, 09) --------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_run(tiny_setup):
+    return gw.run_stylizer(tiny_setup, progress=False)
+
+
+def test_target_measures_ratio_and_bounds(tiny_setup, tiny_run):
+    m = gw.target_measures(tiny_setup, tiny_run)
+    assert m["chamfer_source"] > 0 and m["chamfer_result"] >= 0
+    assert m["chamfer_ratio"] == pytest.approx(m["chamfer_result"] / m["chamfer_source"])
+    assert 0 <= m["iou_source"] <= 1 and 0 <= m["iou_result"] <= 1 and m["inverted_faces"] >= 0
+
+
+def test_cage_picture_shows_two_views_with_the_boxes(tiny_run):
+    st = tiny_run.stylizer
+    picture = gw.cage_picture(st, window_size=(120, 100))
+    assert picture.shape == (100, 240, 3) and picture.dtype == np.uint8
+    left, right = picture[:, :120].astype(int), picture[:, 120:].astype(int)
+    assert left.std() > 0 and right.std() > 0
+    # the boxes are drawn: a picture of the same mesh with its cages differs from one without
+    with_boxes = gw.show_mesh(gw.MeshItem(st.source_vertices.numpy(), st.mesh.faces, scalars=st.face_labels),
+                              window_size=(120, 100), display=False).astype(int)
+    assert np.abs(with_boxes - left).max() > 0
+
+
+def test_load_own_mesh_parts_choices(tmp_path):
+    src, cfg = gw.load_own_mesh("sample:table", "auto")
+    assert src.face_labels is None and cfg == {"num_parts": "auto"}
+    src, cfg = gw.load_own_mesh("sample:table", 3)
+    assert cfg == {"num_parts": 3}
+    src, cfg = gw.load_own_mesh("sample:table", "sample")
+    assert cfg == {} and len(src.part_names) == int(src.face_labels.max()) + 1
+    labels = tmp_path / "parts.npy"
+    np.save(labels, np.zeros(src.mesh.num_faces, np.int64))
+    assert gw.load_own_mesh("sample:table", str(labels))[1] == {"parts": str(labels)}
+    with pytest.raises(ConfigError):
+        gw.load_own_mesh("sample:table", str(tmp_path / "missing.npy"))
+    with pytest.raises(ConfigError):
+        gw.load_own_mesh("sample:table", "everything")
+
+
+def test_uploaded_mesh_path_writes_the_file(tmp_path):
+    assert gw.uploaded_mesh_path((), tmp_path) is None
+    content = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    path = gw.uploaded_mesh_path(({"name": "../tri.obj", "content": memoryview(content)},), tmp_path)
+    assert path == tmp_path / "tri.obj" and path.read_bytes() == content  # no way out of the folder
+    with pytest.raises(ConfigError, match="not a mesh"):
+        gw.uploaded_mesh_path(({"name": "notes.txt", "content": b""},), tmp_path)
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".glb"])
+def test_save_result_keeps_the_faces(tiny_run, tmp_path, suffix):
+    from geostyle_lab.geometry.io import load_mesh
+
+    path = gw.save_result(tiny_run, tmp_path / f"out{suffix}")
+    back = load_mesh(path)
+    assert back.num_faces == len(tiny_run.faces)
+    with pytest.raises(ConfigError):
+        gw.save_result(tiny_run, tmp_path / "out.xyz")

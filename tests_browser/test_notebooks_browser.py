@@ -3,7 +3,11 @@
 For every notebook: open it (trusted, as ``make lab`` does) and check that its stored widgets
 render as widgets before anything runs; Run All; no error output, no widget shown as text, at
 least one live widget; save and check the widget state was saved with it. In 03 and 05 a slider
-is moved and the panel's output must change. Screenshots go to ``tests_browser/screenshots/``.
+is moved, in 06 a toggle is ticked and Run pressed: the panel's *picture* must change (a pixel
+difference of its rendered image, not only its text). The notebooks run at the CI size
+(``GEOSTYLE_NB_SIZE=ci``, set here explicitly); one more test runs 00 at the users' default size
+(no variable) and checks its time and its Chamfer ratio to the target. Screenshots go to
+``tests_browser/screenshots/``.
 
 Needs Debian's chromium (``apt-get install chromium``; another binary: ``GEOSTYLE_CHROMIUM``) and
 playwright's Python client (no browser download: ``PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1``); the
@@ -14,8 +18,10 @@ ones are never written), with its own Jupyter config, data and runtime folders.
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import re
 import secrets
 import shutil
 import socket
@@ -26,7 +32,9 @@ import urllib.request
 import warnings
 from pathlib import Path
 
+import numpy as np
 import pytest
+from PIL import Image
 
 ROOT = Path(__file__).resolve().parents[1]
 NOTEBOOKS = ROOT / "notebooks"
@@ -52,10 +60,17 @@ NAMES = sorted(p.stem for p in NOTEBOOKS.glob("[0-9][0-9]_*.ipynb"))
 BUTTONS = {  # notebook -> the title of a panel whose Run button is pressed: its progress bar must fill
     "08_localized_and_text": "Localized deformation and text",
 }
-SLIDERS = {  # notebook -> (slider label, new value): an auto panel that must redraw
-    "03_jacobian_deformer": ("J[0,0]", "1.6"),
-    "05_symmetry": ("bump amplitude", "0.03"),
+SLIDERS = {  # notebook -> (panel title, slider label, new value): an auto panel whose picture must change
+    "03_jacobian_deformer": ("Jacobian of a region", "J[0,0]", "1.6"),
+    "05_symmetry": ("Symmetry detection", "bump amplitude", "0.03"),
 }
+TOGGLES = {  # notebook -> (panel title, checkbox label): (un)tick it, press Run, the picture must change
+    "06_coarse_to_fine": ("GeoStyle coarse-to-fine", "coarse stage (cages)"),
+}
+PICTURE_CHANGE = 0.003  # fraction of a panel picture's pixels that must change (by more than 24 of 255)
+QUICKSTART = "00_quickstart"
+QUICKSTART_MAX_S = 180  # Run All of 00 at the default size, in headless Chromium on 2 cores
+QUICKSTART_MAX_RATIO = 0.2  # Chamfer to the tall table, result over source
 
 try:
     from playwright import sync_api as playwright_api
@@ -81,10 +96,10 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="module")
-def lab(tmp_path_factory):
-    """A JupyterLab server on copies of the notebooks; yields (base url, token, notebook folder)."""
-    work = tmp_path_factory.mktemp("lab")
+def _lab_server(tmp_path_factory, size: str | None):
+    """A JupyterLab server on copies of the notebooks, its kernels at notebook size ``size``
+    (None: no ``GEOSTYLE_NB_SIZE``, the users' default); yields (base url, token, notebook folder)."""
+    work = tmp_path_factory.mktemp(f"lab-{size or 'default'}")
     root = work / "notebooks"
     shutil.copytree(NOTEBOOKS, root, ignore=shutil.ignore_patterns(".ipynb_checkpoints", "__pycache__"))
     settings = work / "app-settings"
@@ -99,7 +114,9 @@ def lab(tmp_path_factory):
     ):
         env[var] = str(work / sub)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
-    env["GEOSTYLE_NB_SIZE"] = "ci"
+    env.pop("GEOSTYLE_NB_SIZE", None)
+    if size is not None:
+        env["GEOSTYLE_NB_SIZE"] = size
     subprocess.run(
         [sys.executable, "-m", "jupyter", "trust", *map(str, sorted(root.glob("*.ipynb")))],
         env=env,
@@ -150,6 +167,18 @@ def lab(tmp_path_factory):
         except subprocess.TimeoutExpired:
             server.kill()
         log.close()
+
+
+@pytest.fixture(scope="module")
+def lab(tmp_path_factory):
+    """JupyterLab at the CI size (``GEOSTYLE_NB_SIZE=ci``, set explicitly: the default is the real run)."""
+    yield from _lab_server(tmp_path_factory, "ci")
+
+
+@pytest.fixture(scope="module")
+def lab_default(tmp_path_factory):
+    """JupyterLab with no ``GEOSTYLE_NB_SIZE``: what a user gets (the ``cpu`` size)."""
+    yield from _lab_server(tmp_path_factory, None)
 
 
 @pytest.fixture(scope="module")
@@ -266,6 +295,50 @@ def _turn_3d_view(page) -> tuple[str, str]:
     return before, view.get_attribute("data-azimuth") or before
 
 
+def _panel_box(page, title):
+    """The panel (its outer VBox) whose heading is ``title``."""
+    return page.locator(".jp-OutputArea-output .widget-vbox", has_text=title).first
+
+
+def _panel_picture(page, title) -> np.ndarray | None:
+    """The panel's rendered picture as the browser shows it (an element screenshot), RGB int16."""
+    img = _panel_box(page, title).locator("img").first
+    if not img.count():
+        return None
+    img.scroll_into_view_if_needed()
+    page.wait_for_function(
+        "(el) => el.complete && el.naturalWidth > 0", arg=img.element_handle(), timeout=30_000
+    )
+    return np.asarray(Image.open(io.BytesIO(img.screenshot())).convert("RGB")).astype(np.int16)
+
+
+def _changed(before: np.ndarray, after: np.ndarray) -> float:
+    """The fraction of pixels that changed by more than 24 of 255 in some channel (1 if resized)."""
+    if before.shape != after.shape:
+        return 1.0
+    return float((np.abs(after - before).max(axis=-1) > 24).mean())
+
+
+def _press_run(page, box, timeout_s: int) -> None:
+    box.scroll_into_view_if_needed()
+    box.locator("button", has_text="Run").first.click()
+    box.locator("button:disabled", has_text="Run").wait_for(timeout=30_000)  # the run started
+    box.locator("button:enabled", has_text="Run").wait_for(timeout=timeout_s * 1000)
+
+
+def _run_all(page, name: str, timeout_s: int) -> None:
+    """Run All and wait for the kernel to be idle; no error output."""
+    page.evaluate(RUN_ALL_JS)
+    page.wait_for_function("() => window.__runAll !== null", timeout=timeout_s * 1000)
+    ok = page.evaluate("() => window.__runAll")["ok"]
+    page.wait_for_function(
+        "() => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel.status === 'idle'",
+        timeout=timeout_s * 1000,
+    )
+    state = page.evaluate(NOTEBOOK_STATE_JS)
+    assert ok and not state["errors"], f"{name}: {state['errors']}"
+
+
 def _move_slider(page, label, value):
     slider = page.locator(".widget-slider", has=page.locator(".widget-label", has_text=label)).first
     slider.scroll_into_view_if_needed()
@@ -295,21 +368,15 @@ def test_notebook_in_jupyterlab(lab, browser, name):
             _stored_widgets_shown(page, base, token, name)
         page.screenshot(path=str(SHOTS / f"{name}_opened.png"), full_page=False)
 
-        page.evaluate(RUN_ALL_JS)
-        page.wait_for_function("() => window.__runAll !== null", timeout=RUN_TIMEOUT_S * 1000)
-        ok = page.evaluate("() => window.__runAll")["ok"]
-        page.wait_for_function(
-            "() => window.jupyterapp.shell.currentWidget.sessionContext.session.kernel.status === 'idle'",
-            timeout=RUN_TIMEOUT_S * 1000,
-        )
-        state = page.evaluate(NOTEBOOK_STATE_JS)
-        assert ok and not state["errors"], f"{name}: {state['errors']}"
+        _run_all(page, name, RUN_TIMEOUT_S)
         assert _widget_views(page) > 0, f"{name}: no widget rendered after Run All"
         assert not _widgets_as_text(page), f"{name}: widgets shown as text: {_widgets_as_text(page)}"
-        if name in SLIDERS:
-            label, value = SLIDERS[name]
+        if name in SLIDERS:  # an auto panel: moving a slider redraws its picture
+            title, label, value = SLIDERS[name]
             before = _panel_signature(page, label)
             assert before, f"{name}: no panel with the slider {label!r}"
+            picture = _panel_picture(page, title)
+            assert picture is not None, f"{name}: the panel {title!r} shows no picture"
             _move_slider(page, label, value)
             page.wait_for_function(
                 "([label, before]) => { const f = " + _SIGNATURE_FN + "; const s = f(label);"
@@ -317,13 +384,23 @@ def test_notebook_in_jupyterlab(lab, browser, name):
                 arg=[label, before],
                 timeout=60_000,
             )
+            change = _changed(picture, _panel_picture(page, title))
+            _panel_box(page, title).screenshot(path=str(SHOTS / f"{name}_moved.png"))
+            assert change > PICTURE_CHANGE, f"{name}: moving {label!r} changed {change:.2%} of the picture"
+        if name in TOGGLES:  # a Run panel: a toggle and Run change its picture
+            title, label = TOGGLES[name]
+            box = _panel_box(page, title)
+            picture = _panel_picture(page, title)
+            assert picture is not None, f"{name}: the panel {title!r} shows no picture"
+            box.locator(".widget-checkbox", has_text=label).locator("input").first.click()
+            _press_run(page, box, RUN_TIMEOUT_S)
+            page.wait_for_timeout(500)  # the last picture's PNG reaches the image
+            change = _changed(picture, _panel_picture(page, title))
+            box.screenshot(path=str(SHOTS / f"{name}_toggled.png"))
+            assert change > PICTURE_CHANGE, f"{name}: toggling {label!r} changed {change:.2%} of the picture"
         if name in BUTTONS:
-            box = page.locator(".jp-OutputArea-output .widget-vbox", has_text=BUTTONS[name]).first
-            box.scroll_into_view_if_needed()
-            button = box.locator("button", has_text="Run").first
-            button.click()
-            box.locator("button:disabled", has_text="Run").wait_for(timeout=30_000)  # the run started
-            box.locator("button:enabled", has_text="Run").wait_for(timeout=RUN_TIMEOUT_S * 1000)
+            box = _panel_box(page, BUTTONS[name])
+            _press_run(page, box, RUN_TIMEOUT_S)
             label = box.locator(
                 ".widget-progress + .widget-label, .widget-hbox .widget-label"
             ).all_inner_texts()
@@ -356,6 +433,39 @@ def test_notebook_in_jupyterlab(lab, browser, name):
     finally:
         print(f"{name}: {time.monotonic() - t0:.0f} s in the browser")
         try:  # one kernel at a time
+            page.evaluate("() => window.jupyterapp.shell.currentWidget.sessionContext.shutdown()")
+        except Exception:  # the page may already be gone
+            pass
+        page.close()
+
+
+def test_quickstart_at_the_default_size(lab_default, browser):
+    """00 as a user opens it, no GEOSTYLE_NB_SIZE: Run All within QUICKSTART_MAX_S, and the table
+    became the tall table (Chamfer to the target <= QUICKSTART_MAX_RATIO of the source's)."""
+    base, token, root = lab_default
+    page = browser.new_page()
+    t0 = time.monotonic()
+    try:
+        _open(page, base, token, QUICKSTART)
+        t_run = time.monotonic()
+        _run_all(page, QUICKSTART, QUICKSTART_MAX_S + 120)
+        seconds = time.monotonic() - t_run
+        text = "\n".join(page.locator(".jp-OutputArea-output").all_inner_texts())
+        size = re.search(r"notebook size: (\w+)", text)
+        assert size and size.group(1) == "cpu", f"not the default size: {size and size.group(0)}"
+        ratio = re.search(r"chamfer ratio \(result / source\): ([0-9.eE+-]+)", text)
+        assert ratio, "the quickstart printed no Chamfer ratio"
+        print(f"{QUICKSTART} at the default size: Run All {seconds:.0f} s, Chamfer ratio {ratio.group(1)}")
+        page.locator(".gs3d-view").first.scroll_into_view_if_needed()
+        page.screenshot(path=str(SHOTS / f"{QUICKSTART}_default_3d.png"))
+        figure = page.locator(".jp-OutputArea-output img").nth(1)  # before / after / references
+        figure.scroll_into_view_if_needed()
+        figure.screenshot(path=str(SHOTS / f"{QUICKSTART}_default_result.png"))
+        assert float(ratio.group(1)) <= QUICKSTART_MAX_RATIO, f"Chamfer ratio {ratio.group(1)}"
+        assert seconds <= QUICKSTART_MAX_S, f"Run All took {seconds:.0f} s > {QUICKSTART_MAX_S} s"
+    finally:
+        print(f"{QUICKSTART} (default size): {time.monotonic() - t0:.0f} s in the browser")
+        try:
             page.evaluate("() => window.jupyterapp.shell.currentWidget.sessionContext.shutdown()")
         except Exception:  # the page may already be gone
             pass

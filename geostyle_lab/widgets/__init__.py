@@ -9,6 +9,7 @@ The notebooks import this package as ``gw``; its modules, by concern:
 - :mod:`~geostyle_lab.widgets.jacobians` (03), :mod:`~geostyle_lab.widgets.cages` (04),
   :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08, 09),
   :mod:`~geostyle_lab.widgets.gallery` (07: the quality benchmark's stored gallery and numbers),
+  :mod:`~geostyle_lab.widgets.own_mesh` (09: your own mesh, references, parts, saving the result),
   :mod:`~geostyle_lab.widgets.diffusion` (01, 02): the panels and helpers of those notebooks.
 
 The tutorial notebooks (``notebooks/``) keep their logic here, so that every cell is short and
@@ -74,6 +75,16 @@ from geostyle_lab.widgets.jacobians import (
     matrix_from_values,
     matrix_sliders,
 )
+from geostyle_lab.widgets.own_mesh import (
+    MeshSource,
+    TargetMesh,
+    load_own_mesh,
+    mesh_upload,
+    own_references,
+    own_setup,
+    save_result,
+    uploaded_mesh_path,
+)
 from geostyle_lab.widgets.panels import Panel, Progress, png_bytes, slider, toggle
 from geostyle_lab.widgets.size import DEFAULT_SIZE, ENV_SIZE, SIZES, by_size, notebook_size, setup_notebook
 from geostyle_lab.widgets.stylize import (
@@ -116,6 +127,14 @@ from geostyle_lab.widgets.views import (
 )
 
 __all__ = [
+    "uploaded_mesh_path",
+    "save_result",
+    "own_setup",
+    "own_references",
+    "mesh_upload",
+    "load_own_mesh",
+    "TargetMesh",
+    "MeshSource",
     "ABLATION_KEYS",
     "ABLATION_LABELS",
     "ablation_panel",

@@ -159,7 +159,8 @@ fig = gw.plot_history(result.history, cage_end=cfg.schedule.cage_end)
 
 # %%
 # NBVAL_CHECK_OUTPUT
-st = gl.Stylizer(setup.cfg, setup.source.mesh, setup.guidance, face_labels=setup.source.face_labels)
+st = gl.Stylizer(setup.cfg, setup.source.mesh, setup.guidance, face_labels=setup.source.face_labels,
+                references=setup.references)
 record = st.step()
 print("iteration 0:", record["stage"], "terms:", sorted(k for k in record if k not in ("iteration", "stage", "seconds")))
 print("parameters: Jacobians", tuple(st.field.jacobians.shape), " cage parts", st.cages.num_parts)
