@@ -11,8 +11,9 @@ committed with their outputs and widget state::
     .venv/bin/python tools/build_notebooks.py --check       # sources and .ipynb in sync? (no execution)
     .venv/bin/python tools/build_notebooks.py --list        # names, cell counts, checked cells
 
-Execution runs each notebook with nbclient in ``notebooks/`` with ``GEOSTYLE_NB_SIZE=ci`` (the
-outputs stored are the ones ``pytest --nbval-lax notebooks`` compares against) and stores the
+Execution runs each notebook with nbclient in ``notebooks/`` with ``GEOSTYLE_NB_SIZE=ci`` set
+explicitly (the users' default is ``cpu``, the real run; the outputs stored are the CI-size ones
+``pytest --nbval notebooks`` compares against) and stores the
 widget state in the notebook metadata (``application/vnd.jupyter.widget-state+json``), so a
 freshly opened notebook shows its panels as widgets before it is run. Rules checked (a violation
 stops the build):

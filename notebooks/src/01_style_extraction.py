@@ -13,6 +13,9 @@
 # ---
 
 # %% [markdown]
+# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`): run the notebook for the
+# > default size (`cpu`; the cheap steps here are the same).
+#
 # # 01 · Style extraction: a DreamBooth LoRA, and SDS with it
 #
 # The style is a LoRA: rank-16 adapters $W + \tfrac{\alpha}{r} BA$ on the attention
@@ -44,7 +47,7 @@
 # %%
 from geostyle_lab import widgets as gw
 
-SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE: cpu (default), ci (the CI miniature) or full
 print("notebook size:", SIZE)
 
 # %% [markdown]

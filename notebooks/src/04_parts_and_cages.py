@@ -13,6 +13,9 @@
 # ---
 
 # %% [markdown]
+# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`): run the notebook for the
+# > default size (`cpu`; the cheap steps here are the same).
+#
 # # 04 · Parts, the auxiliary mesh and cages (the coarse level)
 #
 # Large, part-level changes — a longer neck, a turned head — are hard to reach by
@@ -38,7 +41,7 @@
 # %%
 from geostyle_lab import widgets as gw
 
-SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE: cpu (default), ci (the CI miniature) or full
 print("notebook size:", SIZE)
 
 # %% [markdown]
@@ -142,8 +145,8 @@ gw.show_mesh((mesh.vertices, mesh.faces), (pulled, mesh.faces),
 # `--parts labels.npy` (PartField's per-face output) or `--num-parts K`.
 
 # %% [markdown]
-# **Full size on a GPU.** The notebooks run the miniature above with `GEOSTYLE_NB_SIZE=ci` (the
-# default, what CI executes); `GEOSTYLE_NB_SIZE=full` switches to the full setting. The paper's
+# **Full size on a GPU.** The notebooks run at `GEOSTYLE_NB_SIZE=cpu` by default (a minute or so on
+# a CPU); CI sets `ci`, the miniature whose outputs are stored; `full` switches to the full setting. The paper's
 # whole method on your own mesh, with SDXL and a style LoRA on a CUDA machine, is two commands
 # (train the style, then stylize):
 #

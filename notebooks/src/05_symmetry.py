@@ -13,6 +13,9 @@
 # ---
 
 # %% [markdown]
+# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`): run the notebook for the
+# > default size (`cpu`; the cheap steps here are the same).
+#
 # # 05 · Symmetry: detection and the two losses
 #
 # Many assets are mirror-symmetric, and a stylization should keep them so. GeoStyle finds
@@ -44,7 +47,7 @@
 # %%
 from geostyle_lab import widgets as gw
 
-SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE: cpu (default), ci (the CI miniature) or full
 print("notebook size:", SIZE)
 
 # %% [markdown]
@@ -148,8 +151,8 @@ fig = gw.plot_history(history, keys=("mid", "dir", "sym"))
 # sphere centres of the auxiliary mesh; 07_ablations switches it off to compare.
 
 # %% [markdown]
-# **Full size on a GPU.** The notebooks run the miniature above with `GEOSTYLE_NB_SIZE=ci` (the
-# default, what CI executes); `GEOSTYLE_NB_SIZE=full` switches to the full setting. The paper's
+# **Full size on a GPU.** The notebooks run at `GEOSTYLE_NB_SIZE=cpu` by default (a minute or so on
+# a CPU); CI sets `ci`, the miniature whose outputs are stored; `full` switches to the full setting. The paper's
 # whole method on your own mesh, with SDXL and a style LoRA on a CUDA machine, is two commands
 # (train the style, then stylize):
 #

@@ -115,7 +115,7 @@ bent = gw.gallery_rows("_real_final", pairs=["cactus_bent"])  # benchmarks/resul
 fig = gw.image_grid_figure({"cactus_bent: source | result | target": bent}, size=9.0) if bent is not None else print("no stored gallery")
 
 # %%
-# NBVAL_CHECK_OUTPUT
+# NBVAL_IGNORE_OUTPUT
 for r in gw.stored_runs("_real_final", pairs=["cactus_bent"]) or []:
     print(f"{r['pair']} seed {r['seed']}: result Chamfer ratio {gw.rounded(r['chamfer_ratio'], 2)}, "
           f"affine ceiling {gw.rounded(r['affine_ratio'], 2)}, inverted faces {r['inverted_faces']}")
@@ -123,9 +123,11 @@ for r in gw.stored_runs("_real_final", pairs=["cactus_bent"]) or []:
 # %% [markdown]
 # With the mesh fetched, the ceiling is recomputed here (one affine map for the whole cactus, and
 # one per part of the automatic segmentation the run used would be lower still); without it the
-# cell says so and the notebook goes on:
+# cell says so and the notebook goes on (so its output depends on the machine, and nbval does not
+# compare it; nor the numbers above, which the benchmark refreshes):
 
 # %%
+# NBVAL_IGNORE_OUTPUT
 from geostyle_lab import errors, quality
 
 try:

@@ -13,6 +13,9 @@
 # ---
 
 # %% [markdown]
+# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`): run the notebook for the
+# > default size (`cpu`: the `cpu` preset cut to 200 iterations, about a minute on 2 cores).
+#
 # # 08 · Localized deformation and text conditions
 #
 # **Localized deformation** ([docs/method.md §10](../docs/method.md#localized)): the user picks parts, and only the Jacobians of
@@ -26,7 +29,8 @@
 # "A TOK style giraffe", to steer SDXL. The offline reference prior has no text input —
 # it only knows its images — so on CPU the prompt is carried through the config but does
 # not change the result; the tiny SDXL shows that the text reaches the UNet.
-# **What is miniature on CPU:** as in 06 (reference prior, 16 iterations at 64²).
+# **What differs on CPU:** as in 06 (the reference prior; the `cpu` preset cut to 200 iterations,
+# 16 at 64² in CI). The source here is the quadruped (its neck and head are parts).
 
 # %% [markdown]
 # ## 0. Setup
@@ -34,7 +38,7 @@
 # %%
 from geostyle_lab import widgets as gw
 
-SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE=ci (default) or full
+SIZE = gw.setup_notebook(seed=0)  # GEOSTYLE_NB_SIZE: cpu (default), ci (the CI miniature) or full
 print("notebook size:", SIZE)
 
 # %% [markdown]
@@ -47,7 +51,7 @@ print("notebook size:", SIZE)
 # deform, the rest moves (nearly) rigidly — the Poisson fit spreads a small residual.
 
 # %%
-setup = gw.demo_setup()
+setup = gw.demo_setup(source="quadruped", style="quadruped_giraffe")
 panel = gw.part_picker_panel(setup)
 names = setup.source.part_names
 panel.set(local_parts=(names.index("neck"), names.index("head")), text="giraffe")
