@@ -12,6 +12,8 @@ TORCH_SPEC ?= torch==2.13.0
 # Everything but torch comes from the lock (requirements-lock.txt, made by `make lock`), so a fresh
 # machine gets the versions the suite was last run with; the package itself goes in without deps.
 LOCK    := requirements-lock.txt
+# strict nbval (every cell's text compared) after these substitutions; excluded cells: notebooks/README.md
+NBVAL_SANITIZE := --nbval-sanitize-with notebooks/nbval_sanitize.cfg
 
 $(STAMP): pyproject.toml $(LOCK)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -28,7 +30,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(BIN)/lint-imports
 	$(BIN)/python -m pytest tests
-	GEOSTYLE_NB_SIZE=ci $(BIN)/python -m pytest --nbval-lax notebooks -p no:cacheprovider
+	GEOSTYLE_NB_SIZE=ci $(BIN)/python -m pytest --nbval notebooks $(NBVAL_SANITIZE) -p no:cacheprovider
 	@if command -v chromium >/dev/null 2>&1 || [ -n "$$GEOSTYLE_CHROMIUM" ]; then \
 	    $(MAKE) --no-print-directory test-browser || { \
 	        echo "make test: the browser test failed once; running it again (a headless browser can time out on a loaded machine)"; \
@@ -78,7 +80,7 @@ test-latest:
 	$(LATEST)/bin/python -m pip install -q --upgrade -e '.[all]'
 	$(LATEST)/bin/python -m pip freeze > $(LATEST)/versions.txt
 	-$(LATEST)/bin/python -m pytest tests -p no:cacheprovider
-	-GEOSTYLE_NB_SIZE=ci $(LATEST)/bin/python -m pytest --nbval-lax notebooks -p no:cacheprovider
+	-GEOSTYLE_NB_SIZE=ci $(LATEST)/bin/python -m pytest --nbval notebooks $(NBVAL_SANITIZE) -p no:cacheprovider
 
 clean:
 	rm -rf $(VENV) .pytest_cache

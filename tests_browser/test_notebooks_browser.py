@@ -61,8 +61,8 @@ BUTTONS = {  # notebook -> the title of a panel whose Run button is pressed: its
     "08_localized_and_text": "Localized deformation and text",
 }
 SLIDERS = {  # notebook -> (panel title, slider label, new value): an auto panel whose picture must change
-    "03_jacobian_deformer": ("Jacobian of a region", "J[0,0]", "1.6"),
-    "05_symmetry": ("Symmetry detection", "bump amplitude", "0.03"),
+    "03_jacobian_deformer": ("Jacobian of a region", "J[1,1]", "1.0"),
+    "05_symmetry": ("Symmetry detection", "bump amplitude", "0.2"),
 }
 TOGGLES = {  # notebook -> (panel title, checkbox label): (un)tick it, press Run, the picture must change
     "06_coarse_to_fine": ("GeoStyle coarse-to-fine", "coarse stage (cages)"),
@@ -300,16 +300,21 @@ def _panel_box(page, title):
     return page.locator(".jp-OutputArea-output .widget-vbox", has_text=title).first
 
 
-def _panel_picture(page, title) -> np.ndarray | None:
-    """The panel's rendered picture as the browser shows it (an element screenshot), RGB int16."""
+def _panel_picture(page, title, previous: str | None = None) -> tuple[np.ndarray | None, str | None]:
+    """The panel's rendered picture as the browser shows it (an element screenshot, RGB int16) and
+    its image source; with ``previous``, first waits for the image to have a new source, loaded."""
     img = _panel_box(page, title).locator("img").first
     if not img.count():
-        return None
+        return None, None
     img.scroll_into_view_if_needed()
     page.wait_for_function(
-        "(el) => el.complete && el.naturalWidth > 0", arg=img.element_handle(), timeout=30_000
+        "([el, previous]) => el.src && el.src !== previous && el.complete && el.naturalWidth > 0",
+        arg=[img.element_handle(), previous],
+        timeout=60_000,
     )
-    return np.asarray(Image.open(io.BytesIO(img.screenshot())).convert("RGB")).astype(np.int16)
+    page.wait_for_timeout(300)  # painted
+    src = img.get_attribute("src")
+    return np.asarray(Image.open(io.BytesIO(img.screenshot())).convert("RGB")).astype(np.int16), src
 
 
 def _changed(before: np.ndarray, after: np.ndarray) -> float:
@@ -375,7 +380,7 @@ def test_notebook_in_jupyterlab(lab, browser, name):
             title, label, value = SLIDERS[name]
             before = _panel_signature(page, label)
             assert before, f"{name}: no panel with the slider {label!r}"
-            picture = _panel_picture(page, title)
+            picture, src = _panel_picture(page, title)
             assert picture is not None, f"{name}: the panel {title!r} shows no picture"
             _move_slider(page, label, value)
             page.wait_for_function(
@@ -384,18 +389,18 @@ def test_notebook_in_jupyterlab(lab, browser, name):
                 arg=[label, before],
                 timeout=60_000,
             )
-            change = _changed(picture, _panel_picture(page, title))
+            change = _changed(picture, _panel_picture(page, title, src)[0])
             _panel_box(page, title).screenshot(path=str(SHOTS / f"{name}_moved.png"))
             assert change > PICTURE_CHANGE, f"{name}: moving {label!r} changed {change:.2%} of the picture"
         if name in TOGGLES:  # a Run panel: a toggle and Run change its picture
             title, label = TOGGLES[name]
             box = _panel_box(page, title)
-            picture = _panel_picture(page, title)
+            picture, src = _panel_picture(page, title)
             assert picture is not None, f"{name}: the panel {title!r} shows no picture"
             box.locator(".widget-checkbox", has_text=label).locator("input").first.click()
             _press_run(page, box, RUN_TIMEOUT_S)
             page.wait_for_timeout(500)  # the last picture's PNG reaches the image
-            change = _changed(picture, _panel_picture(page, title))
+            change = _changed(picture, _panel_picture(page, title, src)[0])
             box.screenshot(path=str(SHOTS / f"{name}_toggled.png"))
             assert change > PICTURE_CHANGE, f"{name}: toggling {label!r} changed {change:.2%} of the picture"
         if name in BUTTONS:
