@@ -11,6 +11,8 @@ on first use, so that front ends (the notebooks, ``geostyle_lab.widgets``) need 
 module holds it.
 """
 
+import importlib
+
 from geostyle_lab.errors import ConfigError, GeoStyleError, GuidanceError, MeshError, PartsError
 
 __version__ = "0.1.0"
@@ -30,7 +32,5 @@ __all__ = ["ConfigError", "GeoStyleError", "GuidanceError", "MeshError", "PartsE
 
 def __getattr__(name: str):
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)  # not cached: follows the module
     raise AttributeError(f"module 'geostyle_lab' has no attribute {name!r}")

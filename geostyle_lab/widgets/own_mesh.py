@@ -10,9 +10,10 @@ from typing import Any
 
 import numpy as np
 
+import geostyle_lab as gl
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.io import WRITE_FORMATS, save_mesh
-from geostyle_lab.geometry.samples import load_source_mesh, sample_name
+from geostyle_lab.geometry.samples import load_sample, load_source_mesh, sample_name
 from geostyle_lab.guidance.references_io import load_references, render_references
 from geostyle_lab.widgets.panels import import_ipywidgets
 from geostyle_lab.widgets.stylize import DemoSetup, RunOutput, notebook_config
@@ -82,8 +83,6 @@ def load_own_mesh(spec: str | Path, parts: str | int = "auto") -> tuple[MeshSour
 
 
 def _sample(spec):
-    from geostyle_lab.geometry.samples import load_sample
-
     return load_sample(sample_name(str(spec)))
 
 
@@ -105,8 +104,6 @@ def own_setup(mesh: str | Path, style: str | Path, *, parts: str | int = "auto",
     """Everything a run needs for your mesh: source, references, config (the notebook size's, with
     the parts' overrides) and guidance; ``setup.style`` is the target mesh when the references were
     rendered from one (then :func:`target_measures` applies), else None."""
-    import geostyle_lab as gl
-
     source, overrides = load_own_mesh(mesh, parts)
     cfg = notebook_config() if cfg is None else cfg
     if overrides:
