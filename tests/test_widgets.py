@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from PIL import Image
 
 from geostyle_lab import widgets as gw
-from geostyle_lab.config import demo_config
+from geostyle_lab.config import cpu_config, demo_config
 from geostyle_lab.errors import ConfigError, ShapeError
 
 NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
@@ -21,8 +22,9 @@ NOTEBOOKS = Path(__file__).resolve().parents[1] / "notebooks"
 @pytest.mark.parametrize(
     ("env", "expected"),
     [
-        ({}, "ci"),
-        ({"GEOSTYLE_NB_SIZE": ""}, "ci"),
+        ({}, "cpu"),
+        ({"GEOSTYLE_NB_SIZE": ""}, "cpu"),
+        ({"GEOSTYLE_NB_SIZE": "cpu"}, "cpu"),
         ({"GEOSTYLE_NB_SIZE": "full"}, "full"),
         ({"GEOSTYLE_NB_SIZE": " CI "}, "ci"),
         ({"GEOSTYLE_NB_SIZE": "Full"}, "full"),
@@ -40,6 +42,10 @@ def test_notebook_size_rejects_unknown():
 def test_by_size_picks_and_reads_env(monkeypatch):
     assert gw.by_size(1, 2, "ci") == 1
     assert gw.by_size(1, 2, "full") == 2
+    assert gw.by_size(1, 2, "cpu") == 1  # the default size takes the CI value unless told
+    assert gw.by_size(1, 2, "cpu", cpu=3) == 3
+    monkeypatch.delenv("GEOSTYLE_NB_SIZE", raising=False)
+    assert gw.by_size(1, 2, cpu=3) == 3
     monkeypatch.setenv("GEOSTYLE_NB_SIZE", "full")
     assert gw.by_size(1, 2) == 2
     with pytest.raises(ConfigError):
@@ -48,9 +54,14 @@ def test_by_size_picks_and_reads_env(monkeypatch):
 
 def test_notebook_config_sizes(monkeypatch):
     monkeypatch.delenv("GEOSTYLE_SDXL_MODEL", raising=False)
-    ci, full = gw.notebook_config("ci"), gw.notebook_config("full")
-    assert ci.schedule.iters < full.schedule.iters == demo_config().schedule.iters
-    assert 0 < ci.schedule.coarse_iters < ci.schedule.iters
+    ci, cpu, full = gw.notebook_config("ci"), gw.notebook_config("cpu"), gw.notebook_config("full")
+    assert ci.schedule.iters < cpu.schedule.iters < full.schedule.iters == cpu_config().schedule.iters
+    for c in (ci, cpu):
+        assert 0 < c.schedule.coarse_iters < c.schedule.iters
+    # the default size is the cpu preset itself, cut shorter: every other setting is the preset's
+    assert cpu.override({"iters": 600, "coarse_iters": 300}).to_dict() == cpu_config().to_dict()
+    monkeypatch.delenv("GEOSTYLE_NB_SIZE", raising=False)
+    assert gw.notebook_config().schedule.iters == cpu.schedule.iters
     assert gw.notebook_config("ci", iters=5).schedule.iters == 5
     monkeypatch.setenv("GEOSTYLE_SDXL_MODEL", "/models/sdxl")
     sdxl = gw.notebook_config("full")
@@ -358,7 +369,8 @@ def test_run_stylizer_drives_pipeline_stylize_without_global_seed(tiny_setup, mo
         face_labels=tiny_setup.source.face_labels,
         progress=False,
     )
-    assert [h["sds"] for h in again.history] == [h["sds"] for h in out.history]
+    sds = [h.get("sds") for h in out.history]  # the cpu preset's coarse stage has no mesh SDS
+    assert any(v is not None for v in sds) and [h.get("sds") for h in again.history] == sds
 
 
 def test_run_stylizer_lets_the_kits_warnings_through(tiny_setup, monkeypatch):
@@ -374,7 +386,8 @@ def test_run_stylizer_lets_the_kits_warnings_through(tiny_setup, monkeypatch):
         return {**out, "sds": out["sds"] * float("nan")}
 
     monkeypatch.setattr(guidance, "forward", nan_forward)
-    bad = gw.DemoSetup(s.source, s.style, s.references, s.cfg, guidance)
+    fine_only = s.cfg.override({"coarse_iters": 0})  # every step an SDS step (the coarse one has none)
+    bad = gw.DemoSetup(s.source, s.style, s.references, fine_only, guidance)
     with pytest.warns(UserWarning, match="step skipped"), pytest.raises(GeoStyleError, match="non-finite"):
         gw.run_stylizer(bad, progress=False)
 
@@ -421,3 +434,104 @@ def test_guidance_fields_cover_what_build_guidance_reads():
     assert "guidance.t_min" in read and "run.seed" in read  # the scan sees the reads
     read = (read - {"guidance.full_prompt"}) | {"guidance.prompt", "guidance.text_condition"}
     assert read <= set(pipeline.GUIDANCE_FIELDS), read - set(pipeline.GUIDANCE_FIELDS)
+
+
+def test_to_polydata_rejects_faces_past_the_vertices():
+    v = np.zeros((3, 3))
+    with pytest.raises(ShapeError, match="faces index vertices"):
+        gw.to_polydata(v, np.array([[0, 1, 3]]))
+
+
+# --- the benchmark's stored gallery (07) ---------------------------------------------------------
+def _fake_results(folder: Path, pairs, height: int = 4) -> None:
+    runs = [{"row": "cpu", "pair": p, "seed": s, "chamfer_ratio": 0.1 * k}
+            for k, p in enumerate(pairs) for s in (0, 1)]
+    (folder / "quality_x.json").write_text(json.dumps({"runs": runs}))
+    image = np.concatenate([np.full((height, 6, 3), 40 * k, np.uint8) for k in range(len(pairs))])
+    Image.fromarray(image).save(folder / "quality_gallery_x.png")
+
+
+def test_gallery_rows_crop_the_blocks_of_the_pairs(tmp_path):
+    _fake_results(tmp_path, ["a", "b", "c"])
+    every = gw.gallery_rows("_x", folder=tmp_path)
+    assert every.shape == (12, 6, 3)
+    rows = gw.gallery_rows("_x", pairs=["c", "a"], folder=tmp_path)
+    assert rows.shape == (8, 6, 3)  # the benchmark's order, not the order asked
+    assert rows[0, 0, 0] == 0 and rows[-1, 0, 0] == 80
+    assert [r["pair"] for r in gw.stored_runs("_x", ["b"], folder=tmp_path)] == ["b", "b"]
+
+
+def test_gallery_missing_is_none(tmp_path):
+    assert gw.gallery_rows("_none", folder=tmp_path) is None
+    assert gw.stored_runs("_none", folder=tmp_path) is None
+    _fake_results(tmp_path, ["a"])
+    assert gw.gallery_rows("_x", pairs=["zzz"], folder=tmp_path) is None
+
+
+def test_stored_gallery_matches_its_json():
+    rows = gw.gallery_rows()
+    if rows is None:
+        pytest.skip("benchmarks/results/ not there")
+    blocks = {(r["row"], r["pair"]) for r in gw.stored_runs()}
+    assert rows.shape[0] % len(blocks) == 0
+
+
+# --- targets, cages, your own mesh (00, 06, 09) --------------------------------------------------
+@pytest.fixture(scope="module")
+def tiny_run(tiny_setup):
+    return gw.run_stylizer(tiny_setup, progress=False)
+
+
+def test_target_measures_ratio_and_bounds(tiny_setup, tiny_run):
+    m = gw.target_measures(tiny_setup, tiny_run)
+    assert m["chamfer_source"] > 0 and m["chamfer_result"] >= 0
+    assert m["chamfer_ratio"] == pytest.approx(m["chamfer_result"] / m["chamfer_source"])
+    assert 0 <= m["iou_source"] <= 1 and 0 <= m["iou_result"] <= 1 and m["inverted_faces"] >= 0
+
+
+def test_cage_picture_shows_two_views_with_the_boxes(tiny_run):
+    st = tiny_run.stylizer
+    picture = gw.cage_picture(st, window_size=(120, 100))
+    assert picture.shape == (100, 240, 3) and picture.dtype == np.uint8
+    left, right = picture[:, :120].astype(int), picture[:, 120:].astype(int)
+    assert left.std() > 0 and right.std() > 0
+    # the boxes are drawn: a picture of the same mesh with its cages differs from one without
+    with_boxes = gw.show_mesh(gw.MeshItem(st.source_vertices.numpy(), st.mesh.faces, scalars=st.face_labels),
+                              window_size=(120, 100), display=False).astype(int)
+    assert np.abs(with_boxes - left).max() > 0
+
+
+def test_load_own_mesh_parts_choices(tmp_path):
+    src, cfg = gw.load_own_mesh("sample:table", "auto")
+    assert src.face_labels is None and cfg == {"num_parts": "auto"}
+    src, cfg = gw.load_own_mesh("sample:table", 3)
+    assert cfg == {"num_parts": 3}
+    src, cfg = gw.load_own_mesh("sample:table", "sample")
+    assert cfg == {} and len(src.part_names) == int(src.face_labels.max()) + 1
+    labels = tmp_path / "parts.npy"
+    np.save(labels, np.zeros(src.mesh.num_faces, np.int64))
+    assert gw.load_own_mesh("sample:table", str(labels))[1] == {"parts": str(labels)}
+    with pytest.raises(ConfigError):
+        gw.load_own_mesh("sample:table", str(tmp_path / "missing.npy"))
+    with pytest.raises(ConfigError):
+        gw.load_own_mesh("sample:table", "everything")
+
+
+def test_uploaded_mesh_path_writes_the_file(tmp_path):
+    assert gw.uploaded_mesh_path((), tmp_path) is None
+    content = b"v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n"
+    path = gw.uploaded_mesh_path(({"name": "../tri.obj", "content": memoryview(content)},), tmp_path)
+    assert path == tmp_path / "tri.obj" and path.read_bytes() == content  # no way out of the folder
+    with pytest.raises(ConfigError, match="not a mesh"):
+        gw.uploaded_mesh_path(({"name": "notes.txt", "content": b""},), tmp_path)
+
+
+@pytest.mark.parametrize("suffix", [".obj", ".ply", ".glb"])
+def test_save_result_keeps_the_faces(tiny_run, tmp_path, suffix):
+    from geostyle_lab.geometry.io import load_mesh
+
+    path = gw.save_result(tiny_run, tmp_path / f"out{suffix}")
+    back = load_mesh(path)
+    assert back.num_faces == len(tiny_run.faces)
+    with pytest.raises(ConfigError):
+        gw.save_result(tiny_run, tmp_path / "out.xyz")

@@ -7,7 +7,9 @@ The notebooks import this package as ``gw``; its modules, by concern:
 - :mod:`~geostyle_lab.widgets.figures`: matplotlib figures and rounded numbers for checked cells;
 - :mod:`~geostyle_lab.widgets.panels`: sliders, toggles, progress, :class:`Panel`;
 - :mod:`~geostyle_lab.widgets.jacobians` (03), :mod:`~geostyle_lab.widgets.cages` (04),
-  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08),
+  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08, 09),
+  :mod:`~geostyle_lab.widgets.gallery` (07: the quality benchmark's stored gallery and numbers),
+  :mod:`~geostyle_lab.widgets.own_mesh` (09: your own mesh, references, parts, saving the result),
   :mod:`~geostyle_lab.widgets.diffusion` (01, 02): the panels and helpers of those notebooks.
 
 The tutorial notebooks (``notebooks/``) keep their logic here, so that every cell is short and
@@ -20,9 +22,11 @@ headless: set its widgets and call :meth:`Panel.run`::
 
 Environment variables
 ---------------------
-``GEOSTYLE_NB_SIZE`` = ``ci`` (default) | ``full``
-    Problem sizes of the notebooks (:func:`notebook_size`, :func:`by_size`): ``ci`` is the
-    miniature that runs on a 2-core CPU in CI; ``full`` is the paper's setting for a GPU.
+``GEOSTYLE_NB_SIZE`` = ``cpu`` (default) | ``ci`` | ``full``
+    Problem sizes of the notebooks (:func:`notebook_size`, :func:`by_size`): ``cpu`` is the real
+    method (the ``cpu`` preset) cut to about a minute per run on a 2-core CPU; ``ci`` is the
+    miniature CI runs (``make test``, ``make notebooks`` and the browser test set it; the stored
+    outputs are its); ``full`` is the whole preset, the paper's on SDXL for a GPU.
 ``GEOSTYLE_PYVISTA_BACKEND`` = ``canvas`` (default) | ``static`` | ``trame`` | ``server`` | ``client``
     | ``html`` | ``none``
     How :func:`show_mesh` displays 3D views (:func:`select_pyvista_backend`). ``canvas`` is the
@@ -63,6 +67,7 @@ from geostyle_lab.widgets.figures import (
     rounded,
     turntable_figure,
 )
+from geostyle_lab.widgets.gallery import RESULTS_DIR, gallery_rows, stored_runs
 from geostyle_lab.widgets.jacobians import (
     MATRIX_KEYS,
     JacobianEditor,
@@ -70,8 +75,18 @@ from geostyle_lab.widgets.jacobians import (
     matrix_from_values,
     matrix_sliders,
 )
+from geostyle_lab.widgets.own_mesh import (
+    MeshSource,
+    TargetMesh,
+    load_own_mesh,
+    mesh_upload,
+    own_references,
+    own_setup,
+    save_result,
+    uploaded_mesh_path,
+)
 from geostyle_lab.widgets.panels import Panel, Progress, png_bytes, slider, toggle
-from geostyle_lab.widgets.size import ENV_SIZE, SIZES, by_size, notebook_size, setup_notebook
+from geostyle_lab.widgets.size import DEFAULT_SIZE, ENV_SIZE, SIZES, by_size, notebook_size, setup_notebook
 from geostyle_lab.widgets.stylize import (
     ABLATION_KEYS,
     ABLATION_LABELS,
@@ -81,6 +96,7 @@ from geostyle_lab.widgets.stylize import (
     RunOutput,
     ablation_panel,
     ablation_table,
+    cage_picture,
     config_from_values,
     demo_setup,
     edge_change_by_part,
@@ -90,6 +106,7 @@ from geostyle_lab.widgets.stylize import (
     run_ablations,
     run_stylizer,
     stylize_panel,
+    target_measures,
 )
 from geostyle_lab.widgets.symmetry import asymmetric_bump, planes_found, symmetrize, symmetry_panel
 from geostyle_lab.widgets.views import (
@@ -110,6 +127,14 @@ from geostyle_lab.widgets.views import (
 )
 
 __all__ = [
+    "uploaded_mesh_path",
+    "save_result",
+    "own_setup",
+    "own_references",
+    "mesh_upload",
+    "load_own_mesh",
+    "TargetMesh",
+    "MeshSource",
     "ABLATION_KEYS",
     "ABLATION_LABELS",
     "ablation_panel",
@@ -119,10 +144,12 @@ __all__ = [
     "box_lines",
     "by_size",
     "cage_panel",
+    "cage_picture",
     "CageEditor",
     "config_from_values",
     "configure_vtk_window",
     "DEFAULT_VTK_WINDOW",
+    "DEFAULT_SIZE",
     "demo_setup",
     "DemoSetup",
     "edge_change_by_part",
@@ -130,6 +157,7 @@ __all__ = [
     "ENV_BACKEND",
     "ENV_SIZE",
     "ENV_VTK_WINDOW",
+    "gallery_rows",
     "image_grid_figure",
     "import_pyvista",
     "jacobian_panel",
@@ -158,6 +186,7 @@ __all__ = [
     "PYVISTA_BACKENDS",
     "quiet_hf_progress",
     "reference_tiles",
+    "RESULTS_DIR",
     "rotation_y",
     "rounded",
     "run_ablations",
@@ -169,7 +198,9 @@ __all__ = [
     "show_mesh",
     "SIZES",
     "slider",
+    "stored_runs",
     "stylize_panel",
+    "target_measures",
     "symmetrize",
     "symmetry_panel",
     "to_polydata",
