@@ -30,8 +30,8 @@ import trimesh
 
 from geostyle_lab.config import preset
 from geostyle_lab.geometry.mesh import Mesh
-from geostyle_lab.pipeline import Stylizer
 from geostyle_lab.quality import build_pair_guidance, load_pair, measure, references_for
+from geostyle_lab.run.stylizer import Stylizer
 
 RESULTS = Path(__file__).resolve().parent / "results"
 

@@ -21,7 +21,7 @@ import torch
 
 from geostyle_lab import quality
 from geostyle_lab.config import preset
-from geostyle_lab.pipeline import Stylizer
+from geostyle_lab.run.stylizer import Stylizer
 
 OUT = Path(__file__).parent / "results" / "spikes.json"
 

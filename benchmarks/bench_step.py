@@ -1,4 +1,4 @@
-"""Time of one stylization iteration (:meth:`geostyle_lab.pipeline.Stylizer.step`) and where it goes.
+"""Time of one stylization iteration (:meth:`geostyle_lab.run.stylizer.Stylizer.step`) and where it goes.
 
 For each mesh and stage the script times the whole ``st.step()`` (the "step" column, median of the
 repeats) and, separately, an instrumented copy of the same sequence of calls the pipeline makes,
@@ -112,7 +112,7 @@ def instrumented_step(st) -> dict[str, float]:
     """The body of ``Stylizer.step`` (grad_accum = 1) with each part timed; returns seconds per part."""
     from geostyle_lab.geometry.cage import cage_loss
     from geostyle_lab.geometry.symmetry import symmetry_loss
-    from geostyle_lab.objective import cage_weight
+    from geostyle_lab.method.objective import cage_weight
 
     cfg = st.cfg
     clock = _Clock(st.device)
@@ -184,7 +184,7 @@ def quadruped(faces: int | None = None):
 
 
 def bench_case(name, mesh, labels, cfg, guidance, references, warmup: int, repeats: int) -> list[dict]:
-    from geostyle_lab.pipeline import Stylizer
+    from geostyle_lab.run.stylizer import Stylizer
 
     device = torch.device(cfg.run.device)
     start = time.perf_counter()
@@ -238,8 +238,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.samples import load_sample
+    from geostyle_lab.guidance.build import build_guidance
     from geostyle_lab.guidance.references_io import render_references
-    from geostyle_lab.pipeline import build_guidance
 
     warmup, repeats = (1, 2) if args.quick else (2, 10)
     repeats = args.repeats or repeats

@@ -3,7 +3,8 @@
 Sub-packages, following the data flow (each imports only those before it; see README, Layout)::
 
     geometry (mesh, io, parts, cage, symmetry, deform, samples) -> render -> guidance
-        -> objective / pipeline -> front ends (cli, commands, batch, widgets)
+        -> method (objective, optim) -> run (stylizer, stylize) -> front ends (cli, commands,
+        batch, widgets)
 
 Import the pieces you need, e.g. ``from geostyle_lab.geometry.io import load_mesh``.
 """

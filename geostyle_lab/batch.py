@@ -23,7 +23,7 @@ manifest always gives the same ids, reordering keeps them and equal jobs collide
 
 :func:`run_batch` runs the jobs as Ray tasks with declared resources (a local Ray instance, or a
 cluster by address), one output folder per job (``OUT/jobs/<id>/``, the normal output of
-:func:`geostyle_lab.pipeline.stylize` plus ``job.json``), skips finished jobs, resumes interrupted
+:func:`geostyle_lab.run.stylize.stylize_job` plus ``job.json``), skips finished jobs, resumes interrupted
 ones from their checkpoints, records a failing job's one-line error without stopping the others,
 and writes ``OUT/summary.csv``, ``summary.md`` and ``summary.html`` (thumbnails, sortable
 columns). Ray is imported only when jobs run. See docs/batch.md.
@@ -63,9 +63,10 @@ from geostyle_lab.config import (
     short_key,
 )
 from geostyle_lab.errors import ConfigError, OutputError, write_guard
-from geostyle_lab.geometry.samples import load_source_mesh, sample_name
+from geostyle_lab.geometry.samples import sample_name
 from geostyle_lab.metrics import SUMMARY_KEYS
-from geostyle_lab.pipeline import _json_safe, stylize
+from geostyle_lab.run.outputs import json_safe
+from geostyle_lab.run.stylize import stylize_job
 
 __all__ = [
     "BatchResult",
@@ -454,12 +455,8 @@ def run_job(job: Job, job_dir: str | Path, *, device: str | None = None, threads
         latest = job_dir / "checkpoints" / "latest.pt"
         if latest.is_file():
             record["resumed_from"] = str(latest)
-        mesh, labels = load_source_mesh(job.mesh_path or job.mesh)
-        if cfg.cages.parts or cfg.cages.num_parts != "auto":  # the user chose the parts
-            labels = None
-        result = stylize(
-            cfg, mesh, face_labels=labels, out_dir=job_dir, overwrite=True, resume=True, progress=False
-        )
+        result = stylize_job(cfg, job.mesh_path or job.mesh, job_dir, overwrite=True, resume=True,
+                             progress=False)
         metrics = result.metrics
         if result.interrupted:
             raise RuntimeError("interrupted")
@@ -518,7 +515,7 @@ def _read_json(path: Path) -> dict | None:
 
 def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(_json_safe(data), indent=2, default=str))
+    tmp.write_text(json.dumps(json_safe(data), indent=2, default=str))
     tmp.replace(path)
 
 

@@ -339,7 +339,7 @@ class ScheduleConfig:
 @section
 class LossWeights:
     """The weights of the loss terms, λ1–λ6 of the paper (docs/method.md §8; the terms themselves are in
-    :mod:`geostyle_lab.objective`)."""
+    :mod:`geostyle_lab.method.objective`)."""
 
     lambda_aux_sds: NonNegative = 10.0
     """λ1, SDS on the auxiliary (sphere) render. Kit default (and ``cpu`` preset) 10; the official
@@ -649,7 +649,8 @@ class RenderConfig:
     among tied ones (four table legs of one length: one leg gets the whole frame gradient, the
     others none). > 0: shared by the vertices within about ``frame_softness`` × the extent of
     each extreme (softmax weights); the box keeps its exact values and still moves and scales
-    with the points, so a global move or scale has no gradient (:func:`pipeline.bounding_box`)."""
+    with the points, so a global move or scale has no gradient
+    (:func:`geostyle_lab.render.framing.bounding_box`)."""
     normal_floor: Annotated[Real, Field(ge=0.0, lt=1.0)] = 0.0
     """Floor of the shading normal's length (kit): each pixel's normal is the blend ``n`` of its
     faces' normals over ``max(|n|, normal_floor)`` (``render.pixel_normal``). 0 (paper): unit
@@ -800,13 +801,6 @@ class StylizeConfig:
         """The value of a short key or ``section.field`` path."""
         sec, name = key_path(key).split(".")
         return getattr(getattr(self, sec), name)
-
-    def blur(self, it: int) -> float:
-        """The SDS-gradient blur at iteration ``it``: linear from ``sds_blur[0]`` at the first to
-        ``sds_blur[1]`` at the last iteration."""
-        start, end = (float(b) for b in self.guidance.sds_blur)
-        frac = min(max(it / max(self.schedule.iters - 1, 1), 0.0), 1.0)
-        return start + (end - start) * frac
 
     # --- serialization --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, dict[str, typing.Any]]:

@@ -32,10 +32,12 @@ from geostyle_lab.geometry.io import load_mesh
 from geostyle_lab.geometry.mesh import Mesh, normalize
 from geostyle_lab.geometry.parts import face_to_vertex_labels
 from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.guidance.build import build_guidance
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
-from geostyle_lab.pipeline import Stylizer, build_guidance, make_renderer
+from geostyle_lab.render.renderer import Renderer
+from geostyle_lab.run.stylizer import Stylizer
 
 __all__ = ["PAIRS", "REAL_MESHES", "REAL_PAIRS", "Pair", "affine_ceiling", "list_pairs", "load_pair",
            "measure", "real_mesh_path", "run_pair"]
@@ -384,7 +386,7 @@ def build_pair_guidance(cfg: StylizeConfig, pair: Pair, kind: str, references):
     """``"reference"``: the offline prior on the pair's references; ``"oracle"``: the L2 to the
     target rendered from the same views with the run's renderer settings."""
     if kind == "oracle":
-        renderer = make_renderer(cfg.render)
+        renderer = Renderer.from_config(cfg.render)
         return OracleGuidance(pair.target.vertices, pair.target.faces, renderer)
     if kind == "reference":
         return build_guidance(cfg.override({"guidance": "reference"}), references=references)

@@ -200,7 +200,7 @@ def test_stylizer_moves_each_component_after_its_cage():
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.mesh import Mesh
     from geostyle_lab.guidance.oracle import OracleGuidance
-    from geostyle_lab.pipeline import Stylizer
+    from geostyle_lab.run.stylizer import Stylizer
 
     v, f, labels = boxes([((0, 0, 0), (1, 1, 1)), ((3, 0, 0), (1, 1, 1))])
     mesh = Mesh(vertices=v, faces=f)

@@ -4,7 +4,7 @@ import pytest
 
 from geostyle_lab.config import GuidanceConfig, ScheduleConfig, StylizeConfig, preset
 from geostyle_lab.errors import ConfigError
-from geostyle_lab.objective import cage_weight
+from geostyle_lab.method.objective import cage_weight
 
 
 def test_paper_schedule_linear_decay_to_one_percent():
@@ -48,7 +48,7 @@ def test_lambda6_is_defined_once():
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.FunctionDef) and "cage_weight" in node.name:
                 defs.append(f"{path.relative_to(root)}:{node.name}")
-    assert defs == ["objective.py:cage_weight"]
+    assert defs == ["method/schedule.py:cage_weight"]
 
 
 def test_official_defaults_cited():
@@ -165,7 +165,7 @@ def test_config_yaml_written_before_sections_still_loads():
     flat, written = cfg.flat_dict(), yaml.safe_load(path.read_text())
     assert {k: flat[k] for k in written} == written
     # keys added since are at their defaults, and left out of the run identity while they are
-    from geostyle_lab.pipeline import ADDED_FIELDS, run_identity
+    from geostyle_lab.run.checkpoints import ADDED_FIELDS, run_identity
 
     assert set(flat) - set(written) == set(ADDED_FIELDS)
     assert all(flat[k] == v for k, v in ADDED_FIELDS.items())

@@ -31,8 +31,9 @@ from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
+from geostyle_lab.guidance.build import build_guidance
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.pipeline import build_guidance, stylize
+from geostyle_lab.run.stylize import stylize
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 REPO = Path(__import__("geostyle_lab").__file__).resolve().parents[1]  # the package under test
@@ -134,7 +135,7 @@ def test_checkpoint_write_is_atomic(cfg, mesh, guidance, tmp_path, monkeypatch):
 
     monkeypatch.setattr(os, "fsync", full_disk)
     from geostyle_lab.errors import OutputError
-    from geostyle_lab.pipeline import Stylizer
+    from geostyle_lab.run.stylizer import Stylizer
 
     st = Stylizer(cfg, mesh, guidance)
     with pytest.raises(OutputError, match=r"ckpt_000000\.pt: cannot write \(disk full"):
@@ -503,7 +504,7 @@ import sys, time, pathlib
 import torch
 torch.set_num_threads(1)
 from geostyle_lab.config import StylizeConfig
-from geostyle_lab.pipeline import stylize
+from geostyle_lab.run.stylize import stylize
 cfg = StylizeConfig.from_yaml(sys.argv[1])
 out, marker, go = (pathlib.Path(a) for a in sys.argv[3:6])
 def hold(st, record):
@@ -562,7 +563,7 @@ def test_a_lock_left_by_a_dead_process_is_taken_over(cfg, mesh, guidance, tmp_pa
 
 def test_the_lock_is_exclusive_and_names_its_holder(tmp_path):
     from geostyle_lab.errors import OutputError
-    from geostyle_lab.pipeline import OutputLock
+    from geostyle_lab.run.outputs import OutputLock
 
     with OutputLock(tmp_path):
         assert (tmp_path / ".lock").read_text().strip() == str(os.getpid())

@@ -16,9 +16,9 @@ import trimesh
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.mesh import Mesh, normalize
-from geostyle_lab.pipeline import Stylizer
 from geostyle_lab.render import Renderer
 from geostyle_lab.render.cameras import Views
+from geostyle_lab.run.stylizer import Stylizer
 
 
 def unit_cube(offset=(3.0, -1.0, 2.0)) -> Mesh:
@@ -370,7 +370,7 @@ def test_sdxl_path_runs_with_each_preset(name, tiny_sdxl_dir):
     iterations (1 coarse, 1 fine), 2 views, 2 encoder views, and 64² renders instead of 1024²
     (the soft rasterizer at 1024² is minutes per step on this CPU)."""
     from geostyle_lab.config import preset
-    from geostyle_lab.pipeline import stylize
+    from geostyle_lab.run.stylize import stylize
 
     base = preset(name)
     key = "coarse_iters" if base.schedule.kind == "paper" else "cage_iters"
@@ -455,7 +455,7 @@ def test_official_cleanup_measures_components_against_the_whole_mesh():
 
 def test_stylize_with_the_official_cleanup(tmp_path):
     from geostyle_lab.geometry.preprocess import official_cleanup
-    from geostyle_lab.pipeline import stylize
+    from geostyle_lab.run.stylize import stylize
 
     mesh, n, nf = _messy_mesh()
     labels_cleaned = (official_cleanup(mesh).mesh.vertices[np.asarray(
@@ -481,8 +481,8 @@ def test_fit_encoder_cli_records_the_presets_fit_and_stylize_checks_it(tiny_sdxl
     from geostyle_lab.cli import main
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.io import save_mesh
+    from geostyle_lab.guidance.build import build_guidance
     from geostyle_lab.guidance.encoder import LinearEncoder
-    from geostyle_lab.pipeline import build_guidance
 
     mesh, _ = _small_mesh()
     save_mesh(tmp_path / "m.obj", mesh)

@@ -16,7 +16,8 @@ import trimesh
 from geostyle_lab.config import preset
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.guidance.oracle import OracleGuidance
-from geostyle_lab.pipeline import Stylizer, bounding_box
+from geostyle_lab.render.framing import bounding_box
+from geostyle_lab.run.stylizer import Stylizer
 
 
 def _stylizer(frame_gradient: bool, render_normalized: bool = True, softness: float = 0.0) -> Stylizer:

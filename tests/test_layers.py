@@ -110,6 +110,23 @@ def _cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return out
 
 
+def test_the_method_does_not_know_the_run_and_the_run_not_the_front_ends():
+    """``method/`` (the objective, the optimizers) imports nothing of ``run/``, and ``run/`` nothing
+    of the front ends (cli, commands, batch, widgets, quality)."""
+    front = ("geostyle_lab.cli", "geostyle_lab.commands", "geostyle_lab.batch", "geostyle_lab.widgets",
+             "geostyle_lab.quality")
+    graph = _graph()
+    assert {"geostyle_lab.method.objective", "geostyle_lab.run.stylizer"} <= set(graph)
+    upward = sorted(
+        f"{mod} imports {dep}"
+        for mod, deps in graph.items()
+        for dep in deps
+        if (mod.startswith("geostyle_lab.method") and dep.startswith("geostyle_lab.run"))
+        or (mod.startswith("geostyle_lab.run") and dep.startswith(front))
+    )
+    assert upward == []
+
+
 def test_no_import_cycle():
     assert _cycles(_graph()) == []
 

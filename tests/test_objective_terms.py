@@ -18,8 +18,9 @@ from geostyle_lab.geometry.cage import Cages, CageTransform, attachment_loss, pa
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother, face_graph_laplacian
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
-from geostyle_lab.objective import MESH_TERMS, cage_weight, mesh_weights, weighted_sum
-from geostyle_lab.optim import UniformAdam
+from geostyle_lab.method.objective import MESH_TERMS, cage_weight, mesh_weights, weighted_sum
+from geostyle_lab.method.optim import UniformAdam
+from geostyle_lab.method.schedule import sds_blur
 from geostyle_lab.render import Renderer, sample_views
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -257,7 +258,8 @@ def test_blur_gradient_is_a_normalized_self_adjoint_gaussian():
 
 def test_blur_schedule_runs_from_start_to_end():
     cfg = StylizeConfig(schedule=ScheduleConfig(iters=11), guidance=GuidanceConfig(sds_blur=(0.1, 0.0)))
-    assert cfg.blur(0) == pytest.approx(0.1) and cfg.blur(10) == 0.0 and cfg.blur(5) == pytest.approx(0.05)
+    assert sds_blur(cfg, 0) == pytest.approx(0.1) and sds_blur(cfg, 10) == 0.0
+    assert sds_blur(cfg, 5) == pytest.approx(0.05)
     with pytest.raises(ConfigError, match="sds_blur"):
         GuidanceConfig(sds_blur=(0.7, 0.0))
 

@@ -108,7 +108,7 @@ def test_stylizer_runs_the_offsets_baseline_and_refuses_a_jacobian_checkpoint():
     from geostyle_lab.errors import ConfigError
     from geostyle_lab.geometry.mesh import Mesh
     from geostyle_lab.guidance.oracle import OracleGuidance
-    from geostyle_lab.pipeline import Stylizer
+    from geostyle_lab.run.stylizer import Stylizer
 
     v, f = _sphere()
     target = v * [1.0, 1.4, 1.0]

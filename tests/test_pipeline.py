@@ -1,4 +1,4 @@
-"""Tests of geostyle_lab.pipeline: the Stylizer loop, stylize() and its output folder.
+"""Tests of geostyle_lab.run: the Stylizer loop, stylize() and its output folder.
 
 Small settings throughout: a 320-face ellipsoid (an icosphere, scaled ×10 and moved away from the
 origin so the user-frame round trip is exercised), 48² renders, the reference prior at 32², 2 views
@@ -25,9 +25,12 @@ from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
+from geostyle_lab.guidance.build import build_guidance
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.objective import cage_weight
-from geostyle_lab.pipeline import Stylizer, StylizeResult, build_guidance, prepare_output_dir, stylize
+from geostyle_lab.method.objective import cage_weight
+from geostyle_lab.run.outputs import prepare_output_dir
+from geostyle_lab.run.stylize import stylize
+from geostyle_lab.run.stylizer import Stylizer, StylizeResult
 
 UV_CUBE = "geostyle_lab/data/meshes/uv_cube.obj"
 METRIC_KEYS = ("silhouette_iou_source", "silhouette_iou_result", "chamfer_to_source", "inverted_faces",

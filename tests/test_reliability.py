@@ -23,8 +23,10 @@ from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh, mesh_stats
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
+from geostyle_lab.guidance.build import build_guidance
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.pipeline import Stylizer, build_guidance, stylize
+from geostyle_lab.run.stylize import stylize
+from geostyle_lab.run.stylizer import Stylizer
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 SMALL = ["--set", "resolution=32", "--set", "reference_resolution=16", "--set", "views_per_iter=1",
@@ -346,7 +348,7 @@ def stylize_args(*words):
 def test_batch_and_stylize_make_the_same_run_of_the_same_settings(preset_name, iters, style_dir):
     from geostyle_lab.batch import expand_manifest
     from geostyle_lab.commands.stylize import build_config
-    from geostyle_lab.pipeline import run_identity
+    from geostyle_lab.run.checkpoints import run_identity
 
     manifest = expand_manifest({"base": {"preset": preset_name, "style": str(style_dir),
                                          "overrides": {"iters": iters, "seed": 3}},
@@ -504,7 +506,7 @@ def test_a_failed_atomic_write_names_the_file_not_its_temporary(tmp_path, monkey
     import errno as errno_module
 
     from geostyle_lab.errors import OutputError
-    from geostyle_lab.pipeline import _atomic_write_bytes
+    from geostyle_lab.run.outputs import atomic_write_bytes
 
     real_open = open
 
@@ -515,7 +517,7 @@ def test_a_failed_atomic_write_names_the_file_not_its_temporary(tmp_path, monkey
 
     monkeypatch.setattr("builtins.open", full_open)
     with pytest.raises(OutputError) as caught:
-        _atomic_write_bytes(tmp_path / "config.yaml", b"x")
+        atomic_write_bytes(tmp_path / "config.yaml", b"x")
     assert str(caught.value).startswith(f"{tmp_path / 'config.yaml'}: cannot write (disk full")
     assert ".tmp" not in str(caught.value)
 

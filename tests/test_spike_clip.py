@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from geostyle_lab.optim import SpikeClip
+from geostyle_lab.method.optim import SpikeClip
 
 
 def _param(grad) -> torch.nn.Parameter:

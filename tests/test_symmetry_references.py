@@ -87,7 +87,7 @@ def test_stylizer_drops_the_plane_the_references_break():
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.mesh import Mesh
     from geostyle_lab.guidance.oracle import OracleGuidance
-    from geostyle_lab.pipeline import Stylizer
+    from geostyle_lab.run.stylizer import Stylizer
 
     v, f = _two_boxes(1.0)
     tv, tf = _two_boxes(1.8)

@@ -330,16 +330,16 @@ def tiny_setup():
 
 
 def test_run_stylizer_drives_pipeline_stylize_without_global_seed(tiny_setup, monkeypatch):
-    import geostyle_lab.pipeline as pipeline
+    from geostyle_lab.run import stylize as driver
 
     calls, previews = [], []
-    real = pipeline.stylize
+    real = driver.stylize
 
     def counting(*args, **kwargs):
         calls.append(kwargs)
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline, "stylize", counting)
+    monkeypatch.setattr(driver, "stylize", counting)
     torch.manual_seed(1234)
     state = torch.get_rng_state()
     out = gw.run_stylizer(tiny_setup, progress=False, preview=lambda st: previews.append(st.iteration),
@@ -363,7 +363,7 @@ def test_run_stylizer_drives_pipeline_stylize_without_global_seed(tiny_setup, mo
 
 def test_run_stylizer_lets_the_kits_warnings_through(tiny_setup, monkeypatch):
     from geostyle_lab.errors import GeoStyleError
-    from geostyle_lab.pipeline import build_guidance
+    from geostyle_lab.guidance.build import build_guidance
 
     s = tiny_setup
     guidance = build_guidance(s.cfg, s.source.mesh, s.references)
@@ -398,7 +398,7 @@ def test_with_config_rebuilds_the_guidance_when_a_guidance_field_changes(tiny_se
 
 
 def test_with_config_background_and_seed_reach_the_rebuilt_guidance(tiny_setup):
-    from geostyle_lab.pipeline import build_guidance
+    from geostyle_lab.guidance.build import build_guidance
 
     cfg = tiny_setup.cfg.override({"background": (0.5, 0.4, 0.3), "seed": 3})
     rebuilt = tiny_setup.with_config(cfg).guidance
@@ -412,12 +412,12 @@ def test_guidance_fields_cover_what_build_guidance_reads():
     import inspect
     import textwrap
 
-    from geostyle_lab import pipeline
+    from geostyle_lab.guidance import build
 
-    tree = ast.parse(textwrap.dedent(inspect.getsource(pipeline.build_guidance)))
+    tree = ast.parse(textwrap.dedent(inspect.getsource(build.build_guidance)))
     read = {f"{n.value.attr}.{n.attr}" for n in ast.walk(tree) if isinstance(n, ast.Attribute)
             and isinstance(n.value, ast.Attribute) and isinstance(n.value.value, ast.Name)
             and n.value.value.id == "cfg"}  # fmt: skip  (cfg.<section>.<field>)
     assert "guidance.t_min" in read and "run.seed" in read  # the scan sees the reads
     read = (read - {"guidance.full_prompt"}) | {"guidance.prompt", "guidance.text_condition"}
-    assert read <= set(pipeline.GUIDANCE_FIELDS), read - set(pipeline.GUIDANCE_FIELDS)
+    assert read <= set(build.GUIDANCE_FIELDS), read - set(build.GUIDANCE_FIELDS)

@@ -19,7 +19,8 @@ from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.io import save_mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.references_io import render_references
-from geostyle_lab.pipeline import prepare_output_dir, stylize
+from geostyle_lab.run.outputs import prepare_output_dir
+from geostyle_lab.run.stylize import stylize
 
 
 def register(subparsers) -> None:

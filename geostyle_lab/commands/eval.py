@@ -18,7 +18,7 @@ from geostyle_lab.evaluation import PROTOCOL_VIEWS, evaluate_protocol
 from geostyle_lab.fid import load_inception, random_inception
 from geostyle_lab.geometry.samples import load_source_mesh
 from geostyle_lab.guidance.references_io import load_references
-from geostyle_lab.pipeline import _json_safe
+from geostyle_lab.run.outputs import json_safe
 
 #: ``--inception`` value that builds a randomly initialized network (offline tests).
 RANDOM_INIT = "random-init"
@@ -73,7 +73,7 @@ def run(args) -> int:
         resolution=args.resolution,
         generator=torch.Generator().manual_seed(args.seed),
     )
-    metrics = _json_safe(metrics)
+    metrics = json_safe(metrics)
     if args.json:
         print(json.dumps(metrics, indent=2))
     else:

@@ -7,9 +7,8 @@ from pathlib import Path
 
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.config import StylizeConfig, configure, preset
-from geostyle_lab.geometry.samples import load_source_mesh
 from geostyle_lab.metrics import SUMMARY_KEYS as keys
-from geostyle_lab.pipeline import stylize
+from geostyle_lab.run.stylize import stylize_job
 
 __all__ = ["add_run_arguments", "build_config", "run"]
 
@@ -104,18 +103,8 @@ def build_config(args, base=None):
 
 def run(args) -> int:
     cfg = build_config(args)
-    mesh, labels = load_source_mesh(args.mesh)
-    if cfg.cages.parts or cfg.cages.num_parts != "auto":  # the user chose the parts
-        labels = None
-    result = stylize(
-        cfg,
-        mesh,
-        face_labels=labels,
-        out_dir=args.out,
-        overwrite=args.overwrite,
-        resume=args.resume,
-        progress=not args.no_progress,
-    )
+    result = stylize_job(cfg, args.mesh, args.out, overwrite=args.overwrite, resume=args.resume,
+                         progress=not args.no_progress)
     print_summary(result, Path(args.out))
     return 130 if result.interrupted else 0
 

@@ -21,7 +21,7 @@ The pieces, each a small function or class:
   invariant under a similarity transform of point and box together; computed once) and W^tgt those
   of the DEFORMED vertex in the TRANSFORMED box.
 - The cage-loss weight lambda_6(t) (paper, official) is defined once, as
-  :func:`geostyle_lab.objective.cage_weight`, the one the pipeline uses.
+  :func:`geostyle_lab.method.objective.cage_weight`, the one the pipeline uses.
 
 Conventions: boxes store ``axes`` as ROWS (``axes[..., k, :]`` is the k-th unit axis, descending
 variance, right-handed), ``extents`` as full side lengths along those axes, ``center`` as the box

@@ -164,6 +164,15 @@ class Renderer:
         self.tuning = SearchTuning() if tuning is None else tuning
         self.normal_floor = float(normal_floor)
 
+    @classmethod
+    def from_config(cls, render) -> Renderer:
+        """The renderer of the optimization that the config's ``render`` section
+        (:class:`geostyle_lab.config.RenderConfig`) describes: its resolution, soft-edge width
+        ``sigma``, background and ``normal_floor``; the other fields are the cameras' and the
+        framing's."""
+        return cls(resolution=render.resolution, sigma=render.sigma, background=render.background,
+                   normal_floor=render.normal_floor)
+
     def __repr__(self) -> str:
         return (
             f"Renderer(resolution={self.resolution}, sigma={self.sigma}, blur_radius={self.blur_radius:.3g}, "

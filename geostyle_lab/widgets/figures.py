@@ -10,7 +10,7 @@ import matplotlib
 import numpy as np
 import torch
 
-from geostyle_lab.objective import cage_weight
+from geostyle_lab.method.objective import cage_weight
 from geostyle_lab.viz import turntable_images
 
 

@@ -12,11 +12,11 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from geostyle_lab import pipeline
 from geostyle_lab.config import demo_config, preset
 from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.guidance.build import GUIDANCE_FIELDS, build_guidance
 from geostyle_lab.guidance.references_io import load_references, render_references
-from geostyle_lab.pipeline import GUIDANCE_FIELDS, build_guidance
+from geostyle_lab.run import stylize as driver
 from geostyle_lab.viz import turntable_images
 from geostyle_lab.widgets.figures import _in_ipython, import_ipython, metrics_table, rounded
 from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
@@ -82,7 +82,7 @@ class DemoSetup:
 
     def with_config(self, cfg) -> DemoSetup:
         """The same setup with another config. The guidance is kept when every field it is built
-        from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
+        from (:data:`geostyle_lab.guidance.build.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
         encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
 
         if all(cfg.get(k) == self.cfg.get(k) for k in GUIDANCE_FIELDS):
@@ -145,7 +145,7 @@ def run_stylizer(
     preview_every: int = 0,
     metrics: bool = True,
 ) -> RunOutput:
-    """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.pipeline.stylize`,
+    """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.run.stylize.stylize`,
     no output folder) with a progress bar; its callback drives the bar and the previews.
 
     Every random draw is seeded by ``setup.cfg.run.seed``, as in ``geostyle stylize`` (torch's global
@@ -179,7 +179,7 @@ def run_stylizer(
         if preview is not None and preview_every and st.iteration % preview_every == 0:
             preview(st)
 
-    result = pipeline.stylize(
+    result = driver.stylize(
         setup.cfg,
         setup.source.mesh,
         guidance=setup.guidance,
@@ -251,7 +251,7 @@ def stylize_panel(
 ) -> Panel:
     """Sliders for λ1…λ6 and the iterations, cage / symmetry toggles, Run: the whole pipeline.
 
-    Each run builds a fresh :class:`~geostyle_lab.pipeline.Stylizer` from
+    Each run builds a fresh :class:`~geostyle_lab.run.stylizer.Stylizer` from
     :func:`config_from_values` and shows a turntable preview every ``preview_every`` iterations.
     """
     cfg = setup.cfg

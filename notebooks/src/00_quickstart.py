@@ -56,7 +56,7 @@ fig = gw.turntable_figure({"source": (setup.source.mesh.vertices, setup.source.m
 # %% [markdown]
 # ## 2. Stylize
 #
-# `gw.run_stylizer` steps `geostyle_lab.pipeline.Stylizer`; the bar below the cell shows the
+# `gw.run_stylizer` steps `geostyle_lab.run.stylizer.Stylizer`; the bar below the cell shows the
 # iterations done and the stage (coarse, then fine).
 
 # %%

@@ -155,7 +155,7 @@ print("|dL/dJ| =", gw.rounded(g.norm(), 3))
 # %% [markdown]
 # ## 6. Where this goes next
 #
-# In the pipeline (`geostyle_lab.pipeline.Stylizer`) the Jacobians are optimized by Adam
+# In the pipeline (`geostyle_lab.run.stylizer.Stylizer`) the Jacobians are optimized by Adam
 # (lr 0.002) on $\lambda_3\,\mathrm{SDS} + \lambda_4 L_{reg} + \ldots$, with the result
 # mean-centred; see 06_coarse_to_fine. Localized deformation (08) passes a face mask: the
 # faces outside it keep $J = I$ whatever their parameter holds.

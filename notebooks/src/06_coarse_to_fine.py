@@ -47,7 +47,7 @@ print("notebook size:", SIZE)
 import matplotlib.pyplot as plt
 
 from geostyle_lab.config import preset
-from geostyle_lab.objective import cage_weight
+from geostyle_lab.method.objective import cage_weight
 
 paper, official = preset("paper"), preset("official")
 for name, c in (("paper", paper), ("official", official)):
@@ -128,7 +128,7 @@ fig = gw.plot_history(result.history, cage_end=cfg.schedule.cage_end)
 
 # %%
 # NBVAL_CHECK_OUTPUT
-from geostyle_lab.pipeline import Stylizer
+from geostyle_lab.run.stylizer import Stylizer
 
 st = Stylizer(setup.cfg, setup.source.mesh, setup.guidance, face_labels=setup.source.face_labels)
 record = st.step()

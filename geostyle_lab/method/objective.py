@@ -17,7 +17,7 @@ One function per term, named as in the paper (and as in ``history`` and ``metric
 
 :func:`aux_terms` and :func:`mesh_terms` evaluate the terms of one micro-batch and return them by
 name; :func:`aux_weights` and :func:`mesh_weights` give their weights from the config's
-``weights`` section (λ6(t) is :func:`cage_weight`, its one definition); :func:`weighted_sum`
+``weights`` section (λ6(t) is :func:`geostyle_lab.method.schedule.cage_weight`); :func:`weighted_sum`
 combines the two. The pipeline, the
 notebook helpers and batch only weight and log these terms. Adding a term is a change here.
 """
@@ -29,6 +29,7 @@ import torch
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.geometry.cage import attachment_loss, cage_loss
 from geostyle_lab.geometry.symmetry import symmetry_loss
+from geostyle_lab.method.schedule import cage_weight
 
 __all__ = [
     "AUX_TERMS",
@@ -56,23 +57,6 @@ def cage_jacobian_loss(jacobians: torch.Tensor, targets: torch.Tensor) -> torch.
     """``mean_f ‖J_f − A_f‖²_F`` for ``jacobians, targets: (F, 3, 3)`` (targets detached: the cages
     are fixed in the Jacobian step, as for the trilinear cage loss)."""
     return (jacobians - targets.detach()).square().sum((-2, -1)).mean()
-
-
-def cage_weight(cfg: StylizeConfig, it: int) -> float:
-    """λ6(t), the cage-loss weight at iteration ``it`` (0-based); the kit's one definition of it.
-
-    Over the cage window ``[0, cage_end)`` (the coarse stage N1 of the paper schedule, the first
-    ``cage_iters`` of the official one): ``cage_decay="linear"`` gives the paper's
-    ``lambda_cage * (1 - 0.99 it / cage_end)``, a decay to about 1/100; ``"constant"`` gives
-    ``lambda_cage``. After the window (the fine stage) it is 0.
-    """
-    end = cfg.schedule.cage_end
-    if it >= end or end == 0:
-        return 0.0
-    weight = float(cfg.weights.lambda_cage)
-    if cfg.weights.cage_decay == "constant":
-        return weight
-    return weight * (1.0 - 0.99 * it / end)
 
 
 def aux_weights(cfg: StylizeConfig) -> dict[str, float]:
@@ -107,7 +91,7 @@ def weighted_sum(terms: dict[str, torch.Tensor], weights: dict[str, float]) -> t
 
 
 def aux_terms(st, views) -> tuple[dict[str, torch.Tensor], dict]:
-    """The cage-step terms of :class:`~geostyle_lab.pipeline.Stylizer` ``st`` for ``views``.
+    """The cage-step terms of :class:`~geostyle_lab.run.stylizer.Stylizer` ``st`` for ``views``.
 
     Renders the auxiliary sphere mesh moved by the cages (``aux_render="spheres"``), or the source
     surface moved by them (``"surface"``). Returns the terms by name and the guidance's output

@@ -1,0 +1,617 @@
+"""The coarse-to-fine stylization loop (docs/method.md §8) and its outputs.
+
+:class:`Stylizer` holds the state of one run — the Jacobian field, the auxiliary sphere mesh and
+its part cages, the optimizers, the random generator — and advances it one iteration at a time
+with :meth:`Stylizer.step`, so that notebooks can step through the stages. :func:`stylize` runs a
+whole job into an output folder (checkpoints, resume, pictures, metrics), as ``geostyle stylize``.
+
+One iteration, with 4 random views (the paper's schedule; the official one differs only in
+which iterations run the coarse terms, see :class:`geostyle_lab.config.StylizeConfig`)::
+
+    coarse:  cages  <- Adam(  λ1 SDS(render(aux mesh))  + λ2 L_sym(sphere centres) )
+             J      <- Adam(  λ3 SDS(render(mesh)) + λ4 L_reg + λ5 L_sym + λ6(t) L_cage )
+    fine:    J      <- Adam(  λ3 SDS(render(mesh)) + λ4 L_reg + λ5 L_sym )
+
+A non-finite loss or gradient skips the optimizer step and is logged. See
+notebooks/06_coarse_to_fine.ipynb.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geostyle_lab.config import StylizeConfig
+from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError, ShapeError
+from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
+from geostyle_lab.geometry.deform import make_deformer
+from geostyle_lab.geometry.deform.smoothing import FaceSmoother
+from geostyle_lab.geometry.mesh import Mesh, normalize
+from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes, refit_cage_loss
+from geostyle_lab.geometry.parts import (
+    auto_parts,
+    face_to_vertex_labels,
+    load_part_labels,
+    local_part_mask,
+    segment_parts,
+)
+from geostyle_lab.geometry.preprocess import official_cleanup
+from geostyle_lab.geometry.symmetry import detect_symmetry, reference_mirror_agreement
+from geostyle_lab.method import objective, schedule
+from geostyle_lab.method.optim import SpikeClip, make_optimizer
+from geostyle_lab.metrics import evaluate
+from geostyle_lab.render import Renderer, sample_views
+from geostyle_lab.render.framing import reframe
+from geostyle_lab.run.checkpoints import check_identity, run_identity, save_checkpoint
+
+__all__ = ["StylizeResult", "Stylizer"]
+
+
+@dataclass
+class StylizeResult:
+    """What a run returns: the stylized mesh at the user's scale, its metrics and history."""
+
+    mesh: Mesh
+    metrics: dict
+    history: list[dict]
+    out_dir: Path | None = None
+    interrupted: bool = False
+
+
+@dataclass
+class _Losses:
+    values: dict[str, float] = field(default_factory=dict)
+
+    def add(self, name: str, value: torch.Tensor | float) -> None:
+        self.values[name] = float(value.detach()) if torch.is_tensor(value) else float(value)
+
+
+class Stylizer:
+    """State of one stylization run, advanced by :meth:`step`.
+
+    Args:
+        cfg: the run's hyperparameters.
+        mesh: the source mesh at the user's scale (it is normalized internally).
+        guidance: a guidance backend (see :mod:`geostyle_lab.guidance`), e.g. from
+            :func:`build_guidance`.
+        face_labels: ``(F,)`` part label per face; None uses ``cfg.cages.parts`` (a .npy file), or the
+            built-in segmentation into ``cfg.cages.num_parts`` parts (one part when 1). With
+            ``cfg.cages.preprocess="official"`` the labels may also count the cleaned mesh's faces.
+        references: the loaded references: the silhouette metrics, the reference cameras of
+            ``view_sampling="references"`` and the symmetry check of ``symmetry_reference_iou``.
+    """
+
+    def __init__(self, cfg: StylizeConfig, mesh: Mesh, guidance, *, face_labels=None, references=None):
+        self.cfg = cfg
+        self.device = torch.device(cfg.run.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device=cuda but torch sees no CUDA device")
+        # the official clean-up (preprocess=official): the run works on the cleaned mesh and
+        # result_mesh() maps it back to the user's
+        self.user_mesh, self.cleanup = mesh, None
+        if cfg.cages.preprocess == "official":
+            self.cleanup = official_cleanup(mesh)
+            mesh = self.cleanup.mesh
+            if self.cleanup.changed:
+                warnings.warn(
+                    f"preprocess=official: {self.user_mesh.num_faces - mesh.num_faces} of "
+                    f"{self.user_mesh.num_faces} faces and {self.user_mesh.num_vertices - mesh.num_vertices} "
+                    f"of {self.user_mesh.num_vertices} vertices removed (duplicates, unused vertices, "
+                    "components under 80 % of the diagonal); they keep their places in the result",
+                    stacklevel=2)
+            if face_labels is not None:
+                face_labels = self.cleanup.face_labels(face_labels, source="face_labels")
+        self.source = mesh
+        # vertices no face uses take no part in the run and stay where they are (result_vertices)
+        used = np.unique(mesh.faces)
+        self._used = None if len(used) == mesh.num_vertices else used
+        if self._used is None:
+            verts_n, self.normalization = normalize(mesh.vertices, frame=cfg.render.frame)
+            self.mesh = mesh.with_vertices(verts_n)
+        else:
+            remap = np.full(mesh.num_vertices, -1, dtype=np.int64)
+            remap[used] = np.arange(len(used))
+            verts_n, self.normalization = normalize(mesh.vertices[used], frame=cfg.render.frame)
+            self.mesh = Mesh(vertices=verts_n, faces=remap[mesh.faces])
+        self.references = references
+        self.guidance = guidance
+
+        # parts
+        part_ids = None  # the user's id of each part when labels were renumbered
+        self.parts_note = "part labels given"
+        if face_labels is None:
+            if cfg.cages.parts:
+                face_labels, part_ids = self._load_parts(cfg.cages.parts)
+                self.parts_note = f"part labels from {cfg.cages.parts}"
+            elif cfg.cages.num_parts == "auto":
+                chosen = auto_parts(self.mesh, seed=cfg.run.seed)
+                face_labels, self.parts_note = chosen.labels, f"parts: auto, {chosen.reason}"
+            elif cfg.cages.num_parts > 1:
+                face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
+                self.parts_note = f"parts: {cfg.cages.num_parts} from the built-in segmentation"
+            else:
+                face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
+                self.parts_note = "parts: 1 (the whole mesh)"
+        face_labels = np.asarray(face_labels, dtype=np.int64)
+        if face_labels.shape != (mesh.num_faces,):
+            raise ShapeError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
+        self.face_labels = face_labels
+        self.vertex_labels = face_to_vertex_labels(self.mesh.faces, face_labels, self.mesh.num_vertices)
+
+        # symmetry
+        self.planes = self._detect_symmetry()
+        # one (P, 2) pair list per plane: symmetry_loss fits one plane to each and sums
+        self.pairs = [torch.as_tensor(p.pairs, device=self.device) for p in self.planes] or None
+
+        # localized deformation
+        face_mask = None
+        self._pinned = None  # (V,) bool, the source's vertices a localized edit keeps exactly
+        if cfg.cages.local_parts:  # ids as in the user's labels (the --parts file's own numbering)
+            face_mask = torch.as_tensor(local_part_mask(face_labels, cfg.cages.local_parts, part_ids))
+            self._pinned = np.zeros(mesh.num_vertices, dtype=bool)
+            self._pinned[mesh.faces[~face_mask.numpy()].reshape(-1)] = True
+
+        self.field = make_deformer(cfg.optim.deformer, self.mesh, face_mask=face_mask, device=self.device,
+                                   seed=cfg.run.seed, filter_strength=cfg.optim.displacement_filter,
+                                   contact=cfg.cages.component_contact)
+        self.faces = torch.as_tensor(self.mesh.faces, dtype=torch.long, device=self.device)
+        self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
+        self._anchor_base = self.source_vertices  # what the cages move: the source, or the last refit
+
+        # auxiliary mesh and cages
+        planes = self.planes if self.planes else None
+        self.aux = build_aux_mesh(
+            verts_n,
+            self.vertex_labels,
+            num_samples=self._aux_count(),
+            # build_aux_mesh scales the radius by the half-diagonal (1 in the diagonal frame); the
+            # official radius is in normalized units of its largest_side frame
+            radius=cfg.cages.aux_radius / (0.5 * self._diagonal()),
+            subdivisions=cfg.cages.aux_subdivisions,
+            planes=planes,
+            seed=cfg.run.seed,
+            device=self.device,
+            dtype=torch.float32,
+        )
+        self.cages = Cages.fit(
+            verts_n,
+            self.vertex_labels,
+            per_axis_scale=cfg.cages.per_axis_scale,
+            rotation=cfg.cages.cage_rotation,
+            bounds=cfg.cages.cage_bounds,
+            device=self.device,
+            dtype=torch.float32,
+        )
+        if cfg.cages.root_cage:
+            if cfg.cages.aux_render != "glued" and cfg.cages.cage_loss_kind != "jacobian":
+                raise ConfigError("root_cage acts through the glued render and the jacobian cage loss "
+                                  "(aux_render=glued or cage_loss_kind=jacobian)")
+            self.cages.add_root()
+        self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
+        self.junctions = part_junctions(self.source_vertices, self.mesh.faces, self.vertex_labels)
+        face_graph = self.field.index[self.field.faces].cpu().numpy()
+        self.smoother = FaceSmoother(face_graph, cfg.optim.jacobian_smoothing)
+
+        self.renderer = Renderer.from_config(cfg.render)
+        self.opt_jacobians = make_optimizer(
+            cfg.optim.optimizer, self.field.parameters(), cfg.optim.lr_jacobians
+        )
+        # the official coarse stage (cage_stage="official"): boxes refitted every iteration
+        self.refit_boxes: RefitBoxes | None = None
+        self._refit_axes: torch.Tensor | None = None
+        if cfg.cages.cage_stage == "official":
+            c = cfg.cages
+            if c.aux_render != "spheres" or c.cage_loss_kind != "trilinear" or c.root_cage or c.cage_refit:
+                raise ConfigError("cage_stage=official is the official sphere render and trilinear cage "
+                                  "loss: it needs aux_render=spheres, cage_loss_kind=trilinear, "
+                                  "root_cage=false and cage_refit=false")
+        self.opt_cage = self._cage_optimizer()
+        self._clips = {"cage": SpikeClip(cfg.optim.spike_clip), "jacobian": SpikeClip(cfg.optim.spike_clip)}
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
+        self.view_generator = torch.Generator().manual_seed(cfg.run.seed + 1)
+        self.iteration = 0
+        self.history: list[dict] = []
+        self.skipped = 0  # optimizer steps skipped (cage and Jacobian steps)
+        self.skipped_mesh = 0  # of them, Jacobian steps: the mesh did not move in that iteration
+        self._cfg_distance = cfg.render.distance * (self._diagonal() if cfg.render.distance_relative else 1.0)
+        self._reference_views = self._views_of_references()
+
+    def _load_parts(self, path) -> tuple[np.ndarray, np.ndarray]:
+        """Part labels of the run's mesh from ``path``; with the official clean-up, a file that
+        counts the user's faces (or vertices) is mapped to the cleaned faces, and one that counts
+        the cleaned faces (as the official code's PartField files do) is taken as it is."""
+        if self.cleanup is None:  # per-vertex labels count the source's vertices, unused ones included
+            labelled = self.mesh if self._used is None else Mesh(vertices=self.source.vertices,
+                                                                  faces=self.source.faces)
+            return load_part_labels(path, labelled, return_ids=True)
+        try:
+            labels, ids = load_part_labels(path, self.user_mesh, return_ids=True)
+        except PartsError as exc:
+            if "match neither" not in str(exc):
+                raise
+            labels, ids = load_part_labels(path, self.mesh, return_ids=True)
+            if self.cleanup.changed:
+                warnings.warn(f"{path}: {len(labels)} labels count the faces left by the official "
+                              "clean-up (preprocess=official), as the official code's files do; "
+                              "used as they are", stacklevel=3)
+            return labels, ids
+        return self.cleanup.face_labels(labels, source=str(path)), ids
+
+    def _aux_count(self) -> int:
+        """Spheres of the auxiliary mesh: ``aux_samples``, or ``int(aux_sampling_ratio × V)``."""
+        v = self.mesh.num_vertices
+        ratio = self.cfg.cages.aux_sampling_ratio
+        return min(self.cfg.cages.aux_samples, v) if ratio is None else min(max(int(v * ratio), 1), v)
+
+    def _diagonal(self) -> float:
+        """Bounding-box diagonal of the normalized source: 2 in the ``diagonal`` frame."""
+        if self.cfg.render.frame == "diagonal":
+            return 2.0
+        return _diagonal(self.mesh.vertices)
+
+    def _views_of_references(self):
+        if self.cfg.render.view_sampling != "references":
+            return None
+        views = getattr(self.references, "views", None)
+        if views is None or len(views) == 0:
+            warnings.warn("view_sampling=references: the references carry no views (views.json), "
+                          "so the views are sampled at random", stacklevel=3)
+            return None
+        return views
+
+    # ----------------------------------------------------------------------------------------
+    def _detect_symmetry(self):
+        if self.cfg.symmetry.mode == "off":
+            return []
+        planes = detect_symmetry(self.mesh.vertices, mode=self.cfg.symmetry.symmetry_rule,
+                                 max_planes=self.cfg.symmetry.max_symmetry_planes)
+        sym = self.cfg.symmetry
+        if sym.mode == "auto" and sym.symmetry_reference_iou is not None and planes:
+            planes = self._planes_the_references_keep(planes)
+        if sym.mode == "on" and not planes:
+            raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
+        return planes
+
+    def _planes_the_references_keep(self, planes):
+        """The source's planes that the references do not contradict (``symmetry_reference_iou``);
+        a dropped plane is reported with a warning. Planes no pair of reference views can check
+        are kept."""
+        if getattr(self.references, "views", None) is None:
+            return planes
+        keep = []
+        for plane, iou in zip(planes, reference_mirror_agreement(planes, self.references)):
+            if iou is not None and iou < self.cfg.symmetry.symmetry_reference_iou:
+                warnings.warn(
+                    f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: "
+                    f"the references "
+                    f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
+                    f"symmetry_reference_iou={self.cfg.symmetry.symmetry_reference_iou})",
+                    stacklevel=3,
+                )
+                continue
+            keep.append(plane)
+        return keep
+
+    @property
+    def stage(self) -> str:
+        return self.cfg.schedule.stage(self.iteration)
+
+    def sample_views(self, count: int | None = None):
+        """``count`` (default ``cfg.schedule.views_per_iter``) views drawn from the view generator: random
+        in the config's ranges, or (``view_sampling="references"``) among the references' cameras."""
+        cfg = self.cfg
+        count = cfg.schedule.views_per_iter if count is None else count
+        if self._reference_views is not None:
+            views = self._reference_views
+            if cfg.render.reference_view_draw == "permutation":  # each view at most once per draw
+                n = len(views)
+                perms = [torch.randperm(n, generator=self.view_generator) for _ in range(-(-count // n))]
+                pick = torch.cat(perms)[:count]
+            else:
+                pick = torch.randint(len(views), (count,), generator=self.view_generator)
+            return views[pick].to(self.device)
+        return sample_views(
+            count,
+            generator=self.view_generator,
+            fov=cfg.render.fov,
+            distance=self._cfg_distance,
+            elevation=cfg.render.elevation,
+            azimuth=cfg.render.azimuth,
+        ).to(self.device)
+
+    def framed(self, points: torch.Tensor) -> torch.Tensor:
+        """``points (N, 3)`` as rendered: unchanged, or (``cfg.render.render_normalized``) moved to their
+        bounding-box centre and scaled to a diagonal of 2. The factors are differentiated through
+        when ``cfg.render.frame_gradient`` (the loss then has no gradient along a global move or scale,
+        which the re-framing undoes), detached otherwise. A localized edit (``local_parts``) is never
+        re-framed: its pinned vertices already fix the position and the size, and re-framing would
+        move them whenever the edited part changes the bounding box."""
+        if not self.reframes:
+            return points
+        return reframe(points, self.cfg.render.frame_softness, gradient=self.cfg.render.frame_gradient)
+
+    @property
+    def reframes(self) -> bool:
+        """Whether renders and the result are re-framed to their bounding box (:meth:`framed`)."""
+        return bool(self.cfg.render.render_normalized) and self._pinned is None
+
+    def vertices(self) -> torch.Tensor:
+        """Current deformed vertices ``(V, 3)`` in the normalized frame; on a mesh of several
+        components each is translated after its cages (held fixed here)."""
+        anchors = self.anchors(detach=True)
+        return self.field.vertices() if anchors is None else self.field.vertices(anchors=anchors)
+
+    def anchors(self, detach: bool = False) -> torch.Tensor | None:
+        """``(V, 3)`` where the cages take each vertex, the target of each component's
+        translation (``cages.component_contact``); None when the components do not move."""
+        if getattr(self.field, "motion", None) is None:
+            return None
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not detach):
+            return self.cages.transform_points(self._anchor_base, self.vertex_labels_tensor)
+
+    def aux_centres(self) -> torch.Tensor:
+        """Current sphere centres ``(S, 3)`` moved by the cages (``cage_stage="official"``, once
+        refitted: the sampled vertices' weights in the refitted boxes times the boxes' corners now)."""
+        if self.refit_boxes is not None:
+            idx = self.aux.indices
+            corners = self.refit_boxes.corners()[self.vertex_labels_tensor[idx]]  # (S, 8, 3)
+            return torch.einsum("sk,skc->sc", self._w_base[idx], corners)
+        return self.cages.transform_points(
+            self.aux.centres_tensor(self.device), self.aux.labels_tensor(self.device)
+        )
+
+    # ----------------------------------------------------------------------------------------
+    def _finite_step(self, loss: torch.Tensor, params: Sequence[torch.nn.Parameter], opt, name: str) -> bool:
+        if not torch.isfinite(loss):
+            opt.zero_grad(set_to_none=True)
+            self._count_skip(name, "loss")
+            return False
+        for p in params:
+            if p.grad is not None and not torch.isfinite(p.grad).all():
+                opt.zero_grad(set_to_none=True)
+                self._count_skip(name, "gradient")
+                return False
+        self._clips[name](params)
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if not all(bool(torch.isfinite(p).all()) for p in params):
+            lr = "lr_jacobians" if name == "jacobian" else "lr_cage"
+            raise GeoStyleError(
+                f"iteration {self.iteration}: the {name} step made its parameters non-finite (the "
+                f"optimization diverged); lower {lr} (now {getattr(self.cfg.optim, lr):g}) or the loss "
+                "weights"
+            )
+        return True
+
+    def _count_skip(self, name: str, what: str) -> None:
+        self.skipped += 1
+        if name == "jacobian":
+            self.skipped_mesh += 1
+        self._log_skip(name, what)
+
+    def _log_skip(self, name: str, what: str) -> None:
+        warnings.warn(
+            f"iteration {self.iteration}: non-finite {what} in the {name} step, step skipped", stacklevel=3
+        )
+
+    def step(self) -> dict[str, float]:
+        """One iteration (with ``cfg.schedule.grad_accum`` accumulated micro-batches); returns its losses.
+
+        The terms and their weights come from :mod:`geostyle_lab.method.objective`.
+        """
+        cfg = self.cfg
+        losses = _Losses()
+        coarse = self.stage == "coarse"
+        accum = cfg.schedule.grad_accum
+        t0 = time.perf_counter()
+        self.guidance.blur = schedule.sds_blur(cfg, self.iteration)
+        if coarse:
+            if cfg.cages.cage_stage == "official":
+                self._refit_official()
+            elif cfg.cages.cage_refit:
+                self._refit_cages()
+            weights = objective.aux_weights(cfg)
+            for _ in range(accum):
+                views = self.sample_views(cfg.schedule.aux_views_per_iter or None)
+                terms, _ = objective.aux_terms(self, views)
+                loss_aux = objective.weighted_sum(terms, weights)
+                for name, value in terms.items():
+                    losses.add(name, value)
+                (loss_aux / accum).backward()
+            self._finite_step(loss_aux, self._cage_parameters(), self.opt_cage, "cage")
+
+        weights = objective.mesh_weights(cfg, self.iteration)
+        for _ in range(accum):
+            views = self.sample_views()
+            terms, g = objective.mesh_terms(self, views, self.iteration)
+            loss = objective.weighted_sum(terms, weights)
+            for name, value in terms.items():
+                losses.add(name, value)
+            losses.add("grad_norm", g.get("grad_norm", float("nan")))
+            (loss / accum).backward()
+        losses.add("total", loss)
+        params = getattr(self.field, "jacobians", None)  # the offsets baseline has none
+        if params is not None and params.grad is not None and self.smoother.strength > 0:
+            params.grad = self.smoother(params.grad)
+        if self._finite_step(loss, list(self.field.parameters()), self.opt_jacobians, "jacobian"):
+            after = getattr(self.field, "after_step", None)  # a baseline's per-step filter
+            if after is not None:
+                after()
+        losses.add("lambda_cage", weights["cage"])
+        losses.add("seconds", time.perf_counter() - t0)
+        record = {"iteration": self.iteration, "stage": "coarse" if coarse else "fine", **losses.values}
+        self.history.append(record)
+        self.iteration += 1
+        return record
+
+    @property
+    def face_labels_tensor(self) -> torch.Tensor:
+        if not hasattr(self, "_flabels"):
+            self._flabels = torch.as_tensor(self.face_labels, dtype=torch.long, device=self.device)
+        return self._flabels
+
+    @property
+    def vertex_labels_tensor(self) -> torch.Tensor:
+        if not hasattr(self, "_vlabels"):
+            self._vlabels = torch.as_tensor(self.vertex_labels, dtype=torch.long, device=self.device)
+        return self._vlabels
+
+    def _refit_cages(self) -> None:
+        """Official variant: commit the current cage motion, refit the boxes, fresh parameters."""
+        with torch.no_grad():
+            centres = self.aux_centres().detach()
+            verts = self.vertices().detach()
+        self.aux.set_centres(centres)
+        self._anchor_base = verts
+        self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
+        if self.cfg.cages.root_cage:
+            self.cages.add_root()
+        self.opt_cage = self._cage_optimizer()
+
+    def _refit_official(self) -> None:
+        """The official coarse iteration's start: boxes refitted on the current mesh (axes matched
+        to the last ones), every vertex's weights in its part's box (``_w_base``), fresh box
+        parameters and optimizer (:mod:`geostyle_lab.geometry.obb_refit`)."""
+        with torch.no_grad():
+            verts = self.field.vertices().detach()
+        labels = self.vertex_labels_tensor
+        center, axes, size, self._refit_fitted = refit_boxes(verts, labels, self.cages.num_parts,
+                                                             self._refit_axes)
+        self._refit_axes = axes
+        self._w_base = box_weights(verts, center[labels], axes[labels], size[labels]).detach()
+        self.refit_boxes = RefitBoxes(center, axes, size)
+        self.opt_cage = self._cage_optimizer()
+
+    def official_cage_term(self, verts: torch.Tensor) -> torch.Tensor:
+        """The official cage loss of ``verts (V, 3)``: their weights in the stepped boxes (boxes
+        detached) against their weights in this iteration's refitted boxes."""
+        center, axes, size = (t.detach() for t in self.refit_boxes.frames())
+        labels = self.vertex_labels_tensor
+        weights = box_weights(verts, center[labels], axes[labels], size[labels])
+        return refit_cage_loss(weights, self._w_base, labels, self._refit_fitted)
+
+    def _cage_parameters(self) -> list[torch.nn.Parameter]:
+        return list((self.refit_boxes if self.refit_boxes is not None else self.cages).parameters())
+
+    def _cage_optimizer(self) -> torch.optim.Optimizer:
+        """A fresh optimizer of the cage parameters (made again when the cages are refitted)."""
+        return make_optimizer(self.cfg.optim.cage_optimizer, self._cage_parameters(), self.cfg.optim.lr_cage)
+
+    # ----------------------------------------------------------------------------------------
+    def result_vertices(self) -> np.ndarray:
+        """The deformed vertices at the user's scale and position, ``(V, 3)`` float64, in the
+        source's layout. Vertices that cannot move are the source's own, bit for bit: those of
+        the faces a localized edit leaves alone (the Poisson solve pins them, and the round trip
+        through the normalized frame would otherwise round them) and those no face uses."""
+        moved = self.normalization.invert(self.normalized_result())
+        if self._used is None:
+            out = np.array(moved, dtype=np.float64)
+        else:
+            out = np.array(self.source.vertices, dtype=np.float64)
+            out[self._used] = moved
+        if self._pinned is not None:
+            out[self._pinned] = self.source.vertices[self._pinned]
+        return out
+
+    def normalized_result(self) -> np.ndarray:
+        """The deformed vertices ``(V_used, 3)`` float64 in the source's normalized frame (re-framed
+        to the source's centre and size when :attr:`reframes`); ``V_used`` leaves out the vertices
+        no face uses."""
+        with torch.no_grad():
+            v = self.vertices().double()
+            return (self.framed(v) if self.reframes else v).cpu().numpy()
+
+    def result_mesh(self) -> Mesh:
+        """The stylized mesh: source layout, faces and UVs; stored normals dropped (stale). With
+        the official clean-up, the user's mesh: cleaned vertices moved, removed ones in place."""
+        if self.cleanup is not None:
+            mesh = self.cleanup.restore(self.user_mesh, self.result_vertices())
+        else:
+            mesh = self.source.with_vertices(self.result_vertices())
+        mesh.normals = None
+        mesh.face_normals = None
+        return mesh
+
+    def metrics(self) -> dict:
+        v = self.normalized_result()
+        return {"num_parts": int(self.cages.num_parts), "parts": self.parts_note} | evaluate(
+            self.mesh.vertices,
+            self.mesh.faces,
+            v,
+            self.mesh.faces,
+            self.references,
+            jacobians=self.field.effective_jacobians().detach(),
+        )
+
+    # --- checkpoints ------------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {
+            "iteration": self.iteration,
+            "field": self.field.state_dict(),
+            "cages": self.cages.state_dict(),
+            "aux_centres": self.aux.centres_tensor(torch.device("cpu")).clone(),
+            "opt_jacobians": self.opt_jacobians.state_dict(),
+            "opt_cage": self.opt_cage.state_dict(),
+            "refit_axes": None if self._refit_axes is None else self._refit_axes.cpu().clone(),
+            "generator": self.generator.get_state(),
+            "view_generator": self.view_generator.get_state(),
+            "history": self.history,
+            "skipped": self.skipped,
+            "skipped_mesh": self.skipped_mesh,
+            "spike_clip": {k: c.state_dict() for k, c in self._clips.items()},
+            "config": self.cfg.to_dict(),
+            "identity": run_identity(self.cfg, self.source, self.face_labels),
+        }
+
+    def load_state_dict(self, state: dict, *, source: str = "checkpoint") -> None:
+        """Restore a :meth:`state_dict`; refuses (ConfigError naming ``source``) a state of
+        another run: another mesh, seed or trajectory setting (see :func:`run_identity`)."""
+        check_identity(state, run_identity(self.cfg, self.source, self.face_labels), source=source)
+        mine = self.field.state_dict()
+        if set(state["field"]) != set(mine):
+            raise ConfigError(
+                f"{source}: made for another deformer (parameters {sorted(state['field'])}, "
+                f"this run's {sorted(mine)}: see the config's 'deformer')"
+            )
+        for key, value in state["field"].items():
+            if tuple(value.shape) != tuple(mine[key].shape):
+                what = "faces" if key == "jacobians" else "welded vertices"
+                raise ConfigError(
+                    f"{source}: made for a mesh with {value.shape[0]} {what}, "
+                    f"this mesh has {mine[key].shape[0]}"
+                )
+        self.iteration = int(state["iteration"])
+        self.field.load_state_dict(state["field"])
+        self.aux.set_centres(state["aux_centres"])
+        self.cages.load_state_dict(state["cages"])
+        self.opt_jacobians.load_state_dict(state["opt_jacobians"])
+        if state.get("refit_axes") is not None:  # the official stage refits from these next
+            self._refit_axes = state["refit_axes"].to(self.device)
+        else:
+            self.opt_cage = self._cage_optimizer()
+            self.opt_cage.load_state_dict(state["opt_cage"])
+        self.generator.set_state(state["generator"])
+        self.view_generator.set_state(state["view_generator"])
+        self.history = list(state["history"])
+        self.skipped = int(state.get("skipped", 0))
+        self.skipped_mesh = int(state.get("skipped_mesh", 0))
+        for key, clip_state in state.get("spike_clip", {}).items():
+            if key in self._clips:
+                self._clips[key].load_state_dict(clip_state)
+
+    def save_checkpoint(self, folder: Path) -> Path:
+        """Write :meth:`state_dict` to ``folder`` (:func:`geostyle_lab.run.checkpoints.save_checkpoint`)."""
+        return save_checkpoint(self.state_dict(), folder, self.iteration)
+
+
+
+def _diagonal(vertices: np.ndarray) -> float:
+    """Bounding-box diagonal of ``vertices (V, 3)``."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
