@@ -23,6 +23,7 @@ import torch
 from matplotlib.figure import Figure
 from PIL import Image, ImageDraw
 
+from geostyle_lab.method.objective import TERM_NAMES
 from geostyle_lab.render import Renderer, turntable_views
 
 
@@ -75,11 +76,7 @@ def plot_loss_curves(
     The figure is a :class:`matplotlib.figure.Figure` of its own, not pyplot's: drawing it chooses
     no backend and changes none (a notebook keeps its inline backend) and leaves no figure open.
     """
-    keys = [
-        k
-        for k in ("sds", "aux_sds", "reg", "sym", "aux_sym", "cage", "total")
-        if any(k in h for h in history)
-    ]
+    keys = [k for k in (*TERM_NAMES, "total") if any(k in h for h in history)]
     fig = Figure(figsize=(3.2 * max(len(keys), 1), 2.6))
     axes = fig.subplots(1, max(len(keys), 1), squeeze=False)
     for ax, key in zip(axes[0], keys):

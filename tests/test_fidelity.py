@@ -321,7 +321,8 @@ def test_stylizer_runs_the_official_coarse_iteration():
         prev = axes
         fresh = RefitBoxes(center, axes, size)
         idx = st.aux.indices
-        spheres = torch.einsum("sk,skc->sc", st._w_base[idx], fresh.corners()[st.vertex_labels_tensor[idx]])
+        corners = fresh.corners()[st.vertex_labels_tensor[idx]]
+        spheres = torch.einsum("sk,skc->sc", st.state.refit.weights[idx], corners)
         torch.testing.assert_close(spheres, verts[idx], atol=1e-5, rtol=0)
         moved = torch.cat([(a.detach() - b.detach()).reshape(-1) for a, b in
                            zip(st.refit_boxes.parameters(), fresh.parameters())]).abs()

@@ -18,7 +18,7 @@ from geostyle_lab.geometry.cage import Cages, CageTransform, attachment_loss, pa
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother, face_graph_laplacian
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
-from geostyle_lab.method.objective import MESH_TERMS, cage_weight, mesh_weights, weighted_sum
+from geostyle_lab.method.objective import TERM_NAMES, TERMS, cage_weight, weighted_sum, weights
 from geostyle_lab.method.optim import UniformAdam
 from geostyle_lab.method.schedule import sds_blur
 from geostyle_lab.render import Renderer, sample_views
@@ -224,15 +224,21 @@ def test_uniform_adam_matches_adam_for_one_entry_and_a_naive_reference():
 # --- assembly --------------------------------------------------------------------------------
 
 
-def test_mesh_weights_name_every_term_and_weighted_sum_skips_zero_weights():
+def test_weights_name_every_term_and_weighted_sum_skips_zero_weights():
     cfg = StylizeConfig(schedule=ScheduleConfig(iters=10, coarse_iters=5),
-                        weights=LossWeights(lambda_sds_coarse=0.0))
-    assert set(mesh_weights(cfg, 0)) == set(MESH_TERMS)
-    assert mesh_weights(cfg, 0)["sds"] == 0.0 and mesh_weights(cfg, 7)["sds"] == cfg.weights.lambda_sds
-    assert mesh_weights(cfg, 0)["cage"] == cage_weight(cfg, 0) and mesh_weights(cfg, 7)["cage"] == 0.0
+                        weights=LossWeights(lambda_sds_coarse=0.0, lambda_attach=0.5))
+    names = {"aux_sds", "aux_sym", "attach", "sds", "reg", "sym", "cage"}
+    assert set(weights(cfg, 0)) == set(TERM_NAMES) == names
+    assert weights(cfg, 0)["sds"] == 0.0 and weights(cfg, 7)["sds"] == cfg.weights.lambda_sds
+    assert weights(cfg, 0)["cage"] == cage_weight(cfg, 0) and weights(cfg, 7)["cage"] == 0.0
+    assert weights(cfg, 3)["attach"] == 0.5 and weights(cfg, 3)["reg"] == cfg.weights.lambda_reg
+    for term in TERMS:  # each term's weight is a field of the weights section, its step a known one
+        assert hasattr(LossWeights(), term.weight) and term.step in ("cage", "mesh")
     x = torch.tensor(2.0, requires_grad=True)
     total = weighted_sum({"sds": x, "reg": torch.tensor(float("nan"))}, {"sds": 3.0, "reg": 0.0})
     assert float(total) == 6.0
+    with pytest.raises(KeyError):  # a term the list does not know is not silently dropped
+        weighted_sum({"sds": x, "novel": x}, {"sds": 1.0, "novel": 1.0})
 
 
 def test_blur_gradient_is_a_normalized_self_adjoint_gaussian():

@@ -10,6 +10,7 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
+import math
 import warnings
 from pathlib import Path
 
@@ -367,3 +368,31 @@ def test_bench_step_instrumented_copy_matches_stylizer_step(cfg, mesh, guidance,
     with torch.no_grad():
         assert torch.equal(real.vertices(), copy.vertices())
         assert torch.equal(real.aux_centres(), copy.aux_centres())
+
+
+def test_grad_accum_total_and_finiteness_use_every_micro_batch(cfg, guidance, mesh):
+    """With ``grad_accum=2`` a non-finite first micro-batch makes the logged total non-finite and
+    skips the step, though the second micro-batch is finite."""
+    fine = cfg.override({"coarse_iters": 0, "cage_iters": 0, "grad_accum": 2, "iters": 2})
+    st = Stylizer(fine, mesh, NaNGuidance(guidance, bad={0}))
+    before = st.vertices().detach().clone()
+    with pytest.warns(UserWarning, match="step skipped"):
+        first = st.step()
+    assert not math.isfinite(first["total"]) and st.skipped_mesh == 1
+    assert torch.equal(st.vertices().detach(), before)
+    second = st.step()  # both micro-batches finite: the mean of the two is logged
+    assert math.isfinite(second["total"]) and st.skipped_mesh == 1
+
+
+def test_every_term_is_shown_by_the_displays():
+    """The progress bar, the loss curves and the notebook helpers take their terms from TERMS."""
+    from geostyle_lab.method.objective import TERM_NAMES, TERMS
+    from geostyle_lab.run.stylize import _postfix
+    from geostyle_lab.viz import plot_loss_curves
+
+    record = {"stage": "coarse", **{name: 1.0 for name in TERM_NAMES}}
+    assert set(_postfix(record)) == {"stage", *TERM_NAMES}
+    history = [{"iteration": i, **{name: 1.0 for name in TERM_NAMES}} for i in range(2)]
+    titles = [ax.get_title() for ax in plot_loss_curves(history).axes]
+    assert titles == list(TERM_NAMES) and "attach" in titles
+    assert {t.weight for t in TERMS} >= {"lambda_attach", "lambda_cage"}

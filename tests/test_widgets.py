@@ -207,6 +207,14 @@ def test_log_slider_bounds():
         gw.slider(1.0, 0.0, 1.0, log=True)
 
 
+def test_the_weight_sliders_are_the_terms_weights():
+    from geostyle_lab.method.objective import TERMS
+
+    assert list(gw.LAMBDAS) == [t.weight for t in TERMS] and "lambda_attach" in gw.LAMBDAS
+    cfg = gw.config_from_values(demo_config(), {"lambda_attach": 2.0})
+    assert cfg.weights.lambda_attach == 2.0
+
+
 def test_config_from_values_maps_widgets():
     base = demo_config()
     cfg = gw.config_from_values(

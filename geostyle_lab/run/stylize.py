@@ -24,6 +24,7 @@ from geostyle_lab.geometry.preprocess import official_cleanup
 from geostyle_lab.geometry.samples import load_source_mesh
 from geostyle_lab.guidance.build import build_guidance
 from geostyle_lab.guidance.references_io import load_references
+from geostyle_lab.method.objective import TERM_NAMES
 from geostyle_lab.run.checkpoints import check_identity, load_checkpoint, run_identity
 from geostyle_lab.run.interrupt import SigintGuard
 from geostyle_lab.run.outputs import (
@@ -223,7 +224,7 @@ def _progress(total: int, start: int, enabled: bool):
 
 
 def _postfix(record: dict) -> dict[str, str]:
-    keys = ("stage", "sds", "reg", "sym", "cage", "aux_sds")
+    keys = ("stage", *TERM_NAMES)
     return {
         k: (f"{record[k]:.3g}" if isinstance(record[k], float) else str(record[k]))
         for k in keys

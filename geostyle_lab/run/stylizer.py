@@ -21,7 +21,8 @@ from __future__ import annotations
 import time
 import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +34,7 @@ from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
 from geostyle_lab.geometry.deform import make_deformer
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.mesh import Mesh, normalize
-from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes, refit_cage_loss
+from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes
 from geostyle_lab.geometry.parts import (
     auto_parts,
     face_to_vertex_labels,
@@ -66,10 +67,22 @@ class StylizeResult:
 
 @dataclass
 class _Losses:
-    values: dict[str, float] = field(default_factory=dict)
+    """The values an iteration logs: each the mean over the micro-batches that added it."""
+
+    sums: dict[str, float] = field(default_factory=dict)
+    counts: dict[str, int] = field(default_factory=dict)
 
     def add(self, name: str, value: torch.Tensor | float) -> None:
-        self.values[name] = float(value.detach()) if torch.is_tensor(value) else float(value)
+        v = float(value.detach()) if torch.is_tensor(value) else float(value)
+        if name in self.sums:
+            self.sums[name] += v
+            self.counts[name] += 1
+        else:
+            self.sums[name], self.counts[name] = v, 1
+
+    @property
+    def values(self) -> dict[str, float]:
+        return {k: s / self.counts[k] if self.counts[k] > 1 else s for k, s in self.sums.items()}
 
 
 class Stylizer:
@@ -162,7 +175,6 @@ class Stylizer:
                                    contact=cfg.cages.component_contact)
         self.faces = torch.as_tensor(self.mesh.faces, dtype=torch.long, device=self.device)
         self.source_vertices = torch.as_tensor(verts_n, dtype=torch.float32, device=self.device)
-        self._anchor_base = self.source_vertices  # what the cages move: the source, or the last refit
 
         # auxiliary mesh and cages
         planes = self.planes if self.planes else None
@@ -179,7 +191,7 @@ class Stylizer:
             device=self.device,
             dtype=torch.float32,
         )
-        self.cages = Cages.fit(
+        cages = Cages.fit(
             verts_n,
             self.vertex_labels,
             per_axis_scale=cfg.cages.per_axis_scale,
@@ -192,7 +204,7 @@ class Stylizer:
             if cfg.cages.aux_render != "glued" and cfg.cages.cage_loss_kind != "jacobian":
                 raise ConfigError("root_cage acts through the glued render and the jacobian cage loss "
                                   "(aux_render=glued or cage_loss_kind=jacobian)")
-            self.cages.add_root()
+            cages.add_root()
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
         self.junctions = part_junctions(self.source_vertices, self.mesh.faces, self.vertex_labels)
         face_graph = self.field.index[self.field.faces].cpu().numpy()
@@ -202,8 +214,19 @@ class Stylizer:
         self.opt_jacobians = make_optimizer(
             cfg.optim.optimizer, self.field.parameters(), cfg.optim.lr_jacobians
         )
+        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
+        frame = (partial(reframe, softness=cfg.render.frame_softness, gradient=cfg.render.frame_gradient)
+                 if self.reframes else _unchanged)
+        # what the objective reads; replaced when the cages are refitted (anchor_base: what the
+        # cages move, the source or the last refit; refit: the official stage's boxes)
+        self.state = objective.StepState(
+            cfg=cfg, device=self.device, faces=self.faces, field=self.field, cages=cages, aux=self.aux,
+            source_vertices=self.source_vertices, anchor_base=self.source_vertices,
+            face_labels=self.face_labels_tensor, vertex_labels=self.vertex_labels_tensor, pairs=self.pairs,
+            aux_pairs=self.aux_pairs, junctions=self.junctions, renderer=self.renderer,
+            guidance=self.guidance, generator=self.generator, frame=frame,
+        )
         # the official coarse stage (cage_stage="official"): boxes refitted every iteration
-        self.refit_boxes: RefitBoxes | None = None
         self._refit_axes: torch.Tensor | None = None
         if cfg.cages.cage_stage == "official":
             c = cfg.cages
@@ -213,7 +236,6 @@ class Stylizer:
                                   "root_cage=false and cage_refit=false")
         self.opt_cage = self._cage_optimizer()
         self._clips = {"cage": SpikeClip(cfg.optim.spike_clip), "jacobian": SpikeClip(cfg.optim.spike_clip)}
-        self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
         self.view_generator = torch.Generator().manual_seed(cfg.run.seed + 1)
         self.iteration = 0
         self.history: list[dict] = []
@@ -341,30 +363,29 @@ class Stylizer:
         """Whether renders and the result are re-framed to their bounding box (:meth:`framed`)."""
         return bool(self.cfg.render.render_normalized) and self._pinned is None
 
+    @property
+    def cages(self):
+        """The part cages (:class:`~geostyle_lab.geometry.cage.Cages`), new after each refit."""
+        return self.state.cages
+
+    @property
+    def refit_boxes(self) -> RefitBoxes | None:
+        """The official stage's boxes of this iteration (``cage_stage="official"``), else None."""
+        return None if self.state.refit is None else self.state.refit.boxes
+
     def vertices(self) -> torch.Tensor:
         """Current deformed vertices ``(V, 3)`` in the normalized frame; on a mesh of several
         components each is translated after its cages (held fixed here)."""
-        anchors = self.anchors(detach=True)
-        return self.field.vertices() if anchors is None else self.field.vertices(anchors=anchors)
+        return objective.deformed_vertices(self.state)
 
     def anchors(self, detach: bool = False) -> torch.Tensor | None:
-        """``(V, 3)`` where the cages take each vertex, the target of each component's
-        translation (``cages.component_contact``); None when the components do not move."""
-        if getattr(self.field, "motion", None) is None:
-            return None
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not detach):
-            return self.cages.transform_points(self._anchor_base, self.vertex_labels_tensor)
+        """``(V, 3)`` where the cages take each vertex (:func:`geostyle_lab.method.objective.anchors`)."""
+        return objective.anchors(self.state, detach)
 
     def aux_centres(self) -> torch.Tensor:
-        """Current sphere centres ``(S, 3)`` moved by the cages (``cage_stage="official"``, once
-        refitted: the sampled vertices' weights in the refitted boxes times the boxes' corners now)."""
-        if self.refit_boxes is not None:
-            idx = self.aux.indices
-            corners = self.refit_boxes.corners()[self.vertex_labels_tensor[idx]]  # (S, 8, 3)
-            return torch.einsum("sk,skc->sc", self._w_base[idx], corners)
-        return self.cages.transform_points(
-            self.aux.centres_tensor(self.device), self.aux.labels_tensor(self.device)
-        )
+        """Current sphere centres ``(S, 3)`` moved by the cages
+        (:func:`geostyle_lab.method.objective.aux_centres`)."""
+        return objective.aux_centres(self.state)
 
     # ----------------------------------------------------------------------------------------
     def _finite_step(self, loss: torch.Tensor, params: Sequence[torch.nn.Parameter], opt, name: str) -> bool:
@@ -401,40 +422,28 @@ class Stylizer:
         )
 
     def step(self) -> dict[str, float]:
-        """One iteration (with ``cfg.schedule.grad_accum`` accumulated micro-batches); returns its losses.
+        """One iteration (with ``cfg.schedule.grad_accum`` accumulated micro-batches); returns its
+        losses, each the mean over the micro-batches (``total``: of the weighted sum).
 
-        The terms and their weights come from :mod:`geostyle_lab.method.objective`.
+        The terms and their weights come from :mod:`geostyle_lab.method.objective`; the weights are
+        evaluated once per iteration. A step is skipped when the mean loss or a gradient is not
+        finite.
         """
         cfg = self.cfg
         losses = _Losses()
         coarse = self.stage == "coarse"
-        accum = cfg.schedule.grad_accum
         t0 = time.perf_counter()
         self.guidance.blur = schedule.sds_blur(cfg, self.iteration)
+        weights = objective.weights(cfg, self.iteration)
         if coarse:
             if cfg.cages.cage_stage == "official":
                 self._refit_official()
             elif cfg.cages.cage_refit:
                 self._refit_cages()
-            weights = objective.aux_weights(cfg)
-            for _ in range(accum):
-                views = self.sample_views(cfg.schedule.aux_views_per_iter or None)
-                terms, _ = objective.aux_terms(self, views)
-                loss_aux = objective.weighted_sum(terms, weights)
-                for name, value in terms.items():
-                    losses.add(name, value)
-                (loss_aux / accum).backward()
+            loss_aux = self._accumulate("cage", weights, losses)
             self._finite_step(loss_aux, self._cage_parameters(), self.opt_cage, "cage")
 
-        weights = objective.mesh_weights(cfg, self.iteration)
-        for _ in range(accum):
-            views = self.sample_views()
-            terms, g = objective.mesh_terms(self, views, self.iteration)
-            loss = objective.weighted_sum(terms, weights)
-            for name, value in terms.items():
-                losses.add(name, value)
-            losses.add("grad_norm", g.get("grad_norm", float("nan")))
-            (loss / accum).backward()
+        loss = self._accumulate("mesh", weights, losses)
         losses.add("total", loss)
         params = getattr(self.field, "jacobians", None)  # the offsets baseline has none
         if params is not None and params.grad is not None and self.smoother.strength > 0:
@@ -449,6 +458,28 @@ class Stylizer:
         self.history.append(record)
         self.iteration += 1
         return record
+
+    def _accumulate(self, step: str, weights: dict[str, float], losses: _Losses) -> torch.Tensor:
+        """The ``grad_accum`` micro-batches of the ``"cage"`` or ``"mesh"`` step: each micro-batch's
+        weighted sum backpropagated divided by their count, its terms logged; returns the mean
+        weighted sum (detached)."""
+        accum = self.cfg.schedule.grad_accum
+        total = None
+        for _ in range(accum):
+            if step == "cage":
+                views = self.sample_views(self.cfg.schedule.aux_views_per_iter or None)
+                terms, g = objective.cage_step_terms(self.state, views, weights)
+            else:
+                views = self.sample_views()
+                terms, g = objective.mesh_step_terms(self.state, views, weights)
+            loss = objective.weighted_sum(terms, weights)
+            for name, value in terms.items():
+                losses.add(name, value)
+            if step == "mesh":
+                losses.add("grad_norm", g.get("grad_norm", float("nan")))
+            (loss / accum).backward()
+            total = loss.detach() if total is None else total + loss.detach()
+        return total / accum
 
     @property
     def face_labels_tensor(self) -> torch.Tensor:
@@ -468,33 +499,25 @@ class Stylizer:
             centres = self.aux_centres().detach()
             verts = self.vertices().detach()
         self.aux.set_centres(centres)
-        self._anchor_base = verts
-        self.cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
+        cages = self.cages.refit(verts.cpu().numpy(), self.vertex_labels).to(self.device)
         if self.cfg.cages.root_cage:
-            self.cages.add_root()
+            cages.add_root()
+        self.state = replace(self.state, cages=cages, anchor_base=verts)
         self.opt_cage = self._cage_optimizer()
 
     def _refit_official(self) -> None:
         """The official coarse iteration's start: boxes refitted on the current mesh (axes matched
-        to the last ones), every vertex's weights in its part's box (``_w_base``), fresh box
+        to the last ones), every vertex's weights in its part's box (``state.refit``), fresh box
         parameters and optimizer (:mod:`geostyle_lab.geometry.obb_refit`)."""
         with torch.no_grad():
             verts = self.field.vertices().detach()
         labels = self.vertex_labels_tensor
-        center, axes, size, self._refit_fitted = refit_boxes(verts, labels, self.cages.num_parts,
-                                                             self._refit_axes)
+        center, axes, size, fitted = refit_boxes(verts, labels, self.cages.num_parts, self._refit_axes)
         self._refit_axes = axes
-        self._w_base = box_weights(verts, center[labels], axes[labels], size[labels]).detach()
-        self.refit_boxes = RefitBoxes(center, axes, size)
+        w_base = box_weights(verts, center[labels], axes[labels], size[labels]).detach()
+        refit = objective.OfficialRefit(RefitBoxes(center, axes, size), w_base, fitted)
+        self.state = replace(self.state, refit=refit)
         self.opt_cage = self._cage_optimizer()
-
-    def official_cage_term(self, verts: torch.Tensor) -> torch.Tensor:
-        """The official cage loss of ``verts (V, 3)``: their weights in the stepped boxes (boxes
-        detached) against their weights in this iteration's refitted boxes."""
-        center, axes, size = (t.detach() for t in self.refit_boxes.frames())
-        labels = self.vertex_labels_tensor
-        weights = box_weights(verts, center[labels], axes[labels], size[labels])
-        return refit_cage_loss(weights, self._w_base, labels, self._refit_fitted)
 
     def _cage_parameters(self) -> list[torch.nn.Parameter]:
         return list((self.refit_boxes if self.refit_boxes is not None else self.cages).parameters())
@@ -615,3 +638,7 @@ def _diagonal(vertices: np.ndarray) -> float:
     """Bounding-box diagonal of ``vertices (V, 3)``."""
     v = np.asarray(vertices, dtype=np.float64)
     return float(np.linalg.norm(v.max(axis=0) - v.min(axis=0)))
+
+
+def _unchanged(points: torch.Tensor) -> torch.Tensor:
+    return points

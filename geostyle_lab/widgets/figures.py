@@ -10,7 +10,7 @@ import matplotlib
 import numpy as np
 import torch
 
-from geostyle_lab.method.objective import cage_weight
+from geostyle_lab.method.objective import TERM_NAMES, cage_weight
 from geostyle_lab.viz import turntable_images
 
 
@@ -140,7 +140,7 @@ def plot_schedule(cfg, ax=None):
 
 def plot_history(
     history: Sequence[Mapping],
-    keys: Sequence[str] = ("sds", "reg", "sym", "cage", "aux_sds"),
+    keys: Sequence[str] = TERM_NAMES,
     cage_end: int | None = None,
 ):
     """Loss terms of a run against the iteration, one panel each (only the terms present)."""

@@ -16,21 +16,16 @@ from geostyle_lab.config import demo_config, preset
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.build import GUIDANCE_FIELDS, build_guidance
 from geostyle_lab.guidance.references_io import load_references, render_references
+from geostyle_lab.method.objective import TERM_NAMES, TERMS
 from geostyle_lab.run import stylize as driver
 from geostyle_lab.viz import turntable_images
 from geostyle_lab.widgets.figures import _in_ipython, import_ipython, metrics_table, rounded
 from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
 from geostyle_lab.widgets.size import notebook_size
 
-LAMBDAS = {
-    "lambda_aux_sds": ("λ1 SDS (aux)", 0.1, 100.0),
-    "lambda_aux_sym": ("λ2 L_sym (aux)", 0.01, 100.0),
-    "lambda_sds": ("λ3 SDS", 0.1, 100.0),
-    "lambda_reg": ("λ4 L_reg", 1e-5, 1.0),
-    "lambda_sym": ("λ5 L_sym", 0.01, 100.0),
-    "lambda_cage": ("λ6 L_cage", 1.0, 1e4),
-}
-"""The six loss weights (docs/method.md §8): config field -> (label, slider min, slider max)."""
+LAMBDAS = {t.weight: (t.label, *t.span) for t in TERMS}
+"""The loss weights of :data:`geostyle_lab.method.objective.TERMS` (docs/method.md §8): config
+field -> (label, slider min, slider max); a weight whose span starts at 0 gets a linear slider."""
 
 
 def notebook_config(size: str | None = None, **overrides):
@@ -127,7 +122,7 @@ class RunOutput:
     def faces(self) -> np.ndarray:
         return np.asarray(self.stylizer.mesh.faces)
 
-    def final(self, keys: Sequence[str] = ("sds", "reg", "sym", "cage"), last: int = 4) -> dict[str, float]:
+    def final(self, keys: Sequence[str] = TERM_NAMES, last: int = 4) -> dict[str, float]:
         """The mean of each loss term over the last ``last`` iterations where it was computed."""
         out = {}
         for k in keys:
@@ -249,14 +244,15 @@ def config_from_values(base, values: Mapping[str, Any]):
 def stylize_panel(
     setup: DemoSetup, *, preview_every: int | None = None, frames: int = 4, resolution: int = 96
 ) -> Panel:
-    """Sliders for λ1…λ6 and the iterations, cage / symmetry toggles, Run: the whole pipeline.
+    """Sliders for the loss weights (λ1…λ6, λ_attach) and the iterations, cage / symmetry toggles,
+    Run: the whole pipeline.
 
     Each run builds a fresh :class:`~geostyle_lab.run.stylizer.Stylizer` from
     :func:`config_from_values` and shows a turntable preview every ``preview_every`` iterations.
     """
     cfg = setup.cfg
     sliders = {
-        k: slider(cfg.get(k), lo, hi, log=True, description=label)
+        k: slider(cfg.get(k), lo, hi, log=lo > 0, description=label)
         for k, (label, lo, hi) in LAMBDAS.items()
     }
     iters = cfg.schedule.iters
