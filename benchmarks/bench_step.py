@@ -238,14 +238,14 @@ def main(argv: list[str] | None = None) -> int:
 
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.samples import load_sample
-    from geostyle_lab.guidance.build import build_guidance
+    from geostyle_lab.guidance.build import build_guidance, guidance_inputs
     from geostyle_lab.guidance.references_io import render_references
 
     warmup, repeats = (1, 2) if args.quick else (2, 10)
     repeats = args.repeats or repeats
     cfg = preset(args.preset).override(args.overrides).override({"device": args.device, "grad_accum": 1})
     references = render_references(load_sample("quadruped_giraffe").mesh, n_views=8, resolution=128)
-    guidance = build_guidance(cfg, references=references)
+    guidance = build_guidance(**guidance_inputs(cfg), references=references)
     cases = [("quadruped-2k", *quadruped(2000))]
     if not args.quick:
         cases.append(("quadruped", *quadruped()))

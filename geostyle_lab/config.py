@@ -231,6 +231,14 @@ def _device(value: str) -> str:
     return value
 
 
+#: Allowed values that components check too (guidance.sds, guidance.sdxl, guidance.reference).
+SDS_WEIGHTINGS = ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m")
+SDS_REDUCTIONS = ("mean", "sum", "batch_mean")
+CFG_FORMS = ("official", "standard")
+ENCODER_MODES = ("approx", "vae")
+REFERENCE_SPACES = ("pixel", "latent")
+
+
 def Choice(*values: str):  # noqa: N802 (a type, spelled like one)
     """One of ``values`` (a YAML ``on``/``off`` boolean counts as the word)."""
     return Annotated[Literal[values], BeforeValidator(_word)]
@@ -525,7 +533,7 @@ class GuidanceConfig:
     """LoRA scale (kit)."""
     encoder: Text | None = None
     """Fitted linear encoder file from ``geostyle fit-encoder`` (fitted on the fly when unset)."""
-    encoder_mode: Choice("approx", "vae") = "approx"
+    encoder_mode: Choice(*ENCODER_MODES) = "approx"
     """``approx``: the fitted 4×4 map on the render brought to 128² (paper: crucial); ``vae``: the
     real encoder on the render, the paper's ablation when the render is 1024² (``resolution=1024``,
     as the ``paper`` and ``official`` presets; a smaller render is upsampled, with a warning)."""
@@ -546,18 +554,18 @@ class GuidanceConfig:
     """Replaces "sculpture" in the prompt, e.g. ``giraffe`` → "A TOK style giraffe" (paper)."""
     cfg_scale: NonNegative = 100.0
     """Classifier-free guidance scale (official: 100 in the form e_text + s(e_text − e_uncond))."""
-    cfg_form: Choice("official", "standard") = "official"
+    cfg_form: Choice(*CFG_FORMS) = "official"
     """``official``: e_text + s(e_text − e_uncond); ``standard``: e_uncond + s(e_text − e_uncond)."""
     t_min: Annotated[Real, Field(ge=0.0, le=1.0)] = 0.02
     """Lowest diffusion time as a fraction of 1000 (official: t = 20)."""
     t_max: Annotated[Real, Field(gt=0.0, le=1.0)] = 0.98
     """Highest diffusion time as a fraction of 1000 (official: t = 980)."""
-    weighting: Choice("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m") = "1-alpha_bar"
+    weighting: Choice(*SDS_WEIGHTINGS) = "1-alpha_bar"
     """SDS weight w(t): ``1-alpha_bar`` (official code; the paper writes w_t), ``uniform``,
     ``sqrt_alpha_bar_1m``."""
     grad_clamp: Positive | None = 2.0
     """Clamp of the SDS gradient (official: ±2)."""
-    sds_reduction: Choice("mean", "sum", "batch_mean") = "mean"
+    sds_reduction: Choice(*SDS_REDUCTIONS) = "mean"
     """Reduction of the detached-target MSE: ``batch_mean`` is the official code's
     ``(0.5 / B) · mse_mean`` over the B views of a step (``paper`` and ``official`` presets; the
     paper states no scale); ``mean`` (kit default, the ``cpu`` preset) is B times larger, so the same
@@ -568,7 +576,7 @@ class GuidanceConfig:
     residuals a few std away from a silhouette edge: large part changes need it. (0, 0) = off."""
     style: Text | None = None
     """Folder of reference images (optionally with views.json) for the reference prior."""
-    reference_space: Choice("pixel", "latent") = "pixel"
+    reference_space: Choice(*REFERENCE_SPACES) = "pixel"
     """Where the reference posterior works: ``pixel`` or ``latent`` (kit)."""
     reference_resolution: IntIn(4, 4096) = 64
     """Resolution of the reference posterior (kit: 64 keeps CPU runs fast)."""
@@ -578,9 +586,9 @@ class GuidanceConfig:
     """Shift/scale/rotation augmentation of the reference bank (kit)."""
 
     def __post_init__(self) -> None:
-        if not self.t_min < self.t_max:
+        if not self.t_min <= self.t_max:  # equal: one noise level
             raise ConfigError(f"{_SOURCE.get()} guidance.t_min={self.t_min}, guidance.t_max={self.t_max}: "
-                              "need 0 <= t_min < t_max <= 1")
+                              "need 0 <= t_min <= t_max <= 1")
 
     @property
     def full_prompt(self) -> str:
@@ -625,10 +633,11 @@ class RenderConfig:
     references' cameras: ``replacement`` (independently; a step may repeat a view and miss
     others) or ``permutation`` (without replacement: ``n`` views of ``n`` references are each
     of them once)."""
-    sigma: Positive = 0.2
+    sigma: NonNegative = 0.2
     """Soft-rasterizer edge softness in output pixels: silhouette gradients reach about 5 sigma
-    beyond the edge (kit: the renderer's default; the paper's nvdiffrast antialiasing spreads
-    about one pixel; the demo uses 0.5 for a stronger silhouette signal at 96-128 px shapes)."""
+    beyond the edge; 0 is the hard render, without silhouette gradients (kit: the renderer's
+    default; the paper's nvdiffrast antialiasing spreads about one pixel; the demo uses 0.5 for a
+    stronger silhouette signal at 96-128 px shapes)."""
     background: Colour = (1.0, 1.0, 1.0)
     """Render background (official: white). The reference prior composites its references on the
     same colour; a dark background gives it a stronger silhouette signal against the ivory clay."""

@@ -32,7 +32,7 @@ from geostyle_lab.geometry.io import load_mesh
 from geostyle_lab.geometry.mesh import Mesh, normalize
 from geostyle_lab.geometry.parts import face_to_vertex_labels
 from geostyle_lab.geometry.samples import load_sample
-from geostyle_lab.guidance.build import build_guidance
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, silhouette_iou
@@ -389,7 +389,8 @@ def build_pair_guidance(cfg: StylizeConfig, pair: Pair, kind: str, references):
         renderer = Renderer.from_config(cfg.render)
         return OracleGuidance(pair.target.vertices, pair.target.faces, renderer)
     if kind == "reference":
-        return build_guidance(cfg.override({"guidance": "reference"}), references=references)
+        reference = cfg.override({"guidance": "reference"})
+        return build_guidance(**guidance_inputs(reference), references=references)
     raise ConfigError(f"guidance kind must be 'reference' or 'oracle', got {kind!r}")
 
 

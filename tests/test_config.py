@@ -215,7 +215,8 @@ def test_unknown_key_and_old_attribute_say_where_to_look():
 
 
 def test_a_refusal_names_its_source_and_section():
-    with pytest.raises(ConfigError, match=r"^job\.yaml render\.sigma=-1: must be greater than 0$"):
+    refused = r"^job\.yaml render\.sigma=-1: must be greater than or equal to 0$"
+    with pytest.raises(ConfigError, match=refused):
         StylizeConfig().override({"sigma": -1}, source="job.yaml")
     with pytest.raises(ConfigError, match=r"^config cages\.aux_render='points'"):
         StylizeConfig(cages={"aux_render": "points"})
@@ -233,3 +234,14 @@ def test_paper_and_official_presets_use_the_official_sds_scale():
         assert cfg.weights.lambda_sds == 10.0
     cpu = preset("cpu")  # the cpu preset keeps its own scale
     assert cpu.guidance.sds_reduction == "mean" and cpu.weights.lambda_aux_sds == 10.0
+
+
+def test_one_rule_per_value_the_sections_accept_what_the_components_document():
+    """sigma=0 is the renderer's hard render and t_min == t_max one noise level: the config
+    sections, the only validators of these values, accept both."""
+    from geostyle_lab.guidance.sds import SDSConfig, timestep_range
+    from geostyle_lab.render import Renderer
+
+    cfg = StylizeConfig().override({"sigma": 0.0, "t_min": 0.5, "t_max": 0.5})
+    assert Renderer.from_config(cfg.render).hard
+    assert timestep_range(SDSConfig.from_config(cfg.guidance)) == (500, 500)

@@ -85,7 +85,7 @@ INVALID: dict[str, list] = {
     "distance_relative": ["yes please"],
     "elevation": [[30.0, 10.0], [NAN, 10.0], [-100.0, 0.0], [1.0], [1.0, 2.0, 3.0], "up"],
     "azimuth": [[360.0, 0.0], [0.0, INF], [0.0]],
-    "sigma": [0.0, -0.2, NAN, INF],
+    "sigma": [-0.2, NAN, INF],
     "background": [[1.0, 1.0], [2.0, 0.0, 0.0], [NAN, 0.0, 0.0], [-0.5, 0.0, 0.0]],
     "parts": [""],
     "num_parts": [0, -3, 2.5, "many", True],

@@ -31,7 +31,7 @@ from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
-from geostyle_lab.guidance.build import build_guidance
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.run.stylize import stylize
 
@@ -69,7 +69,7 @@ def cfg(style_dir):
 
 @pytest.fixture(scope="module")
 def guidance(cfg):
-    return build_guidance(cfg)
+    return build_guidance(**guidance_inputs(cfg))
 
 
 @pytest.fixture(scope="module")

@@ -482,7 +482,7 @@ def test_fit_encoder_cli_records_the_presets_fit_and_stylize_checks_it(tiny_sdxl
     from geostyle_lab.cli import main
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.io import save_mesh
-    from geostyle_lab.guidance.build import build_guidance
+    from geostyle_lab.guidance.build import build_guidance, guidance_inputs
     from geostyle_lab.guidance.encoder import LinearEncoder
 
     mesh, _ = _small_mesh()
@@ -499,8 +499,9 @@ def test_fit_encoder_cli_records_the_presets_fit_and_stylize_checks_it(tiny_sdxl
     cfg = preset("paper").override({"model": str(tiny_sdxl_dir), "encoder": str(out)})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        build_guidance(cfg, mesh.with_vertices(verts))  # the presets' fit: no warning
+        build_guidance(**guidance_inputs(cfg), mesh=mesh.with_vertices(verts))  # the presets' fit: no warning
     kit = StylizeConfig().override({"model": str(tiny_sdxl_dir), "encoder": str(out)})
     with pytest.warns(UserWarning, match="fitted with"):
-        guidance = build_guidance(kit, mesh.with_vertices(normalize(mesh.vertices)[0]))
+        normalized = mesh.with_vertices(normalize(mesh.vertices)[0])
+        guidance = build_guidance(**guidance_inputs(kit), mesh=normalized)
     assert guidance.linear_encoder.resize == "area"  # the run's setting is applied

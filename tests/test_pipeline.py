@@ -26,7 +26,7 @@ from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
-from geostyle_lab.guidance.build import build_guidance
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.method.objective import cage_weight
 from geostyle_lab.run.outputs import prepare_output_dir
@@ -67,7 +67,7 @@ def cfg(style_dir):
 
 @pytest.fixture(scope="module")
 def guidance(cfg):
-    return build_guidance(cfg)
+    return build_guidance(**guidance_inputs(cfg))
 
 
 def ellipsoid_mesh(subdivisions: int = 2) -> Mesh:

@@ -436,5 +436,7 @@ def test_normal_floor_default_is_the_unit_normal_render_and_floor_changes_few_pi
     floored = Renderer(48, sigma=0.5, normal_floor=0.05)(v, f, views)["rgb"]
     changed = (floored - base).abs().amax(1) > 1e-6
     assert changed.float().mean() < 0.02  # only pixels whose blended normals nearly cancel
-    with pytest.raises(ConfigError, match="normal_floor"):
-        Renderer(48, normal_floor=1.0)
+    from geostyle_lab.config import RenderConfig
+
+    with pytest.raises(ConfigError, match="normal_floor"):  # the render section's rule
+        RenderConfig(normal_floor=1.0)

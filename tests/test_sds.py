@@ -65,15 +65,17 @@ def test_timesteps_official_range_and_generator():
     assert timestep_range(SDSConfig(t_min=0.0, t_max=1.0)) == (0, 999)
 
 
-def test_config_rejects_bad_values():
-    with pytest.raises(ConfigError, match="t_min"):
-        SDSConfig(t_min=0.9, t_max=0.1)
-    with pytest.raises(ConfigError, match="weighting"):
-        SDSConfig(weighting="sds")
-    with pytest.raises(ConfigError, match="reduction"):
-        SDSConfig(reduction="max")
-    with pytest.raises(ConfigError, match="grad_clamp"):
-        SDSConfig(grad_clamp=0.0)
+def test_the_guidance_section_is_the_rule_of_the_sds_settings():
+    from geostyle_lab.config import GuidanceConfig
+
+    bad_values = ({"t_min": 0.9, "t_max": 0.1}, {"weighting": "sds"}, {"sds_reduction": "max"},
+                  {"grad_clamp": 0.0})
+    for bad in bad_values:
+        with pytest.raises(ConfigError, match=next(iter(bad))):
+            GuidanceConfig(**bad)
+    fixed = SDSConfig.from_config(GuidanceConfig(t_min=0.5, t_max=0.5, sds_reduction="sum"))
+    assert (fixed.t_min, fixed.t_max, fixed.reduction) == (0.5, 0.5, "sum")
+    assert timestep_range(fixed) == (500, 500)  # t_min == t_max: one noise level, as the section allows
 
 
 def test_weighting_kinds():

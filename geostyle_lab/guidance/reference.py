@@ -59,6 +59,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from geostyle_lab.config import REFERENCE_SPACES
 from geostyle_lab.errors import ConfigError, GuidanceError
 from geostyle_lab.guidance.base import Guidance, check_images
 from geostyle_lab.guidance.references_io import References, load_references, square_resize
@@ -71,7 +72,7 @@ from geostyle_lab.guidance.sds import (
     sds_from_noise_pred,
 )
 
-SPACES = ("pixel", "latent")
+SPACES = REFERENCE_SPACES
 
 # ComfyUI's linear latent -> RGB preview factors for SDXL (comfy/latent_formats.py, class SDXL):
 # rgb in [-1, 1] ~= z @ _SDXL_RGB_FACTORS + _SDXL_RGB_BIAS for a scaled SDXL latent z (4,).

@@ -44,10 +44,11 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from geostyle_lab.config import SDS_REDUCTIONS, SDS_WEIGHTINGS
 from geostyle_lab.errors import ConfigError, ShapeError
 
-WEIGHTINGS = ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m")
-REDUCTIONS = ("mean", "sum", "batch_mean")
+WEIGHTINGS = SDS_WEIGHTINGS
+REDUCTIONS = SDS_REDUCTIONS
 SCHEDULES = ("scaled_linear", "linear")
 
 
@@ -97,15 +98,12 @@ class SDSConfig:
     """Multiplier of the returned loss. Kept at 1: the official SDS weight 10 is the pipeline's
     lambda_sds (see the module docstring)."""
 
-    def __post_init__(self) -> None:
-        if not 0.0 <= self.t_min <= self.t_max <= 1.0:
-            raise ConfigError(f"need 0 <= t_min <= t_max <= 1, got t_min={self.t_min}, t_max={self.t_max}")
-        if self.weighting not in WEIGHTINGS:
-            raise ConfigError(f"weighting must be one of {WEIGHTINGS}, got {self.weighting!r}")
-        if self.reduction not in REDUCTIONS:
-            raise ConfigError(f"reduction must be one of {REDUCTIONS}, got {self.reduction!r}")
-        if self.grad_clamp is not None and not self.grad_clamp > 0:
-            raise ConfigError(f"grad_clamp must be positive or None, got {self.grad_clamp}")
+    @classmethod
+    def from_config(cls, guidance) -> SDSConfig:
+        """The SDS settings of the config's ``guidance`` section
+        (:class:`geostyle_lab.config.GuidanceConfig`, which validates them)."""
+        return cls(t_min=guidance.t_min, t_max=guidance.t_max, weighting=guidance.weighting,
+                   grad_clamp=guidance.grad_clamp, reduction=guidance.sds_reduction)
 
 
 def timestep_range(cfg: SDSConfig, num_train_timesteps: int = 1000) -> tuple[int, int]:

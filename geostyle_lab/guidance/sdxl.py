@@ -33,7 +33,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.config import DEFAULT_PROMPT, style_prompt
+from geostyle_lab.config import CFG_FORMS, DEFAULT_PROMPT, ENCODER_MODES, style_prompt
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance.base import Guidance, check_images
 from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
@@ -57,8 +57,6 @@ __all__ = ["CFG_FORMS", "ENCODER_MODES", "SDXLGuidance", "cfg_combine"]
 
 #: "official": e_text + s (e_text - e_uncond) (= the standard form with s + 1);
 #: "standard": e_uncond + s (e_text - e_uncond).
-CFG_FORMS = ("official", "standard")
-ENCODER_MODES = ("approx", "vae")
 
 
 def cfg_combine(eps_uncond: torch.Tensor, eps_text: torch.Tensor, scale: float, form: str = "official"):

@@ -124,10 +124,8 @@ class Renderer:
         tuning: SearchTuning | None = None,
         normal_floor: float = 0.0,
     ) -> None:
-        if int(resolution) < 1:
-            raise ConfigError(f"resolution must be >= 1, got {resolution}")
-        if sigma < 0 or (blur_radius is not None and blur_radius < 0):
-            raise ConfigError(f"sigma and blur_radius must be >= 0, got {sigma}, {blur_radius}")
+        if blur_radius is not None and blur_radius < 0:
+            raise ConfigError(f"blur_radius must be >= 0, got {blur_radius}")
         if gamma <= 0:
             raise ConfigError(f"gamma must be > 0, got {gamma}")
         if int(faces_per_pixel) < 1:
@@ -136,8 +134,6 @@ class Renderer:
             raise ConfigError(f"mode must be 'opaque' or 'softras', got {mode!r}")
         if shading not in ("clay", "normal"):
             raise ConfigError(f"shading must be 'clay' or 'normal', got {shading!r}")
-        if not 0.0 <= normal_floor < 1.0:
-            raise ConfigError(f"normal_floor must lie in [0, 1), got {normal_floor}")
         if int(supersample) < 1:
             raise ConfigError(f"supersample must be >= 1, got {supersample}")
         if isinstance(background, str):

@@ -22,7 +22,7 @@ from geostyle_lab.geometry.io import load_mesh
 from geostyle_lab.geometry.mesh import Mesh, normalize
 from geostyle_lab.geometry.preprocess import official_cleanup
 from geostyle_lab.geometry.samples import load_source_mesh
-from geostyle_lab.guidance.build import build_guidance
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import load_references
 from geostyle_lab.method.objective import TERM_NAMES
 from geostyle_lab.run.checkpoints import check_identity, load_checkpoint, run_identity
@@ -113,7 +113,8 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
     if guidance is None:
         run_mesh = official_cleanup(mesh).mesh if cfg.cages.preprocess == "official" else mesh
         verts_n, _ = normalize(run_mesh.vertices, frame=cfg.render.frame)
-        guidance = build_guidance(cfg, run_mesh.with_vertices(verts_n), references)
+        guidance = build_guidance(**guidance_inputs(cfg), mesh=run_mesh.with_vertices(verts_n),
+                                  references=references)
     st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
     if progress:
         tqdm.write(st.parts_note, file=sys.stderr)

@@ -14,7 +14,7 @@ from tqdm.auto import tqdm
 
 from geostyle_lab.config import demo_config, preset
 from geostyle_lab.geometry.samples import load_sample
-from geostyle_lab.guidance.build import GUIDANCE_FIELDS, build_guidance
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import load_references, render_references
 from geostyle_lab.method.objective import TERM_NAMES, TERMS
 from geostyle_lab.run import stylize as driver
@@ -77,15 +77,16 @@ class DemoSetup:
 
     def with_config(self, cfg) -> DemoSetup:
         """The same setup with another config. The guidance is kept when every field it is built
-        from (:data:`geostyle_lab.guidance.build.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
-        encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
+        from (:func:`geostyle_lab.guidance.build.guidance_inputs`: the guidance section, the seed,
+        background, frame and device) agrees, else rebuilt; a new ``style`` folder also reloads the
+        references."""
 
-        if all(cfg.get(k) == self.cfg.get(k) for k in GUIDANCE_FIELDS):
+        if guidance_inputs(cfg) == guidance_inputs(self.cfg):
             return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
         references = self.references
         if cfg.guidance.style != self.cfg.guidance.style and cfg.guidance.style:
             references = load_references(cfg.guidance.style)
-        guidance = build_guidance(cfg, self.source.mesh, references)
+        guidance = build_guidance(**guidance_inputs(cfg), mesh=self.source.mesh, references=references)
         return DemoSetup(self.source, self.style, references, cfg, guidance)
 
 
@@ -106,7 +107,8 @@ def demo_setup(
     cfg = notebook_config() if cfg is None else cfg
     src, sty = load_sample(source), load_sample(style)
     refs = render_references(sty.mesh, n_views=ref_views or 8, resolution=ref_resolution)
-    return DemoSetup(src, sty, refs, cfg, build_guidance(cfg, src.mesh, refs))
+    guidance = build_guidance(**guidance_inputs(cfg), mesh=src.mesh, references=refs)
+    return DemoSetup(src, sty, refs, cfg, guidance)
 
 
 @dataclass
