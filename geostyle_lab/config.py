@@ -80,7 +80,7 @@ DEFAULT_PROMPT = "A TOK style sculpture"
 
 
 def style_prompt(condition: str | None = None, prompt: str = DEFAULT_PROMPT) -> str:
-    """The SDS prompt with the text condition ``condition`` (paper §9); the kit's one prompt rule.
+    """The SDS prompt with the text condition ``condition`` (paper §9).
 
     The condition replaces the word "sculpture" ("A TOK style sculpture" + ``giraffe`` →
     "A TOK style giraffe"); a prompt without that word gets the condition appended
@@ -407,10 +407,9 @@ class OptimConfig:
     each step ("Large Steps"; kit). 0 = off (paper, official)."""
     spike_clip: NonNegative = 0.0
     """Clip a step's gradient (cage step and Jacobian step, each on its own) to ``spike_clip`` ×
-    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam). The clay
-    shading's normals make the render's gradient spike now and then (a thousandfold on the
-    benchmark's table); Adam's slow second moment then shrinks every later step as much, and
-    the cages stop moving where they are (:class:`optim.SpikeClip`)."""
+    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam): one spike would
+    shrink Adam's later steps for about a thousand iterations (:class:`geostyle_lab.method.optim.
+    SpikeClip`; the measured spikes: BENCHMARKS.md, Quality)."""
 
 
 @section
@@ -663,9 +662,9 @@ class RenderConfig:
     normal_floor: Annotated[Real, Field(ge=0.0, lt=1.0)] = 0.0
     """Floor of the shading normal's length (kit): each pixel's normal is the blend ``n`` of its
     faces' normals over ``max(|n|, normal_floor)`` (``render.pixel_normal``). 0 (paper): unit
-    normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases):
-    on the benchmark's table such pixels made the cage gradient spike 260x its median. A floor
-    bounds it by 1/normal_floor and changes only those pixels (shaded toward the ambient)."""
+    normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases;
+    BENCHMARKS.md, Quality). A floor bounds it by 1/normal_floor and changes only those pixels
+    (shaded toward the ambient)."""
 
 
 @section
@@ -1001,8 +1000,8 @@ def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 
     Miniature: 260 iterations instead of 3600 (coarse 150, fine 110), renders at 128² (the latent
-    size) with the posterior at 64², per-axis cage scales (a prototype run showed the
-    coarse stage needs them with this prior), learning rates 2.5× (Jacobians) and 200× (cages) the
+    size) with the posterior at 64², per-axis cage scales (the coarse stage needs them with this
+    prior), learning rates 2.5× (Jacobians) and 200× (cages) the
     official ones to make up for the short schedule, a stronger Jacobian regularizer (0.2) and
     symmetry weight (10) to keep the short, noisy run smooth, a closer camera (distance 3.5 instead of 5)
     so the shape covers more pixels, a black background and 0.5 px soft edges so that the
@@ -1022,24 +1021,14 @@ def demo_config() -> StylizeConfig:
 def cpu_config() -> StylizeConfig:
     """The offline reference prior on a 2-core CPU: the ``cpu`` preset, used by ``geostyle demo``.
 
-    The paper's two stages in 600 iterations (300 coarse, 300 fine), with the departures a short,
-    noisy run needs; each is a named option, off in ``paper`` and ``official``, and chosen on the
-    quality benchmark (BENCHMARKS.md, Quality):
-
-    - coarse stage: the *glued* cage surface is rendered (``aux_render="glued"``) and the mesh
-      follows it through the Jacobian-space cage loss (``cage_loss_kind="jacobian"``); bounded
-      per-axis cage transforms (``cage_bounds``); no mesh SDS (``lambda_sds_coarse=0``);
-    - fine stage: the Jacobians under SDS, their gradient smoothed over the face graph
-      (``jacobian_smoothing``) and ``uniform_adam`` steps ("Large Steps", Nicolet et al. 2021);
-    - renders re-framed to the mesh's bounding box, differentiated through, the frame's
-      gradient shared near each extreme (``render_normalized``, ``frame_gradient``,
-      ``frame_softness``);
-    - gradient spikes removed at their source (``normal_floor``) and clipped (``spike_clip``);
-    - a narrow noise range (``t_min``, ``t_max``), a blurred SDS gradient (``sds_blur``), views among
-      the references' own cameras (``view_sampling="references"``), no reference augmentation;
-    - symmetry planes kept only where the references agree (``symmetry_reference_iou``);
-    - 128² renders and references (thin parts, legs and wires, need the pixels), camera distance
-      3.5, black background, 0.5 px soft edges.
+    The paper's two stages in 600 iterations (300 coarse, 300 fine). Its departures, each a named
+    option off in ``paper`` and ``official``, were chosen on the quality benchmark (BENCHMARKS.md,
+    Quality): the glued cage surface rendered and the Jacobian-space cage loss in the coarse stage,
+    with bounded per-axis cage transforms and no mesh SDS; smoothed Jacobian gradients and
+    ``uniform_adam`` in the fine stage; renders re-framed to the bounding box with a shared frame
+    gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
+    the references' own cameras, no augmentation; symmetry planes the references agree with;
+    128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),

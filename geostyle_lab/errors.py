@@ -32,8 +32,8 @@ class GuidanceError(GeoStyleError):
 
 class ShapeError(GeoStyleError, ValueError):
     """An array or tensor argument has the wrong shape (or dtype); the message names the expected
-    dimensions, e.g. ``faces must be (F, 3) int64, got (F, 4)``. The kit's one type for shape
-    checks; a :class:`ValueError` too, so ``except ValueError`` keeps catching it."""
+    dimensions, e.g. ``faces must be (F, 3) int64, got (F, 4)``. Raised by every shape check; a
+    :class:`ValueError` too, so ``except ValueError`` keeps catching it."""
 
 
 class OutputError(GeoStyleError):

@@ -22,11 +22,8 @@ each rendered view's posterior uses only the references within ``view_window`` d
 (great-circle angle between viewing directions) of that view, at every noise level; when none
 is inside the window, the nearest one(s) are used. Without views (photos) the posterior is
 view-agnostic: at low noise it selects whichever reference the render already resembles and
-attracts that view toward it, whatever the view is. Measured on the prototype (a sphere, per-axis
-scale as the only parameters, pulled toward 8 turntable views of an ellipsoid stretched
-1.6 × 0.6 × 0.8; 48², 50 Adam steps; tests/test_reference_guidance.py): view-conditioned it
-reached 1.47 × 0.58 × 0.76 with silhouette IoU 0.58 → 0.94; view-agnostic it shrank on every
-axis (0.75 × 0.68 × 0.73, IoU 0.58 → 0.62).
+attracts that view toward it, whatever the view is (BENCHMARKS.md, Reference prior, compares
+the two on a stretched ellipsoid).
 
 **Augmentation.** A fixed bank is built once from a seed (deterministic): each reference plus
 ``num_augment`` copies with a random shift, scale and small rotation (and, for view-agnostic

@@ -141,7 +141,7 @@ def square_resize(rgba: torch.Tensor, size: int) -> torch.Tensor:
 
 
 def read_image(path, *, alpha: bool = True) -> torch.Tensor:
-    """The image file ``path`` as (C, H, W) float32 in [0, 1], upright: the kit's one image reader.
+    """The image file ``path`` as (C, H, W) float32 in [0, 1], upright (every image the package reads).
 
     The EXIF orientation tag is applied (a phone photo taken sideways comes out as it was seen).
     With ``alpha`` an image with transparency keeps it (C = 4), others give C = 3; without it the

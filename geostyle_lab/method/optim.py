@@ -65,11 +65,9 @@ class SpikeClip:
     Adam divides each step by the root of a slow running mean of squared gradients (β2 = 0.999:
     a memory of about a thousand steps). One gradient a thousand times the usual size then
     shrinks every later step of that parameter a thousandfold: the optimization stops where it
-    is. The clay-shaded renders of the coarse stage give such spikes (up to 1e3 × the median
-    norm on the benchmark's table; with the shading replaced by a constant colour, none: they
-    come from the derivative of the shading normals, a unit vector normalized from sums that
-    nearly cancel, not from the silhouette). Clipping relative to
-    the run's own history needs no scale set by hand and leaves typical steps unchanged.
+    is. The derivative of the clay shading's normals gives such spikes (BENCHMARKS.md, Quality).
+    Clipping relative to the run's own history needs no scale set by hand and leaves typical
+    steps unchanged.
     ``factor <= 0`` disables it.
     """
 

@@ -336,8 +336,8 @@ def _drawable_faces(x: torch.Tensor, y: torch.Tensor, z: torch.Tensor, near: flo
     """``(N,)`` bool: which screen triangles (corners ``x, y, z (3, N)``: pixels and camera depth)
     the rasterizer draws.
 
-    Invariant (the degenerate-face rule, the kit's one rule :func:`geostyle_lab.geometry.mesh.
-    is_degenerate` with float32's tolerance): a face is drawn iff its nine coordinates are finite,
+    Invariant (the degenerate-face rule of :func:`geostyle_lab.geometry.mesh.is_degenerate`,
+    with float32's tolerance): a face is drawn iff its nine coordinates are finite,
     every corner lies beyond the near plane (``z > near``), and twice its screen area exceeds
     ``_MIN_AREA + _MIN_ASPECT * (longest edge)^2`` (px^2). Scale-free but for the floor: a sliver
     is dropped at any size, a small well-shaped triangle is kept.

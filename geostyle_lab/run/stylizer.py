@@ -109,17 +109,7 @@ class Stylizer:
         # result_mesh() maps it back to the user's
         self.user_mesh, self.cleanup = mesh, None
         if cfg.cages.preprocess == "official":
-            self.cleanup = official_cleanup(mesh)
-            mesh = self.cleanup.mesh
-            if self.cleanup.changed:
-                warnings.warn(
-                    f"preprocess=official: {self.user_mesh.num_faces - mesh.num_faces} of "
-                    f"{self.user_mesh.num_faces} faces and {self.user_mesh.num_vertices - mesh.num_vertices} "
-                    f"of {self.user_mesh.num_vertices} vertices removed (duplicates, unused vertices, "
-                    "components under 80 % of the diagonal); they keep their places in the result",
-                    stacklevel=2)
-            if face_labels is not None:
-                face_labels = self.cleanup.face_labels(face_labels, source="face_labels")
+            mesh, face_labels = self._clean_up(mesh, face_labels)
         self.source = mesh
         # vertices no face uses take no part in the run and stay where they are (result_vertices)
         used = np.unique(mesh.faces)
@@ -136,22 +126,7 @@ class Stylizer:
         self.guidance = guidance
 
         # parts
-        part_ids = None  # the user's id of each part when labels were renumbered
-        self.parts_note = "part labels given"
-        if face_labels is None:
-            if cfg.cages.parts:
-                face_labels, part_ids = self._load_parts(cfg.cages.parts)
-                self.parts_note = f"part labels from {cfg.cages.parts}"
-            elif cfg.cages.num_parts == "auto":
-                chosen = auto_parts(self.mesh, seed=cfg.run.seed)
-                face_labels, self.parts_note = chosen.labels, f"parts: auto, {chosen.reason}"
-            elif cfg.cages.num_parts > 1:
-                face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
-                self.parts_note = f"parts: {cfg.cages.num_parts} from the built-in segmentation"
-            else:
-                face_labels = np.zeros(mesh.num_faces, dtype=np.int64)
-                self.parts_note = "parts: 1 (the whole mesh)"
-        face_labels = np.asarray(face_labels, dtype=np.int64)
+        face_labels, part_ids = self._part_labels(face_labels)
         if face_labels.shape != (mesh.num_faces,):
             raise ShapeError(f"face labels must be ({mesh.num_faces},), got {face_labels.shape}")
         self.face_labels = face_labels
@@ -243,6 +218,42 @@ class Stylizer:
         self.skipped_mesh = 0  # of them, Jacobian steps: the mesh did not move in that iteration
         self._cfg_distance = cfg.render.distance * (self._diagonal() if cfg.render.distance_relative else 1.0)
         self._reference_views = self._views_of_references()
+
+    def _part_labels(self, face_labels) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(F,)`` int64 part labels of the run's mesh and the user's id of each part when labels
+        were renumbered (None otherwise): ``face_labels`` when given, else ``cages.parts``, the
+        automatic choice or the built-in segmentation (:attr:`parts_note` says which)."""
+        cfg, part_ids = self.cfg, None
+        self.parts_note = "part labels given"
+        if face_labels is None:
+            if cfg.cages.parts:
+                face_labels, part_ids = self._load_parts(cfg.cages.parts)
+                self.parts_note = f"part labels from {cfg.cages.parts}"
+            elif cfg.cages.num_parts == "auto":
+                chosen = auto_parts(self.mesh, seed=cfg.run.seed)
+                face_labels, self.parts_note = chosen.labels, f"parts: auto, {chosen.reason}"
+            elif cfg.cages.num_parts > 1:
+                face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
+                self.parts_note = f"parts: {cfg.cages.num_parts} from the built-in segmentation"
+            else:
+                face_labels = np.zeros(self.source.num_faces, dtype=np.int64)
+                self.parts_note = "parts: 1 (the whole mesh)"
+        return np.asarray(face_labels, dtype=np.int64), part_ids
+
+    def _clean_up(self, mesh: Mesh, face_labels):
+        """The official clean-up of ``mesh`` (:attr:`cleanup`) and ``face_labels`` mapped to it."""
+        self.cleanup = official_cleanup(mesh)
+        cleaned = self.cleanup.mesh
+        if self.cleanup.changed:
+            warnings.warn(
+                f"preprocess=official: {mesh.num_faces - cleaned.num_faces} of "
+                f"{mesh.num_faces} faces and {mesh.num_vertices - cleaned.num_vertices} "
+                f"of {mesh.num_vertices} vertices removed (duplicates, unused vertices, "
+                "components under 80 % of the diagonal); they keep their places in the result",
+                stacklevel=3)
+        if face_labels is not None:
+            face_labels = self.cleanup.face_labels(face_labels, source="face_labels")
+        return cleaned, face_labels
 
     def _load_parts(self, path) -> tuple[np.ndarray, np.ndarray]:
         """Part labels of the run's mesh from ``path``; with the official clean-up, a file that
