@@ -290,7 +290,7 @@ def test_sample_spec_is_parsed_only_by_samples_module():
     from pathlib import Path
 
     import geostyle_lab
-    from geostyle_lab.commands import stylize
+    from geostyle_lab.run import stylize as driver
 
     root = Path(geostyle_lab.__file__).parent
     parsers = []
@@ -301,4 +301,4 @@ def test_sample_spec_is_parsed_only_by_samples_module():
             if isinstance(node, ast.Constant) and node.value == "sample:":
                 parsers.append(f"{path.relative_to(root)}:{node.lineno}")
     assert parsers == []
-    assert stylize.load_source_mesh is samples.load_source_mesh  # the old name still imports
+    assert driver.load_source_mesh is samples.load_source_mesh  # stylize_job loads through it
