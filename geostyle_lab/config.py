@@ -80,7 +80,7 @@ DEFAULT_PROMPT = "A TOK style sculpture"
 
 
 def style_prompt(condition: str | None = None, prompt: str = DEFAULT_PROMPT) -> str:
-    """The SDS prompt with the text condition ``condition`` (paper §9); the kit's one prompt rule.
+    """The SDS prompt with the text condition ``condition`` (paper §9).
 
     The condition replaces the word "sculpture" ("A TOK style sculpture" + ``giraffe`` →
     "A TOK style giraffe"); a prompt without that word gets the condition appended
@@ -231,6 +231,14 @@ def _device(value: str) -> str:
     return value
 
 
+#: Allowed values that components check too (guidance.sds, guidance.sdxl, guidance.reference).
+SDS_WEIGHTINGS = ("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m")
+SDS_REDUCTIONS = ("mean", "sum", "batch_mean")
+CFG_FORMS = ("official", "standard")
+ENCODER_MODES = ("approx", "vae")
+REFERENCE_SPACES = ("pixel", "latent")
+
+
 def Choice(*values: str):  # noqa: N802 (a type, spelled like one)
     """One of ``values`` (a YAML ``on``/``off`` boolean counts as the word)."""
     return Annotated[Literal[values], BeforeValidator(_word)]
@@ -339,7 +347,7 @@ class ScheduleConfig:
 @section
 class LossWeights:
     """The weights of the loss terms, λ1–λ6 of the paper (docs/method.md §8; the terms themselves are in
-    :mod:`geostyle_lab.objective`)."""
+    :mod:`geostyle_lab.method.objective`)."""
 
     lambda_aux_sds: NonNegative = 10.0
     """λ1, SDS on the auxiliary (sphere) render. Kit default (and ``cpu`` preset) 10; the official
@@ -399,10 +407,9 @@ class OptimConfig:
     each step ("Large Steps"; kit). 0 = off (paper, official)."""
     spike_clip: NonNegative = 0.0
     """Clip a step's gradient (cage step and Jacobian step, each on its own) to ``spike_clip`` ×
-    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam). The clay
-    shading's normals make the render's gradient spike now and then (a thousandfold on the
-    benchmark's table); Adam's slow second moment then shrinks every later step as much, and
-    the cages stop moving where they are (:class:`optim.SpikeClip`)."""
+    the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam): one spike would
+    shrink Adam's later steps for about a thousand iterations (:class:`geostyle_lab.method.optim.
+    SpikeClip`; the measured spikes: BENCHMARKS.md, Quality)."""
 
 
 @section
@@ -525,7 +532,7 @@ class GuidanceConfig:
     """LoRA scale (kit)."""
     encoder: Text | None = None
     """Fitted linear encoder file from ``geostyle fit-encoder`` (fitted on the fly when unset)."""
-    encoder_mode: Choice("approx", "vae") = "approx"
+    encoder_mode: Choice(*ENCODER_MODES) = "approx"
     """``approx``: the fitted 4×4 map on the render brought to 128² (paper: crucial); ``vae``: the
     real encoder on the render, the paper's ablation when the render is 1024² (``resolution=1024``,
     as the ``paper`` and ``official`` presets; a smaller render is upsampled, with a warning)."""
@@ -546,18 +553,18 @@ class GuidanceConfig:
     """Replaces "sculpture" in the prompt, e.g. ``giraffe`` → "A TOK style giraffe" (paper)."""
     cfg_scale: NonNegative = 100.0
     """Classifier-free guidance scale (official: 100 in the form e_text + s(e_text − e_uncond))."""
-    cfg_form: Choice("official", "standard") = "official"
+    cfg_form: Choice(*CFG_FORMS) = "official"
     """``official``: e_text + s(e_text − e_uncond); ``standard``: e_uncond + s(e_text − e_uncond)."""
     t_min: Annotated[Real, Field(ge=0.0, le=1.0)] = 0.02
     """Lowest diffusion time as a fraction of 1000 (official: t = 20)."""
     t_max: Annotated[Real, Field(gt=0.0, le=1.0)] = 0.98
     """Highest diffusion time as a fraction of 1000 (official: t = 980)."""
-    weighting: Choice("1-alpha_bar", "uniform", "sqrt_alpha_bar_1m") = "1-alpha_bar"
+    weighting: Choice(*SDS_WEIGHTINGS) = "1-alpha_bar"
     """SDS weight w(t): ``1-alpha_bar`` (official code; the paper writes w_t), ``uniform``,
     ``sqrt_alpha_bar_1m``."""
     grad_clamp: Positive | None = 2.0
     """Clamp of the SDS gradient (official: ±2)."""
-    sds_reduction: Choice("mean", "sum", "batch_mean") = "mean"
+    sds_reduction: Choice(*SDS_REDUCTIONS) = "mean"
     """Reduction of the detached-target MSE: ``batch_mean`` is the official code's
     ``(0.5 / B) · mse_mean`` over the B views of a step (``paper`` and ``official`` presets; the
     paper states no scale); ``mean`` (kit default, the ``cpu`` preset) is B times larger, so the same
@@ -568,7 +575,7 @@ class GuidanceConfig:
     residuals a few std away from a silhouette edge: large part changes need it. (0, 0) = off."""
     style: Text | None = None
     """Folder of reference images (optionally with views.json) for the reference prior."""
-    reference_space: Choice("pixel", "latent") = "pixel"
+    reference_space: Choice(*REFERENCE_SPACES) = "pixel"
     """Where the reference posterior works: ``pixel`` or ``latent`` (kit)."""
     reference_resolution: IntIn(4, 4096) = 64
     """Resolution of the reference posterior (kit: 64 keeps CPU runs fast)."""
@@ -578,9 +585,9 @@ class GuidanceConfig:
     """Shift/scale/rotation augmentation of the reference bank (kit)."""
 
     def __post_init__(self) -> None:
-        if not self.t_min < self.t_max:
+        if not self.t_min <= self.t_max:  # equal: one noise level
             raise ConfigError(f"{_SOURCE.get()} guidance.t_min={self.t_min}, guidance.t_max={self.t_max}: "
-                              "need 0 <= t_min < t_max <= 1")
+                              "need 0 <= t_min <= t_max <= 1")
 
     @property
     def full_prompt(self) -> str:
@@ -625,10 +632,11 @@ class RenderConfig:
     references' cameras: ``replacement`` (independently; a step may repeat a view and miss
     others) or ``permutation`` (without replacement: ``n`` views of ``n`` references are each
     of them once)."""
-    sigma: Positive = 0.2
+    sigma: NonNegative = 0.2
     """Soft-rasterizer edge softness in output pixels: silhouette gradients reach about 5 sigma
-    beyond the edge (kit: the renderer's default; the paper's nvdiffrast antialiasing spreads
-    about one pixel; the demo uses 0.5 for a stronger silhouette signal at 96-128 px shapes)."""
+    beyond the edge; 0 is the hard render, without silhouette gradients (kit: the renderer's
+    default; the paper's nvdiffrast antialiasing spreads about one pixel; the demo uses 0.5 for a
+    stronger silhouette signal at 96-128 px shapes)."""
     background: Colour = (1.0, 1.0, 1.0)
     """Render background (official: white). The reference prior composites its references on the
     same colour; a dark background gives it a stronger silhouette signal against the ivory clay."""
@@ -649,13 +657,14 @@ class RenderConfig:
     among tied ones (four table legs of one length: one leg gets the whole frame gradient, the
     others none). > 0: shared by the vertices within about ``frame_softness`` × the extent of
     each extreme (softmax weights); the box keeps its exact values and still moves and scales
-    with the points, so a global move or scale has no gradient (:func:`pipeline.bounding_box`)."""
+    with the points, so a global move or scale has no gradient
+    (:func:`geostyle_lab.render.framing.bounding_box`)."""
     normal_floor: Annotated[Real, Field(ge=0.0, lt=1.0)] = 0.0
     """Floor of the shading normal's length (kit): each pixel's normal is the blend ``n`` of its
     faces' normals over ``max(|n|, normal_floor)`` (``render.pixel_normal``). 0 (paper): unit
-    normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases):
-    on the benchmark's table such pixels made the cage gradient spike 260x its median. A floor
-    bounds it by 1/normal_floor and changes only those pixels (shaded toward the ambient)."""
+    normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases;
+    BENCHMARKS.md, Quality). A floor bounds it by 1/normal_floor and changes only those pixels
+    (shaded toward the ambient)."""
 
 
 @section
@@ -800,13 +809,6 @@ class StylizeConfig:
         """The value of a short key or ``section.field`` path."""
         sec, name = key_path(key).split(".")
         return getattr(getattr(self, sec), name)
-
-    def blur(self, it: int) -> float:
-        """The SDS-gradient blur at iteration ``it``: linear from ``sds_blur[0]`` at the first to
-        ``sds_blur[1]`` at the last iteration."""
-        start, end = (float(b) for b in self.guidance.sds_blur)
-        frac = min(max(it / max(self.schedule.iters - 1, 1), 0.0), 1.0)
-        return start + (end - start) * frac
 
     # --- serialization --------------------------------------------------------------------------
     def to_dict(self) -> dict[str, dict[str, typing.Any]]:
@@ -998,8 +1000,8 @@ def demo_config() -> StylizeConfig:
     """The offline demo: the paper's schedule in miniature for the reference prior on CPU.
 
     Miniature: 260 iterations instead of 3600 (coarse 150, fine 110), renders at 128² (the latent
-    size) with the posterior at 64², per-axis cage scales (a prototype run showed the
-    coarse stage needs them with this prior), learning rates 2.5× (Jacobians) and 200× (cages) the
+    size) with the posterior at 64², per-axis cage scales (the coarse stage needs them with this
+    prior), learning rates 2.5× (Jacobians) and 200× (cages) the
     official ones to make up for the short schedule, a stronger Jacobian regularizer (0.2) and
     symmetry weight (10) to keep the short, noisy run smooth, a closer camera (distance 3.5 instead of 5)
     so the shape covers more pixels, a black background and 0.5 px soft edges so that the
@@ -1019,24 +1021,14 @@ def demo_config() -> StylizeConfig:
 def cpu_config() -> StylizeConfig:
     """The offline reference prior on a 2-core CPU: the ``cpu`` preset, used by ``geostyle demo``.
 
-    The paper's two stages in 600 iterations (300 coarse, 300 fine), with the departures a short,
-    noisy run needs; each is a named option, off in ``paper`` and ``official``, and chosen on the
-    quality benchmark (BENCHMARKS.md, Quality):
-
-    - coarse stage: the *glued* cage surface is rendered (``aux_render="glued"``) and the mesh
-      follows it through the Jacobian-space cage loss (``cage_loss_kind="jacobian"``); bounded
-      per-axis cage transforms (``cage_bounds``); no mesh SDS (``lambda_sds_coarse=0``);
-    - fine stage: the Jacobians under SDS, their gradient smoothed over the face graph
-      (``jacobian_smoothing``) and ``uniform_adam`` steps ("Large Steps", Nicolet et al. 2021);
-    - renders re-framed to the mesh's bounding box, differentiated through, the frame's
-      gradient shared near each extreme (``render_normalized``, ``frame_gradient``,
-      ``frame_softness``);
-    - gradient spikes removed at their source (``normal_floor``) and clipped (``spike_clip``);
-    - a narrow noise range (``t_min``, ``t_max``), a blurred SDS gradient (``sds_blur``), views among
-      the references' own cameras (``view_sampling="references"``), no reference augmentation;
-    - symmetry planes kept only where the references agree (``symmetry_reference_iou``);
-    - 128² renders and references (thin parts, legs and wires, need the pixels), camera distance
-      3.5, black background, 0.5 px soft edges.
+    The paper's two stages in 600 iterations (300 coarse, 300 fine). Its departures, each a named
+    option off in ``paper`` and ``official``, were chosen on the quality benchmark (BENCHMARKS.md,
+    Quality): the glued cage surface rendered and the Jacobian-space cage loss in the coarse stage,
+    with bounded per-axis cage transforms and no mesh SDS; smoothed Jacobian gradients and
+    ``uniform_adam`` in the fine stage; renders re-framed to the bounding box with a shared frame
+    gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
+    the references' own cameras, no augmentation; symmetry planes the references agree with;
+    128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),

@@ -4,7 +4,7 @@ import pytest
 
 from geostyle_lab.config import GuidanceConfig, ScheduleConfig, StylizeConfig, preset
 from geostyle_lab.errors import ConfigError
-from geostyle_lab.objective import cage_weight
+from geostyle_lab.method.objective import cage_weight
 
 
 def test_paper_schedule_linear_decay_to_one_percent():
@@ -48,7 +48,7 @@ def test_lambda6_is_defined_once():
         for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(node, ast.FunctionDef) and "cage_weight" in node.name:
                 defs.append(f"{path.relative_to(root)}:{node.name}")
-    assert defs == ["objective.py:cage_weight"]
+    assert defs == ["method/schedule.py:cage_weight"]
 
 
 def test_official_defaults_cited():
@@ -165,7 +165,7 @@ def test_config_yaml_written_before_sections_still_loads():
     flat, written = cfg.flat_dict(), yaml.safe_load(path.read_text())
     assert {k: flat[k] for k in written} == written
     # keys added since are at their defaults, and left out of the run identity while they are
-    from geostyle_lab.pipeline import ADDED_FIELDS, run_identity
+    from geostyle_lab.run.checkpoints import ADDED_FIELDS, run_identity
 
     assert set(flat) - set(written) == set(ADDED_FIELDS)
     assert all(flat[k] == v for k, v in ADDED_FIELDS.items())
@@ -215,7 +215,8 @@ def test_unknown_key_and_old_attribute_say_where_to_look():
 
 
 def test_a_refusal_names_its_source_and_section():
-    with pytest.raises(ConfigError, match=r"^job\.yaml render\.sigma=-1: must be greater than 0$"):
+    refused = r"^job\.yaml render\.sigma=-1: must be greater than or equal to 0$"
+    with pytest.raises(ConfigError, match=refused):
         StylizeConfig().override({"sigma": -1}, source="job.yaml")
     with pytest.raises(ConfigError, match=r"^config cages\.aux_render='points'"):
         StylizeConfig(cages={"aux_render": "points"})
@@ -233,3 +234,14 @@ def test_paper_and_official_presets_use_the_official_sds_scale():
         assert cfg.weights.lambda_sds == 10.0
     cpu = preset("cpu")  # the cpu preset keeps its own scale
     assert cpu.guidance.sds_reduction == "mean" and cpu.weights.lambda_aux_sds == 10.0
+
+
+def test_one_rule_per_value_the_sections_accept_what_the_components_document():
+    """sigma=0 is the renderer's hard render and t_min == t_max one noise level: the config
+    sections, the only validators of these values, accept both."""
+    from geostyle_lab.guidance.sds import SDSConfig, timestep_range
+    from geostyle_lab.render import Renderer
+
+    cfg = StylizeConfig().override({"sigma": 0.0, "t_min": 0.5, "t_max": 0.5})
+    assert Renderer.from_config(cfg.render).hard
+    assert timestep_range(SDSConfig.from_config(cfg.guidance)) == (500, 500)

@@ -16,9 +16,9 @@ import trimesh
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.mesh import Mesh, normalize
-from geostyle_lab.pipeline import Stylizer
 from geostyle_lab.render import Renderer
 from geostyle_lab.render.cameras import Views
+from geostyle_lab.run.stylizer import Stylizer
 
 
 def unit_cube(offset=(3.0, -1.0, 2.0)) -> Mesh:
@@ -321,7 +321,8 @@ def test_stylizer_runs_the_official_coarse_iteration():
         prev = axes
         fresh = RefitBoxes(center, axes, size)
         idx = st.aux.indices
-        spheres = torch.einsum("sk,skc->sc", st._w_base[idx], fresh.corners()[st.vertex_labels_tensor[idx]])
+        corners = fresh.corners()[st.vertex_labels_tensor[idx]]
+        spheres = torch.einsum("sk,skc->sc", st.state.refit.weights[idx], corners)
         torch.testing.assert_close(spheres, verts[idx], atol=1e-5, rtol=0)
         moved = torch.cat([(a.detach() - b.detach()).reshape(-1) for a, b in
                            zip(st.refit_boxes.parameters(), fresh.parameters())]).abs()
@@ -370,7 +371,7 @@ def test_sdxl_path_runs_with_each_preset(name, tiny_sdxl_dir):
     iterations (1 coarse, 1 fine), 2 views, 2 encoder views, and 64² renders instead of 1024²
     (the soft rasterizer at 1024² is minutes per step on this CPU)."""
     from geostyle_lab.config import preset
-    from geostyle_lab.pipeline import stylize
+    from geostyle_lab.run.stylize import stylize
 
     base = preset(name)
     key = "coarse_iters" if base.schedule.kind == "paper" else "cage_iters"
@@ -455,7 +456,7 @@ def test_official_cleanup_measures_components_against_the_whole_mesh():
 
 def test_stylize_with_the_official_cleanup(tmp_path):
     from geostyle_lab.geometry.preprocess import official_cleanup
-    from geostyle_lab.pipeline import stylize
+    from geostyle_lab.run.stylize import stylize
 
     mesh, n, nf = _messy_mesh()
     labels_cleaned = (official_cleanup(mesh).mesh.vertices[np.asarray(
@@ -481,8 +482,8 @@ def test_fit_encoder_cli_records_the_presets_fit_and_stylize_checks_it(tiny_sdxl
     from geostyle_lab.cli import main
     from geostyle_lab.config import preset
     from geostyle_lab.geometry.io import save_mesh
+    from geostyle_lab.guidance.build import build_guidance, guidance_inputs
     from geostyle_lab.guidance.encoder import LinearEncoder
-    from geostyle_lab.pipeline import build_guidance
 
     mesh, _ = _small_mesh()
     save_mesh(tmp_path / "m.obj", mesh)
@@ -498,8 +499,9 @@ def test_fit_encoder_cli_records_the_presets_fit_and_stylize_checks_it(tiny_sdxl
     cfg = preset("paper").override({"model": str(tiny_sdxl_dir), "encoder": str(out)})
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        build_guidance(cfg, mesh.with_vertices(verts))  # the presets' fit: no warning
+        build_guidance(**guidance_inputs(cfg), mesh=mesh.with_vertices(verts))  # the presets' fit: no warning
     kit = StylizeConfig().override({"model": str(tiny_sdxl_dir), "encoder": str(out)})
     with pytest.warns(UserWarning, match="fitted with"):
-        guidance = build_guidance(kit, mesh.with_vertices(normalize(mesh.vertices)[0]))
+        normalized = mesh.with_vertices(normalize(mesh.vertices)[0])
+        guidance = build_guidance(**guidance_inputs(kit), mesh=normalized)
     assert guidance.linear_encoder.resize == "area"  # the run's setting is applied

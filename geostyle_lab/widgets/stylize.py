@@ -12,26 +12,22 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-import geostyle_lab as gl
 from geostyle_lab.config import cpu_config, preset
 from geostyle_lab.geometry.samples import load_sample
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import load_references, render_references
+from geostyle_lab.method.objective import TERM_NAMES, TERMS
 from geostyle_lab.metrics import chamfer_to_target, inverted_faces
+from geostyle_lab.run import stylize as driver
 from geostyle_lab.widgets.cages import box_lines
 from geostyle_lab.widgets.figures import _in_ipython, _numpy, import_ipython, metrics_table
 from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
 from geostyle_lab.widgets.size import notebook_size
 from geostyle_lab.widgets.views import MeshItem, show_mesh
 
-LAMBDAS = {
-    "lambda_aux_sds": ("λ1 SDS (aux)", 0.1, 100.0),
-    "lambda_aux_sym": ("λ2 L_sym (aux)", 0.01, 100.0),
-    "lambda_sds": ("λ3 SDS", 0.1, 100.0),
-    "lambda_reg": ("λ4 L_reg", 1e-5, 1.0),
-    "lambda_sym": ("λ5 L_sym", 0.01, 100.0),
-    "lambda_cage": ("λ6 L_cage", 1.0, 1e4),
-}
-"""The six loss weights (docs/method.md §8): config field -> (label, slider min, slider max)."""
+LAMBDAS = {t.weight: (t.label, *t.span) for t in TERMS}
+"""The loss weights of :data:`geostyle_lab.method.objective.TERMS` (docs/method.md §8): config
+field -> (label, slider min, slider max); a weight whose span starts at 0 gets a linear slider."""
 
 
 CPU_ITERS = {"iters": 200, "coarse_iters": 150}
@@ -93,15 +89,16 @@ class DemoSetup:
 
     def with_config(self, cfg) -> DemoSetup:
         """The same setup with another config. The guidance is kept when every field it is built
-        from (:data:`geostyle_lab.pipeline.GUIDANCE_FIELDS`: seed, background, CFG, LoRA scale,
-        encoder, style, ...) agrees, else rebuilt; a new ``style`` folder also reloads the references."""
+        from (:func:`geostyle_lab.guidance.build.guidance_inputs`: the guidance section, the seed,
+        background, frame and device) agrees, else rebuilt; a new ``style`` folder also reloads the
+        references."""
 
-        if all(cfg.get(k) == self.cfg.get(k) for k in gl.GUIDANCE_FIELDS):
+        if guidance_inputs(cfg) == guidance_inputs(self.cfg):
             return DemoSetup(self.source, self.style, self.references, cfg, self.guidance)
         references = self.references
         if cfg.guidance.style != self.cfg.guidance.style and cfg.guidance.style:
             references = load_references(cfg.guidance.style)
-        guidance = gl.build_guidance(cfg, self.source.mesh, references)
+        guidance = build_guidance(**guidance_inputs(cfg), mesh=self.source.mesh, references=references)
         return DemoSetup(self.source, self.style, references, cfg, guidance)
 
 
@@ -127,7 +124,8 @@ def demo_setup(
         sty.mesh, n_views=ref_views or 8, resolution=ref_resolution,
         distance=float(cfg.render.distance), fov=float(cfg.render.fov),
     )
-    return DemoSetup(src, sty, refs, cfg, gl.build_guidance(cfg, src.mesh, refs))
+    guidance = build_guidance(**guidance_inputs(cfg), mesh=src.mesh, references=refs)
+    return DemoSetup(src, sty, refs, cfg, guidance)
 
 
 def target_measures(setup: DemoSetup, result: RunOutput) -> dict[str, float]:
@@ -168,7 +166,7 @@ class RunOutput:
     def faces(self) -> np.ndarray:
         return np.asarray(self.stylizer.mesh.faces)
 
-    def final(self, keys: Sequence[str] = ("sds", "reg", "sym", "cage"), last: int = 4) -> dict[str, float]:
+    def final(self, keys: Sequence[str] = TERM_NAMES, last: int = 4) -> dict[str, float]:
         """The mean of each loss term over the last ``last`` iterations where it was computed."""
         out = {}
         for k in keys:
@@ -186,7 +184,7 @@ def run_stylizer(
     preview_every: int = 0,
     metrics: bool = True,
 ) -> RunOutput:
-    """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.pipeline.stylize`,
+    """Run ``setup.cfg`` through the pipeline's own loop (:func:`geostyle_lab.run.stylize.stylize`,
     no output folder) with a progress bar; its callback drives the bar and the previews.
 
     Every random draw is seeded by ``setup.cfg.run.seed``, as in ``geostyle stylize`` (torch's global
@@ -220,7 +218,7 @@ def run_stylizer(
         if preview is not None and preview_every and st.iteration % preview_every == 0:
             preview(st)
 
-    result = gl.stylize(
+    result = driver.stylize(
         setup.cfg,
         setup.source.mesh,
         guidance=setup.guidance,
@@ -309,9 +307,10 @@ def cage_picture(stylizer, vertices=None, *, window_size=(330, 280), title: str 
 def stylize_panel(
     setup: DemoSetup, *, preview_every: int | None = None, window_size=(330, 280)
 ) -> Panel:
-    """Sliders for λ1…λ6 and the iterations, cage / symmetry toggles, Run: the whole pipeline.
+    """Sliders for the loss weights (λ1…λ6, λ_attach) and the iterations, cage / symmetry toggles,
+    Run: the whole pipeline.
 
-    Each run builds a fresh :class:`~geostyle_lab.pipeline.Stylizer` from
+    Each run builds a fresh :class:`~geostyle_lab.run.stylizer.Stylizer` from
     :func:`config_from_values`; the picture (:func:`cage_picture`: the source in its fitted
     cages, the mesh in the cages as moved) updates every ``preview_every`` iterations (default:
     a quarter of the run) and at the end; the status line gives the Chamfer distance to the
@@ -319,7 +318,7 @@ def stylize_panel(
     """
     cfg = setup.cfg
     sliders = {
-        k: slider(cfg.get(k), lo, hi, log=True, description=label)
+        k: slider(cfg.get(k), lo, hi, log=lo > 0, description=label)
         for k, (label, lo, hi) in LAMBDAS.items()
     }
     iters = cfg.schedule.iters

@@ -49,13 +49,13 @@ print("notebook size:", SIZE)
 # NBVAL_CHECK_OUTPUT
 import matplotlib.pyplot as plt
 
-import geostyle_lab as gl
 from geostyle_lab.config import preset
+from geostyle_lab.method.objective import cage_weight
 
 paper, official = preset("paper"), preset("official")
 for name, c in (("paper", paper), ("official", official)):
     print(f"{name}: cage window [0, {c.schedule.cage_end}) of {c.schedule.iters}; lambda_6 at 0, N1/2, N1-1:",
-          [gw.rounded(gl.cage_weight(c, t), 4) for t in (0, c.schedule.cage_end // 2, c.schedule.cage_end - 1)])
+          [gw.rounded(cage_weight(c, t), 4) for t in (0, c.schedule.cage_end // 2, c.schedule.cage_end - 1)])
 
 # %%
 fig, axes = plt.subplots(1, 2, figsize=(11, 2.6))
@@ -155,12 +155,14 @@ fig = gw.plot_history(result.history, cage_end=cfg.schedule.cage_end)
 # %% [markdown]
 # ## 4. Stepping by hand
 #
-# `gl.Stylizer(...).step()` is one iteration; a notebook can stop, inspect and continue.
+# `Stylizer(...).step()` is one iteration; a notebook can stop, inspect and continue.
 
 # %%
 # NBVAL_CHECK_OUTPUT
-st = gl.Stylizer(setup.cfg, setup.source.mesh, setup.guidance, face_labels=setup.source.face_labels,
-                references=setup.references)
+from geostyle_lab.run.stylizer import Stylizer
+
+st = Stylizer(setup.cfg, setup.source.mesh, setup.guidance, face_labels=setup.source.face_labels,
+              references=setup.references)
 record = st.step()
 print("iteration 0:", record["stage"], "terms:", sorted(k for k in record if k not in ("iteration", "stage", "seconds")))
 print("parameters: Jacobians", tuple(st.field.jacobians.shape), " cage parts", st.cages.num_parts)

@@ -1,0 +1,101 @@
+"""The guidance a config's ``guidance`` section asks for: SDXL with its LoRA and encoder, or the
+offline reference prior."""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+
+from geostyle_lab.config import GuidanceConfig, StylizeConfig
+from geostyle_lab.errors import ConfigError
+from geostyle_lab.geometry.mesh import Mesh
+from geostyle_lab.guidance.encoder import LinearEncoder, fit_linear_encoder
+from geostyle_lab.guidance.reference import ReferenceGuidance
+from geostyle_lab.guidance.references_io import load_references
+from geostyle_lab.guidance.sds import SDSConfig
+from geostyle_lab.guidance.sdxl import SDXLGuidance
+from geostyle_lab.guidance.sdxl_models import load_sdxl_components
+
+__all__ = ["build_guidance", "guidance_inputs"]
+
+
+def guidance_inputs(cfg: StylizeConfig) -> dict:
+    """What :func:`build_guidance` takes from a whole config: the ``guidance`` section and the
+    values of the other sections it reads (background, frame, seed, device). Two configs with
+    equal inputs build the same guidance."""
+    return {"guidance": cfg.guidance, "background": tuple(cfg.render.background), "frame": cfg.render.frame,
+            "seed": int(cfg.run.seed), "device": cfg.run.device}
+
+
+def build_guidance(guidance: GuidanceConfig, *, background=(1.0, 1.0, 1.0), seed: int = 0,
+                   device: str = "cpu", frame: str = "diagonal", mesh: Mesh | None = None, references=None):
+    """The guidance the section ``guidance`` asks for: SDXL (model set) or the offline reference prior.
+
+    ``background`` (the render's), ``seed``, ``device`` and ``frame`` (the normalization of the
+    mesh an encoder is fitted on) come from the other sections (:func:`guidance_inputs`). ``mesh``
+    (normalized) is needed by SDXL to fit the approximate encoder when ``guidance.encoder`` is
+    unset; ``references`` (loaded) overrides ``guidance.style`` for the prior.
+    """
+    g = guidance
+    sds = SDSConfig.from_config(g)
+    kind = g.backend
+    if g.lora and not g.model:
+        raise ConfigError(f"--lora {g.lora}: SDXL guidance needs the model it was trained on (--model PATH)")
+    if kind == "auto":
+        kind = "sdxl" if g.model else "reference"
+    if kind == "sdxl":
+        if not g.model:
+            raise ConfigError("guidance=sdxl needs a model folder (--model PATH)")
+        components = load_sdxl_components(g.model, device=device)
+        encoder: object = g.encoder_mode
+        if g.encoder_mode == "approx":
+            if g.encoder:
+                encoder = LinearEncoder.load(g.encoder, mesh=mesh, model=g.model)
+                fitted = {"frame": encoder.metadata.get("frame", "diagonal"), "resize": encoder.resize}
+                wanted = {"frame": frame, "resize": g.encoder_resize}
+                if fitted != wanted:
+                    warnings.warn(f"{g.encoder}: fitted with {fitted}, this run uses {wanted} "
+                                  "(geostyle fit-encoder --frame/--resize)", stacklevel=2)
+            else:
+                if mesh is None:
+                    raise ConfigError("fitting the approximate encoder needs the mesh")
+                encoder = fit_linear_encoder(
+                    mesh,
+                    components.vae,
+                    n_views=g.encoder_views,
+                    model=g.model,
+                    generator=torch.Generator().manual_seed(seed),
+                    device=device,
+                    frame=frame,
+                    view_distribution=g.encoder_view_sampling,
+                    resize=g.encoder_resize,
+                )
+            encoder.resize = g.encoder_resize
+        return SDXLGuidance(
+            components,
+            lora=g.lora,
+            lora_scale=g.lora_scale,
+            prompt=g.full_prompt,
+            encoder=encoder,
+            cfg_scale=g.cfg_scale,
+            cfg_form=g.cfg_form,
+            sds=sds,
+            device=device,
+        )
+    if references is None:
+        if not g.style:
+            raise ConfigError(
+                "the reference prior needs a style folder (--style DIR) or a model (--model PATH)"
+            )
+        references = load_references(g.style)
+    return ReferenceGuidance(
+        references,
+        space=g.reference_space,
+        resolution=g.reference_resolution,
+        augment=g.reference_augment,
+        background=background,
+        view_window=g.view_window,
+        sds=sds,
+        seed=seed,
+    ).to(device)
