@@ -10,10 +10,10 @@ from typing import Any
 
 import numpy as np
 
-import geostyle_lab as gl
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.geometry.io import WRITE_FORMATS, save_mesh
 from geostyle_lab.geometry.samples import load_sample, load_source_mesh, sample_name
+from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import load_references, render_references
 from geostyle_lab.widgets.panels import import_ipywidgets
 from geostyle_lab.widgets.stylize import DemoSetup, RunOutput, notebook_config
@@ -109,7 +109,8 @@ def own_setup(mesh: str | Path, style: str | Path, *, parts: str | int = "auto",
     if overrides:
         cfg = cfg.override(overrides, source="notebook")
     refs, target = own_references(style, cfg, n_views=n_views)
-    return DemoSetup(source, target, refs, cfg, gl.build_guidance(cfg, source.mesh, refs))
+    guidance = build_guidance(**guidance_inputs(cfg), mesh=source.mesh, references=refs)
+    return DemoSetup(source, target, refs, cfg, guidance)
 
 
 def save_result(result: RunOutput, path: str | Path) -> Path:
