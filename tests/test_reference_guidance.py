@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance import ReferenceGuidance, SDSConfig
 from geostyle_lab.guidance.reference import (
     approximate_sdxl_encoder,
@@ -254,7 +254,7 @@ def test_latent_space_uses_the_linear_encoder():
         refs, space="latent", resolution=8, augment=False, encoder=lambda im: im[:, :1] * 2
     )
     assert g3.latent_shape == (1, 8, 8)
-    with pytest.raises(ConfigError, match="encoder matrix"):
+    with pytest.raises(ShapeError, match="encoder matrix"):
         ReferenceGuidance(refs, space="latent", encoder=torch.zeros(4, 5))
     from geostyle_lab.guidance import LinearEncoder
 

@@ -12,11 +12,6 @@ import torch
 import geostyle_lab
 from geostyle_lab.errors import GeoStyleError, ShapeError
 
-#: modules other sessions own (their checks are theirs to convert)
-_NOT_HERE = {
-    "quality.py", "objective.py", "geometry/symmetry.py", "guidance/reference.py", "guidance/oracle.py"
-}
-
 
 def _raises(tree):
     for node in ast.walk(tree):
@@ -34,8 +29,6 @@ def test_every_shape_check_raises_shape_error():
     wrong = []
     for path in sorted(root.rglob("*.py")):
         rel = path.relative_to(root).as_posix()
-        if rel in _NOT_HERE:
-            continue
         for node, kind, text in _raises(ast.parse(path.read_text(encoding="utf-8"))):
             if " must be (" in f" {text}" and kind != "ShapeError":
                 wrong.append(f"{rel}:{node.lineno} {kind}: {text[:60]}")

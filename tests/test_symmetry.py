@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from geostyle_lab.errors import ConfigError, MeshError
+from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 from geostyle_lab.geometry.symmetry import MODES, detect_symmetry, mirror_pairs, reflect_points, symmetry_loss
 
 # ----------------------------------------------------------------------------------------------
@@ -182,7 +182,7 @@ def test_reflect_points_is_an_involution_and_matches_torch():
 
 
 def test_detect_bad_input():
-    with pytest.raises(MeshError, match=r"\(V, 3\)"):
+    with pytest.raises(ShapeError, match=r"\(V, 3\)"):
         detect_symmetry(np.zeros((10, 2)))
     with pytest.raises(MeshError, match="NaN"):
         detect_symmetry(np.full((10, 3), np.nan))
@@ -295,11 +295,11 @@ def test_loss_edge_cases():
     # only self-pairs: no direction term
     selfs = torch.arange(5)[:, None].repeat(1, 2)
     assert symmetry_loss(v, selfs)["dir"].item() == 0.0
-    with pytest.raises(ConfigError, match=r"\(P, 2\)"):
+    with pytest.raises(ShapeError, match=r"\(P, 2\)"):
         symmetry_loss(v, torch.zeros(4, 3, dtype=torch.long))
     with pytest.raises(ConfigError, match="outside"):
         symmetry_loss(v, torch.tensor([[0, 100], [1, 2], [3, 4]]))
-    with pytest.raises(ConfigError, match=r"\(V, 3\)"):
+    with pytest.raises(ShapeError, match=r"\(V, 3\)"):
         symmetry_loss(v[:, :2], pairs)
 
 

@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from geostyle_lab.errors import ConfigError, MeshError
+from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 
 __all__ = [
     "MODES",
@@ -129,7 +129,7 @@ def _as_vertices(vertices) -> np.ndarray:
         vertices = vertices.detach().cpu().numpy()
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3:
-        raise MeshError(f"vertices must be (V, 3), got {tuple(v.shape)}")
+        raise ShapeError(f"vertices must be (V, 3), got {tuple(v.shape)}")
     if v.shape[0] < 2:
         raise MeshError(f"symmetry detection needs at least 2 vertices, got {v.shape[0]}")
     if not np.all(np.isfinite(v)):
@@ -613,7 +613,7 @@ def _as_pairs(pairs, num_vertices: int, device) -> torch.Tensor:
     if p.numel() == 0:
         return torch.zeros((0, 2), dtype=torch.long, device=device)
     if p.ndim != 2 or p.shape[1] != 2:
-        raise ConfigError(f"pairs must be (P, 2), got {tuple(p.shape)}")
+        raise ShapeError(f"pairs must be (P, 2), got {tuple(p.shape)}")
     if p.dtype.is_floating_point or p.dtype == torch.bool:
         raise ConfigError(f"pairs must be integer indices, got {p.dtype}")
     p = p.long()
@@ -650,7 +650,7 @@ def symmetry_loss(vertices: torch.Tensor, pairs) -> dict[str, torch.Tensor]:
     if not isinstance(vertices, torch.Tensor):
         raise ConfigError(f"vertices must be a torch tensor, got {type(vertices).__name__}")
     if vertices.ndim != 2 or vertices.shape[1] != 3:
-        raise ConfigError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
+        raise ShapeError(f"vertices must be (V, 3), got {tuple(vertices.shape)}")
     if _is_pair_sequence(pairs):
         terms = [symmetry_loss(vertices, p) for p in pairs]
         zero = vertices.sum() * 0.0

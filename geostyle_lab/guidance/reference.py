@@ -57,7 +57,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from geostyle_lab.config import REFERENCE_SPACES
-from geostyle_lab.errors import ConfigError, GuidanceError
+from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance.base import Guidance, check_images
 from geostyle_lab.guidance.references_io import References, load_references, square_resize
 from geostyle_lab.guidance.sds import (
@@ -337,7 +337,7 @@ class ReferenceGuidance(Guidance):
                 encoder = approximate_sdxl_encoder(torch.float32)
             if isinstance(encoder, torch.Tensor):
                 if encoder.dim() != 2 or encoder.shape[1] not in (3, 4):
-                    raise ConfigError(
+                    raise ShapeError(
                         f"encoder matrix must be (C, 4) on [r, g, b, 1] or (C, 3), got {tuple(encoder.shape)}"
                     )
                 matrix = encoder.detach().float().clone()

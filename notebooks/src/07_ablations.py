@@ -112,7 +112,7 @@ fig = gw.turntable_figure(rows, references=setup.references, resolution=80)
 
 # %%
 bent = gw.gallery_rows("_real_final", pairs=["cactus_bent"])  # benchmarks/results/quality_gallery_real_final.png
-fig = gw.image_grid_figure({"cactus_bent: source | result | target": bent}, size=9.0) if bent is not None else print("no stored gallery")
+fig = gw.image_grid_figure({"cactus_bent: source | each seed | target": bent}, size=9.0) if bent is not None else print("no stored gallery")
 
 # %%
 # NBVAL_IGNORE_OUTPUT
