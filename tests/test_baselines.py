@@ -246,6 +246,25 @@ def test_make_deformer_builds_every_config_choice():
         method_config("nope")
 
 
+def test_vertex_offset_fields_have_no_component_motion():
+    """Free per-vertex offsets translate each component themselves: no null space, no motion,
+    and ``vertices()`` on a mesh of several components needs no anchors."""
+    a, f = _sphere(0)
+    v, faces = np.concatenate([a - [2.0, 0, 0], a + [2.0, 0, 0]]), np.concatenate([f, f + len(a)])
+    for name in ("paparazzi", "n3mr", "text2mesh"):
+        field = make_deformer(name, (v, faces), contact=0.02)
+        assert field.motion is None
+        assert torch.equal(field.vertices(), torch.as_tensor(v, dtype=torch.float32))
+    assert make_deformer("textdeformer", (v, faces), contact=0.02).motion is not None
+
+
+@pytest.mark.parametrize("method", [m for m in METHODS if m != "geostyle"])
+def test_every_baseline_runs_on_several_components(method):
+    cfg = method_config(method, iters=2, resolution=32, reference_resolution=32, views_per_iter=2)
+    verts, m = run_pair("blobs_taller", cfg, ref_views=4)  # two separate blobs
+    assert m["finite"] and m["faces_identical"]
+
+
 @pytest.mark.parametrize("method", [m for m in METHODS if m != "geostyle"])
 def test_every_baseline_runs_in_the_pipeline_and_moves(method):
     cfg = method_config(method, iters=4, resolution=32, reference_resolution=32, views_per_iter=2)

@@ -35,6 +35,7 @@ class OffsetField(JacobianField):
     def __init__(self, mesh, **kwargs):
         super().__init__(mesh, **kwargs)
         del self.jacobians  # the parameters are the offsets
+        self.motion = None  # free offsets move each component themselves: no null space to choose
         dtype, device = self.eye.dtype, self.eye.device
         s = self.solver
         self.offsets = nn.Parameter(torch.zeros(s.num_vertices, 3, dtype=dtype, device=device))
