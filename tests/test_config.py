@@ -156,9 +156,11 @@ def test_config_yaml_written_before_sections_still_loads():
 
     path = DATA / "config_flat_v0.yaml"
     cfg = StylizeConfig.from_yaml(path)
-    # (the file predates normal_floor, which the cpu preset has now: unit normals then)
+    # (the file predates normal_floor, which the cpu preset has now: unit normals then, and the
+    # preset's Jacobian learning rate of that time)
     expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
                                        "extra": {"note": "v0"}, "normal_floor": 0.0,
+                                       "lr_jacobians": 0.005,
                                            "num_parts": 1, "iters": 300, "resolution": 64,
                                            "reference_resolution": 64})
     assert cfg == expected
