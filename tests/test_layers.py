@@ -148,14 +148,14 @@ def test_no_function_local_import_of_the_package():
 
 
 #: The heavy or optional libraries that are imported lazily, each inside a function of ONE module
-#: (its named helper, e.g. ``hf.diffusers()``, ``batch.import_ray()``): module -> that file.
+#: (its named helper, e.g. ``hf.diffusers()``, ``ray_runner.import_ray()``): module -> that file.
 #: Every other import stands at the top of its module.
 LAZY_IMPORTS = {
     # the SDXL stack: seconds to import, used only by the SDXL backend, encoder fitting, LoRA training
     "diffusers": "guidance/hf.py",
     "transformers": "guidance/hf.py",
     "peft": "guidance/hf.py",
-    "ray": "batch.py",  # the batch extra
+    "ray": "batch/ray_runner.py",  # the batch extra
     "pyvista": "widgets/views.py",  # the notebooks extra; VTK's window class is set before it
     "ipywidgets": "widgets/panels.py",  # the notebooks extra
     "IPython": "widgets/figures.py",  # comes with Jupyter; the widgets also run headless without it

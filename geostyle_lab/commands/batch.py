@@ -12,7 +12,7 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
-from geostyle_lab.batch import _check_sort, dry_run_table, load_manifest, run_batch
+from geostyle_lab.batch import check_sort, dry_run_table, load_manifest, run_batch
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.geometry.samples import sample_name
 
@@ -41,7 +41,7 @@ def register(subparsers) -> None:
 def run(args) -> int:
     manifest = load_manifest(args.manifest)
     if args.sort:
-        _check_sort(args.sort)
+        check_sort(args.sort)
     if args.dry_run:
         print(dry_run_table(manifest))
         missing = [(job, job.mesh_path) for job in manifest.jobs
