@@ -939,7 +939,7 @@ def test_trimesh_conversion_round_trip():
 
 def test_one_degenerate_face_rule_for_stats_operators_and_rasterizer():
     import geostyle_lab.geometry.deform.operators as operators
-    import geostyle_lab.render.rasterizer as rasterizer
+    import geostyle_lab.render.search as search
     from geostyle_lab.geometry.mesh import DEGENERATE_EPS, Mesh, degenerate_faces, is_degenerate, mesh_stats
 
     # a unit triangle, a tiny but well-shaped one far away, a sliver, and collinear corners
@@ -954,7 +954,7 @@ def test_one_degenerate_face_rule_for_stats_operators_and_rasterizer():
     assert mesh_stats(Mesh(v, f))["degenerate_faces"] == int(expected.sum())
     assert np.array_equal(operators.discrete_operators(v, f).degenerate, expected)
     assert operators.degenerate_faces is degenerate_faces and operators.DEGENERATE_EPS == DEGENERATE_EPS
-    assert rasterizer.is_degenerate is is_degenerate
+    assert search.is_degenerate is is_degenerate
     # elementwise on numpy and torch alike
     assert is_degenerate(torch.tensor([0.0, 1.0]), torch.tensor([1.0, 1.0])).tolist() == [True, False]
     assert is_degenerate(np.array([1e-13]), np.array([1.0]))[0]

@@ -10,7 +10,7 @@ import trimesh
 
 from geostyle_lab.errors import MeshError, ShapeError
 from geostyle_lab.render import Fragments, Renderer, Views, rasterize
-from geostyle_lab.render.rasterizer import SearchTuning, _merge_groups, _sort_keys
+from geostyle_lab.render.search import SearchTuning, _merge_groups, _sort_keys
 from geostyle_lab.render.shading import blend_weights, coverage, silhouette_alpha
 
 H = W = 32

@@ -1,4 +1,4 @@
-"""The invariants of the rasterizer's candidate search (geostyle_lab/render/rasterizer.py).
+"""The invariants of the rasterizer's candidate search (geostyle_lab/render/search.py).
 
 What decides which fragments come out: the candidate keys (pixel id and float32 depth packed in
 one int64), the stable selection of each pixel's K smallest keys, the order the window tiling
@@ -20,7 +20,7 @@ import trimesh
 
 from geostyle_lab.geometry.mesh import is_degenerate
 from geostyle_lab.render import Views, rasterize
-from geostyle_lab.render.rasterizer import (
+from geostyle_lab.render.search import (
     _DEPTH_BITS_MAX,
     _MIN_AREA,
     _MIN_ASPECT,

@@ -35,7 +35,8 @@ from dataclasses import dataclass, field
 import torch
 import torch.nn.functional as F
 
-from geostyle_lab.render.rasterizer import Fragments, _fast_cpu
+from geostyle_lab.render.rasterizer import Fragments
+from geostyle_lab.render.search import _fast_cpu
 
 __all__ = [
     "ClayMaterial",
