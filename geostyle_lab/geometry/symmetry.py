@@ -393,19 +393,7 @@ def detect_symmetry(
         tol, mean_tol, fraction = (rule[k] if v is None else v for k, v in given.items())
         planes = _official_planes(_as_vertices(vertices), tol, mean_tol, fraction, workers)
         return planes if max_planes is None else planes[:max_planes]
-    rule = dict(MODES[mode])
-    for key, value in (("pair_tol", pair_tol), ("min_pair_fraction", min_pair_fraction),
-                       ("max_mean_tol", max_mean_tol), ("max_tol", max_tol)):
-        if value is not None:
-            rule[key] = value
-    if mode == "paper" and pair_tol is not None and max_tol is None:
-        rule["max_tol"] = pair_tol
-    if rule["max_tol"] is not None and not rule["max_tol"] > 0:
-        raise ConfigError(f"max_tol must be > 0, got {rule['max_tol']}")
-    if not rule["pair_tol"] > 0:
-        raise ConfigError(f"pair_tol must be > 0, got {rule['pair_tol']}")
-    if not 0.0 <= rule["min_pair_fraction"] <= 1.0:
-        raise ConfigError(f"min_pair_fraction must be in [0, 1], got {rule['min_pair_fraction']}")
+    rule = _rule(mode, pair_tol, min_pair_fraction, max_mean_tol, max_tol)
     v = _as_vertices(vertices)
     n = len(v)
     diag = float(np.linalg.norm(v.max(0) - v.min(0)))
@@ -469,6 +457,25 @@ def detect_symmetry(
     planes = _suppress_duplicates(planes, key=lambda p: p.normal)
     planes.sort(key=lambda p: (-p.score, p.mean_distance))
     return planes if max_planes is None else planes[:max_planes]
+
+
+def _rule(mode: str, pair_tol, min_pair_fraction, max_mean_tol, max_tol) -> dict:
+    """The acceptance rule of ``mode`` (``tolerant`` or ``paper``, :data:`MODES`) with the values given
+    (not None) in its place; refuses values no plane could meet."""
+    rule = dict(MODES[mode])
+    for key, value in (("pair_tol", pair_tol), ("min_pair_fraction", min_pair_fraction),
+                       ("max_mean_tol", max_mean_tol), ("max_tol", max_tol)):
+        if value is not None:
+            rule[key] = value
+    if mode == "paper" and pair_tol is not None and max_tol is None:
+        rule["max_tol"] = pair_tol
+    if rule["max_tol"] is not None and not rule["max_tol"] > 0:
+        raise ConfigError(f"max_tol must be > 0, got {rule['max_tol']}")
+    if not rule["pair_tol"] > 0:
+        raise ConfigError(f"pair_tol must be > 0, got {rule['pair_tol']}")
+    if not 0.0 <= rule["min_pair_fraction"] <= 1.0:
+        raise ConfigError(f"min_pair_fraction must be in [0, 1], got {rule['min_pair_fraction']}")
+    return rule
 
 
 def _official_planes(v: np.ndarray, pair_tol: float, plane_tol: float, min_pair_fraction: float,

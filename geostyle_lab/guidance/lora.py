@@ -255,36 +255,15 @@ def train_style_lora(
         overwrite: allow a non-empty ``out_dir``.
         progress: show a tqdm progress bar.
     """
-    LoraConfig = hf.peft().LoraConfig
-
-    if rank < 1 or steps < 1 or batch_size < 1 or resolution < 8:
-        raise ConfigError(f"need rank, steps, batch_size >= 1 and resolution >= 8, got {rank}, {steps}, "
-                          f"{batch_size}, {resolution}")  # fmt: skip
-    if not lr > 0 or (text_encoder_lr is not None and not text_encoder_lr > 0):
-        raise ConfigError(f"lr and text_encoder_lr must be positive, got {lr}, {text_encoder_lr}")
-    if weight_decay < 0 or (text_encoder_weight_decay is not None and text_encoder_weight_decay < 0):
-        raise ConfigError(f"weight decays must be >= 0, got {weight_decay}, {text_encoder_weight_decay}")
-    if mixed_precision not in (None, "no", "fp16", "bf16"):
-        raise ConfigError(f"mixed_precision must be None, 'fp16' or 'bf16', got {mixed_precision!r}")
-    mixed_precision = None if mixed_precision == "no" else mixed_precision
-    if checkpoint_every is not None and (checkpoint_every < 1 or out_dir is None):
-        raise ConfigError("checkpoint_every needs out_dir and a positive number of steps")
+    LoraConfig = hf.peft().LoraConfig  # noqa: N806 (a class)
+    mixed_precision = _check_training_args(rank, steps, batch_size, resolution, lr, text_encoder_lr,
+                                           weight_decay, text_encoder_weight_decay, mixed_precision,
+                                           checkpoint_every, out_dir)
     out_dir = Path(out_dir) if out_dir is not None else None
     if out_dir is not None:
         _check_out_dir(out_dir, overwrite)
     pictures = load_style_images(images)
-
-    if isinstance(model, SDXLComponents):
-        components = model
-        device = components.device
-        if _loaded_adapters(components):
-            raise ConfigError("train_style_lora needs components without a loaded LoRA (load fresh ones)")
-    else:
-        device = torch.device(device) if device is not None else default_device()
-        if mixed_precision is not None and device.type != "cuda":
-            raise ConfigError(f"mixed_precision={mixed_precision!r} needs a CUDA device, got {device}")
-        weight_dtype = {None: torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}[mixed_precision]
-        components = load_sdxl_components(model, device=device, dtype=weight_dtype, vae_dtype=torch.float32)
+    components, device = _training_components(model, device, mixed_precision)
     unet, vae = components.unet, components.vae
     weight_dtype = components.dtype
     autocast_dtype = weight_dtype if weight_dtype != torch.float32 and device.type == "cuda" else None
@@ -294,8 +273,93 @@ def train_style_lora(
     prediction_type = components.scheduler.config.get("prediction_type", "epsilon")
     if prediction_type not in ("epsilon", "v_prediction"):
         raise GuidanceError(f"unsupported scheduler prediction_type {prediction_type!r}")
+    _add_adapters(LoraConfig, unet, text_encoders, rank, seed, train_text_encoder, device)
+    trained = [unet, *text_encoders] if train_text_encoder else [unet]
+    was_checkpointing = getattr(unet, "is_gradient_checkpointing", False)
+    try:
+        params, groups = _lora_parameters(trained, unet, lr, weight_decay, text_encoder_lr,
+                                          text_encoder_weight_decay)
+        _train_mode(trained, unet, gradient_checkpointing)
 
-    # LoRA adapters (peft); their parameters train in fp32 whatever the frozen weights are.
+        alphas_cumprod = alphas_cumprod_of(components.scheduler).to(device)
+        generator = torch.Generator().manual_seed(seed)
+        prepared = [prepare_image(p, resolution) for p in pictures]
+        optimizer = torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.999), weight_decay=weight_decay, eps=1e-8)
+        scaler = torch.amp.GradScaler("cuda") if autocast_dtype == torch.float16 else None
+        config = dict(
+            prompt=prompt, rank=rank, steps=steps, lr=lr, resolution=resolution, batch_size=batch_size,
+            train_text_encoder=train_text_encoder, mixed_precision=mixed_precision,
+            gradient_checkpointing=gradient_checkpointing, center_crop=center_crop, random_flip=random_flip,
+            weight_decay=weight_decay, text_encoder_lr=text_encoder_lr,
+            text_encoder_weight_decay=text_encoder_weight_decay,
+            seed=seed, num_images=len(pictures), model=str(components.folder),
+            model_config_hash=components.config_hash, prediction_type=prediction_type,
+        )  # fmt: skip
+
+        prompt_inputs = (tokenizers, text_encoders, [prompt], device)
+        with torch.no_grad():  # the prompt's embeddings, once, when the text encoders stay frozen
+            frozen_text = None if train_text_encoder else encode_prompt(*prompt_inputs)
+
+        losses: list[float] = []
+        bar = tqdm(range(steps), desc="train LoRA", unit="step", disable=not progress)
+        for step in bar:
+            x, time_ids = _training_batch(prepared, batch_size, resolution, random_flip, center_crop,
+                                          generator, device)
+            z_t, t, target = _noised_latents(vae, x, alphas_cumprod, prediction_type, generator, device)
+            pred = _predict(unet, z_t, t, time_ids, frozen_text, prompt_inputs, weight_dtype, autocast_dtype)
+            loss = F.mse_loss(pred.float(), target.float(), reduction="mean")
+            if not math.isfinite(float(loss.detach())):
+                raise GuidanceError(f"LoRA training diverged at step {step} (loss {float(loss)})")
+            _optimizer_step(loss, optimizer, scaler, params, max_grad_norm)
+            losses.append(float(loss.detach()))
+            bar.set_postfix(loss=f"{losses[-1]:.4f}")
+            if checkpoint_every and (step + 1) % checkpoint_every == 0 and step + 1 < steps:
+                _save(out_dir / f"checkpoint-{step + 1}", components, train_text_encoder)
+        bar.close()
+        layers = _lora_state_dicts(components, train_text_encoder)
+        path = None
+        if out_dir is not None:
+            path = _save(out_dir, components, train_text_encoder)
+            (out_dir / "train_config.json").write_text(json.dumps({**config, "losses": losses}, indent=2))
+    finally:
+        _remove_adapters(components, trained, was_checkpointing, gradient_checkpointing)
+    return StyleLoRA(state_dict=_packed(layers), path=path, losses=losses, config=config)
+
+
+def _check_training_args(rank, steps, batch_size, resolution, lr, text_encoder_lr, weight_decay,
+                         text_encoder_weight_decay, mixed_precision, checkpoint_every, out_dir) -> str | None:
+    """Refuse impossible training settings (one-line ConfigError); the mixed precision, ``"no"`` as None."""
+    if rank < 1 or steps < 1 or batch_size < 1 or resolution < 8:
+        raise ConfigError(f"need rank, steps, batch_size >= 1 and resolution >= 8, got {rank}, {steps}, "
+                          f"{batch_size}, {resolution}")  # fmt: skip
+    if not lr > 0 or (text_encoder_lr is not None and not text_encoder_lr > 0):
+        raise ConfigError(f"lr and text_encoder_lr must be positive, got {lr}, {text_encoder_lr}")
+    if weight_decay < 0 or (text_encoder_weight_decay is not None and text_encoder_weight_decay < 0):
+        raise ConfigError(f"weight decays must be >= 0, got {weight_decay}, {text_encoder_weight_decay}")
+    if mixed_precision not in (None, "no", "fp16", "bf16"):
+        raise ConfigError(f"mixed_precision must be None, 'fp16' or 'bf16', got {mixed_precision!r}")
+    if checkpoint_every is not None and (checkpoint_every < 1 or out_dir is None):
+        raise ConfigError("checkpoint_every needs out_dir and a positive number of steps")
+    return None if mixed_precision == "no" else mixed_precision
+
+
+def _training_components(model, device, mixed_precision) -> tuple[SDXLComponents, torch.device]:
+    """The components to train (given ones must carry no LoRA) and their device."""
+    if isinstance(model, SDXLComponents):
+        if _loaded_adapters(model):
+            raise ConfigError("train_style_lora needs components without a loaded LoRA (load fresh ones)")
+        return model, model.device
+    device = torch.device(device) if device is not None else default_device()
+    if mixed_precision is not None and device.type != "cuda":
+        raise ConfigError(f"mixed_precision={mixed_precision!r} needs a CUDA device, got {device}")
+    weight_dtype = {None: torch.float32, "fp16": torch.float16, "bf16": torch.bfloat16}[mixed_precision]
+    return load_sdxl_components(model, device=device, dtype=weight_dtype, vae_dtype=torch.float32), device
+
+
+def _add_adapters(LoraConfig, unet, text_encoders, rank: int, seed: int, train_text_encoder: bool,  # noqa: N803
+                  device) -> None:
+    """The LoRA adapters (peft's ``LoraConfig``) initialized from ``seed``, the global RNG state kept;
+    their parameters train in fp32 whatever the frozen weights are."""
     devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
         torch.manual_seed(seed)
@@ -312,124 +376,107 @@ def train_style_lora(
                                target_modules=list(TEXT_TARGETS)),
                     adapter_name=ADAPTER,
                 )  # fmt: skip
-    trained = [unet, *text_encoders] if train_text_encoder else [unet]
-    was_checkpointing = getattr(unet, "is_gradient_checkpointing", False)
-    try:
-        params, groups = [], []
-        for module in trained:
-            own = []
-            for name, p in module.named_parameters():
-                if "lora_" in name and ADAPTER in name:
-                    p.data = p.data.float()
-                    p.requires_grad_(True)
-                    own.append(p)
-            params.extend(own)
-            if module is unet:
-                groups.append({"params": own, "lr": lr, "weight_decay": weight_decay})
-            else:
-                groups.append({"params": own,
-                               "lr": lr if text_encoder_lr is None else text_encoder_lr,
-                               "weight_decay": weight_decay if text_encoder_weight_decay is None
-                               else text_encoder_weight_decay})
-        # one group when every LoRA shares the UNet's settings (the kit default)
-        if all(g["lr"] == lr and g["weight_decay"] == weight_decay for g in groups):
-            groups = [{"params": params, "lr": lr, "weight_decay": weight_decay}]
-        if gradient_checkpointing:
-            unet.enable_gradient_checkpointing()
-            if train_text_encoder:
-                for encoder in text_encoders:
-                    _checkpointing(encoder, True)
-        for module in trained:
-            module.train()
 
-        alphas_cumprod = alphas_cumprod_of(components.scheduler).to(device)
-        num_t = alphas_cumprod.shape[0]
-        generator = torch.Generator().manual_seed(seed)
-        prepared = [prepare_image(p, resolution) for p in pictures]
-        optimizer = torch.optim.AdamW(groups, lr=lr, betas=(0.9, 0.999), weight_decay=weight_decay, eps=1e-8)
-        scaler = torch.amp.GradScaler("cuda") if autocast_dtype == torch.float16 else None
-        config = dict(
-            prompt=prompt, rank=rank, steps=steps, lr=lr, resolution=resolution, batch_size=batch_size,
-            train_text_encoder=train_text_encoder, mixed_precision=mixed_precision,
-            gradient_checkpointing=gradient_checkpointing, center_crop=center_crop, random_flip=random_flip,
-            weight_decay=weight_decay, text_encoder_lr=text_encoder_lr,
-            text_encoder_weight_decay=text_encoder_weight_decay,
-            seed=seed, num_images=len(pictures), model=str(components.folder),
-            model_config_hash=components.config_hash, prediction_type=prediction_type,
-        )  # fmt: skip
 
-        with torch.no_grad():
-            frozen_text = (
-                None if train_text_encoder else encode_prompt(tokenizers, text_encoders, [prompt], device)
-            )
+def _lora_parameters(trained, unet, lr, weight_decay, text_encoder_lr, text_encoder_weight_decay):
+    """The LoRA parameters of the ``trained`` modules (made fp32, trainable) and their AdamW groups."""
+    params, groups = [], []
+    for module in trained:
+        own = []
+        for name, p in module.named_parameters():
+            if "lora_" in name and ADAPTER in name:
+                p.data = p.data.float()
+                p.requires_grad_(True)
+                own.append(p)
+        params.extend(own)
+        if module is unet:
+            groups.append({"params": own, "lr": lr, "weight_decay": weight_decay})
+        else:
+            groups.append({"params": own,
+                           "lr": lr if text_encoder_lr is None else text_encoder_lr,
+                           "weight_decay": weight_decay if text_encoder_weight_decay is None
+                           else text_encoder_weight_decay})
+    # one group when every LoRA shares the UNet's settings (the kit default)
+    if all(g["lr"] == lr and g["weight_decay"] == weight_decay for g in groups):
+        groups = [{"params": params, "lr": lr, "weight_decay": weight_decay}]
+    return params, groups
 
-        losses: list[float] = []
-        bar = tqdm(range(steps), desc="train LoRA", unit="step", disable=not progress)
-        for step in bar:
-            idx = torch.randint(0, len(prepared), (batch_size,), generator=generator).tolist()
-            pixels, ids = [], []
-            for i in idx:
-                image, original = prepared[i]
-                if random_flip and float(torch.rand((), generator=generator)) < 0.5:
-                    image = image.flip(-1)
-                crop, corner = _crop(image, resolution, center_crop, generator)
-                pixels.append(crop)
-                ids.append([*original, *corner, resolution, resolution])
-            x = torch.stack(pixels).to(device)
-            with torch.no_grad():
-                dist = vae.encode((2 * x - 1).to(vae.dtype)).latent_dist
-                z = dist.mean + dist.std * torch.randn(dist.mean.shape, generator=generator).to(
-                    device, dist.mean.dtype
-                )
-                shift = getattr(vae.config, "shift_factor", None) or 0.0
-                z = ((z - shift) * vae.config.scaling_factor).float()
-            noise = torch.randn(z.shape, generator=generator).to(device)
-            t = torch.randint(0, num_t, (batch_size,), generator=generator).to(device)
-            abar = alphas_cumprod[t].float().view(-1, 1, 1, 1)
-            z_t = abar.sqrt() * z + (1 - abar).sqrt() * noise
-            target = noise if prediction_type == "epsilon" else abar.sqrt() * noise - (1 - abar).sqrt() * z
-            time_ids = torch.tensor(ids, dtype=torch.float32, device=device)
 
-            with torch.autocast(device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
-                if frozen_text is None:
-                    embeds, pooled = encode_prompt(tokenizers, text_encoders, [prompt], device)
-                else:
-                    embeds, pooled = frozen_text
-                embeds = embeds.expand(batch_size, -1, -1)
-                pooled = pooled.expand(batch_size, -1)
-                pred = unet(
-                    z_t.to(weight_dtype) if autocast_dtype is None else z_t,
-                    t,
-                    encoder_hidden_states=embeds.to(weight_dtype) if autocast_dtype is None else embeds,
-                    added_cond_kwargs={"text_embeds": pooled, "time_ids": time_ids.to(pooled.dtype)},
-                ).sample
-            loss = F.mse_loss(pred.float(), target.float(), reduction="mean")
-            if not math.isfinite(float(loss.detach())):
-                raise GuidanceError(f"LoRA training diverged at step {step} (loss {float(loss)})")
-            optimizer.zero_grad(set_to_none=True)
-            if scaler is not None:
-                scaler.scale(loss).backward()
-                scaler.unscale_(optimizer)
-                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-                scaler.step(optimizer)
-                scaler.update()
-            else:
-                loss.backward()
-                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-                optimizer.step()
-            losses.append(float(loss.detach()))
-            bar.set_postfix(loss=f"{losses[-1]:.4f}")
-            if checkpoint_every and (step + 1) % checkpoint_every == 0 and step + 1 < steps:
-                _save(out_dir / f"checkpoint-{step + 1}", components, train_text_encoder)
-        bar.close()
-        layers = _lora_state_dicts(components, train_text_encoder)
-        path = None
-        if out_dir is not None:
-            path = _save(out_dir, components, train_text_encoder)
-            (out_dir / "train_config.json").write_text(json.dumps({**config, "losses": losses}, indent=2))
-    finally:
-        _remove_adapters(components, trained, was_checkpointing, gradient_checkpointing)
-    return StyleLoRA(state_dict=_packed(layers), path=path, losses=losses, config=config)
+def _train_mode(trained, unet, gradient_checkpointing: bool) -> None:
+    """The ``trained`` modules in training mode, with gradient checkpointing if asked for."""
+    if gradient_checkpointing:
+        unet.enable_gradient_checkpointing()
+        for encoder in trained:
+            if encoder is not unet:
+                _checkpointing(encoder, True)
+    for module in trained:
+        module.train()
+
+
+def _predict(unet, z_t, t, time_ids, frozen_text, prompt_inputs, weight_dtype, autocast_dtype):
+    """The UNet's prediction for the noised latents ``z_t`` at ``t``, conditioned on the prompt's
+    ``(embeds, pooled)``: ``frozen_text``, or encoded now from ``prompt_inputs`` (the arguments of
+    :func:`encode_prompt`); under autocast (the text encoders too) when ``autocast_dtype`` is set."""
+    batch_size = z_t.shape[0]
+    with torch.autocast(t.device.type, dtype=autocast_dtype, enabled=autocast_dtype is not None):
+        embeds, pooled = frozen_text if frozen_text is not None else encode_prompt(*prompt_inputs)
+        embeds = embeds.expand(batch_size, -1, -1)
+        pooled = pooled.expand(batch_size, -1)
+        return unet(
+            z_t.to(weight_dtype) if autocast_dtype is None else z_t,
+            t,
+            encoder_hidden_states=embeds.to(weight_dtype) if autocast_dtype is None else embeds,
+            added_cond_kwargs={"text_embeds": pooled, "time_ids": time_ids.to(pooled.dtype)},
+        ).sample
+
+
+def _training_batch(prepared, batch_size, resolution, random_flip, center_crop, generator, device):
+    """A batch of (flipped, cropped) images ``(B, 3, R, R)`` and their SDXL time ids ``(B, 6)``."""
+    idx = torch.randint(0, len(prepared), (batch_size,), generator=generator).tolist()
+    pixels, ids = [], []
+    for i in idx:
+        image, original = prepared[i]
+        if random_flip and float(torch.rand((), generator=generator)) < 0.5:
+            image = image.flip(-1)
+        crop, corner = _crop(image, resolution, center_crop, generator)
+        pixels.append(crop)
+        ids.append([*original, *corner, resolution, resolution])
+    x = torch.stack(pixels).to(device)
+    return x, torch.tensor(ids, dtype=torch.float32, device=device)
+
+
+def _noised_latents(vae, x, alphas_cumprod, prediction_type, generator, device):
+    """The VAE latents of ``x`` noised at random timesteps: ``(z_t, t, target)`` of the denoising loss."""
+    num_t = alphas_cumprod.shape[0]
+    batch_size = x.shape[0]
+    with torch.no_grad():
+        dist = vae.encode((2 * x - 1).to(vae.dtype)).latent_dist
+        z = dist.mean + dist.std * torch.randn(dist.mean.shape, generator=generator).to(
+            device, dist.mean.dtype
+        )
+        shift = getattr(vae.config, "shift_factor", None) or 0.0
+        z = ((z - shift) * vae.config.scaling_factor).float()
+    noise = torch.randn(z.shape, generator=generator).to(device)
+    t = torch.randint(0, num_t, (batch_size,), generator=generator).to(device)
+    abar = alphas_cumprod[t].float().view(-1, 1, 1, 1)
+    z_t = abar.sqrt() * z + (1 - abar).sqrt() * noise
+    target = noise if prediction_type == "epsilon" else abar.sqrt() * noise - (1 - abar).sqrt() * z
+    return z_t, t, target
+
+
+def _optimizer_step(loss, optimizer, scaler, params, max_grad_norm: float) -> None:
+    """Backward, clip the gradient norm of ``params``, step (through the fp16 gradient scaler if any)."""
+    optimizer.zero_grad(set_to_none=True)
+    if scaler is not None:
+        scaler.scale(loss).backward()
+        scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+        scaler.step(optimizer)
+        scaler.update()
+    else:
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+        optimizer.step()
 
 
 def _remove_adapters(components, trained, was_checkpointing: bool, gradient_checkpointing: bool) -> None:
