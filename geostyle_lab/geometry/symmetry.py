@@ -42,16 +42,18 @@ The same function serves mesh vertices and auxiliary sphere centres. See noteboo
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from scipy.spatial import cKDTree
 
-from geostyle_lab.errors import ConfigError, MeshError, ShapeError
+from geostyle_lab.errors import ConfigError, GeoStyleError, MeshError, ShapeError
 
 __all__ = [
     "MODES",
+    "symmetry_planes",
     "SymmetryPlane",
     "detect_symmetry",
     "mirror_pairs",
@@ -681,3 +683,40 @@ def symmetry_loss(vertices: torch.Tensor, pairs) -> dict[str, torch.Tensor]:
     else:
         direction = zero
     return {"mid": mid, "dir": direction, "sym": mid + direction}
+
+
+def symmetry_planes(vertices, symmetry, references=None) -> list[SymmetryPlane]:
+    """The planes of ``vertices: (V, 3)`` that the config's ``symmetry`` section
+    (:class:`geostyle_lab.config.SymmetryConfig`) asks for: none when ``mode="off"``; those
+    :func:`detect_symmetry` finds by ``symmetry_rule``, at most ``max_symmetry_planes``; with
+    ``mode="auto"`` and ``symmetry_reference_iou`` set, only those the view-tagged ``references`` do not
+    contradict (:func:`reference_mirror_agreement`; a dropped plane is reported with a warning).
+    ``mode="on"`` without a plane is an error."""
+    if symmetry.mode == "off":
+        return []
+    planes = detect_symmetry(vertices, mode=symmetry.symmetry_rule, max_planes=symmetry.max_symmetry_planes)
+    if symmetry.mode == "auto" and symmetry.symmetry_reference_iou is not None and planes:
+        planes = _planes_the_references_keep(planes, references, symmetry.symmetry_reference_iou)
+    if symmetry.mode == "on" and not planes:
+        raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
+    return planes
+
+
+def _planes_the_references_keep(planes, references, min_iou: float):
+    """The planes that the references do not contradict (silhouette IoU at least ``min_iou``);
+    planes no pair of reference views can check are kept."""
+    if getattr(references, "views", None) is None:
+        return planes
+    keep = []
+    for plane, iou in zip(planes, reference_mirror_agreement(planes, references)):
+        if iou is not None and iou < min_iou:
+            warnings.warn(
+                f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: "
+                f"the references "
+                f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
+                f"symmetry_reference_iou={min_iou})",
+                stacklevel=3,
+            )
+            continue
+        keep.append(plane)
+    return keep

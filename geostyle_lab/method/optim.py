@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["SpikeClip", "UniformAdam", "make_optimizer"]
+__all__ = ["SpikeClip", "UniformAdam", "cage_optimizer", "jacobian_optimizer", "make_optimizer"]
 
 
 class UniformAdam(torch.optim.Optimizer):
@@ -110,3 +110,14 @@ def make_optimizer(kind: str, params, lr: float, betas: tuple[float, float] = (0
     if kind == "uniform_adam":
         return UniformAdam(params, lr=lr, betas=betas)
     raise ValueError(f"optimizer must be 'adam' or 'uniform_adam', got {kind!r}")
+
+
+def jacobian_optimizer(optim, params):
+    """The Jacobians' optimizer that the config's ``optim`` section (:class:`geostyle_lab.config.OptimConfig`)
+    describes: ``optimizer`` at ``lr_jacobians``."""
+    return make_optimizer(optim.optimizer, params, optim.lr_jacobians)
+
+
+def cage_optimizer(optim, params):
+    """The cage parameters' optimizer of the ``optim`` section: ``cage_optimizer`` at ``lr_cage``."""
+    return make_optimizer(optim.cage_optimizer, params, optim.lr_cage)

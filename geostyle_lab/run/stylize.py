@@ -19,8 +19,7 @@ from tqdm.auto import tqdm
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, write_guard
 from geostyle_lab.geometry.io import load_mesh
-from geostyle_lab.geometry.mesh import Mesh, normalize
-from geostyle_lab.geometry.preprocess import official_cleanup
+from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.samples import load_source_mesh
 from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import load_references
@@ -35,6 +34,7 @@ from geostyle_lab.run.outputs import (
     write_outputs,
     write_preview,
 )
+from geostyle_lab.run.source import prepare_mesh
 from geostyle_lab.run.stylizer import Stylizer, StylizeResult
 
 Callback = Callable[[Stylizer, dict], None]
@@ -110,12 +110,11 @@ def _stylize(cfg, mesh, *, guidance, references, face_labels, folder, overwrite,
     g = cfg.guidance
     if references is None and g.style and (g.backend == "reference" or not g.model):
         references = load_references(g.style)
+    run_mesh = prepare_mesh(mesh, frame=cfg.render.frame, preprocess=cfg.cages.preprocess,
+                            face_labels=face_labels)
     if guidance is None:
-        run_mesh = official_cleanup(mesh).mesh if cfg.cages.preprocess == "official" else mesh
-        verts_n, _ = normalize(run_mesh.vertices, frame=cfg.render.frame)
-        guidance = build_guidance(**guidance_inputs(cfg), mesh=run_mesh.with_vertices(verts_n),
-                                  references=references)
-    st = Stylizer(cfg, mesh, guidance, face_labels=face_labels, references=references)
+        guidance = build_guidance(**guidance_inputs(cfg), mesh=run_mesh.mesh, references=references)
+    st = Stylizer(cfg, run_mesh, guidance, references=references)
     if progress:
         tqdm.write(st.parts_note, file=sys.stderr)
     ckpt_dir = out / "checkpoints" if out is not None else None

@@ -30,10 +30,10 @@ import torch
 
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError, ShapeError
-from geostyle_lab.geometry.cage import Cages, build_aux_mesh, part_junctions
+from geostyle_lab.geometry.cage import Cages, aux_mesh_from_config, part_junctions
 from geostyle_lab.geometry.deform import make_deformer
 from geostyle_lab.geometry.deform.smoothing import FaceSmoother
-from geostyle_lab.geometry.mesh import Mesh, normalize
+from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes
 from geostyle_lab.geometry.parts import (
     auto_parts,
@@ -42,14 +42,14 @@ from geostyle_lab.geometry.parts import (
     local_part_mask,
     segment_parts,
 )
-from geostyle_lab.geometry.preprocess import official_cleanup
-from geostyle_lab.geometry.symmetry import detect_symmetry, reference_mirror_agreement
+from geostyle_lab.geometry.symmetry import symmetry_planes
 from geostyle_lab.method import objective, schedule
-from geostyle_lab.method.optim import SpikeClip, make_optimizer
+from geostyle_lab.method.optim import SpikeClip, cage_optimizer, jacobian_optimizer
 from geostyle_lab.metrics import evaluate
 from geostyle_lab.render import Renderer, sample_views
 from geostyle_lab.render.framing import reframe
 from geostyle_lab.run.checkpoints import check_identity, run_identity, save_checkpoint
+from geostyle_lab.run.source import RunMesh, prepare_mesh
 
 __all__ = ["StylizeResult", "Stylizer"]
 
@@ -90,7 +90,8 @@ class Stylizer:
 
     Args:
         cfg: the run's hyperparameters.
-        mesh: the source mesh at the user's scale (it is normalized internally).
+        mesh: the source mesh at the user's scale (normalized here), or the :class:`RunMesh` that
+            :func:`~geostyle_lab.run.source.prepare_mesh` made of it (``face_labels`` then go there).
         guidance: a guidance backend (see :mod:`geostyle_lab.guidance`), e.g. from
             :func:`build_guidance`.
         face_labels: ``(F,)`` part label per face; None uses ``cfg.cages.parts`` (a .npy file), or the
@@ -106,22 +107,17 @@ class Stylizer:
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device=cuda but torch sees no CUDA device")
         # the official clean-up (preprocess=official): the run works on the cleaned mesh and
-        # result_mesh() maps it back to the user's
-        self.user_mesh, self.cleanup = mesh, None
-        if cfg.cages.preprocess == "official":
-            mesh, face_labels = self._clean_up(mesh, face_labels)
-        self.source = mesh
-        # vertices no face uses take no part in the run and stay where they are (result_vertices)
-        used = np.unique(mesh.faces)
-        self._used = None if len(used) == mesh.num_vertices else used
-        if self._used is None:
-            verts_n, self.normalization = normalize(mesh.vertices, frame=cfg.render.frame)
-            self.mesh = mesh.with_vertices(verts_n)
-        else:
-            remap = np.full(mesh.num_vertices, -1, dtype=np.int64)
-            remap[used] = np.arange(len(used))
-            verts_n, self.normalization = normalize(mesh.vertices[used], frame=cfg.render.frame)
-            self.mesh = Mesh(vertices=verts_n, faces=remap[mesh.faces])
+        # result_mesh() maps it back to the user's; the mesh is normalized here, once
+        if not isinstance(mesh, RunMesh):
+            mesh = prepare_mesh(mesh, frame=cfg.render.frame, preprocess=cfg.cages.preprocess,
+                                face_labels=face_labels)
+        elif face_labels is not None:
+            raise ConfigError("give the face labels to prepare_mesh, not beside a prepared mesh")
+        self.user_mesh, self.cleanup, self.source = mesh.user_mesh, mesh.cleanup, mesh.source
+        self._used, self.normalization, face_labels = mesh.used, mesh.normalization, mesh.face_labels
+        self.mesh = mesh.mesh
+        mesh = self.source
+        verts_n = self.mesh.vertices
         self.references = references
         self.guidance = guidance
 
@@ -133,7 +129,7 @@ class Stylizer:
         self.vertex_labels = face_to_vertex_labels(self.mesh.faces, face_labels, self.mesh.num_vertices)
 
         # symmetry
-        self.planes = self._detect_symmetry()
+        self.planes = symmetry_planes(self.mesh.vertices, cfg.symmetry, references)
         # one (P, 2) pair list per plane: symmetry_loss fits one plane to each and sums
         self.pairs = [torch.as_tensor(p.pairs, device=self.device) for p in self.planes] or None
 
@@ -153,42 +149,18 @@ class Stylizer:
 
         # auxiliary mesh and cages
         planes = self.planes if self.planes else None
-        self.aux = build_aux_mesh(
-            verts_n,
-            self.vertex_labels,
-            num_samples=self._aux_count(),
-            # build_aux_mesh scales the radius by the half-diagonal (1 in the diagonal frame); the
-            # official radius is in normalized units of its largest_side frame
-            radius=cfg.cages.aux_radius / (0.5 * self._diagonal()),
-            subdivisions=cfg.cages.aux_subdivisions,
-            planes=planes,
-            seed=cfg.run.seed,
-            device=self.device,
-            dtype=torch.float32,
-        )
-        cages = Cages.fit(
-            verts_n,
-            self.vertex_labels,
-            per_axis_scale=cfg.cages.per_axis_scale,
-            rotation=cfg.cages.cage_rotation,
-            bounds=cfg.cages.cage_bounds,
-            device=self.device,
-            dtype=torch.float32,
-        )
-        if cfg.cages.root_cage:
-            if cfg.cages.aux_render != "glued" and cfg.cages.cage_loss_kind != "jacobian":
-                raise ConfigError("root_cage acts through the glued render and the jacobian cage loss "
-                                  "(aux_render=glued or cage_loss_kind=jacobian)")
-            cages.add_root()
+        self.aux = aux_mesh_from_config(verts_n, self.vertex_labels, cfg.cages, diagonal=self._diagonal(),
+                                        planes=planes, seed=cfg.run.seed, device=self.device,
+                                        dtype=torch.float32)
+        cages = Cages.from_config(verts_n, self.vertex_labels, cfg.cages, device=self.device,
+                                  dtype=torch.float32)
         self.aux_pairs = self.aux.symmetric_pairs(self.device) if planes else None
         self.junctions = part_junctions(self.source_vertices, self.mesh.faces, self.vertex_labels)
         face_graph = self.field.index[self.field.faces].cpu().numpy()
         self.smoother = FaceSmoother(face_graph, cfg.optim.jacobian_smoothing)
 
         self.renderer = Renderer.from_config(cfg.render)
-        self.opt_jacobians = make_optimizer(
-            cfg.optim.optimizer, self.field.parameters(), cfg.optim.lr_jacobians
-        )
+        self.opt_jacobians = jacobian_optimizer(cfg.optim, self.field.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
         frame = (partial(reframe, softness=cfg.render.frame_softness, gradient=cfg.render.frame_gradient)
                  if self.reframes else _unchanged)
@@ -240,21 +212,6 @@ class Stylizer:
                 self.parts_note = "parts: 1 (the whole mesh)"
         return np.asarray(face_labels, dtype=np.int64), part_ids
 
-    def _clean_up(self, mesh: Mesh, face_labels):
-        """The official clean-up of ``mesh`` (:attr:`cleanup`) and ``face_labels`` mapped to it."""
-        self.cleanup = official_cleanup(mesh)
-        cleaned = self.cleanup.mesh
-        if self.cleanup.changed:
-            warnings.warn(
-                f"preprocess=official: {mesh.num_faces - cleaned.num_faces} of "
-                f"{mesh.num_faces} faces and {mesh.num_vertices - cleaned.num_vertices} "
-                f"of {mesh.num_vertices} vertices removed (duplicates, unused vertices, "
-                "components under 80 % of the diagonal); they keep their places in the result",
-                stacklevel=3)
-        if face_labels is not None:
-            face_labels = self.cleanup.face_labels(face_labels, source="face_labels")
-        return cleaned, face_labels
-
     def _load_parts(self, path) -> tuple[np.ndarray, np.ndarray]:
         """Part labels of the run's mesh from ``path``; with the official clean-up, a file that
         counts the user's faces (or vertices) is mapped to the cleaned faces, and one that counts
@@ -276,12 +233,6 @@ class Stylizer:
             return labels, ids
         return self.cleanup.face_labels(labels, source=str(path)), ids
 
-    def _aux_count(self) -> int:
-        """Spheres of the auxiliary mesh: ``aux_samples``, or ``int(aux_sampling_ratio × V)``."""
-        v = self.mesh.num_vertices
-        ratio = self.cfg.cages.aux_sampling_ratio
-        return min(self.cfg.cages.aux_samples, v) if ratio is None else min(max(int(v * ratio), 1), v)
-
     def _diagonal(self) -> float:
         """Bounding-box diagonal of the normalized source: 2 in the ``diagonal`` frame."""
         if self.cfg.render.frame == "diagonal":
@@ -299,38 +250,6 @@ class Stylizer:
         return views
 
     # ----------------------------------------------------------------------------------------
-    def _detect_symmetry(self):
-        if self.cfg.symmetry.mode == "off":
-            return []
-        planes = detect_symmetry(self.mesh.vertices, mode=self.cfg.symmetry.symmetry_rule,
-                                 max_planes=self.cfg.symmetry.max_symmetry_planes)
-        sym = self.cfg.symmetry
-        if sym.mode == "auto" and sym.symmetry_reference_iou is not None and planes:
-            planes = self._planes_the_references_keep(planes)
-        if sym.mode == "on" and not planes:
-            raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
-        return planes
-
-    def _planes_the_references_keep(self, planes):
-        """The source's planes that the references do not contradict (``symmetry_reference_iou``);
-        a dropped plane is reported with a warning. Planes no pair of reference views can check
-        are kept."""
-        if getattr(self.references, "views", None) is None:
-            return planes
-        keep = []
-        for plane, iou in zip(planes, reference_mirror_agreement(planes, self.references)):
-            if iou is not None and iou < self.cfg.symmetry.symmetry_reference_iou:
-                warnings.warn(
-                    f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: "
-                    f"the references "
-                    f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
-                    f"symmetry_reference_iou={self.cfg.symmetry.symmetry_reference_iou})",
-                    stacklevel=3,
-                )
-                continue
-            keep.append(plane)
-        return keep
-
     @property
     def stage(self) -> str:
         return self.cfg.schedule.stage(self.iteration)
@@ -535,7 +454,7 @@ class Stylizer:
 
     def _cage_optimizer(self) -> torch.optim.Optimizer:
         """A fresh optimizer of the cage parameters (made again when the cages are refitted)."""
-        return make_optimizer(self.cfg.optim.cage_optimizer, self._cage_parameters(), self.cfg.optim.lr_cage)
+        return cage_optimizer(self.cfg.optim, self._cage_parameters())
 
     # ----------------------------------------------------------------------------------------
     def result_vertices(self) -> np.ndarray:

@@ -38,6 +38,7 @@ See notebooks/04_parts_and_cages.ipynb.
 
 from geostyle_lab.geometry.cage.aux_mesh import (
     AuxMesh,
+    aux_mesh_from_config,
     build_aux_mesh,
     farthest_point_sampling,
 )
@@ -63,6 +64,7 @@ from geostyle_lab.geometry.cage.transform import (
 
 __all__ = [
     "AuxMesh",
+    "aux_mesh_from_config",
     "CageTransform",
     "Cages",
     "OrientedBox",

@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 from geostyle_lab.geometry.cage.inputs import as_labels, as_points
 
-__all__ = ["AuxMesh", "build_aux_mesh", "farthest_point_sampling"]
+__all__ = ["AuxMesh", "aux_mesh_from_config", "build_aux_mesh", "farthest_point_sampling"]
 
 
 def _sample_count(n: int, num_samples: int | None, ratio: float | None, default: int) -> int:
@@ -222,3 +222,17 @@ def build_aux_mesh(vertices, vertex_labels=None, num_samples: int | None = None,
         radius=radius * half_diag,
         pairs=pairs,
     )
+
+
+def aux_mesh_from_config(vertices, vertex_labels, cages, *, diagonal: float = 2.0,
+                         planes: Sequence | None = None, seed: int = 0, device=None, dtype=None) -> AuxMesh:
+    """The auxiliary mesh of ``vertices: (V, 3)`` (normalized, bounding-box diagonal ``diagonal``) that
+    the config's ``cages`` section (:class:`geostyle_lab.config.CageConfig`) describes: ``aux_samples``
+    spheres (or ``aux_sampling_ratio`` × V) of ``aux_subdivisions``, radius ``aux_radius`` in the
+    normalized units of the run (:func:`build_aux_mesh` scales its radius by the half-diagonal)."""
+    v = len(vertices)
+    ratio = cages.aux_sampling_ratio
+    count = min(cages.aux_samples, v) if ratio is None else min(max(int(v * ratio), 1), v)
+    return build_aux_mesh(vertices, vertex_labels, num_samples=count,
+                          radius=cages.aux_radius / (0.5 * diagonal), subdivisions=cages.aux_subdivisions,
+                          planes=planes, seed=seed, device=device, dtype=dtype)

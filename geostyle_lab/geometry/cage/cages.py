@@ -7,7 +7,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from geostyle_lab.errors import PartsError, ShapeError
+from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 from geostyle_lab.geometry.cage.boxes import (
     OrientedBox,
     box_coordinates,
@@ -105,6 +105,21 @@ class Cages(nn.Module):
         boxes = fit_part_boxes(verts, vertex_labels, num_parts, min_extent=min_extent)
         return cls(boxes, verts, vertex_labels, per_axis_scale=per_axis_scale, rotation=rotation,
                    min_extent=min_extent, bounds=bounds)
+
+    @classmethod
+    def from_config(cls, vertices, vertex_labels, cages, *, device=None, dtype=None) -> Cages:
+        """The cages of ``vertices: (V, 3)`` that the config's ``cages`` section
+        (:class:`geostyle_lab.config.CageConfig`) describes: ``per_axis_scale``, ``cage_rotation``,
+        ``cage_bounds``, and the root cage (``root_cage``, which acts through the glued render or
+        the Jacobian-space cage loss only)."""
+        fitted = cls.fit(vertices, vertex_labels, per_axis_scale=cages.per_axis_scale,
+                         rotation=cages.cage_rotation, bounds=cages.cage_bounds, device=device, dtype=dtype)
+        if cages.root_cage:
+            if cages.aux_render != "glued" and cages.cage_loss_kind != "jacobian":
+                raise ConfigError("root_cage acts through the glued render and the jacobian cage loss "
+                                  "(aux_render=glued or cage_loss_kind=jacobian)")
+            fitted.add_root()
+        return fitted
 
     def refit(self, vertices, vertex_labels=None) -> Cages:
         """New cages fitted to ``vertices: (V, 3)`` (e.g. the current deformed mesh) with fresh,
