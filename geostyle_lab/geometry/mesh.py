@@ -59,7 +59,7 @@ __all__ = [
     "weld",
 ]
 
-#: The kit's one tolerance for a degenerate face: see :func:`is_degenerate`.
+#: The default tolerance of :func:`is_degenerate` (relative to the longest edge squared).
 DEGENERATE_EPS = 1e-12
 
 
@@ -404,7 +404,8 @@ def _face_cross(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 
 def is_degenerate(twice_area, longest_edge_sq, eps: float = DEGENERATE_EPS, floor: float = 0.0):
-    """The kit's one definition of a degenerate triangle: ``2 area <= floor + eps * longest_edge²``.
+    """Whether a triangle is degenerate: ``2 area <= floor + eps * longest_edge²`` (mesh statistics,
+    the differential operators and the rasterizer all use this test).
 
     A scale-free shape test (the ratio ``2 area / longest_edge²`` is about the sine of the smallest
     angle): a triangle whose corners coincide or are collinear is degenerate at any size, a small

@@ -565,8 +565,8 @@ SAMPLE_PREFIX = "sample:"
 def sample_name(spec) -> str | None:
     """The NAME of a mesh argument ``"sample:NAME"``, or None for anything else (a file path).
 
-    The kit's one parser of ``sample:NAME`` (the CLI commands, batch manifests, style meshes of
-    the reference renderer). An unknown NAME raises :class:`ConfigError` listing the samples.
+    Every mesh argument that may name a sample is parsed here (the CLI commands, batch manifests,
+    style meshes of the reference renderer). An unknown NAME raises :class:`ConfigError` listing the samples.
     """
     if not isinstance(spec, str) or not spec.startswith(SAMPLE_PREFIX):
         return None

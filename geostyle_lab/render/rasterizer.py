@@ -187,9 +187,8 @@ def _pair_values(screen, faces, b, f, px, py, inside_grad=True, fast=True):
         with torch.no_grad():
             d_all = torch.sqrt(_segment_distance2(dxj, dyj, dxk, dyk, w).amin(0).clamp_min(1e-12))
         dist = torch.where(inside, -d_all, 0.0).index_put((out,), d_out)
-    # Kept as written (quotients): computing the same values with products (c unnormalized,
-    # reciprocals) is a few percent faster but changes float rounding, and the short demo run is
-    # chaotic enough that its result then differs (see BENCHMARKS.md, Demo).
+    # Quotients; the same values computed with products (c unnormalized, reciprocals) differ in
+    # float rounding, and so do the runs that use them.
     lam_c = lam.clamp_min(0.0)
     lam_c = lam_c / lam_c.sum(0).clamp_min(1e-30)
     q = lam_c / z  # perspective correction: 1/z is affine in screen space

@@ -19,7 +19,7 @@ from geostyle_lab.geometry.mesh import is_degenerate
 __all__ = ["SearchTuning"]
 
 
-# A face whose float32 screen-space triangle is degenerate by the kit's rule (mesh.is_degenerate:
+# A face whose float32 screen-space triangle is degenerate by mesh.is_degenerate's test (
 # twice its area <= _MIN_AREA + _MIN_ASPECT * (longest edge)^2, in px^2) is dropped. The tolerance
 # is float32's, not float64's DEGENERATE_EPS: below it, rounding can flip the area's sign. A face
 # degenerate in 3D (mesh.degenerate_faces) projects to a degenerate screen triangle and is dropped.
@@ -35,7 +35,7 @@ _DEPTH_BITS_MAX = 0x7FFFFFFF
 _DENSE_ROWS = 0.75
 # views searched at once: as many as keep the views x faces rows under this (at least one view).
 # Each pixel's candidates come from its own view only, so splitting by view gives the same
-# fragments; smaller working sets stay in cache (80k faces x 4 views: 7-14 % faster in one view each)
+# fragments; smaller working sets stay in cache (BENCHMARKS.md, Renderer)
 _SEARCH_ROWS = 96 * 1024
 # consecutive window-size groups are evaluated as one window while that adds fewer slots than this
 _MERGE_SLOTS = 16384

@@ -11,7 +11,7 @@ All operators are built in float64 with numpy/scipy (docs/method.md §5):
 
 Degenerate faces (zero area, e.g. collinear corners or a repeated vertex) have no well-defined
 gradient. They get zero gradient rows and zero weight, so they add nothing to ``L`` and never
-produce NaN or infinity; a face counts as degenerate by the kit's one rule,
+produce NaN or infinity; a face counts as degenerate by
 :func:`geostyle_lab.geometry.mesh.is_degenerate`: ``2 area <= eps * longest_edge²`` (a scale-free shape
 test; :data:`~geostyle_lab.geometry.mesh.DEGENERATE_EPS` by default). A vertex used only by degenerate faces
 becomes its own connected component of ``L``, which the Poisson solver pins (see ``poisson.py``).

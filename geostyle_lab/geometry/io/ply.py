@@ -24,8 +24,8 @@ from geostyle_lab.geometry.mesh import (
 # trimesh's PLY reader re-orders mixed triangle/quad faces (triangles first) and misreads binary
 # files whose polygons have different sizes, so PLY is parsed here; its writer stores positions as
 # float32 only, so PLY is written here too (positions as double). plyfile, the
-# other well-kept reader, is GPL-3.0 (this package is MIT) and was 7x slower on large ASCII files
-# when tried (2026-12-19), so it is not used either.
+# other well-kept reader, is GPL-3.0 (this package is MIT), so it is not used either (its speed:
+# BENCHMARKS.md, Mesh files).
 
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
