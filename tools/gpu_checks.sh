@@ -15,7 +15,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$out
 python3 -c "import torch, kornia, trimesh, diffusers; print('torch', torch.__version__, torch.cuda.get_device_name())" \
   | tee -a "$out/gpu.txt"
 # the CUDA tests (skipped on CPU machines): renderer CPU-vs-CUDA agreement and the SDXL path
-timeout 180 python3 -m pytest -q -p no:cacheprovider -k "cuda" tests/test_renderer.py tests/test_sdxl_guidance.py \
+timeout 180 python3 -m pytest -q -p no:cacheprovider -k "cuda" tests/render/test_renderer.py tests/guidance/test_sdxl.py \
   2>&1 | tee "$out/pytest_cuda.log"
 timeout 200 python3 benchmarks/bench_render.py --device cuda --repeats 9 --out "$out/bench_render_cuda.json" \
   2>&1 | tee "$out/bench_render_cuda.log"

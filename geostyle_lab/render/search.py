@@ -2,7 +2,7 @@
 for each pixel the faces whose blur-grown triangle reaches its centre, the ``K`` nearest kept.
 
 How the work is split (:class:`SearchTuning`) changes speed and memory, never the fragments.
-The invariants are tested in tests/test_rasterizer_invariants.py.
+The invariants are tested in tests/render/test_search.py.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ _MERGE_SLOTS = 16384
 class SearchTuning:
     """How the candidate search splits its work: speed and memory only, never the fragments.
 
-    Every field can be changed without changing a bit of the output (tests/test_rasterizer.py and
-    tests/test_renderer.py check each one against its other extreme):
+    Every field can be changed without changing a bit of the output (tests/render/test_rasterizer.py and
+    tests/render/test_renderer.py check each one against its other extreme):
 
     * ``dense_rows``: search every face row (invalid ones as empty windows) when at least this
       fraction is valid, else gather the valid rows first;

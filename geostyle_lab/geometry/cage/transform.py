@@ -32,7 +32,7 @@ def axis_angle_to_matrix(w: torch.Tensor) -> torch.Tensor:
     series near t = 0 (finite gradients at the identity).
 
     Equal to ``kornia.geometry.conversions.axis_angle_to_rotation_matrix`` of kornia >= 0.9 up to
-    float64 rounding (tests/test_cage.py), but kept here: kornia 0.9 needs Python >= 3.11 and torch
+    float64 rounding (tests/geometry/test_cage.py), but kept here: kornia 0.9 needs Python >= 3.11 and torch
     >= 2.5.1, while this package allows Python 3.10, torch 2.1 and kornia 0.7, whose version divides
     the axis by ``t + 1e-6`` (matrices off by ~2.5e-6, not orthogonal)."""
     t2 = w.square().sum(-1)

@@ -222,7 +222,7 @@ def test_revolution_primitive_is_a_closed_uniform_sphere():
 
 
 def _pinned_manifold3d() -> str:
-    pins = (samples.Path(__file__).parents[1] / "requirements-pins.in").read_text()
+    pins = (samples.Path(__file__).parents[2] / "requirements-pins.in").read_text()
     return next(line.split("==")[1].strip() for line in pins.splitlines() if line.startswith("manifold3d=="))
 
 

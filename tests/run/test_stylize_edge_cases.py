@@ -1,6 +1,6 @@
-"""Reliability fixes of issue #17 outside the fault-injection module: localized edits that keep
+"""Edge cases of a stylization run and of the commands around it: localized edits that keep
 the other parts exactly in place and take the --parts file's own ids, runs whose every step was
-skipped, and the smaller command-line fixes (bounds, progress bars, one-line warnings, samples
+skipped, and the command-line edge cases (bounds, progress bars, one-line warnings, samples
 in info/eval, welded Euler characteristic, PIL references)."""
 
 from __future__ import annotations

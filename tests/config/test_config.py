@@ -146,7 +146,7 @@ def test_parse_overrides_reads_yaml_values():
 
 
 # --- typed sections, short keys and paths ------------------------------------------------------
-DATA = __import__("pathlib").Path(__file__).parent / "data"
+DATA = __import__("pathlib").Path(__file__).parents[1] / "data"
 
 
 def test_config_yaml_written_before_sections_still_loads():

@@ -354,7 +354,7 @@ def test_uv_mesh_keeps_uvs_and_closed_seams(cfg, guidance, tmp_path):
 )
 def test_bench_step_instrumented_copy_matches_stylizer_step(cfg, mesh, guidance, variant):
     """benchmarks/bench_step.py times a copy of Stylizer.step; it must stay the same computation."""
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_step.py"
+    path = Path(__file__).resolve().parents[2] / "benchmarks" / "bench_step.py"
     spec = importlib.util.spec_from_file_location("bench_step", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)

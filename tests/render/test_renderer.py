@@ -15,7 +15,7 @@ from geostyle_lab.errors import ConfigError, ShapeError
 from geostyle_lab.render import Renderer, Views, sample_views, turntable_views
 from geostyle_lab.render.rasterizer import SearchTuning
 
-GOLDEN = Path(__file__).parent / "data" / "golden" / "render_clay_normal_64.png"
+GOLDEN = Path(__file__).parents[1] / "data" / "golden" / "render_clay_normal_64.png"
 
 
 def _sphere(subdivisions=2, dtype=torch.float64):

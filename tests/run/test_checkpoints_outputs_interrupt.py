@@ -1,7 +1,8 @@
-"""Fault injection (issue #17): torn checkpoints, unwritable outputs, a full disk, Ctrl-C at a
-random moment followed by resume, a second Ctrl-C while writing, and resuming another run.
+"""Fault injection into a run (run/checkpoints.py, run/outputs.py, run/interrupt.py): torn
+checkpoints, unwritable outputs, a full disk, Ctrl-C at a random moment followed by resume, a
+second Ctrl-C while writing, and resuming another run.
 
-Tiny runs throughout (the 320-face ellipsoid of test_pipeline, 32² renders, 1 view per
+Tiny runs throughout (the 320-face ellipsoid of tests/run/test_stylizer.py, 32² renders, 1 view per
 iteration): each run takes well under a second once the modules are imported.
 """
 
