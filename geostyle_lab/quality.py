@@ -39,8 +39,8 @@ from geostyle_lab.metrics import chamfer_to_target, inverted_faces, roughness, s
 from geostyle_lab.render.renderer import Renderer
 from geostyle_lab.run.stylizer import Stylizer
 
-__all__ = ["PAIRS", "REAL_MESHES", "REAL_PAIRS", "Pair", "affine_ceiling", "list_pairs", "load_pair",
-           "measure", "real_mesh_path", "run_pair"]
+__all__ = ["PAIRS", "REAL_MESHES", "REAL_PAIRS", "Pair", "affine_ceiling", "affine_fit", "list_pairs",
+           "load_pair", "measure", "real_mesh_path", "run_pair"]
 
 
 @dataclass(eq=False)
@@ -343,14 +343,13 @@ def list_pairs(kind: str = "samples") -> list[str]:
     return list(PAIRS)
 
 
-def affine_ceiling(pair: Pair, face_labels: np.ndarray) -> dict[str, float]:
-    """What cages alone could reach: per part, the affine map that best takes the source's
-    vertices to the target's (least squares over the known correspondence), applied to them;
-    returns its Chamfer distance to the target and the ratio to the source's (None for both
-    when the target's vertices do not correspond to the source's)."""
+def affine_fit(pair: Pair, face_labels: np.ndarray) -> np.ndarray | None:
+    """The source's vertices ``(V, 3)`` moved, part by part, by the affine map that best takes
+    them to the target's (least squares over the known correspondence), normalized; None when the
+    target's vertices do not correspond to the source's."""
     src, tgt, faces = pair.source.vertices, pair.target.vertices, pair.source.faces
     if tgt.shape != src.shape:  # no vertex correspondence (a target built as a mesh of its own)
-        return {"chamfer_affine": None, "affine_ratio": None}
+        return None
     vlabels = face_to_vertex_labels(faces, np.asarray(face_labels), len(src))
     out = src.copy()
     for part in np.unique(vlabels):
@@ -358,7 +357,17 @@ def affine_ceiling(pair: Pair, face_labels: np.ndarray) -> dict[str, float]:
         x = np.c_[src[sel], np.ones(sel.sum())]
         a, *_ = np.linalg.lstsq(x, tgt[sel], rcond=None)
         out[sel] = x @ a
-    out, _ = normalize(out)
+    return normalize(out)[0]
+
+
+def affine_ceiling(pair: Pair, face_labels: np.ndarray) -> dict[str, float]:
+    """What cages alone could reach: the Chamfer distance to the target of :func:`affine_fit`
+    (per part, the best affine map) and its ratio to the source's (None for both when the
+    target's vertices do not correspond to the source's)."""
+    src, tgt, faces = pair.source.vertices, pair.target.vertices, pair.source.faces
+    out = affine_fit(pair, face_labels)
+    if out is None:
+        return {"chamfer_affine": None, "affine_ratio": None}
     c_src = chamfer_to_target(src, faces, tgt, faces)
     c_aff = chamfer_to_target(out, faces, tgt, faces)
     return {"chamfer_affine": c_aff, "affine_ratio": c_aff / max(c_src, 1e-12)}

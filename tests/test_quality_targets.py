@@ -14,6 +14,7 @@ from geostyle_lab.quality import (
     REAL_PAIRS,
     Pair,
     affine_ceiling,
+    affine_fit,
     bend,
     bulge,
     lengthen_below,
@@ -94,6 +95,16 @@ def test_affine_ceiling_is_exact_on_affine_maps_and_not_on_a_bend():
     whole = affine_ceiling(pair, one)["affine_ratio"]
     assert 0.2 < whole < 1.0  # one affine map cannot bend
     assert affine_ceiling(pair, labels)["affine_ratio"] < whole  # a map per part gets closer
+
+
+def test_affine_fit_reproduces_an_affine_map_exactly():
+    rng = np.random.default_rng(2)
+    a = np.eye(3) + 0.2 * rng.standard_normal((3, 3))
+    pair, labels = _pair(lambda v, f: v @ a.T + 0.1)
+    np.testing.assert_allclose(affine_fit(pair, labels), pair.target.vertices, atol=1e-9)
+    small = Mesh(vertices=pair.target.vertices[:3], faces=np.array([[0, 1, 2]]))
+    other = Pair("u", pair.source, labels, small, "a target with no vertex correspondence")
+    assert affine_fit(other, labels) is None
 
 
 def test_separate_components_moves_each_component_rigidly_outward():
