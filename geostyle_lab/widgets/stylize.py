@@ -1,5 +1,5 @@
 """The pipeline in a notebook: configs by size, the demo setup, runs with progress and previews,
-ablations and the part picker (notebooks 00, 06, 07, 08)."""
+ablations (notebooks 00, 06, 07; the part picker of 08 is :mod:`geostyle_lab.widgets.localized`)."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from geostyle_lab.metrics import chamfer_to_target, inverted_faces
 from geostyle_lab.run import stylize as driver
 from geostyle_lab.widgets.cages import box_lines
 from geostyle_lab.widgets.figures import _in_ipython, _numpy, import_ipython, metrics_table
-from geostyle_lab.widgets.panels import Panel, Progress, import_ipywidgets, slider, toggle
+from geostyle_lab.widgets.panels import Panel, Progress, slider, toggle
 from geostyle_lab.widgets.size import notebook_size
 from geostyle_lab.widgets.views import MeshItem, show_mesh
 
@@ -431,56 +431,3 @@ def ablation_panel(setup: DemoSetup, variants: Mapping[str, Mapping] | None = No
 
     panel = Panel("Ablations", action, toggles=toggles, show=ablation_table)
     return panel
-
-
-def part_picker_panel(setup: DemoSetup) -> Panel:
-    """Pick the parts that may move (localized deformation) and a text condition; Run stylizes."""
-    w = import_ipywidgets()
-
-    names = setup.source.part_names
-    controls = {
-        "local_parts": w.SelectMultiple(
-            options=[(n, i) for i, n in enumerate(names)],
-            value=(),
-            rows=min(len(names), 8),
-            description="parts",
-        ),
-        "text": w.Text(value="", placeholder="e.g. giraffe", description="text"),
-    }
-
-    def action(values):
-        run_setup = setup.with_config(config_from_values(setup.cfg, values))
-        return run_stylizer(run_setup, progress=panel.progress)
-
-    def show(result: RunOutput) -> str:
-        cfg = result.stylizer.cfg
-        moved = moved_parts(result, names)
-        prompt, parts = cfg.guidance.full_prompt, cfg.cages.local_parts
-        return f"prompt: {prompt!r}; local parts {parts}; parts that moved: {moved}"
-
-    panel = Panel("Localized deformation and text", action, controls=controls, show=show)
-    return panel
-
-
-def edge_change_by_part(result: RunOutput, part_names: Sequence[str] | None = None) -> dict[str, float]:
-    """Mean relative change of the edge vectors of each part's faces, ``|e' - e| / |e|`` (0 = rigidly kept).
-
-    Faces outside the picked parts of a localized run keep ``J = I``; the Poisson solve still
-    spreads a little of the picked parts' change over them (a least-squares fit), so their value
-    is small but not exactly 0.
-    """
-    st = result.stylizer
-    v0, v1, f = np.asarray(st.mesh.vertices), result.vertices, np.asarray(st.mesh.faces)
-    e0 = v0[f[:, [1, 2, 0]]] - v0[f]
-    e1 = v1[f[:, [1, 2, 0]]] - v1[f]
-    rel = np.linalg.norm(e1 - e0, axis=2).sum(1) / np.maximum(np.linalg.norm(e0, axis=2).sum(1), 1e-12)
-    labels = np.asarray(st.face_labels)
-    out = {}
-    for p in sorted(set(labels.tolist())):
-        out[part_names[p] if part_names is not None else str(p)] = float(rel[labels == p].mean())
-    return out
-
-
-def moved_parts(result: RunOutput, part_names: Sequence[str] | None = None, tol: float = 0.02) -> list[str]:
-    """The parts whose edges changed by more than ``tol`` on average (see :func:`edge_change_by_part`)."""
-    return [name for name, change in edge_change_by_part(result, part_names).items() if change > tol]
