@@ -95,15 +95,24 @@ def reference_tiles(references, count: int, resolution: int) -> np.ndarray:
 
 
 def image_grid_figure(
-    images: Mapping[str, Any], *, cols: int | None = None, size: float = 1.8, cmap: str | None = None
+    images: Mapping[str, Any],
+    *,
+    cols: int | None = None,
+    size: float = 1.8,
+    cmap: str | None = None,
+    height: float | None = None,
 ):
     """A matplotlib figure of named images (``(H, W)``, ``(H, W, 3)`` or ``(3, H, W)`` arrays/tensors),
-    one titled panel each (for one tiled array of images see :func:`geostyle_lab.render.io.image_grid`)."""
+    one titled panel each (for one tiled array of images see :func:`geostyle_lab.render.io.image_grid`).
+
+    ``size``: inches per panel, across; ``height``: inches per row (default ``size``; less for wide
+    images)."""
     plt = _pyplot()
     n = len(images)
     cols = cols or n
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(size * cols, size * rows + 0.3), squeeze=False)
+    height = size if height is None else height
+    fig, axes = plt.subplots(rows, cols, figsize=(size * cols, height * rows + 0.3), squeeze=False)
     for ax in axes.ravel():
         ax.axis("off")
     for ax, (name, img) in zip(axes.ravel(), images.items()):
