@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import re
 from pathlib import Path
@@ -528,3 +529,99 @@ def test_save_result_keeps_the_faces(tiny_run, tmp_path, suffix):
     assert back.num_faces == len(tiny_run.faces)
     with pytest.raises(ConfigError):
         gw.save_result(tiny_run, tmp_path / "out.xyz")
+
+
+# --- 05: stylization with and without the symmetry losses ----------------------------------------
+def test_pair_asymmetry_is_zero_on_a_mirror_mesh_and_sees_one_lengthened_part():
+    from geostyle_lab.geometry.samples import load_sample
+    from geostyle_lab.geometry.symmetry import detect_symmetry
+
+    human = load_sample("humanoid")
+    pairs = detect_symmetry(human.mesh.vertices)[0].pairs
+    moved = human.mesh.vertices @ gw.rotation_y(40.0).numpy().T + np.array([0.3, -0.1, 0.2])  # rigid
+    assert gw.mirror_asymmetry(human.mesh.vertices, pairs)["max"] < 1e-9
+    assert gw.mirror_asymmetry(moved, pairs)["max"] < 1e-9
+    one_arm = gw.lengthen_part(human, "arm_right", 1.6)
+    per_vertex = gw.vertex_asymmetry(one_arm, pairs)
+    labels = np.zeros(len(one_arm), bool)
+    labels[np.unique(human.mesh.faces[human.face_labels == human.part_names.index("arm_left")])] = True
+    assert gw.mirror_asymmetry(one_arm, pairs)["max"] > 0.1  # the hands are far from mirrored
+    assert per_vertex[labels].mean() > 10 * np.median(per_vertex[~labels])  # the arms, not the rest
+
+
+def test_symmetry_losses_keep_a_one_sided_stylization_more_symmetric():
+    cfg = gw.notebook_config("ci", symmetry="on").override({"iters": 8, "coarse_iters": 4})
+    setup = gw.one_sided_setup(cfg, ref_views=4)
+    runs = gw.symmetry_runs(setup, progress=False)
+    pairs = gw.source_pairs(setup)
+    asym = {name: gw.mirror_asymmetry(r.vertices, pairs)["mean"] for name, r in runs.items()}
+    assert runs["without"].stylizer.cfg.symmetry.mode == "off"
+    assert asym["without"] > 1.5 * asym["with symmetry losses"] > 0
+
+
+# --- 08: displacement outside the picked parts ---------------------------------------------------
+def test_localized_run_leaves_the_rest_where_it_was():
+    cfg = gw.notebook_config("ci").override({"iters": 8, "coarse_iters": 4})
+    setup = gw.demo_setup(cfg, source="quadruped", style="quadruped_giraffe", ref_views=4)
+    names = setup.source.part_names
+    picked = (names.index("neck"), names.index("head"))
+    runs = gw.localized_runs(setup, picked, progress=False)
+    local = gw.outside_displacement(setup, runs["localized"], picked)
+    free = gw.outside_displacement(setup, runs["not localized"], picked)
+    assert local["outside_max"] < 1e-4 < local["inside_mean"]
+    assert free["outside_mean"] > 100 * local["outside_mean"] and free["outside_mean"] > 1e-3
+    items = gw.displacement_items(setup, runs, picked)
+    assert [it.title.split(":")[0] for it in items] == ["picked", "localized", "not localized"]
+
+
+def test_part_picker_panel_draws_the_displacement(tiny_setup):
+    panel = gw.part_picker_panel(tiny_setup, window_size=(80, 60))
+    panel.set(local_parts=(0,))
+    panel.run()
+    assert "displacement outside the picked parts" in panel.status.value
+    picture = np.asarray(Image.open(io.BytesIO(panel.image.value)))
+    assert picture.shape[:2] == (60, 160)
+
+
+# --- 07: the comparison with the baselines and a bend --------------------------------------------
+def test_comparison_tiles_are_the_gallery_cut_by_method(tmp_path):
+    runs = [{"method": m, "pair": "p", "seed": 0, "chamfer_ratio": 0.5} for m in ("geostyle", "n3mr")]
+    (tmp_path / "comparison_p.json").write_text(json.dumps({"runs": runs}))
+    image = np.zeros((96, 4 * 288, 3), np.uint8)
+    for k in range(4):
+        image[:, k * 288:(k + 1) * 288] = 10 * k
+    Image.fromarray(image).save(tmp_path / "comparison_gallery_p.png")
+    tiles = gw.comparison_tiles("p", folder=tmp_path)
+    assert list(tiles) == ["source", "geostyle", "n3mr", "target"]
+    assert [int(t[0, 0, 0]) for t in tiles.values()] == [0, 10, 20, 30]
+    assert gw.comparison_strip("p", per_row=3, folder=tmp_path).shape == (192, 3 * 288, 3)
+    assert gw.comparison_tiles("q", folder=tmp_path) is None
+
+
+def test_stored_comparison_gallery_matches_its_json():
+    tiles = gw.comparison_tiles("tube_longer")
+    if tiles is None:
+        pytest.skip("benchmarks/results/ not there")
+    methods = [r["method"] for r in gw.stored_comparison("tube_longer")]
+    assert list(tiles)[1:-1] == methods and all(t.shape == (96, 288, 3) for t in tiles.values())
+
+
+@pytest.mark.parametrize("method", ["geostyle", "n3mr"])
+def test_method_run_is_the_benchmarks_run_and_the_panel_draws_it(method):
+    cfg = gw.notebook_config("ci").override({"iters": 4, "coarse_iters": 2})
+    progress = gw.Progress("test")
+    verts, m = gw.method_run("tube_longer", method, cfg, progress=progress)
+    assert progress.value == progress.total == 4
+    assert m["faces_identical"] and np.isfinite(verts).all() and m["chamfer_ratio"] < 1.0
+    picture = gw.comparison_picture("tube_longer", method, verts, m)
+    assert picture.shape == (192, 3 * 288, 3)
+
+
+def test_bent_pair_needs_more_than_an_affine_map():
+    from geostyle_lab import quality
+
+    bent = gw.bent_pair("tube_longer", amount=0.5)
+    one_part = np.zeros(len(bent.source.faces), np.int64)
+    assert 0.2 < quality.affine_ceiling(bent, one_part)["affine_ratio"] < 0.8
+    longer = quality.load_pair("tube_longer")  # an affine change: the ceiling reaches it
+    assert quality.affine_ceiling(longer, one_part)["affine_ratio"] < 0.05

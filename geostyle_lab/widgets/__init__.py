@@ -7,8 +7,10 @@ The notebooks import this package as ``gw``; its modules, by concern:
 - :mod:`~geostyle_lab.widgets.figures`: matplotlib figures and rounded numbers for checked cells;
 - :mod:`~geostyle_lab.widgets.panels`: sliders, toggles, progress, :class:`Panel`;
 - :mod:`~geostyle_lab.widgets.jacobians` (03), :mod:`~geostyle_lab.widgets.cages` (04),
-  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 08, 09),
+  :mod:`~geostyle_lab.widgets.symmetry` (05), :mod:`~geostyle_lab.widgets.stylize` (00, 06, 07, 09),
+  :mod:`~geostyle_lab.widgets.localized` (08: the part picker, displacement outside the parts),
   :mod:`~geostyle_lab.widgets.gallery` (07: the quality benchmark's stored gallery and numbers),
+  :mod:`~geostyle_lab.widgets.comparison` (07: GeoStyle and the baselines, stored and live),
   :mod:`~geostyle_lab.widgets.own_mesh` (09: your own mesh, references, parts, saving the result),
   :mod:`~geostyle_lab.widgets.diffusion` (01, 02): the panels and helpers of those notebooks.
 
@@ -50,6 +52,20 @@ See notebooks/00_quickstart.ipynb (and every notebook after it).
 """
 
 from geostyle_lab.widgets.cages import CageEditor, box_lines, cage_panel, matrix_to_6d, rotation_y
+from geostyle_lab.widgets.comparison import (
+    bend_items,
+    bend_measures,
+    bent_pair,
+    comparison_panel,
+    comparison_picture,
+    comparison_strip,
+    comparison_tiles,
+    label_image,
+    method_run,
+    pair_setup,
+    result_tile,
+    stored_comparison,
+)
 from geostyle_lab.widgets.diffusion import (
     encoder_sds_steps,
     latent_panel,
@@ -75,6 +91,17 @@ from geostyle_lab.widgets.jacobians import (
     matrix_from_values,
     matrix_sliders,
 )
+from geostyle_lab.widgets.localized import (
+    DISPLACEMENT_CLIM,
+    displacement_items,
+    edge_change_by_part,
+    localized_runs,
+    moved_parts,
+    outside_displacement,
+    outside_mask,
+    part_picker_panel,
+    vertex_displacement,
+)
 from geostyle_lab.widgets.own_mesh import (
     MeshSource,
     TargetMesh,
@@ -99,16 +126,29 @@ from geostyle_lab.widgets.stylize import (
     cage_picture,
     config_from_values,
     demo_setup,
-    edge_change_by_part,
-    moved_parts,
     notebook_config,
-    part_picker_panel,
     run_ablations,
     run_stylizer,
     stylize_panel,
     target_measures,
 )
-from geostyle_lab.widgets.symmetry import asymmetric_bump, planes_found, symmetrize, symmetry_panel
+from geostyle_lab.widgets.symmetry import (
+    ASYMMETRY_CLIM,
+    SYMMETRY_RUNS,
+    asymmetric_bump,
+    asymmetry_items,
+    lengthen_part,
+    mirror_asymmetry,
+    one_sided_setup,
+    pair_asymmetry,
+    planes_found,
+    source_pairs,
+    symmetrize,
+    symmetry_panel,
+    symmetry_run_panel,
+    symmetry_runs,
+    vertex_asymmetry,
+)
 from geostyle_lab.widgets.views import (
     DEFAULT_VTK_WINDOW,
     ENV_BACKEND,
@@ -127,6 +167,35 @@ from geostyle_lab.widgets.views import (
 )
 
 __all__ = [
+    "comparison_strip",
+    "bend_items",
+    "bend_measures",
+    "bent_pair",
+    "pair_setup",
+    "comparison_panel",
+    "comparison_picture",
+    "comparison_tiles",
+    "label_image",
+    "method_run",
+    "result_tile",
+    "stored_comparison",
+    "DISPLACEMENT_CLIM",
+    "displacement_items",
+    "localized_runs",
+    "outside_displacement",
+    "outside_mask",
+    "vertex_displacement",
+    "ASYMMETRY_CLIM",
+    "SYMMETRY_RUNS",
+    "asymmetry_items",
+    "lengthen_part",
+    "mirror_asymmetry",
+    "one_sided_setup",
+    "pair_asymmetry",
+    "source_pairs",
+    "symmetry_run_panel",
+    "symmetry_runs",
+    "vertex_asymmetry",
     "uploaded_mesh_path",
     "save_result",
     "own_setup",
