@@ -144,11 +144,68 @@ print("reduced more than 10x:", last < first / 10)
 fig = gw.plot_history(history, keys=("mid", "dir", "sym"))
 
 # %% [markdown]
-# ## 5. In the pipeline
+# ## 5. In the pipeline: references that pull one side
 #
 # `Stylizer` detects the planes once (`symmetry="auto"`: use them when found; `"on"`: fail
 # without one; `"off"`) and adds $\lambda_5 L_{sym}$ on the mesh and $\lambda_2 L_{sym}$ on the
-# sphere centres of the auxiliary mesh; 07_ablations switches it off to compare.
+# sphere centres of the auxiliary mesh. Where the references are symmetric the losses have
+# little to do; they matter where the guidance pulls one side more than the other. Here the
+# humanoid is stylized toward references rendered from itself with its right arm 1.6x longer
+# (`gw.one_sided_setup`, `gw.lengthen_part`); its left arm is left as it is.
+
+# %%
+short = gw.by_size({}, {}, cpu={"iters": 120, "coarse_iters": 90})
+setup = gw.one_sided_setup(gw.notebook_config(symmetry="on", **short))
+tiles = gw.reference_tiles(setup.references, 4, 96)  # 4 of the 8 references
+fig = gw.image_grid_figure({f"reference {k}": tile for k, tile in enumerate(tiles)}, size=1.8)
+
+# %% [markdown]
+# The panel runs the whole pipeline with or without the two losses (`symmetry="on"` or `"off"`;
+# at the default size 120 iterations, about half a minute). Its picture: the references' shape,
+# and the result coloured by its mirror asymmetry: for each mirror pair of the source, the distance
+# between one vertex and the mirror image of the other (`gw.pair_asymmetry`, in units of the
+# bounding-box diagonal; pale = symmetric, dark red = 0.04 or more). The next cells run it once
+# with the losses and once without, as ticking the box and pressing Run would.
+
+# %%
+panel = gw.symmetry_run_panel(setup)
+panel
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+with_losses = panel.run()
+without = panel.set(symmetry=False).run()
+runs = {"with symmetry losses": with_losses, "without": without}
+gw.show_mesh(*gw.asymmetry_items(setup, runs))
+
+# %% [markdown]
+# Without the losses the result follows the references onto one side: one arm grows, the other
+# does not. With them the mirror pairs of the source hold the two sides together, and the
+# result is a compromise that stays closer to mirror-symmetric (the mean mirror-pair distance,
+# in the titles above, at least halves):
+
+# %%
+# NBVAL_CHECK_OUTPUT
+pairs = gw.source_pairs(setup)
+asym = {name: gw.mirror_asymmetry(r.vertices, pairs)["mean"] for name, r in runs.items()}
+source = gw.mirror_asymmetry(setup.source.mesh.vertices, pairs)["mean"]
+print("the source is mirror-symmetric:", source < 1e-9)
+print("without the losses, at least twice as asymmetric:", asym["without"] > 2 * asym["with symmetry losses"])
+
+# %% [markdown]
+# Imposing the source's symmetry is the paper's rule, and it holds back a style that is meant to
+# be asymmetric. The kit's default (`symmetry="auto"` with `symmetry_reference_iou=0.9` in the
+# `cpu` preset) first asks the references: a plane is kept only when each reference view and the
+# view mirrored across the plane show mirrored silhouettes. Here they do not, so `auto` would
+# drop the plane (with a warning) and run as `"off"`; 07_ablations switches symmetry off to compare.
+
+# %%
+# NBVAL_CHECK_OUTPUT
+from geostyle_lab.geometry.symmetry import reference_mirror_agreement
+
+planes = detect_symmetry(setup.source.mesh.vertices)
+iou = reference_mirror_agreement(planes, setup.references)[0]
+print("the references agree with the mirror plane (IoU >= 0.9), so auto keeps it:", iou >= 0.9)
 
 # %% [markdown]
 # **Full size on a GPU.** The notebooks run at `GEOSTYLE_NB_SIZE=cpu` by default (a minute or so on

@@ -13,9 +13,10 @@
 # ---
 
 # %% [markdown]
-# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`, 12 iterations a run): run the
-# > notebook for the real runs (the default size, `cpu`: three runs of 80 iterations, about a minute
-# > and a half on 2 cores). The gallery pictures are the benchmark's own, at full size.
+# > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`, 12 to 16 iterations a run): run
+# > the notebook for the real runs (the default size, `cpu`: three ablation runs and two comparison
+# > runs of 80 iterations, one bend of 200, about three minutes on 2 cores). The gallery pictures
+# > are the benchmark's own, at full size.
 #
 # # 07 · Ablations: cages, symmetry, and the encoder
 #
@@ -137,7 +138,77 @@ except errors.ConfigError as exc:  # not fetched
     print("skipped:", str(exc).split(";")[-1].strip())
 
 # %% [markdown]
-# ## 5. Approximate encoder vs VAE (tiny SDXL)
+# **Live, on a mesh every machine has.** The open tube of §5 bent sideways by the cactus's
+# parabola (`gw.bent_pair`: `geostyle_lab.quality.bend`, a known non-affine map; the tube is one
+# part, so its affine ceiling is the best single affine map, a shear). The run is the notebook
+# size's (200 iterations at the default size, about half a minute; 16 in CI, too few to bend
+# anything). Beside the result, the affine ceiling drawn: what cages alone could make.
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+bent = gw.bent_pair("tube_longer", amount=0.5)
+bend_run = gw.run_stylizer(gw.pair_setup(bent))
+gw.show_mesh(*gw.bend_items(bent, bend_run))
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+m = gw.bend_measures(bent, bend_run)
+print(f"Chamfer ratio to the bent tube: result {m['chamfer_ratio']:.2f}, affine ceiling {m['affine_ratio']:.2f}; "
+      f"beyond the ceiling: {m['chamfer_ratio'] < m['affine_ratio']}")
+
+# %% [markdown]
+# At the default size the result passes the ceiling (about 0.26 against 0.42 on this machine):
+# the fine stage bent the tube. What every size keeps, checked:
+
+# %%
+# NBVAL_CHECK_OUTPUT
+print("the best affine map gets part way, not all the way:", 0.2 < m["affine_ratio"] < 0.8)
+print("the run moved toward the bent tube:", m["chamfer_ratio"] < 1.0, "; inverted faces:", m["inverted_faces"])
+
+# %% [markdown]
+# ## 5. GeoStyle and the baselines
+#
+# `geostyle_lab.baselines` builds the paper's baselines as configurations of the same pipeline
+# (docs/method.md §13): the same reference prior, renderer, views and iterations, each with its own
+# deformer — Paparazzi (vertex offsets, filtered), N3MR (free offsets, Laplacian), Text2Mesh (a
+# neural field along the normal), TextDeformer (Jacobians, no cages, no symmetry) and MeshUp
+# (TextDeformer's Jacobians with a region weight). `benchmarks/bench_comparison.py` runs them all
+# on the kit's pairs (benchmarks/results/comparison.md); its gallery on the open tube made 1.6x
+# longer (source, each method's result with its Chamfer ratio to the target, target):
+
+# %%
+strip = gw.comparison_strip("tube_longer")  # benchmarks/results/comparison_gallery_tube_longer.png
+title = "comparison_gallery_tube_longer.png (cpu preset, seed 0)"
+fig = gw.image_grid_figure({title: strip}, size=9.0, height=1.6) if strip is not None else print("no stored gallery")
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+for r in gw.stored_comparison("tube_longer") or []:
+    print(f"{r['method']:12s} Chamfer ratio {r['chamfer_ratio']:.2f}, inverted faces {r['inverted_faces']}, "
+          f"roughness x{r['roughness_ratio']:.2f}")
+
+# %% [markdown]
+# The panel: choose a method and press Run. Its picture puts the benchmark's stored result of
+# that method (the whole `cpu` preset, 600 iterations) beside a live run of it here, on the
+# notebook's short schedule (80 iterations at the default size; the baselines have no coarse
+# stage, so all of theirs are fine steps): the benchmark's own code path
+# (`geostyle_lab.quality.run_pair` with `baselines.method_config`). MeshUp has no stored row: on a
+# pair with no region of interest it is TextDeformer. The cell runs GeoStyle, then N3MR.
+
+# %%
+compare = gw.comparison_panel("tube_longer", gw.notebook_config(**short))
+compare
+
+# %%
+live = {method: compare.set(method=method).run()["measures"] for method in ("geostyle", "n3mr")}
+
+# %%
+# NBVAL_CHECK_OUTPUT
+for method, m in live.items():
+    print(f"{method}: moved toward the target {m['chamfer_ratio'] < 1.0}, faces identical {m['faces_identical']}")
+
+# %% [markdown]
+# ## 6. Approximate encoder vs VAE (tiny SDXL)
 #
 # The same SDS step on the same render through both encoders. The paper's observation is
 # that through the VAE encoder the gradient reaching the mesh is tiny and badly conditioned;
@@ -151,7 +222,7 @@ for name, step in steps.items():
     print(f"{name}: latents {step['latents']}, gradient reaches the mesh: {step['grad_norm'] > 0}")
 
 # %% [markdown]
-# ## 6. Full size on a GPU
+# ## 7. Full size on a GPU
 #
 # Each ablation is a config switch of `geostyle stylize`:
 #

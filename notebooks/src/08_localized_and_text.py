@@ -14,7 +14,8 @@
 
 # %% [markdown]
 # > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`): run the notebook for the
-# > default size (`cpu`: the `cpu` preset cut to 200 iterations, about a minute on 2 cores).
+# > default size (`cpu`: the `cpu` preset cut to 120 iterations, two runs of about half a minute
+# > each on 2 cores).
 #
 # # 08 · Localized deformation and text conditions
 #
@@ -29,7 +30,7 @@
 # "A TOK style giraffe", to steer SDXL. The offline reference prior has no text input —
 # it only knows its images — so on CPU the prompt is carried through the config but does
 # not change the result; the tiny SDXL shows that the text reaches the UNet.
-# **What differs on CPU:** as in 06 (the reference prior; the `cpu` preset cut to 200 iterations,
+# **What differs on CPU:** as in 06 (the reference prior; the `cpu` preset cut to 120 iterations,
 # 16 at 64² in CI). The source here is the quadruped (its neck and head are parts).
 
 # %% [markdown]
@@ -45,16 +46,20 @@ print("notebook size:", SIZE)
 # ## 1. The part picker
 #
 # A multi-select of the part names, a text box and a Run button: the choice takes effect when
-# Run is pressed, and the panel's progress bar counts the iterations. Here the cell picks the
-# neck and head and the text "giraffe"; the next cell runs the panel, as the button would. The
-# check below compares the mean relative change of the edges of each part: the picked ones
-# deform, the rest moves (nearly) rigidly — the Poisson fit spreads a small residual.
+# Run is pressed, and the panel's progress bar counts the iterations. Its picture: the source
+# with the picked parts dark, beside the result coloured by how far each vertex moved from the
+# source (pale: not at all; dark red: a tenth of the bounding-box diagonal or more). Here the cell
+# picks the neck and head and the text "giraffe"; the next cell runs the panel, as the button
+# would. The check below compares the mean relative change of the edges of each part: the
+# picked ones deform, the rest keeps its shape.
 
 # %%
-setup = gw.demo_setup(source="quadruped", style="quadruped_giraffe")
+short = gw.by_size({}, {}, cpu={"iters": 120, "coarse_iters": 90})
+setup = gw.demo_setup(gw.notebook_config(**short), source="quadruped", style="quadruped_giraffe")
 panel = gw.part_picker_panel(setup)
 names = setup.source.part_names
-panel.set(local_parts=(names.index("neck"), names.index("head")), text="giraffe")
+picked = (names.index("neck"), names.index("head"))
+panel.set(local_parts=picked, text="giraffe")
 panel
 
 # %%
@@ -76,7 +81,30 @@ print("picked parts change more than 5x the others:", inside > 5 * outside)
 print("prompt:", repr(cfg.guidance.full_prompt))
 
 # %% [markdown]
-# ## 2. The text reaches SDXL
+# ## 2. With and without localization
+#
+# The giraffe's references differ from the quadruped everywhere: a longer neck, but also legs
+# twice as long and a shorter body. A run on the whole mesh follows them everywhere; the
+# localized run changes the neck and head only and leaves the rest where it was. The same panel
+# with no part picked (what unselecting every part and pressing Run does), then both results
+# side by side, coloured as in the panel, and the mean displacement outside the neck and head
+# (`gw.outside_displacement`, in bounding-box diagonals).
+
+# %%
+# NBVAL_IGNORE_OUTPUT
+localized = result
+free = panel.set(local_parts=()).run()
+runs = {"localized": localized, "not localized": free}
+gw.show_mesh(*gw.displacement_items(setup, runs, picked))
+
+# %%
+# NBVAL_CHECK_OUTPUT
+outside = {name: gw.outside_displacement(setup, r, picked)["outside_mean"] for name, r in runs.items()}
+print("localized: the rest moved less than 1e-4 of the diagonal:", outside["localized"] < 1e-4)
+print("not localized: the rest moved more than 0.005 of it:", outside["not localized"] > 0.005)
+
+# %% [markdown]
+# ## 3. The text reaches SDXL
 #
 # On the tiny SDXL the prompt embeddings of "A TOK style sculpture" and "A TOK style
 # giraffe" differ, so their noise predictions — and SDS gradients — differ.
@@ -98,7 +126,7 @@ print("embedding shape:", tuple(emb["giraffe"].shape))
 print("prompts give different embeddings:", not torch.allclose(emb["giraffe"], emb["sculpture"]))
 
 # %% [markdown]
-# ## 3. Full size on a GPU
+# ## 4. Full size on a GPU
 #
 # ```bash
 # geostyle parts my_mesh.obj --num-parts 6 --out parts.npy      # or PartField's labels
