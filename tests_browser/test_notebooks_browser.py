@@ -3,8 +3,9 @@
 For every notebook: open it (trusted, as ``make lab`` does) and check that its stored widgets
 render as widgets before anything runs; Run All; no error output, no widget shown as text, at
 least one live widget; save and check the widget state was saved with it. In 03 and 05 a slider
-is moved, in 06 a toggle is ticked and Run pressed: the panel's *picture* must change (a pixel
-difference of its rendered image, not only its text). The notebooks run at the CI size
+is moved, in 05 and 06 a toggle is ticked and Run pressed, in 07 (the method) and 08 (the parts)
+a select is changed and Run pressed: the panel's *picture* must change (a pixel difference of its
+rendered image, not only its text). The notebooks run at the CI size
 (``GEOSTYLE_NB_SIZE=ci``, set here explicitly); one more test runs 00 at the users' default size
 (no variable), records its time and checks its Chamfer ratio to the target. Screenshots go to
 ``tests_browser/screenshots/``.
@@ -65,7 +66,12 @@ SLIDERS = {  # notebook -> (panel title, slider label, new value): an auto panel
     "05_symmetry": ("Symmetry detection", "bump amplitude", "0.2"),
 }
 TOGGLES = {  # notebook -> (panel title, checkbox label): (un)tick it, press Run, the picture must change
+    "05_symmetry": ("Stylization and symmetry", "symmetry losses"),
     "06_coarse_to_fine": ("GeoStyle coarse-to-fine", "coarse stage (cages)"),
+}
+SELECTS = {  # notebook -> (panel title, labels to choose in its first select): choose, Run; picture changes
+    "07_ablations": ("GeoStyle and the baselines", ["paparazzi"]),  # a dropdown: the method
+    "08_localized_and_text": ("Localized deformation and text", ["neck", "head"]),  # a multi-select
 }
 PICTURE_CHANGE = 0.003  # fraction of a panel picture's pixels that must change (by more than 24 of 255)
 QUICKSTART = "00_quickstart"
@@ -405,6 +411,19 @@ def test_notebook_in_jupyterlab(lab, browser, name):
             change = _changed(picture, _panel_picture(page, title, src)[0])
             box.screenshot(path=str(SHOTS / f"{name}_toggled.png"))
             assert change > PICTURE_CHANGE, f"{name}: toggling {label!r} changed {change:.2%} of the picture"
+        if name in SELECTS:  # a Run panel: a dropdown or multi-select and Run change its picture
+            title, labels = SELECTS[name]
+            box = _panel_box(page, title)
+            picture, src = _panel_picture(page, title)
+            assert picture is not None, f"{name}: the panel {title!r} shows no picture"
+            select = box.locator("select").first
+            select.scroll_into_view_if_needed()
+            select.select_option(label=labels)
+            _press_run(page, box, RUN_TIMEOUT_S)
+            page.wait_for_timeout(500)
+            change = _changed(picture, _panel_picture(page, title, src)[0])
+            box.screenshot(path=str(SHOTS / f"{name}_selected.png"))
+            assert change > PICTURE_CHANGE, f"{name}: choosing {labels} changed {change:.2%} of the picture"
         if name in BUTTONS:
             box = _panel_box(page, BUTTONS[name])
             _press_run(page, box, RUN_TIMEOUT_S)
