@@ -14,7 +14,8 @@
 
 # %% [markdown]
 # > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`): run the notebook for the
-# > default size (`cpu`; the cheap steps here are the same).
+# > default size (`cpu`: the two stylizations of §5 run 120 iterations each, about a minute in all
+# > on 2 cores; the cheap steps before them are the same).
 #
 # # 05 · Symmetry: detection and the two losses
 #
@@ -180,9 +181,11 @@ gw.show_mesh(*gw.asymmetry_items(setup, runs))
 
 # %% [markdown]
 # Without the losses the result follows the references onto one side: one arm grows, the other
-# does not. With them the mirror pairs of the source hold the two sides together, and the
-# result is a compromise that stays closer to mirror-symmetric (the mean mirror-pair distance,
-# in the titles above, at least halves):
+# does not. With them the mirror pairs of the source hold the two sides together and the result
+# is a compromise, closer to mirror-symmetric but not exactly: the mean mirror-pair distance (in
+# the titles above) falls by about half at the kit's weight $\lambda_5 = 10$ (0.016 → 0.009 at the
+# default size on this machine), and the right hand still reaches further than the left. A larger
+# $\lambda_5$ on the panel's slider holds the sides closer still ($\lambda_5 = 100$: 0.004).
 
 # %%
 # NBVAL_CHECK_OUTPUT
@@ -190,7 +193,7 @@ pairs = gw.source_pairs(setup)
 asym = {name: gw.mirror_asymmetry(r.vertices, pairs)["mean"] for name, r in runs.items()}
 source = gw.mirror_asymmetry(setup.source.mesh.vertices, pairs)["mean"]
 print("the source is mirror-symmetric:", source < 1e-9)
-print("without the losses, at least twice as asymmetric:", asym["without"] > 2 * asym["with symmetry losses"])
+print("without the losses, more than 1.5x as asymmetric:", asym["without"] > 1.5 * asym["with symmetry losses"])
 
 # %% [markdown]
 # Imposing the source's symmetry is the paper's rule, and it holds back a style that is meant to

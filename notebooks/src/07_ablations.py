@@ -15,7 +15,7 @@
 # %% [markdown]
 # > **Stored outputs are the CI miniature** (`GEOSTYLE_NB_SIZE=ci`, 12 to 16 iterations a run): run
 # > the notebook for the real runs (the default size, `cpu`: three ablation runs and two comparison
-# > runs of 80 iterations, one bend of 200, about three minutes on 2 cores). The gallery pictures
+# > runs of 80 iterations, one bend of 200, about two minutes and a half on 2 cores). The gallery pictures
 # > are the benchmark's own, at full size.
 #
 # # 07 · Ablations: cages, symmetry, and the encoder
