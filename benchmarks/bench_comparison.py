@@ -19,10 +19,9 @@ exercises the path on random weights; those numbers are not comparable with the 
 ``--manifest DIR``: write the same runs as a ``geostyle batch`` manifest instead of running them
 (DIR/comparison.yaml, with each pair's source mesh, part labels and references beside it), so
 that they run on Ray across a cluster: ``geostyle batch DIR/comparison.yaml --out RUNS``; then
-``geostyle eval --target`` (and ``--fid``) scores each result. Caveat: batch fits every job's
-schedule with a coarse fraction of one half (``config.fit_schedule``), which turns the coarse-only
-``cpu`` preset into 150 coarse + 150 fine iterations, so GeoStyle's batch runs are not those of
-this script (the baselines, with no coarse stage, are).
+``geostyle eval --target`` (and ``--fid``) scores each result. A batch job's schedule is the
+preset's own (``config.configure`` keeps its coarse fraction), so the batch runs are those of
+this script.
 
 ``--sweep``: the fairness sweep of each baseline's learning rate and regularization weight
 (:data:`SWEEP`), to be run on the developers' pairs, not on the pairs reported; it writes

@@ -665,6 +665,19 @@ class RenderConfig:
     normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases;
     BENCHMARKS.md, Quality). A floor bounds it by 1/normal_floor and changes only those pixels
     (shaded toward the ambient)."""
+    shading: Choice("clay", "environment") = "clay"
+    """How the optimization's renders are shaded. ``clay`` (kit): matte ivory under an ambient and
+    three directional lights, display values as they are. ``environment`` (official code; the
+    paper does not say, so ``paper`` takes it too): diffuse ivory under an environment light, turned
+    about the vertical by one of ``light_rotations`` angles per camera, sRGB-encoded
+    (``render.environment``, docs/method.md §9)."""
+    environment: Text | None = None
+    """With ``shading=environment``: the equirectangular environment map (``.hdr``, ``.npy`` or an
+    8-bit image), Y up. None: the built-in studio light (a sky, a ground, a soft sun), a stand-in
+    for the official code's HDR file, which the kit does not ship."""
+    light_rotations: IntIn(1, 4096) = 32
+    """With ``shading=environment``: how many fixed random turns of the environment the cameras
+    share (official: 32; 1: the map as it is)."""
 
 
 @section
@@ -950,7 +963,7 @@ def paper_config() -> StylizeConfig:
         symmetry=SymmetryConfig(mode="off", symmetry_rule="paper"),
         guidance=GuidanceConfig(sds_reduction="batch_mean", encoder_view_sampling="official",
                                 encoder_resize="bilinear_aa"),
-        render=RenderConfig(frame="largest_side", resolution=1024),
+        render=RenderConfig(frame="largest_side", resolution=1024, shading="environment"),
     )
 
 

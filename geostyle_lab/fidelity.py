@@ -68,6 +68,10 @@ MECHANICS: tuple[Mechanic, ...] = (
          "bilinear_aa", "bilinear_aa", "area"),
     # rendering and cameras
     _row("render resolution", NOT_STATED, "1024² (`train_res`)", "render.resolution", 1024, 1024, 128),
+    _row("shading", NOT_STATED, "diffuse ivory under an HDR environment map, 32 random turns, sRGB",
+         "render.shading", "environment", "environment", "clay"),
+    _row("light rotations", NOT_STATED, "32 (`num_envlight_rotations`)", "render.light_rotations",
+         32, 32, 32),
     _row("normalization", NOT_STATED, "largest bounding-box side 2 (nvdiffrec `unit_size`)", "render.frame",
          "largest_side", "largest_side", "diagonal"),
     _row("camera distance", "5", "5 (fixed: `adapt_dist` is never read)", "render.distance", 5.0, 5.0, 3.5),

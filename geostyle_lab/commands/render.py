@@ -1,6 +1,6 @@
 """``geostyle render``: turntable pictures of a mesh with the kit's differentiable renderer.
 
-    geostyle render MESH --out DIR [--views 8] [--res 256] [--shading clay|normal]
+    geostyle render MESH --out DIR [--views 8] [--res 256] [--shading clay|environment|normal]
                          [--elevation 20] [--distance 5] [--fov 30] [--supersample 2]
                          [--background R,G,B] [--device cpu|cuda] [--overwrite]
 
@@ -40,7 +40,8 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder (refused if non-empty)")
     p.add_argument("--views", type=int, default=8, help="number of turntable views (default 8)")
     p.add_argument("--res", type=int, default=256, help="image side in pixels (default 256)")
-    p.add_argument("--shading", default="clay", choices=("clay", "normal"), help="clay (default) or normal")
+    p.add_argument("--shading", default="clay", choices=("clay", "environment", "normal"),
+                   help="clay (default), environment (ivory under the built-in studio light, sRGB) or normal")
     p.add_argument("--elevation", type=float, default=20.0, help="camera elevation in degrees (default 20)")
     p.add_argument("--distance", type=float, default=5.0, help="camera distance (default 5)")
     p.add_argument("--fov", type=float, default=30.0, help="vertical field of view in degrees (default 30)")

@@ -46,6 +46,7 @@ import torch.nn.functional as F
 
 from geostyle_lab.errors import ConfigError, MeshError, ShapeError
 from geostyle_lab.render.cameras import Views
+from geostyle_lab.render.environment import EnvironmentMaterial
 from geostyle_lab.render.rasterizer import Fragments, SearchTuning, _rasterize, check_faces
 from geostyle_lab.render.shading import (
     ClayMaterial,
@@ -59,7 +60,10 @@ from geostyle_lab.render.shading import (
     vertex_normals,
 )
 
-__all__ = ["Renderer", "COVERAGE_CUTOFF", "pixel_normal"]
+__all__ = ["Renderer", "COVERAGE_CUTOFF", "SHADINGS", "pixel_normal"]
+
+#: the renderer's shadings (the config's ``render.shading`` offers the first two)
+SHADINGS = ("clay", "environment", "normal")
 
 #: Default blur radius: faces farther than this contribute less than this coverage.
 COVERAGE_CUTOFF = 1e-2
@@ -92,8 +96,12 @@ class Renderer:
         gamma: depth softness of the colour blend, in the units of depth (vertex units).
         faces_per_pixel: K, the nearest faces kept per pixel (1 when hard).
         background: RGB in [0, 1] or ``"random"`` (one colour per view from ``generator``).
-        shading: ``"clay"`` (matte ivory, see :class:`ClayMaterial`) or ``"normal"`` (normal map).
-        material: a :class:`ClayMaterial` (albedo, ambient, lights).
+        shading: ``"clay"`` (matte ivory, see :class:`ClayMaterial`), ``"environment"`` (diffuse
+            ivory under an environment light, sRGB, see
+            :class:`~geostyle_lab.render.environment.EnvironmentMaterial`) or ``"normal"`` (normal map).
+        material: a :class:`ClayMaterial` (albedo, ambient, lights) for ``"clay"``.
+        environment: an :class:`~geostyle_lab.render.environment.EnvironmentMaterial` for
+            ``"environment"`` (default: the built-in studio light, 32 rotations).
         supersample: render ``supersample`` times larger and average-pool back.
         near: faces with a vertex at depth ``<= near`` are dropped (no partial clipping).
         max_slots: bound on the (face, pixel) slots the rasterizer evaluates at once.
@@ -118,6 +126,7 @@ class Renderer:
         background: Sequence[float] | str = (1.0, 1.0, 1.0),
         shading: str = "clay",
         material: ClayMaterial | None = None,
+        environment: EnvironmentMaterial | None = None,
         supersample: int = 1,
         near: float = 1e-2,
         max_slots: int = 1 << 22,
@@ -132,8 +141,8 @@ class Renderer:
             raise ConfigError(f"faces_per_pixel must be >= 1, got {faces_per_pixel}")
         if mode not in ("opaque", "softras"):
             raise ConfigError(f"mode must be 'opaque' or 'softras', got {mode!r}")
-        if shading not in ("clay", "normal"):
-            raise ConfigError(f"shading must be 'clay' or 'normal', got {shading!r}")
+        if shading not in SHADINGS:
+            raise ConfigError(f"shading must be one of {', '.join(SHADINGS)}, got {shading!r}")
         if int(supersample) < 1:
             raise ConfigError(f"supersample must be >= 1, got {supersample}")
         if isinstance(background, str):
@@ -154,6 +163,9 @@ class Renderer:
         self.background = background if isinstance(background, str) else tuple(float(c) for c in background)
         self.shading = shading
         self.material = material or ClayMaterial()
+        if shading == "environment" and environment is None:
+            environment = EnvironmentMaterial.from_environment()
+        self.environment = environment
         self.supersample = int(supersample)
         self.near = float(near)
         self.max_slots = int(max_slots)
@@ -166,8 +178,11 @@ class Renderer:
         (:class:`geostyle_lab.config.RenderConfig`) describes: its resolution, soft-edge width
         ``sigma``, background and ``normal_floor``; the other fields are the cameras' and the
         framing's."""
+        environment = None
+        if render.shading == "environment":
+            environment = EnvironmentMaterial.from_environment(render.environment, render.light_rotations)
         return cls(resolution=render.resolution, sigma=render.sigma, background=render.background,
-                   normal_floor=render.normal_floor)
+                   normal_floor=render.normal_floor, shading=render.shading, environment=environment)
 
     def __repr__(self) -> str:
         return (
@@ -244,7 +259,7 @@ class Renderer:
     ) -> dict[str, torch.Tensor]:
         """Render ``vertices (V, 3)`` (or ``(B, V, 3)``, one mesh per view) with ``faces (F, 3)``.
 
-        ``vertex_colors (V, 3) | (B, V, 3)`` replaces the material's albedo in clay shading.
+        ``vertex_colors (V, 3) | (B, V, 3)`` replaces the material's albedo in clay and environment shading.
         ``generator`` drives ``background="random"``. Returns the dict described in the module
         docstring.
         """
@@ -304,6 +319,14 @@ class Renderer:
             else:
                 albedo = vertices.new_tensor(self.material.albedo)
             colour = clay_shading(normal, b_pix, dirs, power, albedo, self.material.ambient)
+        elif self.shading == "environment":
+            albedo = None
+            if vertex_colors is not None:
+                albedo = segment_sum(
+                    weights * interpolate(vertex_colors.to(vertices), faces, frags), lengths, pixel,
+                    cpu_fast_paths=fast,
+                )
+            colour = self.environment.shade(normal, b_pix, self.environment.rotations(views), albedo)
         else:
             colour = normal_shading(normal)
         background = self._background(nb, vertices, generator)
