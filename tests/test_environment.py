@@ -199,3 +199,16 @@ def test_renderer_from_config_and_presets(tmp_path):
     assert lit.min() >= 0 and lit.max() <= 1 and lit.std() > 0.02  # shaded, not flat
     with pytest.raises(ConfigError, match="missing.hdr"):
         Renderer.from_config(RenderConfig(shading="environment", environment=str(tmp_path / "missing.hdr")))
+
+
+def test_references_command_renders_under_the_environment(tmp_path):
+    from geostyle_lab.cli import main
+    from geostyle_lab.guidance.references_io import load_references
+
+    clay, env = tmp_path / "clay", tmp_path / "env"
+    for out, shading in ((clay, "clay"), (env, "environment")):
+        assert main(["references", "sample:table", "--out", str(out), "--views", "2", "--res", "24",
+                     "--shading", shading, "--no-progress"]) == 0
+    a, b = load_references(clay), load_references(env)
+    assert torch.equal(a.images[:, 3], b.images[:, 3])  # same silhouettes
+    assert (a.images[:, :3] - b.images[:, :3]).abs().max() > 0.05  # other light

@@ -1,10 +1,13 @@
 """``geostyle references``: render a style mesh into a reference folder (RGBA PNGs + views.json).
 
-    geostyle references STYLE_MESH --views 8 --out DIR [--res 256] [--elevation 20] [--overwrite]
+    geostyle references STYLE_MESH --views 8 --out DIR [--res 256] [--elevation 20]
+                        [--shading clay|environment|normal] [--overwrite]
 
 STYLE_MESH is a mesh file or a sample name ``sample:quadruped_giraffe``. The folder can be
 given to the offline reference prior (``geostyle stylize --style DIR``), which then conditions
-on the rendered views. See notebooks/01_style_extraction.ipynb.
+on the rendered views. ``--shading`` should be the run's ``render.shading`` (``environment`` for
+the ``paper`` and ``official`` presets: the built-in studio light, turned per camera as the run
+turns it). See notebooks/01_style_extraction.ipynb.
 """
 
 from __future__ import annotations
@@ -33,6 +36,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--start", type=float, default=0.0, help="azimuth of the first view in degrees (default 0)"
     )
+    p.add_argument("--shading", default="clay", choices=("clay", "environment", "normal"),
+                   help="clay (default; the cpu preset), environment (the paper and official presets) or normal")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -52,6 +57,7 @@ def run(args) -> int:
         distance=args.distance,
         fov=args.fov,
         start_azimuth=args.start,
+        shading=args.shading,
         overwrite=args.overwrite,
         progress=not args.no_progress,
     )

@@ -457,8 +457,8 @@ def render_references(
     :class:`geostyle_lab.geometry.mesh.Mesh` or ``(vertices (V, 3), faces (F, 3))``. With ``normalize``
     the mesh is first normalized (bounding-box diagonal 2, centred), like every mesh the kit
     optimizes. Views: azimuth ``start_azimuth + 360 i / n``, fixed ``elevation``, ``distance``,
-    ``fov``. Images are straight RGBA with the renderer's alpha (``shading`` "clay" or
-    "normal"), rendered hard (``sigma=0``: interior alpha exactly 1, no soft-edge halo) and
+    ``fov``. Images are straight RGBA with the renderer's alpha (``shading`` "clay",
+    "environment" or "normal"), rendered hard (``sigma=0``: interior alpha exactly 1, no soft-edge halo) and
     antialiased by ``supersample``. With ``out_dir`` they are written as PNGs plus views.json
     (a non-empty folder is refused unless ``overwrite``; a failed write raises
     :class:`~geostyle_lab.errors.OutputError` naming the path). ``progress``: a tqdm bar.
