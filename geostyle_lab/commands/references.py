@@ -37,7 +37,7 @@ def register(subparsers) -> None:
         "--start", type=float, default=0.0, help="azimuth of the first view in degrees (default 0)"
     )
     p.add_argument("--shading", default="clay", choices=("clay", "environment", "normal"),
-                   help="clay (default; the cpu preset), environment (the paper and official presets) or normal")
+                   help="clay (default; the cpu preset), environment (paper, official presets) or normal")
     p.add_argument("--overwrite", action="store_true", help="write into a non-empty output folder")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
