@@ -515,6 +515,11 @@ class SymmetryConfig:
     the smallest silhouette IoU between a reference and the mirrored picture from the mirrored
     camera must reach this value (``symmetry.reference_mirror_agreement``). The paper takes the
     source's symmetry as the target's, which holds an asymmetric style back. None = off (paper)."""
+    symmetry_loss_kind: Choice("paper", "excess") = "paper"
+    """``paper``: L_mid + L_dir as the paper writes them, 0 only on an exactly symmetric mesh.
+    ``excess`` (kit): only what exceeds the source's own L_mid and L_dir (per plane), so a source
+    that is symmetric only up to its mesh (most real meshes) is not pulled into exact symmetry;
+    the same as ``paper`` on an exactly symmetric source (``geometry.symmetry.symmetry_excess``)."""
 
 
 @section

@@ -88,6 +88,7 @@ INVALID: dict[str, list] = {
     "sigma": [-0.2, NAN, INF],
     "background": [[1.0, 1.0], [2.0, 0.0, 0.0], [NAN, 0.0, 0.0], [-0.5, 0.0, 0.0]],
     "shading": ["pbr", "normal", ""],
+    "symmetry_loss_kind": ["relative", ""],
     "environment": ["", "   "],
     "light_rotations": [0, -2, 4097, 1.5],
     "parts": [""],

@@ -11,7 +11,14 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from geostyle_lab.errors import ConfigError, MeshError, ShapeError
-from geostyle_lab.geometry.symmetry import MODES, detect_symmetry, mirror_pairs, reflect_points, symmetry_loss
+from geostyle_lab.geometry.symmetry import (
+    MODES,
+    detect_symmetry,
+    mirror_pairs,
+    reflect_points,
+    symmetry_excess,
+    symmetry_loss,
+)
 
 # ----------------------------------------------------------------------------------------------
 # test shapes: unions of box surfaces sampled on a lattice (exactly symmetric vertex sets)
@@ -258,6 +265,44 @@ def test_loss_zero_on_symmetric_and_positive_after_perturbation():
         assert symmetry_loss(x.detach() - 1e-3 * g / g.norm(), plane.pairs)[key].item() < term.item()
 
 
+def _bumped(v, plane, size):
+    side = (v - plane.point) @ plane.normal
+    c = v[np.argmax(side)]
+    weight = size * np.exp(-np.sum((v - c) ** 2, 1) / 0.3**2) * (side > 0)
+    return v + weight[:, None] * np.array([0.3, 1.0, -0.5])
+
+
+def test_excess_is_the_loss_on_a_symmetric_source():
+    v, _, _ = posed(quadruped(), [(1, 0, 0)], seed=4)
+    (plane,) = detect_symmetry(v)
+    x = torch.tensor(_bumped(v, plane, 0.2))
+    plain, excess = symmetry_loss(x, plane.pairs), symmetry_excess(x, torch.as_tensor(v), plane.pairs)
+    for key in ("mid", "dir", "sym"):
+        assert excess[key].item() == pytest.approx(plain[key].item(), rel=1e-6, abs=1e-15)
+
+
+def test_excess_leaves_an_asymmetric_source_alone_and_holds_its_level():
+    v, _, _ = posed(quadruped(), [(1, 0, 0)], seed=4)
+    (plane,) = detect_symmetry(v)
+    source = torch.tensor(_bumped(v, plane, 0.1))  # a source symmetric only up to a bump
+    assert symmetry_loss(source, plane.pairs)["sym"].item() > 1e-6
+    x = source.clone().requires_grad_(True)
+    out = symmetry_excess(x, source, plane.pairs)
+    assert out["sym"].item() == 0.0
+    out["sym"].backward()
+    assert x.grad.abs().max().item() == 0.0  # nothing pulls the source toward exact symmetry
+    less = torch.as_tensor(_bumped(v, plane, 0.05))  # more symmetric than the source: free
+    assert symmetry_excess(less, source, plane.pairs)["sym"].item() == 0.0
+    more = torch.as_tensor(_bumped(v, plane, 0.2))  # less symmetric: the excess, exactly
+    want = symmetry_loss(more, plane.pairs)
+    got = symmetry_excess(more, source, plane.pairs)
+    before = symmetry_loss(source, plane.pairs)
+    for key in ("mid", "dir"):
+        assert got[key].item() == pytest.approx(want[key].item() - before[key].item(), rel=1e-9)
+    several = symmetry_excess(more, source, [plane.pairs, plane.pairs])
+    assert several["sym"].item() == pytest.approx(2 * got["sym"].item(), rel=1e-12)
+
+
 def test_gradcheck_float64():
     v, pairs = random_pairs(1)
     v.requires_grad_(True)
@@ -385,3 +430,32 @@ def test_every_vertex_must_have_a_partner_within_tau1():
     assert detect_symmetry(stray) == []
     with pytest.raises(ConfigError, match="max_tol"):
         detect_symmetry(v, max_tol=0.0)
+
+
+def test_stylizer_symmetry_loss_kind_excess_starts_at_zero_on_an_asymmetric_source():
+    """In a run, ``symmetry_loss_kind=excess`` gives the symmetry term 0 on the source even when
+    the source is only nearly symmetric (the paper's loss is not 0 there)."""
+    from geostyle_lab.config import preset
+    from geostyle_lab.geometry.mesh import Mesh
+    from geostyle_lab.guidance.oracle import OracleGuidance
+    from geostyle_lab.method.objective import mesh_step_terms, weights
+    from geostyle_lab.run.stylizer import Stylizer
+
+    v, _, _ = posed(quadruped(), [(1, 0, 0)], seed=4)
+    (plane,) = detect_symmetry(v)
+    import trimesh
+
+    hull = trimesh.convex.convex_hull(v)  # a closed mesh with the quadruped's symmetric vertices
+    rng = np.random.default_rng(0)
+    noisy = hull.vertices + rng.normal(0, 2e-3, hull.vertices.shape)  # symmetric up to its mesh
+    mesh = Mesh(vertices=noisy, faces=hull.faces)
+    values = {}
+    for kind in ("paper", "excess"):
+        cfg = preset("cpu").override({"symmetry": "on", "symmetry_reference_iou": None,
+                                      "symmetry_loss_kind": kind, "resolution": 16})
+        st = Stylizer(cfg, mesh, OracleGuidance(noisy, hull.faces))
+        assert st.pairs, "the noisy hull keeps its plane"
+        w = {**weights(st.cfg, st.cfg.schedule.iters - 1), "sds": 0.0, "cage": 0.0}
+        terms, _ = mesh_step_terms(st.state, None, w)
+        values[kind] = float(terms["sym"])
+    assert values["paper"] > 1e-7 and values["excess"] == 0.0

@@ -55,6 +55,7 @@ __all__ = [
     "SymmetryPlane",
     "detect_symmetry",
     "mirror_pairs",
+    "symmetry_excess",
     "reflect_points",
     "symmetry_loss",
 ]
@@ -674,3 +675,28 @@ def symmetry_loss(vertices: torch.Tensor, pairs) -> dict[str, torch.Tensor]:
     else:
         direction = zero
     return {"mid": mid, "dir": direction, "sym": mid + direction}
+
+
+def symmetry_excess(vertices: torch.Tensor, source: torch.Tensor, pairs) -> dict[str, torch.Tensor]:
+    """The part of :func:`symmetry_loss` that exceeds the source's own (kit): per plane and term,
+    ``relu(term(vertices) − term(source))``, ``source (V, 3)`` the undeformed vertices.
+
+    A real mesh is rarely exactly symmetric: its mirror pairs are matched within a tolerance, so
+    the plain loss is above 0 on the source and pulls every pair into exact alignment, which
+    distorts the mesh. This form asks only that the deformed mesh be no less symmetric than the
+    source. On an exactly symmetric source (term 0) it is the plain loss. Same returns as
+    :func:`symmetry_loss`.
+    """
+    if _is_pair_sequence(pairs):
+        terms = [symmetry_excess(vertices, source, p) for p in pairs]
+        zero = vertices.sum() * 0.0
+        out = {k: sum((t[k] for t in terms), zero) for k in ("mid", "dir")}
+        out["sym"] = out["mid"] + out["dir"]
+        return out
+    now = symmetry_loss(vertices, pairs)
+    with torch.no_grad():
+        before = symmetry_loss(source.to(vertices), pairs)
+    out = {k: torch.relu(now[k] - before[k]) for k in ("mid", "dir")}
+    out["sym"] = out["mid"] + out["dir"]
+    return out
+

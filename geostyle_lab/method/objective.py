@@ -33,7 +33,7 @@ import torch
 from geostyle_lab.config import StylizeConfig
 from geostyle_lab.geometry.cage import AuxMesh, Cages, attachment_loss, cage_loss
 from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_cage_loss
-from geostyle_lab.geometry.symmetry import symmetry_loss
+from geostyle_lab.geometry.symmetry import symmetry_excess, symmetry_loss
 from geostyle_lab.method.schedule import cage_weight
 
 __all__ = [
@@ -235,10 +235,18 @@ def cage_step_terms(state: StepState, views, weights: dict[str, float]
     g = st.guidance(out["rgb"], views, generator=st.generator)
     terms = {"aux_sds": g["sds"]}
     if st.aux_pairs is not None and weights["aux_sym"] > 0:
-        terms["aux_sym"] = symmetry_loss(centres, st.aux_pairs)["sym"]
+        terms["aux_sym"] = _symmetry(st, centres, st.aux.centres_tensor(st.device), st.aux_pairs)
     if weights["attach"] > 0:
         terms["attach"] = attachment_loss(st.cages, *st.junctions)
     return terms, g
+
+
+def _symmetry(st: StepState, points: torch.Tensor, source: torch.Tensor, pairs) -> torch.Tensor:
+    """L_sym of ``points`` as ``symmetry.symmetry_loss_kind`` says (``source``: the same points
+    undeformed, for ``excess``)."""
+    if st.cfg.symmetry.symmetry_loss_kind == "excess":
+        return symmetry_excess(points, source, pairs)["sym"]
+    return symmetry_loss(points, pairs)["sym"]
 
 
 def mesh_step_terms(state: StepState, views, weights: dict[str, float]
@@ -256,7 +264,7 @@ def mesh_step_terms(state: StepState, views, weights: dict[str, float]
         terms["sds"] = g["sds"]
     terms["reg"] = st.field.regularization(reduction=st.cfg.weights.reg_reduction)
     if st.pairs is not None and weights["sym"] > 0:
-        terms["sym"] = symmetry_loss(verts, st.pairs)["sym"]
+        terms["sym"] = _symmetry(st, verts, st.source_vertices, st.pairs)
     if weights["cage"] > 0:
         if cages_cfg.cage_stage == "official" and st.refit is not None:
             terms["cage"] = official_cage_term(st, verts)
