@@ -1045,17 +1045,18 @@ def cpu_config() -> StylizeConfig:
     with bounded per-axis cage transforms and no mesh SDS; smoothed Jacobian gradients and
     ``uniform_adam`` in the fine stage; renders re-framed to the bounding box with a shared frame
     gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
-    the references' own cameras, no augmentation; symmetry planes the references agree with;
+    the references' own cameras, no augmentation; symmetry planes the references agree with, and
+    only the asymmetry beyond the source's own penalized; a light cage weight (λ6 = 1);
     128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),
-        weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=10.0, lambda_reg=0.001, lambda_sym=10.0),
+        weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=1.0, lambda_reg=0.001, lambda_sym=10.0),
         optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.01, optimizer="uniform_adam",
                           jacobian_smoothing=10.0, spike_clip=3.0),
         cages=CageConfig(per_axis_scale=True, cage_rotation="axis_angle", cage_bounds=(3.0, 10.0, 0.3),
                          aux_render="glued", cage_loss_kind="jacobian", aux_samples=128, aux_radius=0.06),
-        symmetry=SymmetryConfig(symmetry_reference_iou=0.9),
+        symmetry=SymmetryConfig(symmetry_reference_iou=0.9, symmetry_loss_kind="excess"),
         guidance=GuidanceConfig(reference_resolution=128, t_min=0.4, t_max=0.6, reference_augment=False,
                                 sds_blur=(0.1, 0.02)),
         render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
