@@ -212,3 +212,13 @@ def test_references_command_renders_under_the_environment(tmp_path):
     a, b = load_references(clay), load_references(env)
     assert torch.equal(a.images[:, 3], b.images[:, 3])  # same silhouettes
     assert (a.images[:, :3] - b.images[:, :3]).abs().max() > 0.05  # other light
+
+
+def test_the_encoder_is_fitted_under_the_runs_light():
+    from geostyle_lab.guidance.build import _fit_renderer, guidance_inputs
+
+    assert guidance_inputs(preset("cpu"))["shading"] == ("clay", None, 32)
+    assert guidance_inputs(preset("paper"))["shading"] == ("environment", None, 32)
+    assert _fit_renderer("clay", None, 32) is None  # the fit's own default renderer
+    r = _fit_renderer(*guidance_inputs(preset("official"))["shading"])
+    assert r.shading == "environment" and r.resolution == 1024 and len(r.environment.angles) == 32

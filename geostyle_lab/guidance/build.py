@@ -16,24 +16,40 @@ from geostyle_lab.guidance.references_io import load_references
 from geostyle_lab.guidance.sds import SDSConfig
 from geostyle_lab.guidance.sdxl import SDXLGuidance
 from geostyle_lab.guidance.sdxl_models import load_sdxl_components
+from geostyle_lab.render import Renderer
+from geostyle_lab.render.environment import EnvironmentMaterial
 
 __all__ = ["build_guidance", "guidance_inputs"]
 
 
+def _fit_renderer(shading: str, environment, light_rotations: int):
+    """The encoder fit's renderer (1024², the fit's default) under the run's light; None for clay
+    (the fit's default renderer)."""
+    if shading == "clay":
+        return None
+    return Renderer(resolution=1024, shading=shading,
+                    environment=EnvironmentMaterial.from_environment(environment, light_rotations))
+
+
 def guidance_inputs(cfg: StylizeConfig) -> dict:
     """What :func:`build_guidance` takes from a whole config: the ``guidance`` section and the
-    values of the other sections it reads (background, frame, seed, device). Two configs with
-    equal inputs build the same guidance."""
-    return {"guidance": cfg.guidance, "background": tuple(cfg.render.background), "frame": cfg.render.frame,
-            "seed": int(cfg.run.seed), "device": cfg.run.device}
+    values of the other sections it reads (background, frame, shading, seed, device). Two configs
+    with equal inputs build the same guidance."""
+    r = cfg.render
+    return {"guidance": cfg.guidance, "background": tuple(r.background), "frame": r.frame,
+            "seed": int(cfg.run.seed), "device": cfg.run.device,
+            "shading": (r.shading, r.environment, int(r.light_rotations))}
 
 
 def build_guidance(guidance: GuidanceConfig, *, background=(1.0, 1.0, 1.0), seed: int = 0,
-                   device: str = "cpu", frame: str = "diagonal", mesh: Mesh | None = None, references=None):
+                   device: str = "cpu", frame: str = "diagonal", shading=("clay", None, 32),
+                   mesh: Mesh | None = None, references=None):
     """The guidance the section ``guidance`` asks for: SDXL (model set) or the offline reference prior.
 
-    ``background`` (the render's), ``seed``, ``device`` and ``frame`` (the normalization of the
-    mesh an encoder is fitted on) come from the other sections (:func:`guidance_inputs`). ``mesh``
+    ``background`` (the render's), ``seed``, ``device``, ``frame`` (the normalization of the
+    mesh an encoder is fitted on) and ``shading`` (``render.shading``, ``render.environment``,
+    ``render.light_rotations``: the light the encoder is fitted under, as the optimization
+    renders) come from the other sections (:func:`guidance_inputs`). ``mesh``
     (normalized) is needed by SDXL to fit the approximate encoder when ``guidance.encoder`` is
     unset; ``references`` (loaded) overrides ``guidance.style`` for the prior.
     """
@@ -70,6 +86,7 @@ def build_guidance(guidance: GuidanceConfig, *, background=(1.0, 1.0, 1.0), seed
                     frame=frame,
                     view_distribution=g.encoder_view_sampling,
                     resize=g.encoder_resize,
+                    renderer=_fit_renderer(*shading),
                 )
             encoder.resize = g.encoder_resize
         return SDXLGuidance(
