@@ -68,6 +68,10 @@ MECHANICS: tuple[Mechanic, ...] = (
          "bilinear_aa", "bilinear_aa", "area"),
     # rendering and cameras
     _row("render resolution", NOT_STATED, "1024² (`train_res`)", "render.resolution", 1024, 1024, 128),
+    _row("shading", NOT_STATED, "diffuse ivory under an HDR environment map, 32 random turns, sRGB",
+         "render.shading", "environment", "environment", "clay"),
+    _row("light rotations", NOT_STATED, "32 (`num_envlight_rotations`)", "render.light_rotations",
+         32, 32, 32),
     _row("normalization", NOT_STATED, "largest bounding-box side 2 (nvdiffrec `unit_size`)", "render.frame",
          "largest_side", "largest_side", "diagonal"),
     _row("camera distance", "5", "5 (fixed: `adapt_dist` is never read)", "render.distance", 5.0, 5.0, 3.5),
@@ -87,7 +91,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("cage window", "—", "1000 (`cage_loss_epoch`; 1500 in 2 configs)", "schedule.cage_iters",
          1000, 1000, 1000),
     _row("cage weight λ6", NOT_STATED, "1000 (2000 in 1 config)", "weights.lambda_cage",
-         1000.0, 1000.0, 10.0),
+         1000.0, 1000.0, 1.0),
     _row("λ6(t)", "λ6 (1 − 0.99 t / N1)", "linear to λ6/100 over the window (no constant variant)",
          "weights.cage_decay", "linear", "linear", "linear"),
     # deformation
@@ -129,6 +133,8 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("symmetry rule", "every mirror distance < τ1, sum < τ2 (values not stated)",
          "pairs < 0.001 × largest side; ≥ V/10 pairs, mean error < 0.001 × largest side",
          "symmetry.symmetry_rule", "paper", "official", "tolerant"),
+    _row("symmetry loss", "L_mid + L_dir", "L_mid + L_dir", "symmetry.symmetry_loss_kind",
+         "paper", "paper", "excess"),
     _row("symmetry weight λ5", NOT_STATED, "1 where on (2 configs), else 0", "weights.lambda_sym",
          1.0, 1.0, 10.0),
     _row("aux symmetry weight λ2", NOT_STATED, "1 where on (2 configs), else 0", "weights.lambda_aux_sym",

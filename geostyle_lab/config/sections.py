@@ -260,6 +260,11 @@ class SymmetryConfig:
     the smallest silhouette IoU between a reference and the mirrored picture from the mirrored
     camera must reach this value (``symmetry.reference_mirror_agreement``). The paper takes the
     source's symmetry as the target's, which holds an asymmetric style back. None = off (paper)."""
+    symmetry_loss_kind: Choice("paper", "excess") = "paper"
+    """``paper``: L_mid + L_dir as the paper writes them, 0 only on an exactly symmetric mesh.
+    ``excess`` (kit): only what exceeds the source's own L_mid and L_dir (per plane), so a source
+    that is symmetric only up to its mesh (most real meshes) is not pulled into exact symmetry;
+    the same as ``paper`` on an exactly symmetric source (``geometry.symmetry.symmetry_excess``)."""
 
 
 @section
@@ -410,6 +415,19 @@ class RenderConfig:
     normals, whose derivative 1/|n| spikes where the blend nearly cancels (silhouettes, creases;
     BENCHMARKS.md, Quality). A floor bounds it by 1/normal_floor and changes only those pixels
     (shaded toward the ambient)."""
+    shading: Choice("clay", "environment") = "clay"
+    """How the optimization's renders are shaded. ``clay`` (kit): matte ivory under an ambient and
+    three directional lights, display values as they are. ``environment`` (official code; the
+    paper does not say, so ``paper`` takes it too): diffuse ivory under an environment light, turned
+    about the vertical by one of ``light_rotations`` angles per camera, sRGB-encoded
+    (``render.environment``, docs/method.md §9)."""
+    environment: Text | None = None
+    """With ``shading=environment``: the equirectangular environment map (``.hdr``, ``.npy`` or an
+    8-bit image), Y up. None: the built-in studio light (a sky, a ground, a soft sun), a stand-in
+    for the official code's HDR file, which the kit does not ship."""
+    light_rotations: IntIn(1, 4096) = 32
+    """With ``shading=environment``: how many fixed random turns of the environment the cameras
+    share (official: 32; 1: the map as it is)."""
 
 
 @section
