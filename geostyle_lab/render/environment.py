@@ -209,7 +209,7 @@ def read_environment(path: str | Path) -> np.ndarray:
             raise ConfigError(f"{path}: not an environment map (.hdr, .npy or an image)") from None
         env = srgb_to_linear(torch.from_numpy(srgb)).numpy().astype(np.float32)
     if env.ndim != 3 or env.shape[-1] != 3 or env.shape[0] < 2 or env.shape[1] < 2:
-        raise ConfigError(f"{path}: an environment map must be (H, W, 3), got {env.shape}")
+        raise ConfigError(f"{path}: not an (H, W, 3) environment map (shape {env.shape})")
     if not np.isfinite(env).all() or (env < 0).any():
         raise ConfigError(f"{path}: environment map has negative or non-finite radiance")
     return env
