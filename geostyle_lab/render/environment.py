@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image, UnidentifiedImageError
 
 from geostyle_lab.errors import ConfigError, ShapeError
 
@@ -200,8 +201,6 @@ def read_environment(path: str | Path) -> np.ndarray:
         except (OSError, ValueError) as exc:
             raise ConfigError(f"{path}: not a readable .npy array ({exc})") from None
     else:
-        from PIL import Image, UnidentifiedImageError
-
         try:
             with Image.open(path) as im:
                 srgb = np.asarray(im.convert("RGB"), dtype=np.float64) / 255.0
