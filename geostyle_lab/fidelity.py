@@ -91,7 +91,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("cage window", "—", "1000 (`cage_loss_epoch`; 1500 in 2 configs)", "schedule.cage_iters",
          1000, 1000, 1000),
     _row("cage weight λ6", NOT_STATED, "1000 (2000 in 1 config)", "weights.lambda_cage",
-         1000.0, 1000.0, 1.0),
+         1000.0, 1000.0, 10.0),
     _row("λ6(t)", "λ6 (1 − 0.99 t / N1)", "linear to λ6/100 over the window (no constant variant)",
          "weights.cage_decay", "linear", "linear", "linear"),
     # deformation

@@ -322,12 +322,12 @@ def cpu_config() -> StylizeConfig:
     ``uniform_adam`` in the fine stage; renders re-framed to the bounding box with a shared frame
     gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
     the references' own cameras, no augmentation; symmetry planes the references agree with, and
-    only the asymmetry beyond the source's own penalized; a light cage weight (λ6 = 1);
+    only the asymmetry beyond the source's own penalized;
     128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),
-        weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=1.0, lambda_reg=0.001, lambda_sym=10.0),
+        weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=10.0, lambda_reg=0.001, lambda_sym=10.0),
         optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.01, optimizer="uniform_adam",
                           jacobian_smoothing=10.0, spike_clip=3.0),
         cages=CageConfig(per_axis_scale=True, cage_rotation="axis_angle", cage_bounds=(3.0, 10.0, 0.3),
