@@ -23,6 +23,13 @@ that they run on Ray across a cluster: ``geostyle batch DIR/comparison.yaml --ou
 preset's own (``config.configure`` keeps its coarse fraction), so the batch runs are those of
 this script.
 
+``--results-dir DIR``: keep each run's result (DIR/METHOD/PAIR_sSEED.npz: the vertices, the
+measures and the config they came from) and reuse it when the same config asks again. Runs can be
+split over processes by method (``--methods geostyle,meshup`` in one, the rest in another, both
+with the same DIR), and a last call with every method then only loads: it computes FID/KID over
+the pooled renders and writes the table and the gallery. A result whose config differs is run
+again.
+
 ``--sweep``: the fairness sweep of each baseline's learning rate and regularization weight
 (:data:`SWEEP`), to be run on the developers' pairs, not on the pairs reported; it writes
 comparison_sweep.json and prints one line per setting.
@@ -162,6 +169,27 @@ def _commit() -> str:
         return ""
 
 
+def _cached_run(results_dir: Path | None, method: str, name: str, cfg) -> tuple[np.ndarray, dict]:
+    """``run_pair(name, cfg)``, or its stored result under ``results_dir`` when that result came
+    from the same config (the stored file is replaced atomically, so an interrupted run leaves no
+    half-written result)."""
+    if results_dir is None:
+        return run_pair(name, cfg)
+    key = json.dumps(cfg.to_dict(), sort_keys=True, default=str)
+    path = results_dir / method / f"{name}_s{cfg.run.seed}.npz"
+    if path.is_file():
+        with np.load(path) as z:
+            if str(z["config"]) == key:
+                return z["vertices"], json.loads(str(z["measures"]))
+        print(f"{path}: stored with another config; running again", flush=True)
+    verts, m = run_pair(name, cfg)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, vertices=verts, measures=json.dumps(m), config=key)
+    tmp.replace(path)
+    return verts, m
+
+
 def _config(method: str, args, seed: int, setting: dict | None = None):
     """The method's config on the preset, with a sweep setting, the seed, then ``--set``."""
     cfg = method_config(method, preset(args.preset), **{**(setting or {}), "seed": seed})
@@ -251,6 +279,9 @@ def main(argv: list[str] | None = None) -> int:
         "--manifest", type=Path, help="write a geostyle batch manifest of the runs to this folder"
     )
     parser.add_argument("--out", type=Path, default=RESULTS / "comparison.json")
+    parser.add_argument(
+        "--results-dir", type=Path, help="keep every run's result here and reuse it (see above)"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     pairs = [p for p in args.pairs.split(",") if p]
@@ -278,7 +309,7 @@ def main(argv: list[str] | None = None) -> int:
         for method in methods:
             for seed in seeds:
                 cfg = _config(method, args, seed)
-                verts, m = run_pair(name, cfg)
+                verts, m = _cached_run(args.results_dir, method, name, cfg)
                 runs.append({"method": method, "pair": name, "seed": seed, **m})
                 print(
                     f"{method:12s} {name:15s} seed {seed}: chamfer x{m['chamfer_ratio']:.2f} "
