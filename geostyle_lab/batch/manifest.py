@@ -18,7 +18,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
-import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError, model_validator
 from pydantic_core import PydanticCustomError
 
@@ -27,9 +26,9 @@ from geostyle_lab.config import (
     StylizeConfig,
     configure,
     key_path,
-    load_user_yaml,
     parse_overrides,
     preset,
+    read_user_yaml,
     short_key,
 )
 from geostyle_lab.errors import ConfigError
@@ -231,14 +230,7 @@ def load_manifest(path: str | Path) -> Manifest:
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: manifest file not found")
-    try:
-        data = load_user_yaml(path.read_text(encoding="utf-8"), str(path))
-    except UnicodeDecodeError:
-        raise ConfigError(f"{path}: not a text (UTF-8) YAML manifest") from None
-    except OSError as exc:
-        raise ConfigError(f"{path}: cannot read the manifest ({exc.strerror or exc})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    data = read_user_yaml(path, "manifest")
     return expand_manifest(data, source=str(path), root=path.parent)
 def expand_manifest(data: typing.Any, *, source: str = "manifest", root: str | Path = ".") -> Manifest:
     """Validate a parsed manifest (a dict) and expand its jobs and grids; errors name ``source``."""

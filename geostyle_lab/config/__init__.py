@@ -82,6 +82,7 @@ from geostyle_lab.config.fields import (
     Real,
     Text,
     load_user_yaml,
+    read_user_yaml,
     section,
 )
 from geostyle_lab.config.sections import (
@@ -159,6 +160,7 @@ __all__ = [
     "fit_schedule",
     "key_path",
     "load_user_yaml",
+    "read_user_yaml",
     "official_config",
     "paper_config",
     "parse_overrides",

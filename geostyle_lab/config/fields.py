@@ -7,6 +7,7 @@ from __future__ import annotations
 import contextvars
 import functools
 import re
+from pathlib import Path
 from typing import Annotated, Literal
 
 import pydantic
@@ -85,6 +86,19 @@ def load_user_yaml(text: str, source: str):
         return yaml.load(text, Loader=loader)  # noqa: S506 - a SafeLoader subclass
     except RecursionError:
         raise ConfigError(f"{source}: nested too deeply") from None
+
+
+def read_user_yaml(path: Path, what: str):
+    """The parsed YAML of the user's file ``path`` (a ``what``: "manifest", "config file"), every
+    failure to read or parse it a one-line :class:`ConfigError` naming the file."""
+    try:
+        return load_user_yaml(path.read_text(encoding="utf-8"), str(path))
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (UTF-8) YAML {what}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read the {what} ({exc.strerror or exc})") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
 
 
 def _sequence(value):

@@ -13,6 +13,7 @@ from geostyle_lab.config.fields import (
     _SOURCE,
     SECTION_NAMES,
     load_user_yaml,
+    read_user_yaml,
     section,
 )
 from geostyle_lab.config.sections import (
@@ -169,14 +170,7 @@ class StylizeConfig:
             raise ConfigError(f"{path}: config file not found")
         if path.is_dir():
             raise ConfigError(f"{path}: is a folder, not a config file")
-        try:
-            data = load_user_yaml(path.read_text(encoding="utf-8"), str(path)) or {}
-        except UnicodeDecodeError:
-            raise ConfigError(f"{path}: not a text (UTF-8) YAML file") from None
-        except OSError as exc:
-            raise ConfigError(f"{path}: cannot read the config file ({exc.strerror or exc})") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+        data = read_user_yaml(path, "config file") or {}
         if not isinstance(data, dict):
             raise ConfigError(f"{path}: expected a mapping of config keys, got {type(data).__name__}")
         return cls.from_dict(data, source=str(path), base=base, base_name=base_name)
