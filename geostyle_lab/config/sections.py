@@ -260,6 +260,12 @@ class SymmetryConfig:
     the smallest silhouette IoU between a reference and the mirrored picture from the mirrored
     camera must reach this value (``symmetry.reference_mirror_agreement``). The paper takes the
     source's symmetry as the target's, which holds an asymmetric style back. None = off (paper)."""
+    symmetry_unchecked: Choice("keep", "follow", "drop") = "keep"
+    """With ``symmetry_reference_iou``: what becomes of a plane that no pair of reference views
+    can check (no reference was taken from its mirrored camera, e.g. a horizontal plane seen by a
+    turntable). ``keep`` it; ``drop`` it; or ``follow`` the checked planes (kit, ``cpu``): drop it
+    when the references contradict some checked plane (the style breaks a symmetry of the source,
+    so an unchecked one may be broken as well), keep it otherwise."""
     symmetry_loss_kind: Choice("paper", "excess") = "paper"
     """``paper``: L_mid + L_dir as the paper writes them, 0 only on an exactly symmetric mesh.
     ``excess`` (kit): only what exceeds the source's own L_mid and L_dir (per plane), so a source

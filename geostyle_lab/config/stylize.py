@@ -315,8 +315,9 @@ def cpu_config() -> StylizeConfig:
     with bounded per-axis cage transforms and no mesh SDS; smoothed Jacobian gradients and
     ``uniform_adam`` in the fine stage; renders re-framed to the bounding box with a shared frame
     gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
-    the references' own cameras, no augmentation; symmetry planes the references agree with, and
-    only the asymmetry beyond the source's own penalized;
+    the references' own cameras, no augmentation; symmetry planes the references agree with (and
+    none they cannot check once they contradict one), and only the asymmetry beyond the source's
+    own penalized;
     128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
@@ -326,7 +327,8 @@ def cpu_config() -> StylizeConfig:
                           jacobian_smoothing=10.0, spike_clip=3.0),
         cages=CageConfig(per_axis_scale=True, cage_rotation="axis_angle", cage_bounds=(3.0, 10.0, 0.3),
                          aux_render="glued", cage_loss_kind="jacobian", aux_samples=128, aux_radius=0.06),
-        symmetry=SymmetryConfig(symmetry_reference_iou=0.9, symmetry_loss_kind="excess"),
+        symmetry=SymmetryConfig(symmetry_reference_iou=0.9, symmetry_unchecked="follow",
+                                symmetry_loss_kind="excess"),
         guidance=GuidanceConfig(reference_resolution=128, t_min=0.4, t_max=0.6, reference_augment=False,
                                 sds_blur=(0.1, 0.02)),
         render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,

@@ -691,31 +691,45 @@ def symmetry_planes(vertices, symmetry, references=None) -> list[SymmetryPlane]:
     (:class:`geostyle_lab.config.SymmetryConfig`) asks for: none when ``mode="off"``; those
     :func:`detect_symmetry` finds by ``symmetry_rule``, at most ``max_symmetry_planes``; with
     ``mode="auto"`` and ``symmetry_reference_iou`` set, only those the view-tagged ``references`` do not
-    contradict (:func:`reference_mirror_agreement`; a dropped plane is reported with a warning).
+    contradict (:func:`reference_mirror_agreement`; a dropped plane is reported with a warning), and
+    the planes they cannot check as ``symmetry_unchecked`` says.
     ``mode="on"`` without a plane is an error."""
     if symmetry.mode == "off":
         return []
     planes = detect_symmetry(vertices, mode=symmetry.symmetry_rule, max_planes=symmetry.max_symmetry_planes)
     if symmetry.mode == "auto" and symmetry.symmetry_reference_iou is not None and planes:
-        planes = _planes_the_references_keep(planes, references, symmetry.symmetry_reference_iou)
+        planes = _planes_the_references_keep(
+            planes, references, symmetry.symmetry_reference_iou, symmetry.symmetry_unchecked
+        )
     if symmetry.mode == "on" and not planes:
         raise GeoStyleError("symmetry=on but no reflective symmetry plane was found in the mesh")
     return planes
 
 
-def _planes_the_references_keep(planes, references, min_iou: float):
-    """The planes that the references do not contradict (silhouette IoU at least ``min_iou``);
-    planes no pair of reference views can check are kept."""
+def _planes_the_references_keep(planes, references, min_iou: float, unchecked: str = "keep"):
+    """The planes that the references do not contradict (silhouette IoU at least ``min_iou``).
+    A plane no pair of reference views can check is kept (``unchecked="keep"``), dropped
+    (``"drop"``), or dropped only when some checked plane was contradicted (``"follow"``)."""
     if getattr(references, "views", None) is None:
         return planes
+    ious = reference_mirror_agreement(planes, references)
+    contradicted = any(iou is not None and iou < min_iou for iou in ious)
+    drop_unchecked = unchecked == "drop" or (unchecked == "follow" and contradicted)
     keep = []
-    for plane, iou in zip(planes, reference_mirror_agreement(planes, references)):
+    for plane, iou in zip(planes, ious):
+        normal = np.round(plane.normal, 3).tolist()
         if iou is not None and iou < min_iou:
             warnings.warn(
-                f"symmetry plane with normal {np.round(plane.normal, 3).tolist()} dropped: "
-                f"the references "
-                f"are not mirror-symmetric about it (silhouette IoU {iou:.2f} < "
-                f"symmetry_reference_iou={min_iou})",
+                f"symmetry plane with normal {normal} dropped: the references are not "
+                f"mirror-symmetric about it (silhouette IoU {iou:.2f} < symmetry_reference_iou={min_iou})",
+                stacklevel=3,
+            )
+            continue
+        if iou is None and drop_unchecked:
+            why = "another plane is contradicted" if unchecked == "follow" else "symmetry_unchecked=drop"
+            warnings.warn(
+                f"symmetry plane with normal {normal} dropped: no pair of reference views can check it "
+                f"and {why}",
                 stacklevel=3,
             )
             continue

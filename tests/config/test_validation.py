@@ -89,6 +89,7 @@ INVALID: dict[str, list] = {
     "background": [[1.0, 1.0], [2.0, 0.0, 0.0], [NAN, 0.0, 0.0], [-0.5, 0.0, 0.0]],
     "shading": ["pbr", "normal", ""],
     "symmetry_loss_kind": ["relative", ""],
+    "symmetry_unchecked": ["ignore", "", True],
     "environment": ["", "   "],
     "light_rotations": [0, -2, 4097, 1.5],
     "parts": [""],

@@ -108,3 +108,27 @@ def test_stylizer_drops_the_plane_the_references_break():
                         face_labels=labels, references=refs).planes
     assert not any(abs(p.normal[0]) > 0.99 for p in kept)
     assert any(abs(p.normal[2]) > 0.99 for p in kept)  # the plane the target keeps stays
+
+
+@pytest.mark.parametrize(
+    ("unchecked", "right_height", "y_kept"),
+    [("keep", 1.8, True), ("drop", 1.0, False), ("follow", 1.8, False), ("follow", 1.0, True)],
+)
+def test_planes_no_view_pair_can_check(unchecked, right_height, y_kept):
+    """The horizontal plane of two boxes: a turntable has no camera pair to check it. ``keep`` keeps
+    it, ``drop`` drops it, ``follow`` drops it only when the references break another plane."""
+    from geostyle_lab.config import SymmetryConfig
+    from geostyle_lab.geometry.symmetry import symmetry_planes
+
+    v, f = _two_boxes(1.0)
+    refs = render_references(_two_boxes(right_height), n_views=8, resolution=64, distance=3.5)
+    cfg = SymmetryConfig(symmetry_reference_iou=0.9, symmetry_unchecked=unchecked)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        planes = symmetry_planes(v, cfg, refs)
+    normals = [np.abs(p.normal) for p in planes]
+    assert any(n[1] > 0.99 for n in normals) == y_kept
+    assert any(n[2] > 0.99 for n in normals)  # the checked plane every target keeps
+    assert any(n[0] > 0.99 for n in normals) == (right_height == 1.0)
+    unchecked_warnings = [w for w in caught if "no pair of reference views can check it" in str(w.message)]
+    assert len(unchecked_warnings) == (0 if y_kept else 1)
