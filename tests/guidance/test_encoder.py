@@ -199,3 +199,26 @@ def test_cli_fit_encoder(blob, tiny_sdxl_dir, tmp_path, capsys):
     assert len(err.splitlines()) == 1 and "exists" in err
     with pytest.raises(ConfigError):
         fit_linear_encoder(blob, tiny_sdxl_dir, n_views=0)
+
+
+def test_cli_fit_encoder_under_the_environment_light(blob, tiny_sdxl_dir, tmp_path, capsys):
+    """``--shading environment`` fits on renders under the environment light: another map than
+    clay's from the same views, recorded in the file; bad combinations are one-line errors."""
+    mesh_file = tmp_path / "blob.obj"
+    trimesh.Trimesh(*blob, process=False).export(mesh_file)
+    common = ["fit-encoder", "--model", str(tiny_sdxl_dir), "--mesh", str(mesh_file), "--views", "2",
+              "--res", str(RES), "--device", "cpu"]  # fmt: skip
+    maps = {}
+    for shading in ("clay", "environment"):
+        out = tmp_path / f"{shading}.safetensors"
+        assert main([*common, "--out", str(out), "--shading", shading]) == 0
+        assert f"{shading} shading, R2 per channel" in capsys.readouterr().out
+        enc = LinearEncoder.load(out, mesh=blob, model=tiny_sdxl_dir)
+        assert enc.metadata["shading"] == shading
+        maps[shading] = enc.matrix
+    assert not torch.allclose(maps["clay"], maps["environment"])
+    assert main([*common, "--out", str(tmp_path / "x.safetensors"), "--environment", "sky.hdr"]) == 2
+    assert "--environment needs --shading environment" in capsys.readouterr().err
+    assert main([*common, "--out", str(tmp_path / "x.safetensors"), "--shading", "environment",
+                 "--light-rotations", "0"]) == 2  # fmt: skip
+    assert "--light-rotations must be >= 1" in capsys.readouterr().err
