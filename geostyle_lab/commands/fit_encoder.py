@@ -53,7 +53,7 @@ def register(subparsers) -> None:
     p.add_argument("--shading", choices=("clay", "environment"), default="clay",
                    help="the renders' light (the run's render.shading; paper/official presets: environment)")
     p.add_argument("--environment", default=None,
-                   help="with --shading environment: the map (.hdr, .npy or image; default: a built-in light)")
+                   help="with --shading environment: the map (.hdr, .npy or image; default: built-in light)")
     p.add_argument("--light-rotations", type=int, default=32,
                    help="with --shading environment: fixed turns of the map (render.light_rotations)")
     p.add_argument("--batch-size", type=int, default=4, help="views per VAE call (default 4)")
