@@ -15,7 +15,7 @@ import torch
 from geostyle_lab.commands import COMMANDS
 from geostyle_lab.errors import ConfigError
 from geostyle_lab.evaluation import PROTOCOL_VIEWS, evaluate_protocol
-from geostyle_lab.fid import load_inception, random_inception
+from geostyle_lab.fid import default_inception_path, load_inception, random_inception
 from geostyle_lab.geometry.samples import load_source_mesh
 from geostyle_lab.guidance.references_io import load_references
 from geostyle_lab.run.outputs import json_safe
@@ -34,7 +34,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--inception",
         metavar="PATH",
-        help="FID Inception weights (pt_inception-2015-12-05 .pth), or 'random-init' (tests only)",
+        help="FID Inception weights: pytorch-fid's pt_inception-2015-12-05 .pth, or the TorchScript "
+        "inception-2015-12-05.pt that `make inception` fetches; 'random-init' for tests only",
     )
     p.add_argument(
         "--views", type=int, default=PROTOCOL_VIEWS, help="renders of the result for FID (paper: 16)"
@@ -49,7 +50,10 @@ def _inception(args):
     if not args.fid:
         return None
     if not args.inception:
-        raise ConfigError("--fid needs --inception PATH (a local weights file; nothing is downloaded)")
+        raise ConfigError(
+            "--fid needs --inception PATH (a local weights file; nothing is downloaded at run time: "
+            f"`make inception` puts one at {default_inception_path()})"
+        )
     if not args.style:
         raise ConfigError("--fid needs --style (the images the renders are compared with)")
     if args.inception == RANDOM_INIT:
