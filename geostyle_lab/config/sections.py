@@ -339,6 +339,12 @@ class GuidanceConfig:
     """Angular window (degrees) of the view-conditioned posterior (kit)."""
     reference_augment: bool = True
     """Shift/scale/rotation augmentation of the reference bank (kit)."""
+    reference_edges: Choice("image", "renderer") = "image"
+    """The references' silhouette edges in the reference prior (kit): ``image`` as they are (hard,
+    as photographs and antialiased renders are); ``renderer`` redrawn as the optimization's soft
+    renderer draws an edge of ``render.sigma`` (:mod:`geostyle_lab.guidance.edges`), which takes
+    away the inward bias of fitting a soft render to a hard image (about ``2 ln 2 sigma`` pixels
+    along every silhouette)."""
 
     def __post_init__(self) -> None:
         if not self.t_min <= self.t_max:  # equal: one noise level

@@ -317,7 +317,8 @@ def cpu_config() -> StylizeConfig:
     gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
     the references' own cameras, no augmentation; symmetry planes the references agree with (and
     none they cannot check once they contradict one), and only the asymmetry beyond the source's
-    own penalized;
+    own penalized; the references' silhouettes redrawn with the renderer's soft edges
+    (``reference_edges="renderer"``: a soft render no longer has to shrink to match a hard image);
     128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
@@ -330,7 +331,7 @@ def cpu_config() -> StylizeConfig:
         symmetry=SymmetryConfig(symmetry_reference_iou=0.9, symmetry_unchecked="follow",
                                 symmetry_loss_kind="excess"),
         guidance=GuidanceConfig(reference_resolution=128, t_min=0.4, t_max=0.6, reference_augment=False,
-                                sds_blur=(0.1, 0.02)),
+                                sds_blur=(0.1, 0.02), reference_edges="renderer"),
         render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
                             render_normalized=True, frame_gradient=True, frame_softness=0.05,
                             normal_floor=0.05, view_sampling="references"),

@@ -33,17 +33,20 @@ def _fit_renderer(shading: str, environment, light_rotations: int):
 
 def guidance_inputs(cfg: StylizeConfig) -> dict:
     """What :func:`build_guidance` takes from a whole config: the ``guidance`` section and the
-    values of the other sections it reads (background, frame, shading, seed, device). Two configs
+    values of the other sections it reads (background, frame, shading, seed, device, the edge
+    width of the render). Two configs
     with equal inputs build the same guidance."""
     r = cfg.render
     return {"guidance": cfg.guidance, "background": tuple(r.background), "frame": r.frame,
             "seed": int(cfg.run.seed), "device": cfg.run.device,
-            "shading": (r.shading, r.environment, int(r.light_rotations))}
+            "shading": (r.shading, r.environment, int(r.light_rotations)),
+            "edge_sigma": (float(r.sigma) * cfg.guidance.reference_resolution / r.resolution
+                           if cfg.guidance.reference_edges == "renderer" else None)}
 
 
 def build_guidance(guidance: GuidanceConfig, *, background=(1.0, 1.0, 1.0), seed: int = 0,
                    device: str = "cpu", frame: str = "diagonal", shading=("clay", None, 32),
-                   mesh: Mesh | None = None, references=None):
+                   mesh: Mesh | None = None, references=None, edge_sigma: float | None = None):
     """The guidance the section ``guidance`` asks for: SDXL (model set) or the offline reference prior.
 
     ``background`` (the render's), ``seed``, ``device``, ``frame`` (the normalization of the
@@ -51,7 +54,9 @@ def build_guidance(guidance: GuidanceConfig, *, background=(1.0, 1.0, 1.0), seed
     ``render.light_rotations``: the light the encoder is fitted under, as the optimization
     renders) come from the other sections (:func:`guidance_inputs`). ``mesh``
     (normalized) is needed by SDXL to fit the approximate encoder when ``guidance.encoder`` is
-    unset; ``references`` (loaded) overrides ``guidance.style`` for the prior.
+    unset; ``references`` (loaded) overrides ``guidance.style`` for the prior. ``edge_sigma``:
+    the soft renderer's edge width in the prior's pixels when ``guidance.reference_edges`` is
+    ``renderer`` (None: the references' own edges).
     """
     g = guidance
     sds = SDSConfig.from_config(g)
@@ -115,4 +120,5 @@ def build_guidance(guidance: GuidanceConfig, *, background=(1.0, 1.0, 1.0), seed
         view_window=g.view_window,
         sds=sds,
         seed=seed,
+        edge_sigma=edge_sigma,
     ).to(device)

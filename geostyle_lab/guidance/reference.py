@@ -59,6 +59,7 @@ from torch import nn
 from geostyle_lab.config import REFERENCE_SPACES
 from geostyle_lab.errors import ConfigError, GuidanceError, ShapeError
 from geostyle_lab.guidance.base import Guidance, check_images
+from geostyle_lab.guidance.edges import renderer_edges
 from geostyle_lab.guidance.references_io import References, load_references, square_resize
 from geostyle_lab.guidance.sds import (
     SDSConfig,
@@ -257,6 +258,10 @@ class ReferenceGuidance(Guidance):
             callable mapping images ``(B, 3, r, r)`` in [0, 1] to latents (e.g. a fitted
             ``LinearEncoder``).
         seed: seed of the augmentation (the bank is fixed at construction).
+        edge_sigma: None: the references' silhouettes as they are (hard); a width in pixels of
+            the posterior's resolution: their edges redrawn as the soft renderer draws a
+            silhouette of that ``sigma`` (:func:`geostyle_lab.guidance.edges.renderer_edges`), so
+            that a render matches its reference without shrinking.
     """
 
     def __init__(
@@ -278,6 +283,7 @@ class ReferenceGuidance(Guidance):
         background=(1.0, 1.0, 1.0),
         encoder=None,
         seed: int = 0,
+        edge_sigma: float | None = None,
     ) -> None:
         super().__init__()
         if space not in SPACES:
@@ -311,9 +317,13 @@ class ReferenceGuidance(Guidance):
         rgba, source, flipped = augment_references(
             rgba, k, gen, max_shift, scale_range, max_rotation, flip=self.flip
         )
-        rgb = composite(rgba, background)
-        if work != self.resolution:
-            rgb = F.interpolate(rgb, size=(self.resolution,) * 2, mode="bilinear", antialias=True)
+        self.edge_sigma = None if edge_sigma is None else float(edge_sigma)
+        if self.edge_sigma is not None:
+            rgb = composite(renderer_edges(rgba, self.resolution, self.edge_sigma), background)
+        else:
+            rgb = composite(rgba, background)
+            if work != self.resolution:
+                rgb = F.interpolate(rgb, size=(self.resolution,) * 2, mode="bilinear", antialias=True)
         rgb = rgb.clamp(0, 1)
 
         self.register_buffer("background", torch.as_tensor(background, dtype=torch.float32).reshape(3))

@@ -79,6 +79,7 @@ INVALID: dict[str, list] = {
     "reference_resolution": [0, 2, -64, 10**5],
     "view_window": [0.0, -30.0, NAN, 400.0],
     "reference_augment": ["sometimes"],
+    "reference_edges": ["soft", "", True],
     "resolution": [0, 4, -128, 10**5, 64.5],
     "fov": [0.0, 180.0, -30.0, NAN, INF],
     "distance": [0.0, -5.0, NAN, INF],
