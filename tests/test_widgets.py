@@ -549,8 +549,11 @@ def test_pair_asymmetry_is_zero_on_a_mirror_mesh_and_sees_one_lengthened_part():
     assert per_vertex[labels].mean() > 10 * np.median(per_vertex[~labels])  # the arms, not the rest
 
 
-def test_symmetry_losses_keep_a_one_sided_stylization_more_symmetric():
-    cfg = gw.notebook_config("ci", symmetry="on").override({"iters": 8, "coarse_iters": 4})
+@pytest.mark.parametrize("seed", [0, 1])
+def test_symmetry_losses_keep_a_one_sided_stylization_more_symmetric(seed):
+    # 16 iterations (8 coarse): measured 1.8-2.9x less asymmetric with the losses over two seeds
+    # (8 iterations: 1.45-2.2x, too short for the stage to show)
+    cfg = gw.notebook_config("ci", symmetry="on").override({"iters": 16, "coarse_iters": 8, "seed": seed})
     setup = gw.one_sided_setup(cfg, ref_views=4)
     runs = gw.symmetry_runs(setup, progress=False)
     pairs = gw.source_pairs(setup)
