@@ -145,6 +145,13 @@ class OptimConfig:
     """Optimizer of the cage parameters: ``adam`` (official) or ``uniform_adam`` (kit)."""
     lr_jacobians: NonNegative = 0.002
     """Adam learning rate of the Jacobians (official: 0.002)."""
+    lr_jacobians_fine: NonNegative | None = None
+    """The Jacobians' learning rate in the fine stage (kit). None (paper, official): one optimizer
+    over both stages at ``lr_jacobians``, its moments carried into the fine stage. A value: the
+    fine stage starts a fresh optimizer at this rate. The moments a coarse stage leaves are those
+    of the cage loss, whose gradients are far larger than the image's: carried over, they set the
+    first fine steps by the ratio of the two (docs/method.md §11); a fresh optimizer sets them on
+    purpose."""
     lr_cage: NonNegative = 1e-4
     """Adam learning rate of the cage parameters (official: 1e-4)."""
     jacobian_smoothing: NonNegative = 0.0

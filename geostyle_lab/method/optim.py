@@ -112,10 +112,12 @@ def make_optimizer(kind: str, params, lr: float, betas: tuple[float, float] = (0
     raise ValueError(f"optimizer must be 'adam' or 'uniform_adam', got {kind!r}")
 
 
-def jacobian_optimizer(optim, params):
+def jacobian_optimizer(optim, params, *, fine: bool = False):
     """The Jacobians' optimizer that the config's ``optim`` section (:class:`geostyle_lab.config.OptimConfig`)
-    describes: ``optimizer`` at ``lr_jacobians``."""
-    return make_optimizer(optim.optimizer, params, optim.lr_jacobians)
+    describes: ``optimizer`` at ``lr_jacobians``, or with ``fine`` at ``lr_jacobians_fine`` (the
+    fresh optimizer of the fine stage; ``lr_jacobians`` when that is None)."""
+    lr = optim.lr_jacobians_fine if fine and optim.lr_jacobians_fine is not None else optim.lr_jacobians
+    return make_optimizer(optim.optimizer, params, lr)
 
 
 def cage_optimizer(optim, params):

@@ -31,7 +31,8 @@ ADDED_FIELDS = {"normal_floor": 0.0, "component_contact": 0.02, "frame": "diagon
                 "symmetry_rule": "tolerant", "aux_sampling_ratio": None, "cage_stage": "kit",
                 "encoder_view_sampling": "kit", "encoder_resize": "area", "preprocess": "none",
                 "displacement_filter": 1.0, "shading": "clay", "environment": None, "light_rotations": 32,
-                "symmetry_loss_kind": "paper", "symmetry_unchecked": "keep", "reference_edges": "image"}
+                "symmetry_loss_kind": "paper", "symmetry_unchecked": "keep", "reference_edges": "image",
+                "lr_jacobians_fine": None}
 
 
 def _sha256(*parts: bytes) -> str:

@@ -362,6 +362,9 @@ class Stylizer:
         cfg = self.cfg
         losses = _Losses()
         coarse = self.stage == "coarse"
+        if self.iteration == cfg.schedule.cage_end and cfg.optim.lr_jacobians_fine is not None:
+            # the fine stage's own optimizer (the coarse stage's moments are the cage loss's)
+            self.opt_jacobians = jacobian_optimizer(cfg.optim, self.field.parameters(), fine=True)
         t0 = time.perf_counter()
         self.guidance.blur = schedule.sds_blur(cfg, self.iteration)
         weights = objective.weights(cfg, self.iteration)

@@ -197,18 +197,21 @@ def test_same_seed_is_bitwise_reproducible_and_another_seed_differs(cfg, mesh, g
     assert not np.array_equal(a.mesh.vertices, c.mesh.vertices)
 
 
+@pytest.mark.parametrize("stop", [3, 5], ids=["in-coarse", "in-fine"])
 @pytest.mark.parametrize(
     "variant",
-    [{}, {"schedule": "official", "cage_refit": True}, {"grad_accum": 2, "per_axis_scale": True}],
-    ids=["paper", "official-refit", "accum-per-axis"],
+    [{}, {"schedule": "official", "cage_refit": True}, {"grad_accum": 2, "per_axis_scale": True},
+     {"optimizer": "uniform_adam", "lr_jacobians_fine": 0.02}],
+    ids=["paper", "official-refit", "accum-per-axis", "fine-lr"],
 )
-def test_state_dict_round_trip_resumes_exactly(cfg, mesh, guidance, variant):
+def test_state_dict_round_trip_resumes_exactly(cfg, mesh, guidance, variant, stop):
     run_cfg = cfg.override(variant)
+    assert run_cfg.schedule.cage_end == 4  # stop 3 is inside the coarse stage, 5 inside the fine one
     straight = Stylizer(run_cfg, mesh, guidance)
     for _ in range(run_cfg.schedule.iters):
         straight.step()
     first = Stylizer(run_cfg, mesh, guidance)
-    for _ in range(run_cfg.schedule.iters // 2):  # stop inside the coarse stage
+    for _ in range(stop):
         first.step()
     buffer = io.BytesIO()
     torch.save(first.state_dict(), buffer)
@@ -302,6 +305,50 @@ def test_schedules_run_their_stages(cfg, mesh, guidance, variant):
     assert st.skipped == 0
     moved = not torch.equal(st.aux.centres_tensor(), source_centres)
     assert moved == bool(run_cfg.cages.cage_refit)  # the refit commits the cage motion to the spheres
+
+
+def _jacobian_step(st) -> torch.Tensor:
+    """The largest entry of the change that ``st.step()`` makes to the Jacobians' optimizer's
+    parameters (one number per step)."""
+    before = [p.detach().clone() for g in st.opt_jacobians.param_groups for p in g["params"]]
+    opt = st.opt_jacobians
+    st.step()
+    after = [p.detach() for g in opt.param_groups for p in g["params"]]
+    return torch.stack([(a - b).abs().max() for a, b in zip(after, before, strict=True)]).max()
+
+
+@pytest.mark.parametrize("optimizer", ["adam", "uniform_adam"])
+def test_fine_learning_rate_starts_the_fine_stage_with_a_fresh_optimizer(cfg, mesh, guidance, optimizer):
+    """``lr_jacobians_fine``: the fine stage's first step is a fresh optimizer's first step at that
+    rate. A first step of Adam moves each entry by the rate (m̂ = g, v̂ = g²), one of UniformAdam
+    its largest entry; the coarse stage's moments, carried over, give another step."""
+    run_cfg = cfg.override({"optimizer": optimizer, "lr_jacobians": 0.004})
+    end = run_cfg.schedule.cage_end
+    carried, fresh = (Stylizer(run_cfg.override({"lr_jacobians_fine": lr}), mesh, guidance)
+                      for lr in (None, 0.03))
+    for st in (carried, fresh):
+        for _ in range(end):
+            st.step()
+    coarse_opt = carried.opt_jacobians
+    step_carried, step_fresh = _jacobian_step(carried), _jacobian_step(fresh)
+    assert carried.opt_jacobians is coarse_opt  # one optimizer over both stages
+    assert carried.opt_jacobians.param_groups[0]["lr"] == 0.004
+    assert fresh.opt_jacobians.param_groups[0]["lr"] == 0.03
+    states = list(fresh.opt_jacobians.state.values())
+    assert states and all(float(s["step"]) == 1 for s in states)
+    assert float(step_fresh) == pytest.approx(0.03, rel=1e-4)
+    assert float(step_carried) < 0.03 * 0.5
+    # the coarse stage is the same run in both: the fresh optimizer changes only the fine stage
+    assert [h["total"] for h in carried.history[:end]] == [h["total"] for h in fresh.history[:end]]
+
+
+def test_baselines_keep_one_optimizer_over_their_run():
+    from geostyle_lab.baselines import METHODS, method_config
+
+    base = StylizeConfig().override({"lr_jacobians_fine": 0.05})
+    for method in METHODS:
+        if method != "geostyle":
+            assert method_config(method, base).optim.lr_jacobians_fine is None, method
 
 
 def test_symmetry_off_auto_on(cfg, mesh, guidance):
