@@ -20,9 +20,9 @@ from geostyle_lab.config import preset
 from geostyle_lab.quality import run_pair
 
 SEEDS = (0, 1, 2)
-#: The preset as it is, at its own 128² renders and references. (At 64² the tube is about 20
-#: pixels long and the 600 fine iterations fit the pixel grid: roughness 1.16x the target's
-#: against 1.06x at 128², seed 0, BENCHMARKS.md; the bar is the preset's.)
+#: The preset's schedule and every option, at 64² renders and references (a quarter of the
+#: pixels; the benchmark checks the preset's own 128²) to keep the suite's time.
+CHEAPER = {"resolution": 64, "reference_resolution": 64}
 
 
 @pytest.mark.slow
@@ -31,7 +31,7 @@ def test_cpu_preset_lengthens_the_tube_over_seeds(threads):
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        runs = [run_pair("tube_longer", preset("cpu").override({"seed": s}))[1] for s in SEEDS]
+        runs = [run_pair("tube_longer", preset("cpu").override(CHEAPER | {"seed": s}))[1] for s in SEEDS]
     finally:
         torch.set_num_threads(before)
     ratios = [r["chamfer_ratio"] for r in runs]

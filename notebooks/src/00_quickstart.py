@@ -106,7 +106,7 @@ print("iterations:", len(stages), "coarse:", stages.count("coarse"), "fine:", st
 print("faces identical:", out.metrics["faces_identical"], " inverted faces:", m["inverted_faces"])
 
 # %% [markdown]
-# The measured values (at the default size: a Chamfer ratio near 0.04 and an IoU near 0.95, as
+# The measured values (at the default size: a Chamfer ratio near 0.06 and an IoU near 0.87, as
 # `geostyle demo`; in the CI miniature the mesh has barely moved). Their last digits depend on
 # the machine's float rounding, so nbval does not compare this cell:
 
@@ -119,7 +119,7 @@ print("silhouette IoU: source", gw.rounded(m["iou_source"], 2), "-> result", gw.
 # %% [markdown]
 # ## 5. The same from the command line
 #
-# `geostyle demo` runs this demo with the whole `cpu` preset (900 iterations, a minute or two on
+# `geostyle demo` runs this demo with the whole `cpu` preset (600 iterations, a minute or two on
 # a CPU) and writes the mesh, a turntable GIF, loss curves and `metrics.json`; `geostyle eval`
 # scores it against the target:
 #

@@ -157,7 +157,7 @@ print(f"Chamfer ratio to the bent tube: result {m['chamfer_ratio']:.2f}, affine 
       f"beyond the ceiling: {m['chamfer_ratio'] < m['affine_ratio']}")
 
 # %% [markdown]
-# At the default size the result passes the ceiling (about 0.15 against 0.42 on this machine):
+# At the default size the result passes the ceiling (about 0.26 against 0.42 on this machine):
 # the fine stage bent the tube. What every size keeps, checked:
 
 # %%
@@ -189,8 +189,8 @@ for r in gw.stored_comparison("tube_longer") or []:
 
 # %% [markdown]
 # The panel: choose a method and press Run. Its picture puts the benchmark's stored result of
-# that method (the whole `cpu` preset as it was on 2026-12-21, 600 iterations) beside a live run
-# of it here, on the notebook's short schedule (80 iterations at the default size; the baselines have no coarse
+# that method (the whole `cpu` preset, 600 iterations) beside a live run of it here, on the
+# notebook's short schedule (80 iterations at the default size; the baselines have no coarse
 # stage, so all of theirs are fine steps): the benchmark's own code path
 # (`geostyle_lab.quality.run_pair` with `baselines.method_config`). MeshUp has no stored row: on a
 # pair with no region of interest it is TextDeformer. The cell runs GeoStyle, then N3MR.

@@ -66,7 +66,7 @@ fig = gw.turntable_figure({"source": (setup.source.mesh.vertices, setup.source.m
 # ## 2. Run
 #
 # The bar counts the iterations (coarse stage, then fine); at the default size this is the `cpu`
-# preset cut to 200 iterations, `GEOSTYLE_NB_SIZE=full` runs the whole preset (900).
+# preset cut to 200 iterations, `GEOSTYLE_NB_SIZE=full` runs the whole preset (600).
 
 # %%
 out = gw.run_stylizer(setup)

@@ -156,16 +156,14 @@ def test_config_yaml_written_before_sections_still_loads():
 
     path = DATA / "config_flat_v0.yaml"
     cfg = StylizeConfig.from_yaml(path)
-    # (the file predates normal_floor, symmetry_loss_kind, symmetry_unchecked, reference_edges and
-    # lr_jacobians_fine, which the cpu preset sets now: unit normals, the paper's symmetry loss,
-    # unchecked planes kept, the references' own edges and one optimizer over both stages then, and
-    # the preset's learning rate and smoothing of that time)
+    # (the file predates normal_floor, symmetry_loss_kind, symmetry_unchecked and reference_edges,
+    # which the cpu preset sets now: unit normals, the paper's symmetry loss, unchecked planes kept
+    # and the references' own edges then, and the preset's learning rate of that time)
     expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
                                        "extra": {"note": "v0"}, "normal_floor": 0.0,
                                        "lr_jacobians": 0.005,
                                        "symmetry_loss_kind": "paper", "symmetry_unchecked": "keep",
-                                       "reference_edges": "image", "lr_jacobians_fine": None,
-                                       "jacobian_smoothing": 10.0,
+                                       "reference_edges": "image",
                                            "num_parts": 1, "iters": 300, "resolution": 64,
                                            "reference_resolution": 64})
     assert cfg == expected
