@@ -183,7 +183,9 @@ class CageConfig:
     """Parts of the built-in segmentation when ``parts`` is unset: ``auto`` (kit default; a mesh
     of several connected components is cut along them, a connected one into the count its
     spectral gap suggests, :func:`geometry.parts.auto_parts`), or a count (1 = the whole mesh is
-    one part). A bundled sample keeps its own labels unless a count is given."""
+    one part). A bundled sample keeps its own labels unless a count is given. The segmentation
+    does not depend on ``seed``: every run cuts the same mesh the same way
+    (:data:`geometry.parts.SEGMENTATION_SEED`)."""
     local_parts: PartIds | None = None
     """Localized deformation: only the faces of these parts move (paper §9)."""
     aux_render: Choice("spheres", "surface", "glued") = "spheres"

@@ -59,6 +59,7 @@ from geostyle_lab.errors import ConfigError, PartsError, ShapeError
 from geostyle_lab.geometry.mesh import weld
 
 __all__ = [
+    "SEGMENTATION_SEED",
     "AutoParts",
     "auto_parts",
     "face_adjacency",
@@ -514,6 +515,13 @@ def segment_parts(mesh, num_parts: int, *, seed: int = 0, sigma: float = CONCAVE
     labels = _merge_to(labels, pairs, weights, mass, num_parts)
     return _first_appearance(labels)
 
+
+#: The seed with which a run segments its mesh (``num_parts`` auto or a count), whatever the
+#: run's own seed: the parts are a function of the mesh alone, so runs that differ only in their
+#: seed (the noise of the guidance, the views) cut the mesh the same way and draw the same
+#: ``parts.png``. Another segmentation: ``geostyle parts MESH --num-parts K --seed S``, then
+#: ``--parts``.
+SEGMENTATION_SEED = 0
 
 #: Range of part counts :func:`auto_parts` chooses from on a single-component mesh.
 AUTO_PART_RANGE = (3, 8)

@@ -36,6 +36,7 @@ from geostyle_lab.geometry.deform.smoothing import FaceSmoother
 from geostyle_lab.geometry.mesh import Mesh
 from geostyle_lab.geometry.obb_refit import RefitBoxes, box_weights, refit_boxes
 from geostyle_lab.geometry.parts import (
+    SEGMENTATION_SEED,
     auto_parts,
     face_to_vertex_labels,
     load_part_labels,
@@ -202,10 +203,10 @@ class Stylizer:
                 face_labels, part_ids = self._load_parts(cfg.cages.parts)
                 self.parts_note = f"part labels from {cfg.cages.parts}"
             elif cfg.cages.num_parts == "auto":
-                chosen = auto_parts(self.mesh, seed=cfg.run.seed)
+                chosen = auto_parts(self.mesh, seed=SEGMENTATION_SEED)
                 face_labels, self.parts_note = chosen.labels, f"parts: auto, {chosen.reason}"
             elif cfg.cages.num_parts > 1:
-                face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=cfg.run.seed)
+                face_labels = segment_parts(self.mesh, cfg.cages.num_parts, seed=SEGMENTATION_SEED)
                 self.parts_note = f"parts: {cfg.cages.num_parts} from the built-in segmentation"
             else:
                 face_labels = np.zeros(self.source.num_faces, dtype=np.int64)

@@ -189,6 +189,9 @@ def test_face_graph_laplacian_and_smoother_against_a_dense_solve():
     out = smoother(g)
     ref = np.linalg.solve(np.eye(len(dense)) + 4.0 * dense, g.reshape(len(dense), -1).numpy())
     np.testing.assert_allclose(out.reshape(len(dense), -1).numpy(), ref, rtol=1e-5, atol=1e-6)
+    column = smoother(g[:, 1, 2].double())  # one value per face: (F,) in, (F,) out
+    assert column.shape == (len(dense),) and column.dtype == torch.float64
+    np.testing.assert_allclose(column.numpy(), ref[:, 5], rtol=1e-5, atol=1e-6)
     ones = torch.ones(len(sphere.faces), 2, dtype=torch.float64)
     torch.testing.assert_close(smoother(ones), ones)  # constants pass unchanged
     assert float((out.reshape(len(dense), -1) ** 2).sum()) < 0.2 * float((g ** 2).sum())  # noise damped

@@ -24,6 +24,7 @@ from geostyle_lab.config import GuidanceConfig, StylizeConfig
 from geostyle_lab.errors import ConfigError, GeoStyleError, PartsError
 from geostyle_lab.geometry.io import load_mesh, save_mesh
 from geostyle_lab.geometry.mesh import Mesh
+from geostyle_lab.geometry.parts import SEGMENTATION_SEED, auto_parts, segment_parts
 from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.build import build_guidance, guidance_inputs
@@ -195,6 +196,20 @@ def test_same_seed_is_bitwise_reproducible_and_another_seed_differs(cfg, mesh, g
     assert np.array_equal(a.mesh.vertices, b.mesh.vertices)
     assert [h["sds"] for h in a.history] == [h["sds"] for h in b.history]
     assert not np.array_equal(a.mesh.vertices, c.mesh.vertices)
+
+
+@pytest.mark.parametrize("num_parts", ["auto", 5])
+def test_the_runs_seed_does_not_change_the_automatic_parts(cfg, guidance, num_parts):
+    """The table sample without its labels: the segmentation's own k-means restarts cut it
+    differently with seed 1 than with seed 0, yet runs with seeds 0 and 1 get the same parts."""
+    table = load_sample("table").mesh
+    labels = {"auto": lambda s: auto_parts(table, seed=s).labels,
+              5: lambda s: segment_parts(table, 5, seed=s)}[num_parts]
+    assert not np.array_equal(labels(0), labels(1))  # the premise: the seed matters to the segmenter
+    runs = [Stylizer(cfg.override({"seed": seed, "num_parts": num_parts}), table, guidance) for seed in (0, 1)]
+    for run in runs:
+        np.testing.assert_array_equal(run.face_labels, labels(SEGMENTATION_SEED))
+    assert runs[0].parts_note == runs[1].parts_note
 
 
 @pytest.mark.parametrize("stop", [3, 5], ids=["in-coarse", "in-fine"])
