@@ -206,7 +206,8 @@ def test_the_runs_seed_does_not_change_the_automatic_parts(cfg, guidance, num_pa
     labels = {"auto": lambda s: auto_parts(table, seed=s).labels,
               5: lambda s: segment_parts(table, 5, seed=s)}[num_parts]
     assert not np.array_equal(labels(0), labels(1))  # the premise: the seed matters to the segmenter
-    runs = [Stylizer(cfg.override({"seed": seed, "num_parts": num_parts}), table, guidance) for seed in (0, 1)]
+    runs = [Stylizer(cfg.override({"seed": seed, "num_parts": num_parts}), table, guidance)
+            for seed in (0, 1)]
     for run in runs:
         np.testing.assert_array_equal(run.face_labels, labels(SEGMENTATION_SEED))
     assert runs[0].parts_note == runs[1].parts_note
