@@ -21,7 +21,8 @@ from geostyle_lab.errors import ConfigError
 __all__ = ["METHODS", "method_config"]
 
 #: (no coarse stage, so no fine stage of its own: one optimizer at the method's ``lr_jacobians``)
-_NO_PARTS = {"coarse_iters": 0, "symmetry": "off", "lr_jacobians_fine": None}
+_NO_PARTS = {"coarse_iters": 0, "symmetry": "off", "lr_jacobians_fine": None,
+             "lr_jacobians_fine_decay": "constant"}
 #: The vertex-space baselines step with per-entry Adam, as their papers do: the preset's
 #: ``uniform_adam`` (one second moment per tensor) lets the few silhouette vertices, whose gradient
 #: is largest, set every vertex's step, and free offsets then hardly move at all.

@@ -152,6 +152,12 @@ class OptimConfig:
     of the cage loss, whose gradients are far larger than the image's: carried over, they set the
     first fine steps by the ratio of the two (docs/method.md §11); a fresh optimizer sets them on
     purpose."""
+    lr_jacobians_fine_decay: Choice("constant", "linear") = "constant"
+    """How the fine stage's own rate (``lr_jacobians_fine``, which must then be set) changes over
+    the fine stage (kit): ``constant``, or ``linear`` from ``lr_jacobians_fine`` at the stage's
+    first iteration down to 0 at ``iters``. A constant rate keeps the steps of a fresh optimizer
+    at their full size to the end, where the guidance's noise is all that is left to follow; a
+    thin flat part can then curl (docs/method.md §11)."""
     lr_cage: NonNegative = 1e-4
     """Adam learning rate of the cage parameters (official: 1e-4)."""
     jacobian_smoothing: NonNegative = 0.0
@@ -162,6 +168,11 @@ class OptimConfig:
     the median norm of its last 50 steps (kit; 0: off, the paper's plain Adam): one spike would
     shrink Adam's later steps for about a thousand iterations (:class:`geostyle_lab.method.optim.
     SpikeClip`; the measured spikes: BENCHMARKS.md, Quality)."""
+
+    def __post_init__(self) -> None:
+        if self.lr_jacobians_fine_decay != "constant" and self.lr_jacobians_fine is None:
+            raise ConfigError(f"{_SOURCE.get()} optim.lr_jacobians_fine_decay={self.lr_jacobians_fine_decay!r} "
+                              "decays the fine stage's own rate: set optim.lr_jacobians_fine too")
 
 
 @section

@@ -1,11 +1,11 @@
-"""The method's schedules over the iterations: the cage-loss weight λ6(t) and the SDS-gradient
-blur σ(t) (docs/method.md §8)."""
+"""The method's schedules over the iterations: the cage-loss weight λ6(t), the SDS-gradient
+blur σ(t) (docs/method.md §8) and the fine stage's own learning rate (§11)."""
 
 from __future__ import annotations
 
 from geostyle_lab.config import StylizeConfig
 
-__all__ = ["cage_weight", "sds_blur"]
+__all__ = ["cage_weight", "fine_rate", "sds_blur"]
 
 
 def cage_weight(cfg: StylizeConfig, it: int) -> float:
@@ -31,3 +31,19 @@ def sds_blur(cfg: StylizeConfig, it: int) -> float:
     start, end = (float(b) for b in cfg.guidance.sds_blur)
     frac = min(max(it / max(cfg.schedule.iters - 1, 1), 0.0), 1.0)
     return start + (end - start) * frac
+
+
+def fine_rate(cfg: StylizeConfig, it: int) -> float | None:
+    """The Jacobians' learning rate at iteration ``it`` of the fine stage, or None where the run
+    keeps the rate its optimizer has (the coarse stage; ``lr_jacobians_fine`` None).
+
+    ``lr_jacobians_fine_decay="constant"``: ``lr_jacobians_fine``; ``"linear"``:
+    ``lr_jacobians_fine * (1 - (it - cage_end) / (iters - cage_end))``, the full rate at the fine
+    stage's first iteration, falling to 0 at ``iters``.
+    """
+    lr, start, end = cfg.optim.lr_jacobians_fine, cfg.schedule.cage_end, cfg.schedule.iters
+    if lr is None or it < start:
+        return None
+    if cfg.optim.lr_jacobians_fine_decay == "constant":
+        return float(lr)
+    return float(lr) * max(0.0, 1.0 - (it - start) / max(1, end - start))

@@ -366,6 +366,10 @@ class Stylizer:
         if self.iteration == cfg.schedule.cage_end and cfg.optim.lr_jacobians_fine is not None:
             # the fine stage's own optimizer (the coarse stage's moments are the cage loss's)
             self.opt_jacobians = jacobian_optimizer(cfg.optim, self.field.parameters(), fine=True)
+        rate = schedule.fine_rate(cfg, self.iteration)
+        if rate is not None:  # the fine stage's own rate, decayed (lr_jacobians_fine_decay)
+            for group in self.opt_jacobians.param_groups:
+                group["lr"] = rate
         t0 = time.perf_counter()
         self.guidance.blur = schedule.sds_blur(cfg, self.iteration)
         weights = objective.weights(cfg, self.iteration)

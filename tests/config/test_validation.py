@@ -34,6 +34,7 @@ INVALID: dict[str, list] = {
     "spike_clip": [-1.0, NAN],
     "jacobian_smoothing": [-1.0, NAN, INF],
     "lr_jacobians_fine": [-1.0, NAN, INF],
+    "lr_jacobians_fine_decay": ["cosine", 1],
     "displacement_filter": [-1.0, NAN, INF],
     "frame_softness": [-0.1, 0.6, NAN, INF],
     "normal_floor": [-0.1, 1.0, NAN, INF],

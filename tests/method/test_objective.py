@@ -20,7 +20,7 @@ from geostyle_lab.geometry.samples import load_sample
 from geostyle_lab.guidance.oracle import OracleGuidance
 from geostyle_lab.method.objective import TERM_NAMES, TERMS, cage_weight, weighted_sum, weights
 from geostyle_lab.method.optim import UniformAdam
-from geostyle_lab.method.schedule import sds_blur
+from geostyle_lab.method.schedule import fine_rate, sds_blur
 from geostyle_lab.render import Renderer, sample_views
 
 # --- metrics ---------------------------------------------------------------------------------
@@ -271,6 +271,22 @@ def test_blur_schedule_runs_from_start_to_end():
     assert sds_blur(cfg, 5) == pytest.approx(0.05)
     with pytest.raises(ConfigError, match="sds_blur"):
         GuidanceConfig(sds_blur=(0.7, 0.0))
+
+
+def test_fine_rate_is_none_outside_its_stage_constant_or_linear_to_zero():
+    base = StylizeConfig().override({"iters": 13, "coarse_iters": 5})
+    assert all(fine_rate(base, it) is None for it in range(13))  # lr_jacobians_fine None: untouched
+    constant = base.override({"lr_jacobians_fine": 0.02})
+    assert [fine_rate(constant, it) for it in range(13)] == [None] * 5 + [0.02] * 8
+    linear = constant.override({"lr_jacobians_fine_decay": "linear"})
+    assert [fine_rate(linear, it) for it in range(5)] == [None] * 5
+    # 8 fine iterations, 5..12: 0.02 (1 - k/8) for k = 0..7, the last one an eighth of the rate
+    for k in range(8):
+        assert fine_rate(linear, 5 + k) == pytest.approx(0.02 * (1 - k / 8), abs=1e-15)
+    official = linear.override({"schedule": "official", "cage_iters": 3})
+    assert fine_rate(official, 2) is None and fine_rate(official, 3) == pytest.approx(0.02)
+    with pytest.raises(ConfigError, match="lr_jacobians_fine_decay='linear'.*set optim.lr_jacobians_fine"):
+        base.override({"lr_jacobians_fine_decay": "linear"})
 
 
 def test_a_round_part_gets_a_world_axis_box():

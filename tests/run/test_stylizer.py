@@ -217,8 +217,9 @@ def test_the_runs_seed_does_not_change_the_automatic_parts(cfg, guidance, num_pa
 @pytest.mark.parametrize(
     "variant",
     [{}, {"schedule": "official", "cage_refit": True}, {"grad_accum": 2, "per_axis_scale": True},
-     {"optimizer": "uniform_adam", "lr_jacobians_fine": 0.02}],
-    ids=["paper", "official-refit", "accum-per-axis", "fine-lr"],
+     {"optimizer": "uniform_adam", "lr_jacobians_fine": 0.02},
+     {"lr_jacobians_fine": 0.02, "lr_jacobians_fine_decay": "linear"}],
+    ids=["paper", "official-refit", "accum-per-axis", "fine-lr", "fine-lr-linear"],
 )
 def test_state_dict_round_trip_resumes_exactly(cfg, mesh, guidance, variant, stop):
     run_cfg = cfg.override(variant)
@@ -356,6 +357,26 @@ def test_fine_learning_rate_starts_the_fine_stage_with_a_fresh_optimizer(cfg, me
     assert float(step_carried) < 0.03 * 0.5
     # the coarse stage is the same run in both: the fresh optimizer changes only the fine stage
     assert [h["total"] for h in carried.history[:end]] == [h["total"] for h in fresh.history[:end]]
+
+
+def test_linear_fine_rate_sets_each_fine_steps_rate_and_a_smaller_last_step(cfg, mesh, guidance):
+    """``lr_jacobians_fine_decay="linear"``: every fine step runs at ``schedule.fine_rate`` of its
+    iteration; the first step is the constant rate's, the later ones smaller."""
+    run_cfg = cfg.override({"optimizer": "uniform_adam", "lr_jacobians_fine": 0.03, "iters": 8})
+    linear_cfg = run_cfg.override({"lr_jacobians_fine_decay": "linear"})
+    end = run_cfg.schedule.cage_end
+    constant, linear = Stylizer(run_cfg, mesh, guidance), Stylizer(linear_cfg, mesh, guidance)
+    for st in (constant, linear):
+        for _ in range(end):
+            st.step()
+    steps = {"constant": [], "linear": []}
+    for it in range(end, 8):
+        for name, st in (("constant", constant), ("linear", linear)):
+            steps[name].append(float(_jacobian_step(st)))
+            assert st.opt_jacobians.param_groups[0]["lr"] == pytest.approx(
+                0.03 if name == "constant" else 0.03 * (1 - (it - end) / (8 - end)))
+    assert steps["linear"][0] == pytest.approx(steps["constant"][0], rel=1e-6)  # the same first step
+    assert steps["linear"][-1] < 0.5 * 0.03
 
 
 def test_baselines_keep_one_optimizer_over_their_run():
