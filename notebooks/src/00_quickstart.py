@@ -106,7 +106,7 @@ print("iterations:", len(stages), "coarse:", stages.count("coarse"), "fine:", st
 print("faces identical:", out.metrics["faces_identical"], " inverted faces:", m["inverted_faces"])
 
 # %% [markdown]
-# The measured values (at the default size: a Chamfer ratio near 0.06 and an IoU near 0.87, as
+# The measured values (at the default size: a Chamfer ratio near 0.04 and an IoU near 0.95, as
 # `geostyle demo`; in the CI miniature the mesh has barely moved). Their last digits depend on
 # the machine's float rounding, so nbval does not compare this cell:
 
