@@ -27,7 +27,8 @@ preset before 2026-12-19). Per run: Chamfer result->target and source->target
 faces, roughness relative to the target's, time.
 
 Writes benchmarks/results/quality.json (every run) and benchmarks/results/quality_gallery.png
-(per pair: source, the result of each seed, target; one block per row), and prints a table.
+(per pair: source, the result of each seed, the affine ceiling where the target corresponds
+vertex for vertex, target; one block per row), and prints a table.
 """
 
 from __future__ import annotations
@@ -45,7 +46,7 @@ import numpy as np
 import torch
 
 from geostyle_lab.config import preset
-from geostyle_lab.quality import REAL_PAIRS, CoarseTrace, list_pairs, load_pair, run_pair
+from geostyle_lab.quality import REAL_PAIRS, CoarseTrace, affine_fit, list_pairs, load_pair, run_pair
 
 RESULTS = Path(__file__).resolve().parent / "results"
 
@@ -85,8 +86,33 @@ def _label(img: np.ndarray, text: str) -> np.ndarray:
     return np.asarray(im)
 
 
+def affine_tile(name: str, face_labels: np.ndarray, ratio: float | None) -> np.ndarray | None:
+    """The gallery tile of the pair's affine ceiling (:func:`geostyle_lab.quality.affine_fit` over
+    the run's parts, labelled with its Chamfer ratio), or None when the target does not correspond
+    to the source vertex for vertex (no ceiling is defined then)."""
+    pair = load_pair(name)
+    verts = affine_fit(pair, face_labels)
+    if verts is None:
+        return None
+    return _label(_images(verts, pair.source.faces), f"affine ceiling x{ratio:.2f}")
+
+
+class KeepLabels:
+    """A ``Stylizer`` callback that keeps the run's face labels (its parts) from its first step."""
+
+    def __init__(self, then=None) -> None:
+        self.labels: np.ndarray | None = None
+        self.then = then
+
+    def __call__(self, st) -> None:
+        if self.labels is None:
+            self.labels = np.asarray(st.face_labels).copy()
+        if self.then is not None:
+            self.then(st)
+
+
 def gallery(blocks: list[tuple[str, list[np.ndarray]]], path: Path) -> Path:
-    """Rows of labelled tiles: one row per (row, pair), tiles source / seeds... / target."""
+    """Rows of labelled tiles: one row per (row, pair), tiles source / seeds... / [affine] / target."""
     from PIL import Image
 
     width = max(sum(t.shape[1] for t in tiles) for _, tiles in blocks)
@@ -190,12 +216,16 @@ def main(argv: list[str] | None = None) -> int:
             for name in pairs:
                 pair = load_pair(name)
                 tiles = [_label(_images(pair.source.vertices, pair.source.faces), f"{name}: source")]
+                ceiling = None  # (labels, ratio) of the first seed: the parts do not depend on it
                 for seed in seeds:
                     cfg = base.override({**overrides, "seed": seed})
                     if args.set:  # the command line wins over the row's own overrides
                         cfg = cfg.override(args.set)
                     trace = CoarseTrace() if args.trace and seed == seeds[0] else None
-                    verts, m = run_pair(name, cfg, guidance=kind, callback=trace)
+                    keep = KeepLabels(then=trace)
+                    verts, m = run_pair(name, cfg, guidance=kind, callback=keep)
+                    if ceiling is None:
+                        ceiling = (keep.labels, m["affine_ratio"])
                     if trace is not None:
                         stem = args.gallery.with_suffix("")
                         trace.plot(f"{stem}_trace_{row}_{name}.png", f"{row} / {name} / seed {seed}")
@@ -208,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
                           f"iou {m['iou_source']:.2f}->{m['iou_result']:.2f} {m['seconds']:.0f}s", flush=True)
                     tiles.append(_label(_images(verts, pair.source.faces),
                                         f"{row} s{seed} x{m['chamfer_ratio']:.2f} inv{m['inverted_faces']}"))
+                tile = affine_tile(name, *ceiling) if ceiling is not None and ceiling[1] is not None else None
+                if tile is not None:
+                    tiles.append(tile)
                 tiles.append(_label(_images(pair.target.vertices, pair.target.faces), "target"))
                 blocks.append((f"{row}/{name}/{threads}", tiles))
     table = summarize(runs)

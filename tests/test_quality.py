@@ -43,3 +43,35 @@ def test_cpu_preset_lengthens_the_tube_over_seeds(threads):
         assert r["roughness_ratio"] <= 1.15, r
         assert r["finite"] and r["faces_identical"], r
     assert statistics.median(r["iou_result"] for r in runs) > runs[0]["iou_source"] + 0.05
+
+
+def _bench_quality():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_quality.py"
+    spec = importlib.util.spec_from_file_location("bench_quality", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_gallery_affine_tile_is_the_best_affine_map():
+    """The benchmark gallery's affine-ceiling tile draws quality.affine_fit: for the tube, one part,
+    whose target is a stretch (an affine map), it is the target's own picture; a pair whose target
+    does not correspond vertex for vertex gets no tile."""
+    import numpy as np
+
+    from geostyle_lab.quality import load_pair
+
+    bq = _bench_quality()
+    pair = load_pair("tube_longer")
+    tile = bq.affine_tile("tube_longer", np.zeros(len(pair.source.faces), np.int64), 0.0)
+    target = bq._images(pair.target.vertices, pair.target.faces)
+    source = bq._images(pair.source.vertices, pair.source.faces)
+    assert tile.shape == target.shape
+    below_label = (slice(16, None), slice(None))
+    err = np.abs(tile[below_label].astype(float) - target[below_label]).mean()
+    assert err < 0.1 * np.abs(source[below_label].astype(float) - target[below_label]).mean(), err
+    legs = load_pair("legs_longer")
+    assert bq.affine_tile("legs_longer", np.zeros(len(legs.source.faces), np.int64), None) is None
