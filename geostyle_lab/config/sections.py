@@ -441,6 +441,12 @@ class RenderConfig:
     each extreme (softmax weights); the box keeps its exact values and still moves and scales
     with the points, so a global move or scale has no gradient
     (:func:`geostyle_lab.render.framing.bounding_box`)."""
+    frame_softness_fine: Annotated[Real, Field(ge=0.0, le=0.5)] | None = None
+    """``frame_softness`` in the fine stage (kit); None: ``frame_softness`` in both stages. The
+    shared gradient is not the box's own: it moves the near-extreme vertices, which do not move
+    the box. A cage carries them together (the four legs of a table), but the per-face Jacobians
+    of the fine stage move them one by one, and steady steps then fold a table top's rim: the
+    ``cpu`` preset's 0 differentiates the fine stage's box exactly (docs/method.md §11)."""
     normal_floor: Annotated[Real, Field(ge=0.0, lt=1.0)] = 0.0
     """Floor of the shading normal's length (kit): each pixel's normal is the blend ``n`` of its
     faces' normals over ``max(|n|, normal_floor)`` (``render.pixel_normal``). 0 (paper): unit

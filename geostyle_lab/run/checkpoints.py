@@ -32,7 +32,8 @@ ADDED_FIELDS = {"normal_floor": 0.0, "component_contact": 0.02, "frame": "diagon
                 "encoder_view_sampling": "kit", "encoder_resize": "area", "preprocess": "none",
                 "displacement_filter": 1.0, "shading": "clay", "environment": None, "light_rotations": 32,
                 "symmetry_loss_kind": "paper", "symmetry_unchecked": "keep", "reference_edges": "image",
-                "lr_jacobians_fine": None, "lr_jacobians_fine_decay": "constant"}
+                "lr_jacobians_fine": None, "lr_jacobians_fine_decay": "constant",
+                "frame_softness_fine": None}
 
 
 def _sha256(*parts: bytes) -> str:

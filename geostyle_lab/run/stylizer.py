@@ -163,8 +163,15 @@ class Stylizer:
         self.renderer = Renderer.from_config(cfg.render)
         self.opt_jacobians = jacobian_optimizer(cfg.optim, self.field.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(cfg.run.seed)
-        frame = (partial(reframe, softness=cfg.render.frame_softness, gradient=cfg.render.frame_gradient)
-                 if self.reframes else _unchanged)
+        # the re-framing of each stage (frame_softness_fine: the fine stage's own box gradient)
+        fine_softness = cfg.render.frame_softness_fine
+        self._frames = {
+            stage: (partial(reframe, softness=soft, gradient=cfg.render.frame_gradient) if self.reframes
+                    else _unchanged)
+            for stage, soft in (("coarse", cfg.render.frame_softness),
+                                ("fine", cfg.render.frame_softness if fine_softness is None else fine_softness))
+        }
+        frame = self._frames[cfg.schedule.stage(0)]
         # what the objective reads; replaced when the cages are refitted (anchor_base: what the
         # cages move, the source or the last refit; refit: the official stage's boxes)
         self.state = objective.StepState(
@@ -287,7 +294,7 @@ class Stylizer:
         move them whenever the edited part changes the bounding box."""
         if not self.reframes:
             return points
-        return reframe(points, self.cfg.render.frame_softness, gradient=self.cfg.render.frame_gradient)
+        return self._frames[self.stage](points)
 
     @property
     def reframes(self) -> bool:
@@ -366,6 +373,9 @@ class Stylizer:
         if self.iteration == cfg.schedule.cage_end and cfg.optim.lr_jacobians_fine is not None:
             # the fine stage's own optimizer (the coarse stage's moments are the cage loss's)
             self.opt_jacobians = jacobian_optimizer(cfg.optim, self.field.parameters(), fine=True)
+        frame = self._frames[self.stage]
+        if self.state.frame is not frame:  # the stage changed (or a run resumed in the fine stage)
+            self.state = replace(self.state, frame=frame)
         rate = schedule.fine_rate(cfg, self.iteration)
         if rate is not None:  # the fine stage's own rate, decayed (lr_jacobians_fine_decay)
             for group in self.opt_jacobians.param_groups:

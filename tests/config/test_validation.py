@@ -37,6 +37,7 @@ INVALID: dict[str, list] = {
     "lr_jacobians_fine_decay": ["cosine", 1],
     "displacement_filter": [-1.0, NAN, INF],
     "frame_softness": [-0.1, 0.6, NAN, INF],
+    "frame_softness_fine": [-0.1, 0.6, NAN, INF],
     "normal_floor": [-0.1, 1.0, NAN, INF],
     "render_normalized": ["yes please"],
     "root_cage": ["sure"],

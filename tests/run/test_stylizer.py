@@ -12,6 +12,7 @@ import io
 import json
 import math
 import warnings
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from geostyle_lab.guidance.base import Guidance
 from geostyle_lab.guidance.build import build_guidance, guidance_inputs
 from geostyle_lab.guidance.references_io import render_references
 from geostyle_lab.method.objective import cage_weight
+from geostyle_lab.render.framing import reframe
 from geostyle_lab.run.outputs import prepare_output_dir
 from geostyle_lab.run.stylize import stylize
 from geostyle_lab.run.stylizer import Stylizer, StylizeResult
@@ -377,6 +379,42 @@ def test_linear_fine_rate_sets_each_fine_steps_rate_and_a_smaller_last_step(cfg,
                 0.03 if name == "constant" else 0.03 * (1 - (it - end) / (8 - end)))
     assert steps["linear"][0] == pytest.approx(steps["constant"][0], rel=1e-6)  # the same first step
     assert steps["linear"][-1] < 0.5 * 0.03
+
+
+def _frame_gradient(frame, points: torch.Tensor) -> torch.Tensor:
+    p = points.clone().requires_grad_(True)
+    weights = torch.linspace(-1.0, 2.0, p.numel(), dtype=p.dtype).reshape(p.shape)
+    (frame(p) * weights).sum().backward()
+    return p.grad
+
+
+def test_fine_frame_softness_gives_the_fine_stage_the_boxs_own_gradient(cfg, mesh, guidance):
+    """``frame_softness_fine=0``: the re-framing's gradient is the shared one (``frame_softness``)
+    in the coarse stage and the hard box's in the fine stage, also in a run resumed there."""
+    run_cfg = cfg.override({"render_normalized": True, "frame_gradient": True, "frame_softness": 0.05,
+                            "frame_softness_fine": 0.0})
+    points = torch.as_tensor(mesh.vertices, dtype=torch.float32)
+    points = (points - points.mean(0)) / points.abs().max()
+    shared, hard = (_frame_gradient(partial(reframe, softness=s, gradient=True), points) for s in (0.05, 0.0))
+    assert not torch.allclose(shared, hard, atol=1e-4)  # the premise: the two gradients differ
+    st = Stylizer(run_cfg, mesh, guidance)
+    end = run_cfg.schedule.cage_end
+    for _ in range(end):
+        st.step()
+        torch.testing.assert_close(_frame_gradient(st.state.frame, points), shared)
+    state = st.state_dict()
+    st.step()  # the first fine step
+    torch.testing.assert_close(_frame_gradient(st.state.frame, points), hard)
+    torch.testing.assert_close(_frame_gradient(st.framed, points), hard)
+    resumed = Stylizer(run_cfg, mesh, guidance)
+    resumed.load_state_dict(state)
+    resumed.step()
+    torch.testing.assert_close(_frame_gradient(resumed.state.frame, points), hard)
+    # unset, the fine stage keeps frame_softness
+    same = Stylizer(run_cfg.override({"frame_softness_fine": None}), mesh, guidance)
+    for _ in range(end + 1):
+        same.step()
+    torch.testing.assert_close(_frame_gradient(same.state.frame, points), shared)
 
 
 def test_baselines_keep_one_optimizer_over_their_run():
