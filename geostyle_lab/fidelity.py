@@ -86,7 +86,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     # schedule
     _row("schedule", "coarse N1, then fine", "Jacobians every iteration, cage window overlapping",
          "schedule.kind", "paper", "official", "paper"),
-    _row("iterations N2", "3600", "3600 (`epochs`)", "schedule.iters", 3600, 3600, 600),
+    _row("iterations N2", "3600", "3600 (`epochs`)", "schedule.iters", 3600, 3600, 900),
     _row("coarse stage N1", "1800", "—", "schedule.coarse_iters", 1800, 1800, 300),
     _row("cage window", "—", "1000 (`cage_loss_epoch`; 1500 in 2 configs)", "schedule.cage_iters",
          1000, 1000, 1000),
@@ -102,7 +102,7 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("Jacobian learning rate", NOT_STATED, "Adam 0.002 (`lr`)", "optim.lr_jacobians",
          0.002, 0.002, 0.01),
     _row("fine-stage Jacobian optimizer", NOT_STATED, "the run's one Adam, its moments carried over",
-         "optim.lr_jacobians_fine", None, None, None),
+         "optim.lr_jacobians_fine", None, None, 0.02),
     _row("mesh clean-up", NOT_STATED, "coincident and unused vertices removed, components under 80 % "
          "of the diagonal deleted (labels count the cleaned faces)", "cages.preprocess",
          "none", "official", "none"),

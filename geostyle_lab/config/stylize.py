@@ -309,23 +309,24 @@ def demo_config() -> StylizeConfig:
 def cpu_config() -> StylizeConfig:
     """The offline reference prior on a 2-core CPU: the ``cpu`` preset, used by ``geostyle demo``.
 
-    The paper's two stages in 600 iterations (300 coarse, 300 fine). Its departures, each a named
+    The paper's two stages in 900 iterations (300 coarse, 600 fine). Its departures, each a named
     option off in ``paper`` and ``official``, were chosen on the quality benchmark (BENCHMARKS.md,
     Quality): the glued cage surface rendered and the Jacobian-space cage loss in the coarse stage,
-    with bounded per-axis cage transforms and no mesh SDS; smoothed Jacobian gradients and
-    ``uniform_adam`` in the fine stage; renders re-framed to the bounding box with a shared frame
-    gradient; ``normal_floor`` and ``spike_clip``; a narrow noise range, a blurred SDS gradient,
-    the references' own cameras, no augmentation; symmetry planes the references agree with (and
+    with bounded per-axis cage transforms and no mesh SDS; in the fine stage a fresh ``uniform_adam``
+    at a rate of its own (``lr_jacobians_fine``) on smoothed Jacobian gradients; renders re-framed
+    to the bounding box, with a shared frame gradient in the coarse stage and the box's own in the
+    fine stage (``frame_softness_fine``); ``normal_floor`` and ``spike_clip``; a narrow noise range,
+    a blurred SDS gradient, the references' own cameras, no augmentation; symmetry planes the references agree with (and
     none they cannot check once they contradict one), and only the asymmetry beyond the source's
     own penalized; the references' silhouettes redrawn with the renderer's soft edges
     (``reference_edges="renderer"``: a soft render no longer has to shrink to match a hard image);
     128² renders, camera distance 3.5, black background, 0.5 px soft edges.
     """
     return StylizeConfig(
-        schedule=ScheduleConfig(kind="paper", iters=600, coarse_iters=300, views_per_iter=4),
+        schedule=ScheduleConfig(kind="paper", iters=900, coarse_iters=300, views_per_iter=4),
         weights=LossWeights(lambda_sds_coarse=0.0, lambda_cage=10.0, lambda_reg=0.001, lambda_sym=10.0),
-        optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.01, optimizer="uniform_adam",
-                          jacobian_smoothing=10.0, spike_clip=3.0),
+        optim=OptimConfig(lr_cage=0.015, lr_jacobians=0.01, lr_jacobians_fine=0.02, optimizer="uniform_adam",
+                          jacobian_smoothing=30.0, spike_clip=3.0),
         cages=CageConfig(per_axis_scale=True, cage_rotation="axis_angle", cage_bounds=(3.0, 10.0, 0.3),
                          aux_render="glued", cage_loss_kind="jacobian", aux_samples=128, aux_radius=0.06),
         symmetry=SymmetryConfig(symmetry_reference_iou=0.9, symmetry_unchecked="follow",
@@ -334,6 +335,7 @@ def cpu_config() -> StylizeConfig:
                                 sds_blur=(0.1, 0.02), reference_edges="renderer"),
         render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
                             render_normalized=True, frame_gradient=True, frame_softness=0.05,
+                            frame_softness_fine=0.0,
                             normal_floor=0.05, view_sampling="references"),
         run=RunConfig(checkpoint_every=0, preview_every=0, turntable_frames=12),
     )

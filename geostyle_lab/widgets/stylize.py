@@ -31,7 +31,7 @@ field -> (label, slider min, slider max); a weight whose span starts at 0 gets a
 
 
 CPU_ITERS = {"iters": 200, "coarse_iters": 150}
-"""The default notebook size (``cpu``): the ``cpu`` preset cut from 600 iterations to 200 (150
+"""The default notebook size (``cpu``): the ``cpu`` preset cut from 900 iterations to 200 (150
 coarse), about a minute on one core for the 9,892-face table (the coarse stage does most of the
 shape change in the ``cpu`` preset; BENCHMARKS.md, Demo)."""
 
@@ -54,7 +54,7 @@ def notebook_config(size: str | None = None, **overrides):
       method with the offline reference prior, about a minute on a 2-core CPU;
     - ``ci``: the same preset cut to :data:`CI_OVERRIDES` (16 iterations at 64²), what CI runs;
     - ``full``: the paper's preset with SDXL when ``GEOSTYLE_SDXL_MODEL`` names a model (and
-      ``GEOSTYLE_LORA`` a style LoRA; CUDA when available); else the whole ``cpu`` preset (600
+      ``GEOSTYLE_LORA`` a style LoRA; CUDA when available); else the whole ``cpu`` preset (900
       iterations, as ``geostyle demo``).
     """
 

@@ -119,7 +119,7 @@ print("silhouette IoU: source", gw.rounded(m["iou_source"], 2), "-> result", gw.
 # %% [markdown]
 # ## 5. The same from the command line
 #
-# `geostyle demo` runs this demo with the whole `cpu` preset (600 iterations, a minute or two on
+# `geostyle demo` runs this demo with the whole `cpu` preset (900 iterations, two to three minutes on
 # a CPU) and writes the mesh, a turntable GIF, loss curves and `metrics.json`; `geostyle eval`
 # scores it against the target:
 #

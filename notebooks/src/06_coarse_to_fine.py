@@ -170,7 +170,7 @@ print("parameters: Jacobians", tuple(st.field.jacobians.shape), " cage parts", s
 # %% [markdown]
 # ## 5. Full size
 #
-# `GEOSTYLE_NB_SIZE=full` runs the whole `cpu` preset (600 iterations), or, with
+# `GEOSTYLE_NB_SIZE=full` runs the whole `cpu` preset (900 iterations), or, with
 # `GEOSTYLE_SDXL_MODEL` (and `GEOSTYLE_LORA`) set, the paper's preset on SDXL. From a shell:
 #
 # ```bash

@@ -189,7 +189,7 @@ for r in gw.stored_comparison("tube_longer") or []:
 
 # %% [markdown]
 # The panel: choose a method and press Run. Its picture puts the benchmark's stored result of
-# that method (the whole `cpu` preset, 600 iterations) beside a live run of it here, on the
+# that method (the whole `cpu` preset, 900 iterations) beside a live run of it here, on the
 # notebook's short schedule (80 iterations at the default size; the baselines have no coarse
 # stage, so all of theirs are fine steps): the benchmark's own code path
 # (`geostyle_lab.quality.run_pair` with `baselines.method_config`). MeshUp has no stored row: on a
