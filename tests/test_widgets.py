@@ -60,7 +60,7 @@ def test_notebook_config_sizes(monkeypatch):
     for c in (ci, cpu):
         assert 0 < c.schedule.coarse_iters < c.schedule.iters
     # the default size is the cpu preset itself, cut shorter: every other setting is the preset's
-    assert cpu.override({"iters": 600, "coarse_iters": 300}).to_dict() == cpu_config().to_dict()
+    assert cpu.override({"iters": 900, "coarse_iters": 300}).to_dict() == cpu_config().to_dict()
     monkeypatch.delenv("GEOSTYLE_NB_SIZE", raising=False)
     assert gw.notebook_config().schedule.iters == cpu.schedule.iters
     assert gw.notebook_config("ci", iters=5).schedule.iters == 5
