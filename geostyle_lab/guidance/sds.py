@@ -171,6 +171,32 @@ def add_noise(
     return _per_sample(abar.sqrt(), z) * z + _per_sample((1.0 - abar).sqrt(), z) * eps
 
 
+#: Up to this image side the blur is two dense matrix products (``blur_matrix``); above it, two
+#: 1-D convolutions. On one CPU thread at 256², a 4-view batch at std 0.1: 10 ms against 94 ms
+#: for the convolutions (2026-12-25, BENCHMARKS.md, Time against mesh size); a dense side-n matrix
+#: costs n multiply-adds per pixel against the convolution's 2·radius + 1, so it stops paying past
+#: about 1k pixels on a CPU.
+BLUR_MATRIX_MAX_SIDE = 1024
+
+
+def _gaussian_taps(std: float) -> tuple[int, torch.Tensor]:
+    """``(radius, taps (2·radius + 1,) float64)``: a Gaussian of ``std`` pixels cut at 3 std, summing to 1."""
+    radius = max(1, int(math.ceil(3.0 * std)))
+    x = torch.arange(-radius, radius + 1, dtype=torch.float64)
+    k = torch.exp(-0.5 * (x / std) ** 2)
+    return radius, k / k.sum()
+
+
+def blur_matrix(n: int, std: float) -> torch.Tensor:
+    """The ``(n, n)`` float64 matrix of a 1-D Gaussian blur (``std`` pixels, cut at 3 std) with
+    replicate padding: row ``i`` holds tap ``k_d`` at column ``clamp(i + d, 0, n − 1)``, so the
+    taps that fall off an edge add up on the edge pixel. ``blur_matrix(n, s) @ x`` equals padding
+    ``x`` by replication and convolving it with the taps."""
+    radius, taps = _gaussian_taps(std)
+    cols = (torch.arange(n)[:, None] + torch.arange(-radius, radius + 1)[None, :]).clamp_(0, n - 1)
+    return torch.zeros(n, n, dtype=torch.float64).scatter_add_(1, cols, taps.expand(n, -1).contiguous())
+
+
 def blur_gradient(grad: torch.Tensor, sigma: float) -> torch.Tensor:
     """Gaussian blur (std ``sigma`` as a fraction of the image side) of ``grad: (B, C, H, W)``.
 
@@ -179,16 +205,20 @@ def blur_gradient(grad: torch.Tensor, sigma: float) -> torch.Tensor:
     away; an un-blurred loss sees only the pixels its soft edges touch, so a part whose target
     lies farther than that (a leg to be twice as long) gets no pull. A coarse-to-fine schedule
     of ``sigma`` (``StylizeConfig.sds_blur``) gives the long reach first and the detail last.
-    ``sigma <= 0`` returns ``grad`` unchanged. Separable kernel, replicate padding.
+    ``sigma <= 0`` returns ``grad`` unchanged. Separable kernel (the same std in pixels along
+    both axes, from the width), cut at 3 std, replicate padding: ``M_H · g · M_Wᵀ`` with
+    :func:`blur_matrix` up to :data:`BLUR_MATRIX_MAX_SIDE`, two 1-D convolutions above.
     """
     if sigma <= 0:
         return grad
     std = float(sigma) * grad.shape[-1]
-    radius = max(1, int(math.ceil(3.0 * std)))
-    x = torch.arange(-radius, radius + 1, dtype=grad.dtype, device=grad.device)
-    k = torch.exp(-0.5 * (x / std) ** 2)
-    k = k / k.sum()
     b, c, h, w = grad.shape
+    if max(h, w) <= BLUR_MATRIX_MAX_SIDE:
+        m_h = blur_matrix(h, std).to(grad)
+        m_w = blur_matrix(w, std).to(grad) if w != h else m_h
+        return torch.matmul(torch.matmul(m_h, grad), m_w.transpose(0, 1))
+    radius, taps = _gaussian_taps(std)
+    k = taps.to(grad)
     flat = grad.reshape(b * c, 1, h, w)
     flat = F.conv2d(F.pad(flat, (radius, radius, 0, 0), mode="replicate"), k.reshape(1, 1, 1, -1))
     flat = F.conv2d(F.pad(flat, (0, 0, radius, radius), mode="replicate"), k.reshape(1, 1, -1, 1))

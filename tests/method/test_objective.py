@@ -265,6 +265,44 @@ def test_blur_gradient_is_a_normalized_self_adjoint_gaussian():
     assert blur_gradient(a, 0.0) is a
 
 
+def _naive_blur(g: torch.Tensor, sigma: float) -> torch.Tensor:
+    """Reference: each output pixel a loop-free sum over the 3-std taps of the replicate-padded image."""
+    std = sigma * g.shape[-1]
+    r = max(1, math.ceil(3.0 * std))
+    d = torch.arange(-r, r + 1, dtype=torch.float64)
+    k = torch.exp(-0.5 * (d / std) ** 2)
+    k = k / k.sum()
+    h, w = g.shape[-2:]
+    out = torch.zeros_like(g)
+    for dy in range(-r, r + 1):
+        rows = (torch.arange(h) + dy).clamp(0, h - 1)
+        for dx in range(-r, r + 1):
+            cols = (torch.arange(w) + dx).clamp(0, w - 1)
+            out += k[dy + r] * k[dx + r] * g[..., rows, :][..., :, cols]
+    return out
+
+
+@pytest.mark.parametrize(("shape", "sigma"), [((2, 3, 16, 16), 0.05), ((1, 2, 12, 20), 0.08),
+                                              ((1, 1, 9, 9), 0.5)])  # 0.5: the taps reach past both edges
+def test_blur_gradient_matches_the_naive_sum_in_both_forms(monkeypatch, shape, sigma):
+    from geostyle_lab.guidance import sds
+
+    g = torch.randn(*shape, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    want = _naive_blur(g, sigma)
+    torch.testing.assert_close(sds.blur_gradient(g, sigma), want, rtol=0, atol=1e-12)  # dense matrices
+    monkeypatch.setattr(sds, "BLUR_MATRIX_MAX_SIDE", 0)  # the 1-D convolutions
+    torch.testing.assert_close(sds.blur_gradient(g, sigma), want, rtol=0, atol=1e-12)
+
+
+def test_blur_matrix_rows_sum_to_one_and_fold_the_edges():
+    from geostyle_lab.guidance.sds import blur_matrix
+
+    m = blur_matrix(7, 1.0)
+    torch.testing.assert_close(m.sum(1), torch.ones(7, dtype=torch.float64))
+    torch.testing.assert_close(m[3], m[3].flip(0))  # interior row: symmetric taps
+    assert float(m[0, 0]) > float(m[3, 3])  # the taps past the edge land on the edge pixel
+
+
 def test_blur_schedule_runs_from_start_to_end():
     cfg = StylizeConfig(schedule=ScheduleConfig(iters=11), guidance=GuidanceConfig(sds_blur=(0.1, 0.0)))
     assert sds_blur(cfg, 0) == pytest.approx(0.1) and sds_blur(cfg, 10) == 0.0
