@@ -82,6 +82,8 @@ MECHANICS: tuple[Mechanic, ...] = (
     _row("azimuth", "U[0°, 360°)", "U[0°, 360°)", "render.azimuth", (0.0, 360.0), (0.0, 360.0), (0.0, 360.0)),
     _row("background", NOT_STATED, "white", "render.background", (1.0, 1.0, 1.0), (1.0, 1.0, 1.0),
          (0.0, 0.0, 0.0)),
+    _row("silhouette edge width", NOT_STATED, "nvdiffrast `antialias` (a hard render, edges blended over "
+         "about one pixel)", "render.sigma", 0.2, 0.2, 0.15),
     _row("views per iteration", "4", "4 (`batch_size`)", "schedule.views_per_iter", 4, 4, 4),
     # schedule
     _row("schedule", "coarse N1, then fine", "Jacobians every iteration, cage window overlapping",

@@ -35,7 +35,8 @@ def test_cpu_preset_lengthens_the_tube_over_seeds(threads):
     finally:
         torch.set_num_threads(before)
     ratios = [r["chamfer_ratio"] for r in runs]
-    # the bar (median <= 0.4, every run <= 0.6); measured 0.09-0.10 (BENCHMARKS.md, Quality)
+    # the bar (median <= 0.4, every run <= 0.6); measured 0.07 on 2026-12-25 (the preset's
+    # 0.15 px edges; BENCHMARKS.md, Quality)
     assert statistics.median(ratios) <= 0.4, ratios
     assert max(ratios) <= 0.6, ratios
     for r in runs:

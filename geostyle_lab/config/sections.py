@@ -171,7 +171,8 @@ class OptimConfig:
 
     def __post_init__(self) -> None:
         if self.lr_jacobians_fine_decay != "constant" and self.lr_jacobians_fine is None:
-            raise ConfigError(f"{_SOURCE.get()} optim.lr_jacobians_fine_decay={self.lr_jacobians_fine_decay!r} "
+            raise ConfigError(f"{_SOURCE.get()} optim.lr_jacobians_fine_decay="
+                              f"{self.lr_jacobians_fine_decay!r} "
                               "decays the fine stage's own rate: set optim.lr_jacobians_fine too")
 
 
@@ -417,8 +418,9 @@ class RenderConfig:
     sigma: NonNegative = 0.2
     """Soft-rasterizer edge softness in output pixels: silhouette gradients reach about 5 sigma
     beyond the edge; 0 is the hard render, without silhouette gradients (kit: the renderer's
-    default; the paper's nvdiffrast antialiasing spreads about one pixel; the demo uses 0.5 for a
-    stronger silhouette signal at 96-128 px shapes)."""
+    default; the paper's nvdiffrast antialiasing spreads about one pixel; the ``demo`` preset uses
+    0.5 for a stronger silhouette signal at 96-128 px shapes; the ``cpu`` preset 0.15, where its
+    blurred SDS gradient gives the loss its reach and a thin edge resolves tapers and thin legs)."""
     background: Colour = (1.0, 1.0, 1.0)
     """Render background (official: white). The reference prior composites its references on the
     same colour; a dark background gives it a stronger silhouette signal against the ivory clay."""

@@ -316,11 +316,14 @@ def cpu_config() -> StylizeConfig:
     at a rate of its own (``lr_jacobians_fine``) on smoothed Jacobian gradients; renders re-framed
     to the bounding box, with a shared frame gradient in the coarse stage and the box's own in the
     fine stage (``frame_softness_fine``); ``normal_floor`` and ``spike_clip``; a narrow noise range,
-    a blurred SDS gradient, the references' own cameras, no augmentation; symmetry planes the references agree with (and
-    none they cannot check once they contradict one), and only the asymmetry beyond the source's
-    own penalized; the references' silhouettes redrawn with the renderer's soft edges
-    (``reference_edges="renderer"``: a soft render no longer has to shrink to match a hard image);
-    128² renders, camera distance 3.5, black background, 0.5 px soft edges.
+    a blurred SDS gradient, the references' own cameras, no augmentation; symmetry planes the
+    references agree with (and none they cannot check once they contradict one), and only the
+    asymmetry beyond the source's own penalized; the references' silhouettes redrawn with the
+    renderer's soft edges (``reference_edges="renderer"``: a soft render no longer has to shrink
+    to match a hard image);
+    128² renders, camera distance 3.5, black background, 0.15 px soft edges (the SDS gradient's
+    blur, not a wide edge, gives the loss its reach; sharper edges resolve a taper or a thin leg
+    that a 0.5 px edge smears over a pixel).
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=900, coarse_iters=300, views_per_iter=4),
@@ -333,7 +336,7 @@ def cpu_config() -> StylizeConfig:
                                 symmetry_loss_kind="excess"),
         guidance=GuidanceConfig(reference_resolution=128, t_min=0.4, t_max=0.6, reference_augment=False,
                                 sds_blur=(0.1, 0.02), reference_edges="renderer"),
-        render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.5,
+        render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.15,
                             render_normalized=True, frame_gradient=True, frame_softness=0.05,
                             frame_softness_fine=0.0,
                             normal_floor=0.05, view_sampling="references"),

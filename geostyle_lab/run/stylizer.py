@@ -169,7 +169,8 @@ class Stylizer:
             stage: (partial(reframe, softness=soft, gradient=cfg.render.frame_gradient) if self.reframes
                     else _unchanged)
             for stage, soft in (("coarse", cfg.render.frame_softness),
-                                ("fine", cfg.render.frame_softness if fine_softness is None else fine_softness))
+                                ("fine", cfg.render.frame_softness if fine_softness is None
+                                 else fine_softness))
         }
         frame = self._frames[cfg.schedule.stage(0)]
         # what the objective reads; replaced when the cages are refitted (anchor_base: what the

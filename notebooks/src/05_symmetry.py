@@ -183,7 +183,7 @@ gw.show_mesh(*gw.asymmetry_items(setup, runs))
 # Without the losses the result follows the references onto one side: one arm grows, the other
 # does not. With them the mirror pairs of the source hold the two sides together and the result
 # is a compromise, closer to mirror-symmetric but not exactly: the mean mirror-pair distance (in
-# the titles above) falls to less than half at the kit's weight $\lambda_5 = 10$ (0.017 → 0.007
+# the titles above) falls to less than half at the kit's weight $\lambda_5 = 10$ (0.015 → 0.007
 # at the default size on this machine), and the right hand still reaches further than the left. A larger
 # $\lambda_5$ on the panel's slider holds the sides closer still ($\lambda_5 = 100$: 0.005).
 

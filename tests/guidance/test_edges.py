@@ -111,7 +111,8 @@ def test_the_reference_prior_uses_them_and_the_cpu_preset_asks_for_them():
     torch.testing.assert_close(edged.bank_rgb, redrawn[:, :3] * redrawn[:, 3:])
     extra = float(edged.bank_rgb[0, 0].sum() - plain.bank_rgb[0, 0].sum()) / (0.6 * 128)  # pixels per row
     assert extra == pytest.approx(2 * math.log(2) * 0.5, abs=0.15)
-    assert guidance_inputs(preset("cpu"))["edge_sigma"] == pytest.approx(0.5)
+    cpu_sigma = preset("cpu").render.sigma  # the preset's edge, in the renders' pixels
+    assert guidance_inputs(preset("cpu"))["edge_sigma"] == pytest.approx(cpu_sigma)
     assert guidance_inputs(preset("paper"))["edge_sigma"] is None
-    half = preset("cpu").override({"reference_resolution": 64})
-    assert guidance_inputs(half)["edge_sigma"] == pytest.approx(0.25)
+    half = preset("cpu").override({"reference_resolution": 64})  # the posterior at half the renders' side
+    assert guidance_inputs(half)["edge_sigma"] == pytest.approx(cpu_sigma / 2)
