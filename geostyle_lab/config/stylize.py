@@ -323,7 +323,9 @@ def cpu_config() -> StylizeConfig:
     to match a hard image);
     128² renders, camera distance 3.5, black background, 0.15 px soft edges (the SDS gradient's
     blur, not a wide edge, gives the loss its reach; sharper edges resolve a taper or a thin leg
-    that a 0.5 px edge smears over a pixel).
+    that a 0.5 px edge smears over a pixel); that blur falls from 0.05 to 0.01 of the image side
+    (0.1 to 0.02 before 2026-12-25; the narrower blur took the arched spider from a median of
+    0.44 to 0.33 over five seeds, BENCHMARKS.md).
     """
     return StylizeConfig(
         schedule=ScheduleConfig(kind="paper", iters=900, coarse_iters=300, views_per_iter=4),
@@ -335,7 +337,7 @@ def cpu_config() -> StylizeConfig:
         symmetry=SymmetryConfig(symmetry_reference_iou=0.9, symmetry_unchecked="follow",
                                 symmetry_loss_kind="excess"),
         guidance=GuidanceConfig(reference_resolution=128, t_min=0.4, t_max=0.6, reference_augment=False,
-                                sds_blur=(0.1, 0.02), reference_edges="renderer"),
+                                sds_blur=(0.05, 0.01), reference_edges="renderer"),
         render=RenderConfig(resolution=128, distance=3.5, background=(0.0, 0.0, 0.0), sigma=0.15,
                             render_normalized=True, frame_gradient=True, frame_softness=0.05,
                             frame_softness_fine=0.0,

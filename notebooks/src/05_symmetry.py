@@ -155,7 +155,7 @@ fig = gw.plot_history(history, keys=("mid", "dir", "sym"))
 # (`gw.one_sided_setup`, `gw.lengthen_part`); its left arm is left as it is.
 
 # %%
-short = gw.by_size({}, {}, cpu={"iters": 120, "coarse_iters": 90})
+short = gw.by_size({"iters": 48, "coarse_iters": 36}, {}, cpu={"iters": 120, "coarse_iters": 90})
 setup = gw.one_sided_setup(gw.notebook_config(symmetry="on", **short))
 tiles = gw.reference_tiles(setup.references, 4, 96)  # 4 of the 8 references
 fig = gw.image_grid_figure({f"reference {k}": tile for k, tile in enumerate(tiles)}, size=1.8)
@@ -183,7 +183,7 @@ gw.show_mesh(*gw.asymmetry_items(setup, runs))
 # Without the losses the result follows the references onto one side: one arm grows, the other
 # does not. With them the mirror pairs of the source hold the two sides together and the result
 # is a compromise, closer to mirror-symmetric but not exactly: the mean mirror-pair distance (in
-# the titles above) falls to less than half at the kit's weight $\lambda_5 = 10$ (0.015 → 0.007
+# the titles above) falls to less than half at the kit's weight $\lambda_5 = 10$ (0.015 → 0.008
 # at the default size on this machine), and the right hand still reaches further than the left. A larger
 # $\lambda_5$ on the panel's slider holds the sides closer still ($\lambda_5 = 100$: 0.005).
 
