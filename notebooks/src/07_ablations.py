@@ -157,7 +157,7 @@ print(f"Chamfer ratio to the bent tube: result {m['chamfer_ratio']:.2f}, affine 
       f"beyond the ceiling: {m['chamfer_ratio'] < m['affine_ratio']}")
 
 # %% [markdown]
-# At the default size the result passes the ceiling (about 0.15 against 0.42 on this machine):
+# At the default size the result passes the ceiling (about 0.13 against 0.42 on this machine):
 # the fine stage bent the tube. What every size keeps, checked:
 
 # %%
