@@ -551,15 +551,16 @@ def test_pair_asymmetry_is_zero_on_a_mirror_mesh_and_sees_one_lengthened_part():
 
 @pytest.mark.parametrize("seed", [0, 1])
 def test_symmetry_losses_keep_a_one_sided_stylization_more_symmetric(seed):
-    # 16 iterations (8 coarse): measured 1.8-2.9x less asymmetric with the losses over two seeds
-    # (8 iterations: 1.45-2.2x, too short for the stage to show)
+    # 16 iterations (8 coarse): measured 1.4-1.7x less asymmetric with the losses over two seeds
+    # with the cpu preset's SDS blur of 0.05 -> 0.01 (1.5-1.75x at 48 or 64 iterations; 1.8-2.9x
+    # with the earlier 0.1 -> 0.02); so the bar is 1.25x, the losses' effect, not its size
     cfg = gw.notebook_config("ci", symmetry="on").override({"iters": 16, "coarse_iters": 8, "seed": seed})
     setup = gw.one_sided_setup(cfg, ref_views=4)
     runs = gw.symmetry_runs(setup, progress=False)
     pairs = gw.source_pairs(setup)
     asym = {name: gw.mirror_asymmetry(r.vertices, pairs)["mean"] for name, r in runs.items()}
     assert runs["without"].stylizer.cfg.symmetry.mode == "off"
-    assert asym["without"] > 1.5 * asym["with symmetry losses"] > 0
+    assert asym["without"] > 1.25 * asym["with symmetry losses"] > 0
 
 
 # --- 08: displacement outside the picked parts ---------------------------------------------------

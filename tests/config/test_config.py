@@ -160,14 +160,14 @@ def test_config_yaml_written_before_sections_still_loads():
     # which the cpu preset sets now: unit normals, the paper's symmetry loss, unchecked planes kept
     # and the references' own edges then, and the preset's learning rate of that time; it also
     # predates lr_jacobians_fine and frame_softness_fine: one optimizer, one frame gradient; and
-    # the preset's 0.5 px edges of that time, which the file records)
+    # the preset's 0.5 px edges and SDS blur of that time, which the file records)
     expected = preset("cpu").override({"seed": 3, "symmetry": "off", "local_parts": [1, 2],
                                        "extra": {"note": "v0"}, "normal_floor": 0.0,
                                        "lr_jacobians": 0.005,
                                        "symmetry_loss_kind": "paper", "symmetry_unchecked": "keep",
                                        "reference_edges": "image",
                                        "lr_jacobians_fine": None, "frame_softness_fine": None,
-                                       "jacobian_smoothing": 10.0, "sigma": 0.5,
+                                       "jacobian_smoothing": 10.0, "sigma": 0.5, "sds_blur": [0.1, 0.02],
                                            "num_parts": 1, "iters": 300, "resolution": 64,
                                            "reference_resolution": 64})
     assert cfg == expected
